@@ -1,0 +1,44 @@
+# The README's commands. `make book` builds the rendered book on the embedded synthetic data;
+# `make test` runs the test suite (unit, integration, nbval on the tiny notebooks, a tiny book).
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PROFILE ?= cpu
+CONSTRAINTS ?= requirements/constraints-cpu.txt
+DATA_ROOT ?=
+PIP_C := $(if $(CONSTRAINTS),-c $(CONSTRAINTS),)
+STAMP := $(VENV)/.smdnets-installed
+
+.PHONY: book test lint format notebooks bench clean venv
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml $(CONSTRAINTS)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q $(PIP_C) -e ".[book,test,dev]"
+	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
+	touch $(STAMP)
+
+# Execute every notebook with papermill in $(PROFILE), then build the HTML with -W.
+notebooks: $(STAMP)
+	SMDNETS_PROFILE=$(PROFILE) SMDNETS_DATA_ROOT=$(DATA_ROOT) $(PY) -m smdnets.book_build --profile $(PROFILE) --execute-only
+
+book: $(STAMP)
+	SMDNETS_PROFILE=$(PROFILE) SMDNETS_DATA_ROOT=$(DATA_ROOT) $(PY) -m smdnets.book_build --profile $(PROFILE)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check smdnets tests data_scripts benchmarks
+	$(VENV)/bin/ruff format --check smdnets tests data_scripts benchmarks
+
+format: $(STAMP)
+	$(VENV)/bin/ruff format smdnets tests data_scripts benchmarks
+
+bench: $(STAMP)
+	$(PY) -m smdnets bench --quick
+
+clean:
+	rm -rf _build book/notebooks

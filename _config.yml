@@ -1,0 +1,46 @@
+# Jupyter Book 1.x configuration (the book is built from the repository root:
+#   jupyter-book build . --toc book/_toc.yml -W -n --keep-going )
+title: "SMD-Nets companion"
+author: "The SMD-Nets companion authors"
+copyright: "2026"
+only_build_toc_files: true
+exclude_patterns:
+  - _build
+  - .venv
+  - venv
+  - "**/.ipynb_checkpoints"
+  - runs
+  - data
+  - notebooks
+  - tests
+  - README.md
+execute:
+  # Notebooks are executed by papermill (smdnets.book_build) before the build; the book renders
+  # those executed copies as they are and never re-executes or caches them itself.
+  execute_notebooks: "off"
+parse:
+  myst_enable_extensions:
+    - dollarmath
+    - amsmath
+    - colon_fence
+    - deflist
+html:
+  use_repository_button: false
+  use_issues_button: false
+sphinx:
+  extra_extensions:
+    - sphinx.ext.autodoc
+    - sphinx.ext.napoleon
+    - sphinx.ext.viewcode
+  config:
+    autodoc_typehints: none
+    autodoc_member_order: bysource
+    napoleon_google_docstring: true
+    napoleon_numpy_docstring: false
+    nitpick_ignore_regex:
+      - ["py:class", ".*"]
+      - ["py:obj", ".*"]
+      - ["py:exc", ".*"]
+      - ["py:data", ".*"]
+    suppress_warnings:
+      - "mystnb.unknown_mime_type"

@@ -1,0 +1,107 @@
+"""Disparity, error and uncertainty maps as images and figures (Figs. 2, 3, 5, 6 and 7).
+
+Colour conventions follow common stereo practice: disparity in ``magma`` (near = bright) with a
+range shared by every panel of one figure, absolute error in ``hot`` clipped at a stated
+maximum, uncertainty (entropy, nats) in ``viridis``. Invalid GT pixels are drawn black.
+All functions take numpy arrays or tensors of shape (H, W).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def _np(a) -> np.ndarray:
+    if hasattr(a, "detach"):
+        a = a.detach().float().cpu().numpy()
+    return np.asarray(a, dtype=np.float64)
+
+
+def colorize(values, *, cmap: str = "magma", vmin=None, vmax=None, invalid=None) -> np.ndarray:
+    """Map an (H, W) array to an (H, W, 3) uint8 RGB image.
+
+    Args:
+        values: (H, W) array (disparity in px, error in px, entropy in nats, ...).
+        cmap: a matplotlib colormap name.
+        vmin, vmax: colour range (default: the finite min / max).
+        invalid: optional (H, W) bool mask drawn black (as are non-finite values).
+    """
+    import matplotlib
+
+    v = _np(values)
+    if v.ndim != 2:
+        raise ValueError(f"colorize expects an (H, W) map, got shape {v.shape}")
+    bad = ~np.isfinite(v)
+    if invalid is not None:
+        bad |= _np(invalid).astype(bool)
+    good = v[~bad]
+    lo = float(good.min()) if vmin is None and good.size else (vmin or 0.0)
+    hi = float(good.max()) if vmax is None and good.size else (vmax if vmax is not None else 1.0)
+    scaled = np.clip((v - lo) / max(hi - lo, 1e-12), 0, 1)
+    rgb = matplotlib.colormaps[cmap](np.nan_to_num(scaled))[..., :3]
+    rgb[bad] = 0
+    return (rgb * 255).round().astype(np.uint8)
+
+
+def save_png(path, rgb: np.ndarray) -> Path:
+    """Write an (H, W, 3) uint8 RGB image as PNG, atomically."""
+    import cv2
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".png")
+    os.close(fd)
+    if not cv2.imwrite(tmp, np.ascontiguousarray(rgb[..., ::-1])):
+        os.unlink(tmp)
+        raise OSError(f"could not write {path} (is the directory writable?)")
+    os.replace(tmp, path)
+    return path
+
+
+def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges=None, size=3.2):
+    """A grid of labelled map panels: {title: (H, W) array or (H, W, 3) image}.
+
+    Args:
+        panels: titles to arrays; 3-channel arrays are shown as images.
+        ncols: panels per row.
+        cmaps: optional per-title colormap names (default ``magma``).
+        ranges: optional per-title (vmin, vmax).
+        size: inches per panel width.
+
+    Returns:
+        The matplotlib Figure.
+    """
+    import matplotlib.pyplot as plt
+
+    cmaps, ranges = cmaps or {}, ranges or {}
+    n = len(panels)
+    nrows = (n + ncols - 1) // ncols
+    first = _np(next(iter(panels.values())))
+    aspect = first.shape[0] / first.shape[1]
+    fig, axes = plt.subplots(nrows, ncols, figsize=(size * ncols, size * aspect * nrows + 0.4 * nrows), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, (title, arr) in zip(axes.ravel(), panels.items()):
+        a = _np(arr)
+        if a.ndim == 3:
+            ax.imshow(np.clip(a, 0, 1) if a.max() <= 1 else a.astype(np.uint8))
+        else:
+            vmin, vmax = ranges.get(title, (None, None))
+            im = ax.imshow(np.ma.masked_invalid(a), cmap=cmaps.get(title, "magma"), vmin=vmin, vmax=vmax)
+            fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def zoom(arr, center, size: int):
+    """Square crop of ``size`` pixels around ``center`` = (x, y), clipped to the image."""
+    a = _np(arr) if not isinstance(arr, np.ndarray) else arr
+    h, w = a.shape[:2]
+    x0 = int(np.clip(center[0] - size // 2, 0, max(w - size, 0)))
+    y0 = int(np.clip(center[1] - size // 2, 0, max(h - size, 0)))
+    return a[y0 : y0 + size, x0 : x0 + size]

@@ -1,0 +1,313 @@
+"""Reproduced numbers beside the paper's, and the paper's claims checked one by one.
+
+Every number printed in the paper's tables is shipped in ``smdnets/resources/reported.csv``
+(444 rows: table, split, task, backbone, variant, metric, value, note). Reproduced results use
+the same long format, so a table is a join on (table, split, task, backbone, variant, metric).
+The claims of the paper (DESIGN section 7) are predicates over such a frame: each can be
+evaluated on the paper's own numbers (they all hold there; the tests check that) and on the
+reproduced ones, where the answer is reported as it comes out, never hidden.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+
+import pandas as pd
+
+KEYS = ["table", "split", "task", "backbone", "variant"]
+
+#: Tables of the paper by short name (as used in notebooks) -> table id in reported.csv.
+TABLES = {
+    "table1": "table1_output_representation",
+    "table2": "table2_sampling",
+    "table3": "table3_gt_resolution",
+    "table4": "table4_unrealstereo4k",
+    "table5": "table5_kitti_validation",
+    "table6": "table6_kitti_test",
+    "table7": "table7_middlebury",
+}
+
+
+def load_reported() -> pd.DataFrame:
+    """All numbers printed in the paper's tables, one row per (row, metric)."""
+    with resources.files("smdnets.resources").joinpath("reported.csv").open() as f:
+        return pd.read_csv(f)
+
+
+def _table_id(table: str) -> str:
+    if table in TABLES.values():
+        return table
+    if table in TABLES:
+        return TABLES[table]
+    raise ValueError(
+        f"unknown table {table!r}; valid: {sorted(TABLES)} or {sorted(TABLES.values())}"
+    )
+
+
+def paper_rows(table: str, **filters: str) -> pd.DataFrame:
+    """The paper's rows of one table, optionally filtered by column values (e.g. split=...)."""
+    df = load_reported()
+    df = df[df["table"] == _table_id(table)]
+    for column, value in filters.items():
+        if column not in df.columns:
+            raise ValueError(f"unknown column {column!r}; valid: {list(df.columns)}")
+        df = df[df[column] == value]
+    return df.reset_index(drop=True)
+
+
+def side_by_side(reproduced: pd.DataFrame, table: str, metrics: list[str] | None = None):
+    """Wide table of reproduced | paper | difference for every row of ``reproduced``.
+
+    Args:
+        reproduced: long frame with columns ``split, task, backbone, variant, metric, value``
+            (``table`` optional) and optionally ``std`` and ``n`` (seeds); variant names must
+            be the paper's (see ``paper_rows(table).variant.unique()``).
+        table: the paper table (``"table1"`` or its full id).
+        metrics: metric columns to show, in order (default: all reproduced metrics).
+
+    Returns:
+        DataFrame indexed by (split, task, backbone, variant) with a column MultiIndex
+        (metric, ["reproduced", "paper", "diff"]); ``diff`` = reproduced - paper.
+    """
+    table_id = _table_id(table)
+    rep = reproduced.copy()
+    rep["table"] = table_id
+    paper = paper_rows(table_id)[KEYS + ["metric", "value"]].rename(columns={"value": "paper"})
+    merged = rep.merge(paper, on=KEYS + ["metric"], how="left")
+    merged = merged.rename(columns={"value": "reproduced"})
+    merged["diff"] = merged["reproduced"] - merged["paper"]
+    wide = merged.pivot_table(
+        index=KEYS[1:], columns="metric", values=["reproduced", "paper", "diff"], dropna=False
+    )
+    wide = wide.swaplevel(0, 1, axis=1)
+    order = metrics or [m for m in dict.fromkeys(rep["metric"])]
+    columns = [(m, kind) for m in order for kind in ("reproduced", "paper", "diff")]
+    return wide.reindex(columns=pd.MultiIndex.from_tuples(columns)).round(2)
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One claim of the paper and whether the given numbers support it."""
+
+    id: str
+    text: str
+    held: bool | None  # None: the numbers needed are missing
+    evidence: str
+
+
+def _value(df: pd.DataFrame, metric: str, **where: str) -> float | None:
+    sel = df[df["metric"] == metric]
+    for column, value in where.items():
+        sel = sel[sel[column] == value]
+    if len(sel) == 0:
+        return None
+    return float(sel["value"].mean())
+
+
+def _groups(df: pd.DataFrame, columns: list[str]) -> list[dict]:
+    return [
+        dict(zip(columns, key)) for key in df[columns].drop_duplicates().itertuples(index=False)
+    ]
+
+
+def _claim(id: str, text: str, checks: list[tuple[bool | None, str]]) -> Claim:
+    if not checks or any(ok is None for ok, _ in checks):
+        missing = [msg for ok, msg in checks if ok is None] or ["no rows"]
+        return Claim(id, text, None, "missing: " + "; ".join(missing))
+    held = all(ok for ok, _ in checks)
+    return Claim(id, text, held, "; ".join(msg for _, msg in checks))
+
+
+def _less(a: float | None, b: float | None, label: str) -> tuple[bool | None, str]:
+    if a is None or b is None:
+        return None, label
+    return a < b, f"{label}: {a:.2f} {'<' if a < b else '>='} {b:.2f}"
+
+
+BIMODAL, UNIMODAL, L1 = "dim5 bimodal", "dim2 unimodal", "dim1 disparity (L1)"
+
+
+def claims_table1(df: pd.DataFrame, *, epe_tolerance: float = 0.15) -> list[Claim]:
+    """Table 1: bimodal has the lowest SEE; unimodal pays in EPE; bimodal EPE on par with L1.
+
+    "On par" is read as: bimodal EPE at most ``epe_tolerance`` (relative) above L1's.
+    """
+    df = df[df["table"] == TABLES["table1"]] if "table" in df else df
+    see, uni, par = [], [], []
+    for g in _groups(df, ["task", "backbone"]):
+        tag = f"{g['task']}/{g['backbone']}"
+        for k in ("SEE3_avg", "SEE5_avg"):
+            bim = _value(df, k, variant=BIMODAL, **g)
+            for other in (L1, UNIMODAL):
+                see.append(
+                    _less(bim, _value(df, k, variant=other, **g), f"{tag} {k} bimodal vs {other}")
+                )
+        e_l1, e_uni = (
+            _value(df, "EPE_avg", variant=L1, **g),
+            _value(df, "EPE_avg", variant=UNIMODAL, **g),
+        )
+        uni.append(_less(e_l1, e_uni, f"{tag} EPE L1 vs unimodal"))
+        e_bim = _value(df, "EPE_avg", variant=BIMODAL, **g)
+        if e_bim is None or e_l1 is None:
+            par.append((None, f"{tag} EPE bimodal vs L1"))
+        else:
+            ok = e_bim <= e_l1 * (1 + epe_tolerance)
+            par.append((ok, f"{tag} EPE bimodal {e_bim:.2f} vs L1 {e_l1:.2f}"))
+    return [
+        _claim("table1.see", "The bimodal head has the lowest SEE3 and SEE5 everywhere.", see),
+        _claim("table1.unimodal_epe", "The unimodal head has a higher EPE than L1.", uni),
+        _claim("table1.bimodal_epe", "The bimodal head's EPE is on par with L1 regression.", par),
+    ]
+
+
+def claims_table2(df: pd.DataFrame) -> list[Claim]:
+    """Table 2: DDA beats random on SEE; rho = 10 is best; rho = 0 has a higher EPE than 10."""
+    df = df[df["table"] == TABLES["table2"]] if "table" in df else df
+    v = {name: name for name in ("random", "dda rho=0", "dda rho=10", "dda rho=20")}
+    beats = [
+        _less(
+            _value(df, "SEE3_avg", variant=v["dda rho=10"]),
+            _value(df, "SEE3_avg", variant="random"),
+            "SEE3 DDA10 vs random",
+        )
+    ]
+    best = []
+    for k in ("SEE3_avg", "SEE5_avg"):
+        for other in ("random", "dda rho=0", "dda rho=20"):
+            best.append(
+                _less(
+                    _value(df, k, variant="dda rho=10"),
+                    _value(df, k, variant=other),
+                    f"{k} rho10 vs {other}",
+                )
+            )
+    rho0 = [
+        _less(
+            _value(df, "EPE_avg", variant="dda rho=10"),
+            _value(df, "EPE_avg", variant="dda rho=0"),
+            "EPE rho10 vs rho0",
+        )
+    ]
+    return [
+        _claim("table2.dda", "DDA sampling beats random sampling on SEE.", beats),
+        _claim("table2.rho10", "rho = 10 gives the lowest SEE of all sampling settings.", best),
+        _claim("table2.rho0_epe", "rho = 0 has a higher EPE than rho = 10.", rho0),
+    ]
+
+
+def claims_table3(df: pd.DataFrame) -> list[Claim]:
+    """Table 3: training with high-resolution GT beats low-resolution GT at both eval resolutions."""
+    df = df[df["table"] == TABLES["table3"]] if "table" in df else df
+    checks = []
+    evals = sorted({v.split(" / ")[0] for v in df["variant"].unique()})
+    trains = sorted(
+        {v.split(" / ")[1] for v in df["variant"].unique()},
+        key=lambda s: -int(s.split()[1].split("x")[0]),
+    )
+    if len(trains) == 2:
+        hi, lo = trains
+        for ev in evals:
+            for k in ("SEE3_avg", "EPE_avg"):
+                checks.append(
+                    _less(
+                        _value(df, k, variant=f"{ev} / {hi}"),
+                        _value(df, k, variant=f"{ev} / {lo}"),
+                        f"{ev} {k} high vs low GT",
+                    )
+                )
+    return [
+        _claim(
+            "table3.gt_resolution",
+            "Supervision with high-resolution GT beats low-resolution GT at both evaluation resolutions.",
+            checks,
+        )
+    ]
+
+
+def claims_table4(df: pd.DataFrame) -> list[Claim]:
+    """Table 4: Ours has the lowest SEE; BF and SM improve SEE a little and cost EPE."""
+    df = df[df["table"] == TABLES["table4"]] if "table" in df else df
+    ours, post_see, post_epe = [], [], []
+    for g in _groups(df, ["split", "backbone"]):
+        tag = f"{g['split']}/{g['backbone']}"
+        for other in ("original", "+BF", "+SM", "+CE+SM"):
+            ours.append(
+                _less(
+                    _value(df, "SEE3_avg", variant="+Ours", **g),
+                    _value(df, "SEE3_avg", variant=other, **g),
+                    f"{tag} SEE3 Ours vs {other}",
+                )
+            )
+        for post in ("+BF", "+SM"):
+            post_see.append(
+                _less(
+                    _value(df, "SEE3_avg", variant=post, **g),
+                    _value(df, "SEE3_avg", variant="original", **g),
+                    f"{tag} SEE3 {post} vs original",
+                )
+            )
+            post_epe.append(
+                _less(
+                    _value(df, "EPE_avg", variant="original", **g),
+                    _value(df, "EPE_avg", variant=post, **g),
+                    f"{tag} EPE original vs {post}",
+                )
+            )
+    return [
+        _claim(
+            "table4.ours",
+            "Ours has the lowest SEE3 for both backbones, in and out of domain.",
+            ours,
+        ),
+        _claim("table4.post_see", "BF and SM improve SEE over the original backbone.", post_see),
+        _claim("table4.post_epe", "BF and SM cost EPE over the original backbone.", post_epe),
+    ]
+
+
+def claims_real(df: pd.DataFrame, table: str) -> list[Claim]:
+    """Tables 5 and 7: on real data Ours improves SEE over the original backbone."""
+    table_id = _table_id(table)
+    df = df[df["table"] == table_id] if "table" in df else df
+    checks = [
+        _less(
+            _value(df, k, variant="+Ours"),
+            _value(df, k, variant="original"),
+            f"{k} Ours vs original",
+        )
+        for k in ("SEE3_avg", "SEE5_avg")
+    ]
+    return [
+        _claim(f"{table}.see", "Ours improves SEE over the original backbone on real data.", checks)
+    ]
+
+
+def claim_constant_memory(peaks: dict[float, float], *, tolerance: float = 0.15) -> Claim:
+    """Fig. 5: peak memory at the largest output scale within ``tolerance`` of scale 1.
+
+    Args:
+        peaks: output scale factor -> peak memory (any unit), measured in one run.
+    """
+    if 1 not in peaks or len(peaks) < 2:
+        return Claim(
+            "fig5.memory", "Memory does not grow with output resolution.", None, "missing scale 1"
+        )
+    largest = max(peaks)
+    ratio = peaks[largest] / peaks[1]
+    return Claim(
+        "fig5.memory",
+        "Memory does not grow with output resolution.",
+        ratio <= 1 + tolerance,
+        f"peak at x{largest:g} / x1 = {ratio:.3f} (tolerance {1 + tolerance:.2f})",
+    )
+
+
+def claims_frame(claims: list[Claim]) -> pd.DataFrame:
+    """Claims as a table: id, claim, held ('held' / 'not held' / 'missing'), evidence."""
+    label = {True: "held", False: "not held", None: "missing"}
+    return pd.DataFrame(
+        [
+            {"id": c.id, "claim": c.text, "held": label[c.held], "evidence": c.evidence}
+            for c in claims
+        ]
+    )

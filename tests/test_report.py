@@ -1,0 +1,78 @@
+"""The paper's numbers, their comparison with reproduced ones, and the claim checks."""
+
+import pandas as pd
+import pytest
+
+from smdnets import report
+
+
+def test_reported_has_every_row():
+    df = report.load_reported()
+    assert len(df) == 444
+    assert set(report.TABLES.values()) == set(df["table"])
+    # one value hand-read from Table 2 of the paper: PSM, DDA rho=10, SEE3 Avg
+    row = df[
+        (df.table == "table2_sampling") & (df.variant == "dda rho=10") & (df.metric == "SEE3_avg")
+    ]
+    assert row["value"].item() == pytest.approx(1.13)
+
+
+@pytest.mark.parametrize(
+    "fn",
+    [
+        report.claims_table1,
+        report.claims_table2,
+        report.claims_table3,
+        report.claims_table4,
+        lambda df: report.claims_real(df, "table5"),
+        lambda df: report.claims_real(df, "table7"),
+    ],
+)
+def test_every_claim_holds_on_the_papers_numbers(fn):
+    claims = fn(report.load_reported())
+    assert claims
+    assert all(c.held is True for c in claims), [c for c in claims if c.held is not True]
+
+
+def test_claim_fails_when_numbers_contradict_it():
+    df = report.paper_rows("table2").copy()
+    mask = (df.variant == "random") & (df.metric == "SEE3_avg")
+    df.loc[mask, "value"] = 0.5  # random now beats every DDA setting
+    dda, rho10, _ = report.claims_table2(df)
+    assert dda.held is False and rho10.held is False
+    assert "0.50" in dda.evidence
+
+
+def test_missing_rows_are_reported_not_hidden():
+    df = report.paper_rows("table2")
+    claims = report.claims_table2(df[df.variant != "dda rho=0"])
+    assert claims[2].held is None and "missing" in claims[2].evidence
+
+
+def test_side_by_side_difference():
+    rep = pd.DataFrame(
+        [
+            {
+                "split": "in-domain",
+                "task": "binocular",
+                "backbone": "psm",
+                "variant": "random",
+                "metric": "SEE3_avg",
+                "value": 2.0,
+            }
+        ]
+    )
+    wide = report.side_by_side(rep, "table2")
+    row = wide.loc[("in-domain", "binocular", "psm", "random")]
+    assert row[("SEE3_avg", "paper")] == pytest.approx(1.52)
+    assert row[("SEE3_avg", "diff")] == pytest.approx(0.48)
+
+
+def test_unknown_table_lists_valid_ones():
+    with pytest.raises(ValueError, match="table1"):
+        report.paper_rows("table9")
+
+
+def test_constant_memory_claim():
+    assert report.claim_constant_memory({1: 100.0, 16: 110.0}).held is True
+    assert report.claim_constant_memory({1: 100.0, 16: 200.0}).held is False
