@@ -26,7 +26,7 @@ from torch import Tensor, nn
 
 from smdnets import mixture
 from smdnets.mixture import MixtureParams
-from smdnets.query import check_coords, predict_dense, sample_features
+from smdnets.query import DEFAULT_CHUNK, check_coords, predict_dense, sample_features
 
 __all__ = ["SMDNet"]
 
@@ -169,7 +169,7 @@ class SMDNet(nn.Module):
         *,
         out_size: Sequence[int] | None = None,
         scale: float | None = None,
-        chunk: int = 65536,
+        chunk: int = DEFAULT_CHUNK,
         outputs: Mapping[str, np.ndarray | Tensor] | None = None,
         with_entropy: bool = True,
         keys: Sequence[str] | None = None,

@@ -35,6 +35,12 @@ __all__ = [
 _FIELDS = ("mu1", "b1", "mu2", "b2", "pi")
 
 
+#: Query points per head call. Small enough that the activations of one chunk stay well below
+#: the backbone's memory, so peak memory is flat from the smallest output size on (measured:
+#: ``smdnets bench --only predict``; 65536 made peak memory grow until the chunks were full).
+DEFAULT_CHUNK = 8192
+
+
 def _size2(size: Sequence[int], name: str) -> tuple[int, int]:
     """Validate an (H, W) pair of positive ints."""
     try:
@@ -213,7 +219,7 @@ def predict_dense(
     out_size: Sequence[int],
     image_size: Sequence[int] | None = None,
     *,
-    chunk: int = 65536,
+    chunk: int = DEFAULT_CHUNK,
     outputs: Mapping[str, np.ndarray | Tensor] | None = None,
     keys: Sequence[str] | None = None,
     device: torch.device | str | None = None,

@@ -82,11 +82,23 @@ class ResNetEncoder(nn.Module):
         return feats
 
 
+class _ReflectPad1(nn.Module):
+    """Reflection padding by 1 px; replication on maps 1 px wide, where nothing can reflect.
+
+    The coarsest decoder level of a 32x64 input is 1x2: monodepth2's ReflectionPad2d would fail
+    there although the size is a multiple of the stride.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        mode = "reflect" if min(x.shape[-2:]) > 1 else "replicate"
+        return F.pad(x, (1, 1, 1, 1), mode=mode)
+
+
 class ConvBlock(nn.Sequential):
     """monodepth2 ConvBlock: reflection pad 1, 3x3 conv (with bias), ELU."""
 
     def __init__(self, cin: int, cout: int) -> None:
-        super().__init__(nn.ReflectionPad2d(1), nn.Conv2d(cin, cout, 3), nn.ELU(inplace=True))
+        super().__init__(_ReflectPad1(), nn.Conv2d(cin, cout, 3), nn.ELU(inplace=True))
 
 
 class DepthDecoder(nn.Module):

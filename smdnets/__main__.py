@@ -1,0 +1,5 @@
+"""``python -m smdnets``: the command line (see :mod:`smdnets.cli`)."""
+
+from .cli import main
+
+raise SystemExit(main())

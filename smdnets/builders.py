@@ -1,0 +1,348 @@
+"""Build the objects of a run from its :class:`~smdnets.config.ExperimentConfig`.
+
+- :func:`build_model`: backbone (``create_backbone``) + SMD head (``SMDHead``) as an ``SMDNet``.
+  Baseline methods (``original``, ``ce``) get the same SMDNet (their head is unused in training),
+  so every run stores the same state-dict layout and ``evaluate`` reads the backbone's own
+  output through ``SMDNet.predict_original``.
+- :func:`build_dataset`: the dataset of a split; with ``train=True`` the training pipeline
+  (crop at GT resolution, augmentation, flips, optional GT subsampling, point sampling), each
+  item drawn with its own seeded generator (:class:`TrainItems`).
+- :class:`ResumableSampler`: the seeded, resumable, rank-sharded stream of training draws.
+- :func:`build_loss`: the training objective of the method, ``objective(model, batch) -> loss``.
+- :func:`sync_batchnorm`: global-batch BatchNorm statistics under DDP (also on CPU / gloo).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.utils.data import Dataset, Sampler
+
+from smdnets.config import ExperimentConfig
+
+__all__ = [
+    "AllReduceBatchNorm",
+    "Objective",
+    "ResumableSampler",
+    "TrainItems",
+    "build_dataset",
+    "build_loss",
+    "build_model",
+    "data_root",
+    "gt_at_input",
+    "item_seed",
+    "sync_batchnorm",
+]
+
+
+def build_model(config: ExperimentConfig) -> nn.Module:
+    """``SMDNet(create_backbone(...), SMDHead(...))`` as described by ``config.model``."""
+    from smdnets.backbones import create_backbone
+    from smdnets.head import SMDHead
+    from smdnets.model import SMDNet
+
+    m = config.model
+    backbone = create_backbone(m.backbone, max_disp=m.max_disp, width=m.width, mode=m.mode)
+    head = SMDHead(
+        backbone.feature_dim,
+        output=m.output,
+        hidden=tuple(m.head_hidden),
+        max_disp=float(m.max_disp),
+        scale_floor=m.scale_floor,
+        scale_map=m.scale_map,
+    )
+    return SMDNet(backbone, head)
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+
+
+def data_root(config: ExperimentConfig) -> Path:
+    """``data.root``, else ``$SMDNETS_DATA/<dataset>-<profile>`` (or ``./data/...``).
+
+    Synthetic variants other than binocular get their own folder (``-<variant>``), because a
+    synthetic root holds one variant.
+    """
+    d = config.data
+    if d.root is not None:
+        return Path(d.root)
+    name = f"{d.dataset}-{config.profile}"
+    if d.dataset == "synthetic" and d.variant != "binocular":
+        name += f"-{d.variant}"
+    return Path(os.environ.get("SMDNETS_DATA") or "data") / name
+
+
+def _base_dataset(config: ExperimentConfig, split: str) -> Dataset:
+    from smdnets.data import create_dataset
+
+    d = config.data
+    root = data_root(config)
+    kwargs: dict = {}
+    if d.dataset == "synthetic":
+        # Generated on first use (atomic, resumable); the data seed is fixed so that training
+        # seeds share one benchmark.
+        profile = config.profile if config.profile in ("tiny", "cpu", "paper") else "cpu"
+        kwargs = {"profile": profile, "variant": d.variant}
+    elif d.dataset == "unrealstereo4k":
+        kwargs = {"grey": d.variant == "active", "require_right": d.variant != "monocular"}
+    if d.input_scale != 1.0:
+        kwargs["input_scale"] = d.input_scale
+    return create_dataset(d.dataset, root, split, **kwargs)
+
+
+def gt_at_input(disp: Tensor, valid: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+    """GT nearest-sampled at the centres of an (h, w) input grid (half-pixel convention).
+
+    Input pixel (i, j) has its centre at GT coordinates ((j + 0.5) W / w, (i + 0.5) H / h);
+    the GT pixel containing it is ``floor`` of that. Works on (H, W) or (B, H, W).
+    """
+    H, W = disp.shape[-2:]
+    h, w = size
+    rows = ((torch.arange(h, device=disp.device) + 0.5) * (H / h)).floor().long().clamp_(max=H - 1)
+    cols = ((torch.arange(w, device=disp.device) + 0.5) * (W / w)).floor().long().clamp_(max=W - 1)
+    return disp[..., rows[:, None], cols], valid[..., rows[:, None], cols]
+
+
+def item_seed(seed: int, draw: int) -> int:
+    """A 63-bit seed for the ``draw``-th item of a run (splitmix-style mixing of two ints)."""
+    x = (int(seed) * 0x9E3779B97F4A7C15 + int(draw) * 0xBF58476D1CE4E5B9 + 1) % (1 << 64)
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) % (1 << 64)
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) % (1 << 64)
+    return (x ^ (x >> 31)) >> 1
+
+
+class TrainItems(Dataset):
+    """Training view of a dataset: crop, augment, flip, (low-res GT), sample N points.
+
+    Indexed by ``(index, draw)`` (from :class:`smdnets.train.ResumableSampler`) or by a plain
+    ``index`` (then ``draw = index``). Every random choice of an item comes from a generator
+    seeded by ``(seed, draw)``, so an item does not depend on the worker that loads it or on
+    what was drawn before: a resumed run draws exactly the batches of an uninterrupted one.
+    """
+
+    def __init__(self, dataset: Dataset, *, transforms: list, seed: int) -> None:
+        self.dataset = dataset
+        self.transforms = list(transforms)
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key):
+        index, draw = key if isinstance(key, tuple) else (key, key)
+        generator = torch.Generator().manual_seed(item_seed(self.seed, draw))
+        sample = self.dataset[int(index)]
+        for transform in self.transforms:
+            sample = transform(sample, generator=generator)
+        # Training reads images, GT and points only; optional maps that some transforms drop
+        # (a flip-swap drops nocc/edges) would make a batch of mixed None/tensor uncollatable.
+        return dataclasses.replace(sample, disp_right=None, valid_right=None, nocc=None,
+                                   edges=None, calib=None)  # fmt: skip
+
+
+class LowResGT:
+    """Replace the GT by its nearest samples at the input pixel centres (Table 3, "low")."""
+
+    def __call__(self, sample, generator=None):
+        disp, valid = gt_at_input(sample.disp, sample.valid, tuple(sample.left.shape[-2:]))
+        # The other GT maps are not needed after this point; dropping them keeps shapes coherent.
+        return dataclasses.replace(sample, disp=disp, valid=valid, disp_right=None,
+                                   valid_right=None, nocc=None, edges=None, scale=1.0)  # fmt: skip
+
+
+def build_train_transforms(config: ExperimentConfig) -> list:
+    """The training transforms of ``config`` in order (see :class:`TrainItems`)."""
+    from smdnets.data import transforms as T
+
+    d, s = config.data, config.sampling
+    out = [T.RandomCrop(tuple(d.crop))]
+    if d.augment:
+        out.append(T.ChromaticAugment())
+    if d.flip:
+        out.append(T.HorizontalFlipSwap())
+    if d.vflip:
+        out.append(T.VerticalFlip())
+    if d.gt_resolution == "low":
+        out.append(LowResGT())
+    out.append(T.SamplePoints(n=s.n_points, method=s.method, rho=s.rho, threshold=s.threshold))
+    return out
+
+
+def build_dataset(config: ExperimentConfig, split: str | None = None, *, train: bool = False):
+    """The dataset of ``split`` (default: train split if ``train`` else the test split).
+
+    ``train=False``: full images and GT, no randomness (for ``evaluate``). ``train=True``: a
+    :class:`TrainItems` with the training transforms, seeded by ``config.optim.seed``.
+    """
+    d = config.data
+    split = split or (d.train_split if train else d.test_split)
+    base = _base_dataset(config, split)
+    if not train:
+        return base
+    return TrainItems(base, transforms=build_train_transforms(config), seed=config.optim.seed)
+
+
+class ResumableSampler(Sampler):
+    """Infinite, stateless-by-position stream of ``(index, draw)`` keys for one DDP rank.
+
+    Draw k (k = 0, 1, ...) of the global stream is item ``perm_e[k % n]`` of epoch
+    ``e = k // n``, ``perm_e = randperm(n)`` seeded by ``(seed, e)``. Global step s consumes
+    draws ``[s B, (s + 1) B)``; rank r of W takes the r-th contiguous slice of B / W of them.
+    """
+
+    def __init__(self, n: int, *, batch_size: int, seed: int, start_step: int = 0,
+                 rank: int = 0, world_size: int = 1) -> None:  # fmt: skip
+        if n <= 0:
+            raise ValueError("the training dataset is empty")
+        self.n, self.batch, self.seed = n, batch_size, seed
+        self.start, self.rank, self.world = start_step, rank, world_size
+        self.local = batch_size // world_size
+
+    def permutation(self, epoch: int) -> torch.Tensor:
+        g = torch.Generator().manual_seed(item_seed(self.seed, -1 - epoch))
+        return torch.randperm(self.n, generator=g)
+
+    def __iter__(self):
+        step, epoch, perm = self.start, -1, None
+        while True:
+            first = step * self.batch + self.rank * self.local
+            for draw in range(first, first + self.local):
+                if draw // self.n != epoch:
+                    epoch = draw // self.n
+                    perm = self.permutation(epoch)
+                yield int(perm[draw % self.n]), draw
+            step += 1
+
+
+class AllReduceBatchNorm(nn.modules.batchnorm._BatchNorm):
+    """BatchNorm whose batch statistics are summed over all ranks (differentiably).
+
+    ``nn.SyncBatchNorm`` refuses CPU tensors; this one works on gloo, so that DDP on CPU
+    normalises with the statistics of the GLOBAL batch, exactly as one process would.
+    """
+
+    def _check_input_dim(self, x: torch.Tensor) -> None:
+        if x.dim() < 2:
+            raise ValueError(f"expected at least 2D input, got {x.dim()}D")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training and self.track_running_stats:
+            return nn.functional.batch_norm(x, self.running_mean, self.running_var, self.weight,
+                                            self.bias, False, 0.0, self.eps)  # fmt: skip
+        from torch.distributed.nn.functional import all_reduce
+
+        c, dims = x.shape[1], [0, *range(2, x.dim())]
+        count = torch.full((1,), x.numel() / c, dtype=x.dtype, device=x.device)
+        stats = all_reduce(torch.cat([x.sum(dims), (x * x).sum(dims), count]))
+        n = stats[-1]
+        mean, var = stats[:c] / n, stats[c : 2 * c] / n - (stats[:c] / n) ** 2
+        if self.training and self.track_running_stats:
+            with torch.no_grad():
+                self.num_batches_tracked += 1
+                m = (
+                    self.momentum
+                    if self.momentum is not None
+                    else 1 / float(self.num_batches_tracked)
+                )
+                self.running_mean.mul_(1 - m).add_(m * mean)
+                self.running_var.mul_(1 - m).add_(m * var * n / max(float(n) - 1, 1.0))
+        shape = (1, c) + (1,) * (x.dim() - 2)
+        y = (x - mean.view(shape)) * torch.rsqrt(var.view(shape) + self.eps)
+        return y * self.weight.view(shape) + self.bias.view(shape) if self.affine else y
+
+
+def sync_batchnorm(module: nn.Module, device: torch.device) -> nn.Module:
+    """Make every BatchNorm of ``module`` use global-batch statistics under DDP."""
+    if device.type == "cuda":
+        return nn.SyncBatchNorm.convert_sync_batchnorm(module)
+    for name, child in module.named_children():
+        if isinstance(child, nn.modules.batchnorm._BatchNorm):
+            new = AllReduceBatchNorm(child.num_features, child.eps, child.momentum, child.affine,
+                                      child.track_running_stats)  # fmt: skip
+            if child.affine:
+                new.weight, new.bias = child.weight, child.bias  # the same Parameters
+            if child.track_running_stats:
+                new.running_mean, new.running_var = child.running_mean, child.running_var
+                new.num_batches_tracked = child.num_batches_tracked
+            setattr(module, name, new)
+        else:
+            sync_batchnorm(child, device)
+    return module
+
+
+# ---------------------------------------------------------------------------------------------
+# Objectives
+
+#: Deep-supervision weights of the backbones' own regressions (coarse/early -> final): PSMNet's
+#: three hourglasses (0.5, 0.7, 1.0); HSMNet's four scales (1, 4, 16, 64) / 85 as its code does.
+MULTI_WEIGHTS = {"psm": (0.5, 0.7, 1.0), "hsm": (1 / 85, 4 / 85, 16 / 85, 64 / 85)}
+
+
+def _pad(x: Tensor | None, stride: int) -> Tensor | None:
+    """Replicate-pad (B, C, h, w) on the bottom/right to a multiple of ``stride``."""
+    if x is None:
+        return None
+    ph, pw = (-x.shape[-2]) % stride, (-x.shape[-1]) % stride
+    return F.pad(x, (0, pw, 0, ph), mode="replicate") if ph or pw else x
+
+
+class Objective(nn.Module):
+    """The training loss of a method, ``objective(model, batch) -> scalar`` (float32).
+
+    - ``smd``: :func:`smdnets.losses.nll` of the head's mixture at the sampled points (Eq. 8;
+      L1 for the ``disparity`` output).
+    - ``original``: the backbone's regression(s) vs the GT sampled at the input pixel centres:
+      :func:`smdnets.losses.psm_multi_loss` (smooth-L1, deep supervision) for PSM/HSM, L1 for
+      the U-Net; GT >= max_disp is ignored, as PSMNet does.
+    - ``ce``: :func:`smdnets.losses.cost_volume_ce` on each cost-logit volume, with the same
+      deep-supervision weights.
+    """
+
+    def __init__(self, *, method: str, backbone: str, max_disp: int) -> None:
+        super().__init__()
+        self.method = method
+        self.backbone = backbone
+        self.max_disp = max_disp
+
+    def forward(self, model: nn.Module, batch: dict) -> Tensor:
+        from smdnets import losses
+
+        left, right = batch["left"], batch.get("right")
+        if self.method == "smd":
+            params = model(left, right, batch["coords"])
+            params = params.map(lambda t: t.float())
+            return losses.nll(params, batch["values"].float())
+        h, w = left.shape[-2:]
+        stride = int(getattr(model.backbone, "stride", 1))
+        out = model.backbone(_pad(left, stride), _pad(right, stride), original=True)
+        target, valid = gt_at_input(batch["disp"], batch["valid"], (h, w))
+        valid = valid & (target < self.max_disp)
+        if self.method == "original":
+            preds = [p[..., :h, :w].float() for p in out.disparity]
+            if self.backbone == "unet":
+                return losses.l1(preds[-1], target, valid)
+            weights = MULTI_WEIGHTS[self.backbone][-len(preds) :]
+            return losses.psm_multi_loss(preds, target, valid, weights=weights)
+        logits = [c[..., :h, :w].float() for c in (out.cost_logits or [])]
+        if not logits:
+            raise ValueError(
+                f"method 'ce' needs a cost volume; backbone {self.backbone!r} has none"
+            )
+        weights = MULTI_WEIGHTS.get(self.backbone, (1.0,))[-len(logits) :]
+        if len(weights) < len(logits):
+            weights = (1.0,) * len(logits)
+        return sum(wt * losses.cost_volume_ce(c, target, valid) for wt, c in zip(weights, logits))
+
+
+def build_loss(config: ExperimentConfig) -> Objective:
+    """The :class:`Objective` of ``config.model.method``."""
+    m = config.model
+    if m.method == "ce" and m.backbone == "unet":
+        raise ValueError("method 'ce' needs a cost volume (psm or hsm), the U-Net has none")
+    return Objective(method=m.method, backbone=m.backbone, max_disp=m.max_disp)

@@ -1,0 +1,261 @@
+"""Checkpoints that survive crashes: atomic writes, integrity digests, clear load errors.
+
+A checkpoint is a plain ``torch.save`` dict (readable with ``torch.load``) holding at least
+``format``, ``digest`` and whatever the caller stores (train.py: model, optimizer, scheduler,
+step, config, rng). Guarantees:
+
+- **Atomic**: the file is written to a temporary name in the SAME folder, flushed and fsynced,
+  then ``os.replace``-d over the target (and the folder is fsynced). A crash or SIGKILL at any
+  moment leaves either the previous checkpoint or the new one, never a half-written file.
+- **Verified**: ``digest`` is a sha256 over every tensor's bytes and every other value, computed
+  before saving and checked on load, so a truncated or bit-flipped file is rejected (torch's zip
+  reader loads a flipped tensor byte silently).
+- **Compatible**: :func:`check_config` compares the stored config with the requested one and
+  names the differing keys (a PSM checkpoint is refused by a U-Net config, bimodal by unimodal).
+
+Loading uses ``torch.load(weights_only=True)``: a checkpoint cannot run code when opened.
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import json
+import os
+import pickle
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "CheckpointError",
+    "FORMAT",
+    "MODEL_KEYS",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "check_config",
+    "load_checkpoint",
+    "load_model_state",
+    "save_checkpoint",
+]
+
+FORMAT = "smdnets-checkpoint-v1"
+#: Config keys that decide the architecture: a checkpoint only loads into the same values.
+MODEL_KEYS = (
+    "model.backbone",
+    "model.width",
+    "model.mode",
+    "model.method",
+    "model.output",
+    "model.max_disp",
+    "model.head_hidden",
+    "model.scale_floor",
+    "model.scale_map",
+)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is truncated, corrupt, of an unknown format or incompatible."""
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:  # a folder fsync makes the rename durable; not possible on every platform
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: str | os.PathLike, write) -> Path:
+    """Run ``write(fileobj)`` on a temporary file beside ``path``, fsync, then rename over it."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise OSError(
+            exc.errno,
+            f"cannot write {path}: {exc.strerror}; check that the folder "
+            f"{path.parent} exists, is writable and has free space",
+        ) from exc
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise OSError(
+                exc.errno,
+                f"writing {path} failed: {exc.strerror} (disk full or no "
+                "permission?); the previous version of the file, if any, is unchanged",
+            ) from exc
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder + rename)."""
+    return _atomic_write(path, lambda f: f.write(data))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON to ``path`` atomically."""
+    text = json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n"
+    return atomic_write_bytes(path, text.encode())
+
+
+def _digest(obj: Any) -> str:
+    """sha256 over a nested structure of dicts/lists/tensors/arrays/scalars (order-sensitive)."""
+    h = hashlib.sha256()
+
+    def visit(x: Any) -> None:
+        if isinstance(x, torch.Tensor):
+            t = x.detach().cpu().contiguous()
+            h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+            if t.numel():
+                h.update(t.reshape(-1).view(torch.uint8).numpy().data)
+        elif isinstance(x, np.ndarray):
+            h.update(f"A{x.dtype}{x.shape}".encode())
+            h.update(np.ascontiguousarray(x).data)
+        elif isinstance(x, dict):
+            h.update(f"D{len(x)}".encode())
+            for k, v in x.items():
+                visit(k)
+                visit(v)
+        elif isinstance(x, list | tuple):
+            h.update(f"L{len(x)}".encode())
+            for v in x:
+                visit(v)
+        else:
+            h.update(f"S{type(x).__name__}:{x!r};".encode())
+
+    visit(obj)
+    return h.hexdigest()
+
+
+def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
+    """Atomically save ``state`` (a dict of tensors, numbers, strings, lists) with a digest."""
+    if not isinstance(state, dict):
+        raise TypeError(f"state must be a dict, got {type(state).__name__}")
+    payload = {k: v for k, v in state.items() if k not in ("format", "digest")}
+    full = {"format": FORMAT, "digest": _digest(payload), **payload}
+    return _atomic_write(path, lambda f: torch.save(full, f))
+
+
+def load_checkpoint(
+    path: str | os.PathLike,
+    *,
+    map_location: str | torch.device = "cpu",
+    config: Any = None,
+    keys: tuple[str, ...] = MODEL_KEYS,
+) -> dict[str, Any]:
+    """Load and verify a checkpoint written by :func:`save_checkpoint`.
+
+    Args:
+        path: the checkpoint file.
+        map_location: where tensors go (default CPU).
+        config: optional ExperimentConfig (or its ``to_dict``); the stored config must agree
+            on ``keys`` (see :func:`check_config`).
+    Raises:
+        FileNotFoundError: no file. CheckpointError (a ValueError): truncated, corrupt,
+        not an smdnets checkpoint, or trained with another architecture.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    size = path.stat().st_size
+    try:
+        with torch.serialization.safe_globals([collections.Counter]):
+            state = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, EOFError, zipfile.BadZipFile, pickle.UnpicklingError, OSError) as exc:
+        raise CheckpointError(
+            f"checkpoint {path} ({size} bytes) is truncated or corrupt and cannot be read "
+            f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); delete it "
+            "to retrain, or restore a good copy"
+        ) from exc
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(
+            f"{path} is not an smdnets checkpoint (format {found!r}, expected {FORMAT!r}); "
+            "official SMD-Nets weights need the converter, plain state dicts load_state_dict"
+        )
+    payload = {k: v for k, v in state.items() if k not in ("format", "digest")}
+    if _digest(payload) != state.get("digest"):
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt: its content does not match the stored sha256 digest "
+            "(a damaged disk or copy); delete it to retrain, or restore a good copy"
+        )
+    if config is not None:
+        check_config(state.get("config"), config, keys=keys, where=str(path))
+    return payload
+
+
+def _flat(config: Any) -> dict[str, Any]:
+    if config is None:
+        return {}
+    if not isinstance(config, dict):
+        from smdnets.config import to_dict
+
+        config = to_dict(config)
+    out = {}
+    for section, values in config.items():
+        if isinstance(values, dict):
+            out.update({f"{section}.{k}": v for k, v in values.items()})
+        else:
+            out[section] = values
+    return out
+
+
+def check_config(
+    stored: Any, requested: Any, *, keys: tuple[str, ...] = MODEL_KEYS, where: str = "checkpoint"
+) -> None:
+    """Raise CheckpointError if ``stored`` and ``requested`` configs differ on any of ``keys``.
+
+    Both may be ExperimentConfig objects or their nested dicts; tuples and lists compare equal.
+    """
+    if stored is None:
+        raise CheckpointError(f"{where} stores no config; it cannot be checked against this run")
+    a, b = _flat(stored), _flat(requested)
+    norm = lambda v: list(v) if isinstance(v, tuple | list) else v  # noqa: E731
+    diff = [k for k in keys if norm(a.get(k)) != norm(b.get(k))]
+    if diff:
+        lines = ", ".join(f"{k}: stored {a.get(k)!r} vs requested {b.get(k)!r}" for k in diff)
+        raise CheckpointError(
+            f"{where} was made with another configuration ({lines}); use a checkpoint of "
+            "this architecture/run or a new run directory"
+        )
+
+
+def load_model_state(model: torch.nn.Module, state_dict: dict[str, Any]) -> None:
+    """``model.load_state_dict(strict=True)`` with an error that names the mismatch."""
+    try:
+        model.load_state_dict(state_dict, strict=True)
+    except RuntimeError as exc:
+        own = model.state_dict()
+        missing = [k for k in own if k not in state_dict]
+        extra = [k for k in state_dict if k not in own]
+        shapes = [
+            f"{k} {tuple(state_dict[k].shape)} vs {tuple(v.shape)}"
+            for k, v in own.items()
+            if k in state_dict
+            and hasattr(state_dict[k], "shape")
+            and state_dict[k].shape != v.shape
+        ]
+        raise CheckpointError(
+            "checkpoint weights do not fit this model (another backbone, width, output or "
+            f"max_disp?): {len(missing)} missing keys {missing[:3]}, {len(extra)} unexpected "
+            f"keys {extra[:3]}, {len(shapes)} shape mismatches {shapes[:3]}"
+        ) from exc

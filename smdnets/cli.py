@@ -1,0 +1,205 @@
+"""Command line: ``smdnets train | evaluate | predict | bench`` (also ``python -m smdnets``).
+
+Thin over :mod:`smdnets.experiments`, :mod:`smdnets.model` and :mod:`smdnets.bench`. Errors are
+printed as one line naming the problem and the exit status is non-zero; ``--debug`` shows the
+traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+EPILOG = "Run 'smdnets COMMAND --help' for the options of each command."
+
+
+class CLIError(Exception):
+    """A usage problem reported on one line (exit status 2)."""
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError as err:
+        raise CLIError(f"--out-size must look like HxW (e.g. 2160x3840), got {text!r}") from err
+    if h <= 0 or w <= 0:
+        raise CLIError(f"--out-size must be positive, got {text!r}")
+    return h, w
+
+
+def _common_store(args) -> None:
+    if getattr(args, "runs_dir", None):
+        os.environ["SMDNETS_RUNS"] = str(args.runs_dir)
+    if getattr(args, "data_dir", None):
+        os.environ["SMDNETS_DATA"] = str(args.data_dir)
+
+
+def cmd_train(args) -> int:
+    from .config import parse_set
+    from .experiments import run
+
+    _common_store(args)
+    result = run(
+        args.preset,
+        args.profile,
+        overrides=parse_set(args.set) if args.set else None,
+        evaluate=not args.no_eval,
+        progress=not args.quiet,
+    )
+    print(f"run: {result.dir}")
+    for key, metrics in result.metrics.items():
+        shown = {k: round(v, 3) for k, v in metrics.items() if k in ("SEE3_avg", "EPE_avg")}
+        print(f"{key}: {shown}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .config import from_dict
+    from .experiments import Run
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise CLIError(f"{run_dir} is not a run directory (no config.json); train one first")
+    if not (run_dir / "checkpoint.pt").is_file():
+        raise CLIError(f"{run_dir} has no checkpoint.pt; finish training with 'smdnets train'")
+    config = from_dict(json.loads((run_dir / "config.json").read_text()))
+    result = Run(dir=run_dir, config=config)
+    metrics = result.evaluate(
+        split=args.split,
+        postprocess=args.postprocess,
+        resolution=args.resolution,
+        force=args.force,
+        progress=not args.quiet,
+    )
+    print(json.dumps({k: v for k, v in metrics.items()}, indent=2))
+    return 0
+
+
+def cmd_predict(args) -> int:
+    from .predict import predict_files
+
+    if args.scale is not None and args.out_size is not None:
+        raise CLIError("--scale and --out-size conflict: give exactly one")
+    if args.scale is None and args.out_size is None:
+        args.scale = 1.0
+    if args.scale is not None and args.scale <= 0:
+        raise CLIError(f"--scale must be positive, got {args.scale}")
+    if (args.focal is None) != (args.baseline is None):
+        raise CLIError("--focal and --baseline go together (or use --calib)")
+    if args.calib and args.focal is not None:
+        raise CLIError("--calib conflicts with --focal/--baseline: give one of them")
+    written = predict_files(
+        args.left,
+        args.right,
+        checkpoint=args.checkpoint,
+        out_dir=args.out,
+        scale=args.scale,
+        out_size=_parse_size(args.out_size) if args.out_size else None,
+        calib=args.calib,
+        focal=args.focal,
+        baseline=args.baseline,
+        chunk=args.chunk,
+        device=args.device,
+    )
+    for path in written:
+        print(path)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_benchmarks
+
+    run_benchmarks(quick=args.quick, only=args.only, out_dir=args.out)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="smdnets", description=__doc__.splitlines()[0], epilog=EPILOG
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    # --debug is accepted after the subcommand too; SUPPRESS keeps the top-level value otherwise
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser(
+        "train",
+        parents=[common],
+        help="train (if needed) and evaluate a preset; cached in the run store",
+    )
+    p.add_argument("--preset", required=True, help="a paper row, e.g. psm-bimodal-dda10")
+    p.add_argument(
+        "--profile", default=None, help="tiny | cpu | paper (default $SMDNETS_PROFILE or cpu)"
+    )
+    p.add_argument(
+        "--set", nargs="*", metavar="KEY=VALUE", help="override config keys, e.g. sampling.rho=20"
+    )
+    p.add_argument("--runs-dir", help="run store (default $SMDNETS_RUNS or ./runs)")
+    p.add_argument("--data-dir", help="generated data store (default $SMDNETS_DATA or ./data)")
+    p.add_argument("--no-eval", action="store_true", help="train only")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", parents=[common], help="evaluate a trained run directory")
+    p.add_argument("run_dir", help="runs/<preset>-<profile>-<hash>")
+    p.add_argument("--split", help="dataset split (default: the config's test split)")
+    p.add_argument(
+        "--postprocess", choices=["none", "bf", "sm"], help="post-processing of the original output"
+    )
+    p.add_argument("--resolution", default="gt", choices=["gt", "input"], help="evaluation grid")
+    p.add_argument("--force", action="store_true", help="recompute even if cached")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser(
+        "predict",
+        parents=[common],
+        help="predict a disparity map for your own stereo pair at any resolution",
+    )
+    p.add_argument("left", help="left image (PNG/JPEG)")
+    p.add_argument("right", help="right image (same size)")
+    p.add_argument(
+        "--checkpoint", help="checkpoint.pt of a run (default: the shipped cpu-profile model)"
+    )
+    p.add_argument("--scale", type=float, help="output / input size factor (may be non-integer)")
+    p.add_argument("--out-size", help="explicit output size HxW")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--calib", help="Middlebury/ETH3D calib.txt for a point cloud")
+    p.add_argument(
+        "--focal", type=float, help="focal length in input px (with --baseline) for a point cloud"
+    )
+    p.add_argument("--baseline", type=float, help="stereo baseline (unit of the point cloud)")
+    p.add_argument("--chunk", type=int, default=8192, help="query points per head call")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("bench", parents=[common], help="benchmarks: print tables and write CSV")
+    p.add_argument("--quick", action="store_true", help="small sizes, a few minutes on 2 cores")
+    p.add_argument("--only", nargs="*", help="run only these benchmarks")
+    p.add_argument("--out", default="bench_results", help="CSV directory")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("smdnets: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # one line for users, the traceback with --debug
+        if args.debug:
+            raise
+        message = "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
+        print(f"smdnets {args.command}: error: {message or type(err).__name__}", file=sys.stderr)
+        return 2 if isinstance(err, CLIError) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

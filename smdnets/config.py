@@ -1,0 +1,513 @@
+"""Experiment configuration: frozen dataclasses, named presets and the three profiles.
+
+An :class:`ExperimentConfig` fully describes one training run and its evaluation. It is built
+from a preset (a paper row, e.g. ``psm-bimodal-dda10`` = Table 2's DDA rho=10 row) in a profile
+(``tiny``, ``cpu`` or ``paper``, DESIGN section 5)::
+
+    cfg = get_preset("psm-bimodal-dda10", profile="cpu")
+    cfg = override(cfg, {"sampling.rho": 20})            # or parse_set(["sampling.rho=20"])
+    run_name = f"{cfg.preset}-{cfg.profile}-{config_hash(cfg)}"
+
+Presets follow the EDM2 style: a flat table (:data:`PRESETS`) of the few keys in which a row
+differs from the profile's defaults (:data:`PROFILES`). Profiles set the scale
+(model widths, crops, points, steps); presets set what a paper row varies (backbone, output,
+sampling, GT resolution, baseline method, fine-tuning).
+Every dataclass is frozen and validates itself; unknown keys raise a ValueError listing the valid
+ones (closest matches first).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+# fmt: off
+__all__ = ["DataConfig", "EvalConfig", "ExperimentConfig", "ModelConfig", "OptimConfig",
+           "SamplingConfig", "config_hash", "from_dict", "get_preset", "list_presets", "override",
+           "parse_set", "resolve_milestones", "to_dict", "KITTI_FT", "PRESETS", "PROFILES"]
+# fmt: on
+
+BACKBONES = ("unet", "psm", "hsm")
+MODES = ("binocular", "monocular", "active")
+METHODS = ("smd", "original", "ce")
+OUTPUTS = ("disparity", "unimodal", "bimodal")
+WIDTHS = ("tiny", "full")
+GT_RESOLUTIONS = ("high", "low")
+SAMPLING_METHODS = ("random", "dda")
+POSTPROCESS = ("none", "bf", "sm")
+
+
+_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
+
+
+class _Section:
+    """Validation shared by the config sections: enumerations and numeric bounds."""
+
+    _choices: typing.ClassVar[dict[str, tuple[str, ...]]] = {}
+    _positive: typing.ClassVar[tuple[str, ...]] = ()  # numbers > 0 (None allowed if Optional)
+    _nonneg: typing.ClassVar[tuple[str, ...]] = ()  # numbers >= 0
+    _ints: typing.ClassVar[tuple[str, ...]] = ()  # must be int (not bool)
+
+    def __post_init__(self) -> None:
+        where = type(self).__name__.replace("Config", "").lower()
+        for name, choices in self._choices.items():
+            if getattr(self, name) not in choices:
+                raise ValueError(
+                    f"{where}.{name} must be one of {list(choices)}, got {getattr(self, name)!r}"
+                )
+        for name in self._positive + self._nonneg:
+            value = getattr(self, name)
+            if value is None and name not in self._ints:
+                continue
+            bad = isinstance(value, bool) or not isinstance(value, int | float)
+            bad = bad or (name in self._ints and not isinstance(value, int))
+            bad = bad or value < 0 or (value == 0 and name in self._positive)
+            if bad:
+                kind = "an int" if name in self._ints else "a number"
+                bound = "> 0" if name in self._positive else ">= 0"
+                raise ValueError(f"{where}.{name} must be {kind} {bound}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ModelConfig(_Section):
+    """Network: backbone + SMD head (Sec. 3.1) or a baseline method.
+
+    ``method``: ``"smd"`` (SMD head trained on sampled points), ``"original"`` (the backbone's
+    own regression, smooth-L1 / L1), ``"ce"`` (cost-volume cross-entropy, evaluated with SM).
+    ``max_disp`` in input px is the backbone's cost-volume range and the head's mu range.
+    ``scale_floor`` (input px) is the Laplacian scale floor of the head; None = head default
+    (0.01 * max_disp, the official eps). ``scale_map``: ``"smooth"`` (the head's smooth floor,
+    used for training here) or ``"clamp"`` (the official code's clamp, for converted weights).
+    """
+
+    backbone: str = "psm"
+    width: str = "full"
+    mode: str = "binocular"
+    method: str = "smd"
+    output: str = "bimodal"
+    max_disp: int = 256
+    head_hidden: tuple[int, ...] = (1024, 512, 256, 128)
+    scale_floor: float | None = None
+    scale_map: str = "smooth"
+
+    _choices = {"backbone": BACKBONES, "width": WIDTHS, "mode": MODES, "method": METHODS,
+                "output": OUTPUTS, "scale_map": ("smooth", "clamp")}  # fmt: skip
+    _positive, _ints = ("max_disp", "scale_floor"), ("max_disp",)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.head_hidden or any(h <= 0 for h in self.head_hidden):
+            raise ValueError(f"model.head_hidden must be positive ints, got {self.head_hidden!r}")
+        if self.method != "smd" and self.output != "disparity":
+            raise ValueError(
+                f"model.method={self.method!r} regresses a disparity: set model.output='disparity'"
+            )
+
+
+@dataclass(frozen=True)
+class DataConfig(_Section):
+    """Training/test data. ``crop`` is (h, w) in INPUT px; the GT crop is ``crop * scale``.
+
+    ``root`` None = the default store ``$SMDNETS_DATA/<dataset>-<profile>`` (or
+    ``./data/<dataset>-<profile>``; synthetic non-binocular variants add ``-<variant>``).
+    ``input_scale`` resizes the stored images relative to the GT size (0.25: 4K GT -> 960x540
+    input; KITTI at 0.25 gives x4 GT in the tiny/cpu profiles). ``gt_resolution="low"``
+    nearest-subsamples the GT to the input resolution before point sampling (Table 3).
+    ``flip``: horizontal flip that swaps the views (needs right GT); ``vflip``: vertical flip;
+    ``augment``: chromatic augmentation.
+    """
+
+    dataset: str = "synthetic"
+    root: str | None = None
+    variant: str = "binocular"
+    train_split: str = "train"
+    test_split: str = "test"
+    crop: tuple[int, int] = (64, 128)
+    input_scale: float = 1.0
+    gt_resolution: str = "high"
+    augment: bool = True
+    flip: bool = True
+    vflip: bool = True
+
+    _choices = {"gt_resolution": GT_RESOLUTIONS, "variant": MODES}
+    _positive = ("input_scale",)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if any(c <= 0 for c in self.crop):
+            raise ValueError(
+                f"data.crop must be two positive ints (h, w) in input px, got {self.crop!r}"
+            )
+
+
+@dataclass(frozen=True)
+class SamplingConfig(_Section):
+    """Training point sampling (Sec. 3.3): ``random`` or ``dda`` (rho x rho dilated boundaries).
+
+    ``n_points`` per crop; ``threshold`` (input px) is the disparity jump that marks a boundary.
+    """
+
+    method: str = "dda"
+    n_points: int = 50_000
+    rho: int = 10
+    threshold: float = 1.0
+
+    _choices = {"method": SAMPLING_METHODS}
+    _positive, _nonneg, _ints = ("n_points", "threshold"), ("rho",), ("n_points", "rho")
+
+
+@dataclass(frozen=True)
+class OptimConfig(_Section):
+    """Optimisation: Adam + MultiStepLR (x ``gamma`` at each milestone) + gradient clipping.
+
+    ``milestones``: a float in (0, 1) is a fraction of ``steps``, an int >= 1 a step
+    (see :func:`resolve_milestones`). ``grad_clip`` 0 disables clipping (the norm is still
+    logged). ``batch_size`` is the GLOBAL batch (split across DDP ranks). ``init_from``: a preset
+    name (its run in the same profile) or a checkpoint path whose model weights initialise this
+    run (KITTI fine-tuning). ``amp``: mixed precision on CUDA (bf16 where supported).
+    ``num_workers`` does not change results (every item is seeded by its draw index).
+    """
+
+    lr: float = 1e-4
+    batch_size: int = 4
+    steps: int = 1500
+    milestones: tuple[float, ...] = (0.75, 0.875)
+    gamma: float = 0.1
+    grad_clip: float = 1.0
+    weight_decay: float = 0.0
+    num_workers: int = 0
+    seed: int = 0
+    amp: bool = True
+    log_every: int = 10
+    ckpt_every: int = 250
+    init_from: str | None = None
+
+    _positive = ("lr", "batch_size", "steps", "gamma", "log_every", "ckpt_every")
+    _nonneg = ("grad_clip", "weight_decay", "num_workers", "seed")
+    _ints = ("batch_size", "steps", "log_every", "ckpt_every", "num_workers", "seed")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        resolve_milestones(self)
+
+
+@dataclass(frozen=True)
+class EvalConfig(_Section):
+    """Evaluation: ``split`` None = ``data.test_split``; ``postprocess`` of the original output
+    (``bf`` weighted median, ``sm`` single-modal); ``max_images`` None = all; ``chunk`` = query
+    points per dense-prediction chunk."""
+
+    split: str | None = None
+    postprocess: str = "none"
+    max_images: int | None = None
+    chunk: int = 8192  # query points per head call (smdnets.query.DEFAULT_CHUNK)
+
+    _choices = {"postprocess": POSTPROCESS}
+    _positive, _ints = ("max_images", "chunk"), ("chunk",)
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """One run: the preset and profile it came from, and its five sections."""
+
+    preset: str | None = None
+    profile: str = "cpu"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self) -> None:
+        if self.model.mode != "binocular" and self.data.flip:
+            # A left-right swap turns a monocular/active sample into a different task.
+            raise ValueError(
+                f"data.flip (left-right swap) is invalid for model.mode={self.model.mode!r}; "
+                "set data.flip=false"
+            )
+
+
+def resolve_milestones(optim: OptimConfig) -> list[int]:
+    """Milestones as sorted step indices: floats in (0, 1) are fractions of ``optim.steps``."""
+    out = []
+    for m in optim.milestones:
+        if isinstance(m, float) and 0 < m < 1:
+            out.append(round(m * optim.steps))
+        elif not isinstance(m, bool) and isinstance(m, int | float) and m >= 1 and m == int(m):
+            out.append(int(m))
+        else:
+            raise ValueError(
+                f"optim.milestones entries are fractions in (0, 1) or integer steps >= 1, got {m!r}"
+            )
+    return sorted(out)
+
+
+# ---------------------------------------------------------------------------------------------
+# (De)serialization
+
+_SECTIONS = {"model": ModelConfig, "data": DataConfig, "sampling": SamplingConfig,
+             "optim": OptimConfig, "eval": EvalConfig}  # fmt: skip
+
+
+def _unknown(key: str, valid: list[str], where: str) -> ValueError:
+    close = difflib.get_close_matches(key, valid, n=3, cutoff=0.5)
+    rest = [v for v in valid if v not in close]
+    hint = f" (did you mean {', '.join(map(repr, close))}?)" if close else ""
+    return ValueError(f"unknown {where} key {key!r}{hint}; valid keys are {close + rest}")
+
+
+def to_dict(config: ExperimentConfig) -> dict[str, Any]:
+    """Nested plain-JSON dict of ``config`` (tuples become lists)."""
+    out: dict[str, Any] = {"preset": config.preset, "profile": config.profile}
+    for name in _SECTIONS:
+        section = getattr(config, name)
+        out[name] = {
+            f.name: list(v) if isinstance(v := getattr(section, f.name), tuple) else v
+            for f in dataclasses.fields(section)
+        }
+    return out
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Convert ``value`` (JSON or a command-line string) to the annotated type ``tp``."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):  # X | None
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            return None
+        return _coerce(value, next(a for a in args if a is not type(None)), key)
+    if origin is tuple:
+        if isinstance(value, str):
+            text = value.strip().strip("()")
+            value = json.loads(text) if text.startswith("[") else [v for v in text.split(",") if v]
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{key}: expected a list of values, got {value!r}")
+        fixed = len(args) > 1 and args[1] is not Ellipsis
+        if fixed and len(value) != len(args):
+            raise ValueError(f"{key}: expected {len(args)} values, got {value!r}")
+        return tuple(_coerce(v, args[i] if fixed else args[0], key) for i, v in enumerate(value))
+    if isinstance(value, str) and tp is not str:
+        text = value.strip().lower().replace("_", "")
+        if tp is bool and text in _TRUE + _FALSE:
+            return text in _TRUE
+        try:  # an int literal stays an int (milestone 150 is a step, 0.75 a fraction)
+            value = int(text) if text.lstrip("+-").isdigit() else float(text)
+        except ValueError:
+            raise ValueError(f"{key}: expected {tp.__name__}, got {value!r}") from None
+    if tp is bool and isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    if tp is int and isinstance(value, float) and value.is_integer():
+        return int(value)
+    ok = {bool: (bool,), int: (int,), float: (int, float), str: (str,)}.get(tp, (object,))
+    if not isinstance(value, ok) or (tp is not bool and isinstance(value, bool)):
+        raise ValueError(f"{key}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
+    return value
+
+
+def _build_section(cls: type, values: dict[str, Any], where: str) -> Any:
+    if not isinstance(values, dict):
+        raise TypeError(f"config section {where!r} must be a dict, got {type(values).__name__}")
+    hints = typing.get_type_hints(cls)
+    valid = [f.name for f in dataclasses.fields(cls)]
+    for key in values:
+        if key not in valid:
+            raise _unknown(key, valid, f"{where!r}")
+    return cls(**{k: _coerce(v, hints[k], f"{where}.{k}") for k, v in values.items()})
+
+
+def from_dict(data: dict[str, Any]) -> ExperimentConfig:
+    """Inverse of :func:`to_dict`; missing keys take defaults, unknown keys raise ValueError."""
+    if not isinstance(data, dict):
+        raise TypeError(f"a config must be a dict, got {type(data).__name__}")
+    valid = ["preset", "profile", *_SECTIONS]
+    for key in data:
+        if key not in valid:
+            raise _unknown(key, valid, "top-level config")
+    sections = {k: _build_section(cls, data.get(k, {}), k) for k, cls in _SECTIONS.items()}
+    return ExperimentConfig(
+        preset=data.get("preset"), profile=data.get("profile", "cpu"), **sections
+    )
+
+
+def override(config: ExperimentConfig, changes: dict[str, Any]) -> ExperimentConfig:
+    """A copy of ``config`` with dotted keys replaced, e.g. ``{"sampling.rho": 20}``.
+
+    Values are coerced to the field's type (so strings from the command line work).
+    """
+    data = to_dict(config)
+    valid = ["preset", "profile"]
+    valid += [f"{n}.{f.name}" for n, cls in _SECTIONS.items() for f in dataclasses.fields(cls)]
+    for key, value in changes.items():
+        if key not in valid:
+            raise _unknown(key, valid, "config")
+        if "." in key:
+            section, name = key.split(".", 1)
+            data[section][name] = value
+        else:
+            data[key] = value
+    return from_dict(data)
+
+
+def parse_set(items: list[str] | tuple[str, ...]) -> dict[str, str]:
+    """Parse ``["sampling.rho=20", "optim.amp=false"]`` into a dict for :func:`override`."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set expects key=value (e.g. sampling.rho=20), got {item!r}")
+        key, value = item.split("=", 1)
+        out[key.strip()] = value.strip()
+    return out
+
+
+#: Fields that do not change what a run computes (excluded from ``config_hash(scope="train")``).
+NON_RESULT_KEYS = ("optim.num_workers", "optim.log_every", "optim.ckpt_every", "data.root")
+
+
+def config_hash(config: ExperimentConfig, *, scope: str = "all", length: int = 10) -> str:
+    """Stable short sha256 of the canonical JSON of ``config``.
+
+    ``scope="all"`` hashes everything; ``scope="train"`` only what determines the trained
+    weights (no eval section, no preset label, none of :data:`NON_RESULT_KEYS`), so runs that
+    differ only in evaluation (e.g. ``psm-original`` and ``psm-original-bf``) share weights.
+    """
+    data = to_dict(config)
+    if scope == "train":
+        del data["eval"], data["preset"]
+        for key in NON_RESULT_KEYS:
+            section, name = key.split(".")
+            del data[section][name]
+    elif scope != "all":
+        raise ValueError(f"scope must be 'all' or 'train', got {scope!r}")
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+# ---------------------------------------------------------------------------------------------
+# Profiles and presets
+
+#: Paper recipe (DESIGN 5): UnrealStereo4K has 7720 training pairs; at batch 4 an epoch is
+#: ceil(7720 / 4) = 1930 steps, so 200 epochs = 386,000 steps and the lr drops (x0.1) at epochs
+#: 150 and 175 = fractions 0.75 and 0.875 (steps 289,500 and 337,750).
+PAPER_STEPS_PER_EPOCH = 1930
+
+# fmt: off
+PROFILES: dict[str, dict[str, Any]] = {
+    # Seconds on 2 CPU cores: CI, nbval; the numbers are noise. max_disp 64 (not less): HSM
+    # needs a multiple of 64.
+    "tiny": {
+        "model.width": "tiny", "model.max_disp": 64, "model.head_hidden": (64, 32),
+        "data.dataset": "synthetic", "data.crop": (32, 64), "sampling.n_points": 256,
+        "optim.batch_size": 2, "optim.steps": 20, "optim.log_every": 1, "optim.ckpt_every": 10,
+        "eval.max_images": 4, "eval.chunk": 16384,
+    },
+    # The book build (DESIGN 9 probe sizes): measured fwd+bwd+Adam of the tiny widths on one
+    # core ~0.3 s/step (PSM), ~0.13 (HSM), ~0.11 (U-Net): 1000 steps keep ~20 runs near an hour
+    # on 2 cores (the head effect shows after ~500 steps, DESIGN 9).
+    "cpu": {
+        "model.width": "tiny", "model.max_disp": 64, "model.head_hidden": (256, 128, 64),
+        "data.dataset": "synthetic", "data.crop": (64, 128), "sampling.n_points": 2048,
+        "optim.batch_size": 4, "optim.steps": 1000, "optim.log_every": 10,
+        "optim.ckpt_every": 250,
+    },
+    # The published recipe on a GPU: 2048x1536 GT crops = 512x384 input (x4), N = 50,000.
+    "paper": {
+        "model.width": "full", "model.max_disp": 256, "model.head_hidden": (1024, 512, 256, 128),
+        "data.dataset": "unrealstereo4k", "data.crop": (384, 512), "data.input_scale": 0.25,
+        "sampling.n_points": 50_000,
+        "optim.batch_size": 4, "optim.steps": 200 * PAPER_STEPS_PER_EPOCH,
+        "optim.milestones": (0.75, 0.875), "optim.num_workers": 8, "optim.log_every": 100,
+        "optim.ckpt_every": 5000,
+    },
+}
+
+#: KITTI 2015 fine-tuning per profile (160 training pairs, sparse GT at input resolution, no
+#: right GT so no left-right swap, random sampling as in Sec. 4.4). The paper's supplement holds
+#: the exact schedule; ours is ASSUMED: 300 epochs of 40 steps, lr x0.1 after 200 epochs,
+#: PSMNet's 256x512 crops, 8192 points (a KITTI crop has ~20k valid GT pixels). tiny/cpu read
+#: KITTI at input_scale 0.25 (94x310 input, GT x4, disparities < max_disp 64); data.root must
+#: point to a KITTI 2015 copy (the default store holds none).
+KITTI_FT: dict[str, dict[str, Any]] = {
+    "tiny": {"data.crop": (32, 64), "data.input_scale": 0.25, "sampling.n_points": 64,
+             "optim.steps": 10},
+    "cpu": {"data.crop": (64, 128), "data.input_scale": 0.25, "sampling.n_points": 512,
+            "optim.steps": 300, "optim.milestones": (200,)},
+    "paper": {"data.crop": (256, 512), "data.input_scale": 1.0, "sampling.n_points": 8192,
+              "optim.steps": 300 * 40,
+              "optim.milestones": (200 * 40,), "optim.num_workers": 4, "optim.ckpt_every": 1000},
+}
+
+_MODE: dict[str, dict[str, Any]] = {
+    "binocular": {},
+    "monocular": {"model.mode": "monocular", "data.variant": "monocular", "data.flip": False},
+    # Active: grey image + fixed reference pattern; flips or colour jitter would break the pattern.
+    "active": {"model.mode": "active", "data.variant": "active", "data.flip": False,
+               "data.vflip": False, "data.augment": False},
+}
+
+
+def _smd(backbone: str, output: str, sampling: str, mode: str = "binocular", **extra: Any):
+    method, rho = ("dda", int(sampling[3:])) if sampling.startswith("dda") else ("random", 10)
+    return {"model.backbone": backbone, "model.output": output, "sampling.method": method,
+            "sampling.rho": rho, **_MODE[mode], **extra}
+
+
+def _baseline(backbone: str, method: str, postprocess: str = "none"):
+    return {"model.backbone": backbone, "model.method": method, "model.output": "disparity",
+            "eval.postprocess": postprocess}
+
+
+#: Preset table: name -> the keys in which the paper row differs from the profile defaults.
+#: BF / SM rows differ from ``*-original`` only in ``eval`` (same ``config_hash(scope="train")``).
+PRESETS: dict[str, dict[str, Any]] = {
+    # Table 1 (random sampling): output representation x backbone / task.
+    **{f"unet-{o}-random": _smd("unet", o, "random") for o in OUTPUTS},
+    **{f"psm-{o}-random": _smd("psm", o, "random") for o in OUTPUTS},
+    **{f"unet-mono-{o}-random": _smd("unet", o, "random", "monocular") for o in OUTPUTS},
+    **{f"hsm-active-{o}-random": _smd("hsm", o, "random", "active") for o in OUTPUTS},
+    # Table 2: DDA with rho = 0, 10, 20 (psm-bimodal-random is the "Random" row).
+    **{f"psm-bimodal-dda{r}": _smd("psm", "bimodal", f"dda{r}") for r in (0, 10, 20)},
+    # Table 3: supervision with the GT at input resolution (vs psm-bimodal-dda10 at 4x).
+    "psm-bimodal-dda10-lowres-gt": _smd("psm", "bimodal", "dda10", **{"data.gt_resolution": "low"}),
+    # Table 4: the backbones' own outputs, + BF / SM post-processing, CE + SM, and ours.
+    **{f"{b}-original{p}": _baseline(b, "original", p[1:] or "none")
+       for b in ("psm", "hsm") for p in ("", "-bf", "-sm")},
+    "psm-ce-sm": _baseline("psm", "ce", "sm"),
+    "hsm-ce-sm": _baseline("hsm", "ce", "sm"),
+    "hsm-bimodal-dda10": _smd("hsm", "bimodal", "dda10"),
+}
+# Tables 5-6 (+ the supplement's HSM rows): fine-tuned on KITTI 2015 from the UnrealStereo4K run.
+for _parent in ("psm-original", "psm-ce-sm", "psm-bimodal-dda10",
+                "hsm-original", "hsm-ce-sm", "hsm-bimodal-dda10"):
+    PRESETS[f"{_parent}-kitti-ft"] = {
+        **PRESETS[_parent], "data.dataset": "kitti2015", "data.flip": False,
+        "data.test_split": "val", "sampling.method": "random", "optim.init_from": _parent,
+    }
+# fmt: on
+
+
+def _lookup(name: str, table: dict[str, Any], what: str) -> Any:
+    if name not in table:
+        close = difflib.get_close_matches(str(name), list(table), n=5, cutoff=0.4)
+        rest = [k for k in table if k not in close]
+        raise ValueError(f"unknown {what} {name!r}; valid {what}s are {close + rest}")
+    return table[name]
+
+
+def get_preset(name: str, profile: str = "cpu") -> ExperimentConfig:
+    """The config of preset ``name`` (a paper row, see :func:`list_presets`) in ``profile``."""
+    changes = {"preset": name, "profile": profile, **_lookup(profile, PROFILES, "profile")}
+    preset = _lookup(name, PRESETS, "preset")
+    changes.update(preset)
+    if changes.get("data.dataset") == "kitti2015":
+        changes.update(KITTI_FT[profile])
+    return override(ExperimentConfig(), changes)
+
+
+def list_presets() -> list[str]:
+    """Names of all presets (paper rows), in table order."""
+    return list(PRESETS)

@@ -1,0 +1,518 @@
+"""Load the official SMD-Nets checkpoints (PSMNet backbone + SMD head) into :class:`SMDNet`.
+
+The official code (github.com/fabiotosi92/SMD-Nets, ``apps/train.py``) saves
+``{"epoch", "learning_rate", "state_dict", "optimizer"}`` with ``torch.save``; ``state_dict`` is
+that of ``lib/model/SMDHead.SMDHead`` (no DataParallel wrapper in the official scripts, but a
+``module.`` component anywhere in a name is dropped, so wrapped copies load too). Its modules are
+``stereo_network`` (``lib/backbone/PSMNet/stackhourglass.PSMNet``) and ``mlp``
+(``lib/model/Regressor.Regressor``, whose layers are registered as ``conv0 .. conv4``; its
+``filters`` attribute is a plain list, so no ``filters.N`` names exist).
+
+Name mapping (:data:`RULES`, applied in order, first match wins; ``module.`` dropped first),
+official name -> our name [transform]:
+
+1. ``stereo_network.feature_extraction.firstconv.0.0.weight`` ->
+   ``backbone.feature_extraction.firstconv.0.0.weight`` [input fold, see below].
+2. ``stereo_network.feature_extraction.branch{k}.1.{rest}`` (k = 1..4: Sequential(AvgPool2d,
+   convbn, ReLU), windows 64, 32, 16, 8) -> ``backbone.feature_extraction.branches.{k-1}.conv.0.
+   {rest}`` [copy].
+3. ``stereo_network.{rest}`` (firstconv, layer1-4 incl. downsample, lastconv, dres0-dres4,
+   classif1-3: identical module trees) -> ``backbone.{rest}`` [copy].
+4. ``mlp.conv{l}.weight`` (Conv1d, (out, in, 1)) -> ``head.layers.{l}.weight`` (Linear,
+   (out, in)) [squeeze the kernel dim].
+5. ``mlp.conv{l}.bias`` -> ``head.layers.{l}.bias`` [copy].
+
+BatchNorm ``num_batches_tracked`` buffers missing from very old checkpoints are filled with 0
+(they do not affect eval-mode outputs). Every official tensor must be used exactly once, every
+parameter of our model must be filled, and every shape must agree; otherwise a ValueError names
+the first offending official parameter.
+
+What matches exactly (architecture): the whole PSMNet (feature extractor with SPP, concatenation
+cost volume with max_disp/4 levels, dres0/dres1, the three hourglasses with the official
+``pre1`` skip into the third, classif1-3 with accumulated logits), the head input order
+``[cost3 logits (max_disp/4 channels), left features (32)]`` (both sampled bilinearly), the
+residual MLP ``cat(hidden, feature)`` at every layer after the first (the last included), sine
+with ``w0 = 1``, sigmoid outputs, and the raw output order: bimodal ``(mu0, mu1, sigma0, sigma1,
+pi0)`` = our ``(mu1, mu2, b1, b2, pi)``, unimodal ``(mu, sigma)``, standard ``(d,)`` (our
+``"disparity"``). Units: official mu and sigma are normalized by ``maxdisp``; ours are
+``max_disp *`` those (input px), with the official clamp ``sigma in [1e-2, 1]`` reproduced by
+``SMDHead(scale_map="clamp")`` and the default scale floor ``0.01 * max_disp``. The official
+unimodal sigma has no floor; we use ``1e-6 * max_disp`` (identical unless sigmoid < 1e-6).
+
+Input convention (folded into the weights, exact): the official loaders feed ``cv2.imread``
+images, i.e. BGR in [0, 255], unnormalized; this package feeds RGB in [0, 1]. Because the first
+layer is a bias-free, zero-padded convolution, ``conv(255 * x[:, ::-1], W) ==
+conv(x, 255 * W[:, ::-1])``, so ``input_format="rgb01"`` (default) stores ``255 * W[:, [2, 1, 0]]``;
+``input_format="bgr255"`` copies ``W`` unchanged for callers that feed official-format images.
+
+Refused, with an error (no faithful mapping): HSMNet and Stereodepth backbones (other layer
+trees); heads trained with ``--no_residual`` (our head always re-concatenates the feature);
+first convolutions with other than 3 input channels. ``--no_sine`` heads (LeakyReLU) load only
+through :func:`load_official_checkpoint` with ``activation="leaky_relu"`` (weights cannot tell).
+
+Differences outside the weights (outputs agree only where these agree; not converted):
+
+- Query coordinates: the official test queries output pixel indices p = 0 .. W_out - 1 at
+  ``u = 2 p / (W_out - 1) - 1`` with ``grid_sample(align_corners=False)``, i.e. at our
+  ``x = p * W / (W_out - 1)`` input px (W: padded input width, W_out = W * superes_factor);
+  :meth:`SMDNet.predict` queries pixel centres ``x = (p + 0.5) * W / W_out``. Query
+  :meth:`SMDNet.forward` at those x to reproduce official samples.
+- Padding: official test pads to a multiple of 64 at the top/right by edge replication; ours
+  pads to 16 at the bottom/right. SPP windows: ours are clamped on maps smaller than a window
+  (where the official code fails); identical when every window fits with > 1 cell.
+- The final estimate: official ``pi0 / sigma0 > pi1 / sigma1`` is ``mixture.mode(rule="peak")``;
+  ``SMDNet.predict`` uses the paper's density rule (Eq. 6).
+- The converted checkpoint's config sets ``model.scale_map="clamp"``, so ``build_model`` (and
+  ``smdnets predict``) reproduce the official Laplacian scales b exactly.
+
+CLI: ``python -m smdnets.convert OFFICIAL.pth OUT.pt [--max-disp N]`` writes a checkpoint of this
+package (``smdnets.checkpoint`` format, config of the ``psm-<output>`` preset in the ``paper``
+profile) that ``smdnets predict --checkpoint OUT.pt`` reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import re
+import sys
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "RULES",
+    "OfficialArch",
+    "Rule",
+    "inspect_official",
+    "load_official_checkpoint",
+    "main",
+    "map_name",
+    "official_to_smdnet",
+]
+
+#: Official ``output_representation`` -> number of MLP outputs, and our name for it.
+_OUT_BY_DIM = {1: "disparity", 2: "unimodal", 5: "bimodal"}
+_OFFICIAL_OUT_NAME = {"disparity": "standard", "unimodal": "unimodal", "bimodal": "bimodal"}
+#: Channels of the official left features (``feature_extraction.lastconv``): init_dim = 32 + D/4.
+_FEATURE_CHANNELS = 32
+_FIRST_CONV = "stereo_network.feature_extraction.firstconv.0.0.weight"
+_INPUT_FORMATS = ("rgb01", "bgr255")
+#: Unimodal: the official sigma = sigmoid has no floor; ours must be positive.
+_UNIMODAL_FLOOR = 1e-6
+
+
+@dataclass(frozen=True)
+class Rule:
+    """One row of the name-mapping table: ``re.fullmatch(pattern)`` -> ``target`` (re.sub)."""
+
+    pattern: str
+    target: str | Callable[[re.Match], str]
+    transform: str  # "copy", "fold_input" or "squeeze_kernel"
+    note: str
+
+
+#: The mapping table (see the module docstring), first match wins.
+RULES: tuple[Rule, ...] = (
+    Rule(
+        re.escape(_FIRST_CONV),
+        "backbone.feature_extraction.firstconv.0.0.weight",
+        "fold_input",
+        "first conv: official BGR [0, 255] input folded into the weights (rgb01)",
+    ),
+    Rule(
+        r"stereo_network\.feature_extraction\.branch([1-4])\.1\.(.+)",
+        lambda m: f"backbone.feature_extraction.branches.{int(m[1]) - 1}.conv.0.{m[2]}",
+        "copy",
+        "SPP branch k (Sequential(AvgPool, convbn, ReLU)) -> branches[k-1].conv[0]",
+    ),
+    Rule(r"stereo_network\.(.+)", r"backbone.\1", "copy", "PSMNet layers: same module tree"),
+    Rule(r"mlp\.conv(\d+)\.weight", r"head.layers.\1.weight", "squeeze_kernel", "Conv1d k=1"),
+    Rule(r"mlp\.conv(\d+)\.bias", r"head.layers.\1.bias", "copy", "MLP bias"),
+)
+
+
+def _strip_wrappers(name: str) -> str:
+    """Drop every ``module`` component (DataParallel / DistributedDataParallel wrappers)."""
+    return ".".join(part for part in name.split(".") if part != "module")
+
+
+def map_name(official_name: str) -> tuple[str, str]:
+    """(our parameter name, transform) for an official name, by :data:`RULES`.
+
+    Raises:
+        ValueError: no rule matches (a layer our SMDNet does not have).
+    """
+    name = _strip_wrappers(official_name)
+    for rule in RULES:
+        m = re.fullmatch(rule.pattern, name)
+        if m:
+            target = rule.target(m) if callable(rule.target) else m.expand(rule.target)
+            return target, rule.transform
+    raise ValueError(
+        f"official parameter {official_name!r} has no counterpart in our SMDNet (no mapping rule "
+        "matches); only the official PSMNet backbone + SMD head (stereo_network.*, mlp.conv*) "
+        "can be converted"
+    )
+
+
+@dataclass(frozen=True)
+class OfficialArch:
+    """Architecture read from an official state dict (shapes only).
+
+    Attributes:
+        max_disp: disparity range in input px (``opt.maxdisp``), 4 * (head input dim - 32).
+        output: ours: "disparity" (official "standard"), "unimodal" or "bimodal".
+        hidden: widths of the MLP's hidden layers (official: (1024, 512, 256, 128)).
+        in_dim: head input dimension (official ``init_dim = 32 + maxdisp // 4``).
+    """
+
+    max_disp: int
+    output: str
+    hidden: tuple[int, ...]
+    in_dim: int
+
+    @property
+    def scale_floor(self) -> float | None:
+        """Our head's scale floor reproducing the official one (None = 0.01 * max_disp)."""
+        return _UNIMODAL_FLOOR * self.max_disp if self.output == "unimodal" else None
+
+
+def _unwrap(state_dict: Any) -> OrderedDict[str, Tensor]:
+    """The flat tensor dict, names without ``module.``, from a checkpoint or a state dict."""
+    if not isinstance(state_dict, Mapping):
+        raise TypeError(
+            f"expected an official state dict or checkpoint dict, got {type(state_dict).__name__}"
+        )
+    if "state_dict" in state_dict and isinstance(state_dict["state_dict"], Mapping):
+        state_dict = state_dict["state_dict"]  # the official checkpoint file
+    out: OrderedDict[str, Tensor] = OrderedDict()
+    for key, value in state_dict.items():
+        if not isinstance(key, str) or not isinstance(value, Tensor):
+            raise TypeError(
+                f"official state dict entries must be str -> Tensor, got {key!r}: "
+                f"{type(value).__name__} (pass checkpoint['state_dict'])"
+            )
+        name = _strip_wrappers(key)
+        if name in out:
+            raise ValueError(
+                f"official parameters {name!r} appear twice once 'module.' is dropped "
+                f"(second: {key!r}); pass one model's state dict"
+            )
+        out[name] = value
+    return out
+
+
+def inspect_official(state_dict: Any) -> OfficialArch:
+    """Read max_disp, output kind and MLP widths from an official state dict (no copies).
+
+    Raises:
+        ValueError: not a PSMNet + SMD head state dict, or a head our SMDHead cannot represent.
+    """
+    sd = _unwrap(state_dict)
+    if "mlp.conv0.weight" not in sd:
+        raise ValueError(
+            "no SMD head in this state dict (official 'mlp.conv0.weight' missing); the converter "
+            f"needs an official SMD-Nets checkpoint (first keys: {list(sd)[:3]})"
+        )
+    if not ("stereo_network.dres0.0.0.weight" in sd and _FIRST_CONV in sd):
+        other = [k for k in sd if k.startswith("stereo_network.")][:3]
+        raise ValueError(
+            "the backbone is not the official PSMNet (stereo_network.dres0 / feature_extraction."
+            f"firstconv missing; first backbone keys {other}); HSMNet and Stereodepth checkpoints "
+            "have other layer trees and cannot be mapped onto our backbones"
+        )
+    n_layers = 0
+    while f"mlp.conv{n_layers}.weight" in sd:
+        n_layers += 1
+    shapes = [tuple(sd[f"mlp.conv{i}.weight"].shape) for i in range(n_layers)]
+    for i, shape in enumerate(shapes):
+        if len(shape) != 3 or shape[2] != 1:
+            raise ValueError(
+                f"official parameter 'mlp.conv{i}.weight' has shape {shape}, expected a Conv1d "
+                "weight (out, in, 1)"
+            )
+    in_dim = shapes[0][1]
+    if n_layers < 2:
+        raise ValueError(f"the official MLP has {n_layers} layer(s); expected at least 2")
+    hidden = tuple(s[0] for s in shapes[:-1])
+    if shapes[1][1] == hidden[0]:
+        raise ValueError(
+            f"official parameter 'mlp.conv1.weight' has shape {shapes[1]}: the head was trained "
+            f"with --no_residual (input {hidden[0]}, not {hidden[0]} + {in_dim}); our SMDHead "
+            "always re-concatenates the feature, so this head cannot be mapped"
+        )
+    out_dim = shapes[-1][0]
+    if out_dim not in _OUT_BY_DIM:
+        raise ValueError(
+            f"official parameter 'mlp.conv{n_layers - 1}.weight' has {out_dim} outputs; "
+            "expected 1 (standard), 2 (unimodal) or 5 (bimodal)"
+        )
+    if in_dim <= _FEATURE_CHANNELS:
+        raise ValueError(
+            f"official parameter 'mlp.conv0.weight' has input dim {in_dim}, expected "
+            f"32 + maxdisp // 4 > 32"
+        )
+    return OfficialArch(
+        max_disp=4 * (in_dim - _FEATURE_CHANNELS),
+        output=_OUT_BY_DIM[out_dim],
+        hidden=hidden,
+        in_dim=in_dim,
+    )
+
+
+def _resolve(arch: OfficialArch, max_disp: int | None, output: str | None) -> OfficialArch:
+    """Check the caller's max_disp / output against the shapes; return the architecture used."""
+    if output is not None and output != arch.output:
+        raise ValueError(
+            f"output={output!r} does not fit the official head: 'mlp.conv{len(arch.hidden)}."
+            f"weight' has {({v: k for k, v in _OUT_BY_DIM.items()})[arch.output]} outputs "
+            f"(official '{_OFFICIAL_OUT_NAME[arch.output]}' = our {arch.output!r}); pass "
+            f"output={arch.output!r} or None"
+        )
+    if max_disp is not None:
+        if isinstance(max_disp, bool) or not isinstance(max_disp, int) or max_disp <= 0:
+            raise ValueError(f"max_disp must be a positive int (input px), got {max_disp!r}")
+        if _FEATURE_CHANNELS + max_disp // 4 != arch.in_dim:
+            raise ValueError(
+                f"max_disp={max_disp} does not fit the official head: 'mlp.conv0.weight' takes "
+                f"{arch.in_dim} = 32 + maxdisp // 4 inputs, i.e. maxdisp {arch.max_disp} "
+                f"(pass max_disp={arch.max_disp} or None)"
+            )
+        arch = OfficialArch(max_disp, arch.output, arch.hidden, arch.in_dim)
+    if arch.max_disp % 16:
+        raise ValueError(
+            f"maxdisp {arch.max_disp} is not a multiple of 16, which our PSMNet needs (its "
+            "hourglasses halve the max_disp/4 disparity levels twice); it cannot be mapped"
+        )
+    return arch
+
+
+def _build(arch: OfficialArch, *, activation: str = "sine", scale_map: str = "clamp"):
+    """Our SMDNet with the official architecture (PSMNet full + SMDHead)."""
+    from smdnets.backbones import create_backbone
+    from smdnets.head import SMDHead
+    from smdnets.model import SMDNet
+
+    backbone = create_backbone("psm", width="full", max_disp=arch.max_disp, mode="binocular")
+    head = SMDHead(
+        backbone.feature_dim,
+        output=arch.output,
+        hidden=arch.hidden,
+        activation=activation,
+        max_disp=float(arch.max_disp),
+        scale_floor=arch.scale_floor,
+        init="official",
+        scale_map=scale_map,
+    )
+    return SMDNet(backbone, head)
+
+
+@functools.lru_cache(maxsize=8)
+def _target_layout(arch: OfficialArch) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """{name: (shape, dtype)} of our model's state dict, in order (a CPU build: ~0.3 s; the
+    meta device would be slower, its normal_ init is decomposed op by op)."""
+    return {k: (tuple(v.shape), v.dtype) for k, v in _build(arch).state_dict().items()}
+
+
+def _transform(kind: str, value: Tensor, input_format: str) -> Tensor:
+    value = value.detach()
+    if kind == "squeeze_kernel":
+        return value.squeeze(-1).clone() if value.ndim == 3 and value.shape[-1] == 1 else value
+    if kind == "fold_input" and input_format == "rgb01":
+        if value.ndim != 4 or value.shape[1] != 3:
+            return value  # the shape check below names the problem
+        # conv(255 * bgr(x), W) == conv(x, 255 * W[:, bgr]) for a bias-free zero-padded conv.
+        return value[:, [2, 1, 0]] * 255.0
+    return value.clone()
+
+
+def official_to_smdnet(
+    state_dict: Mapping[str, Any],
+    *,
+    max_disp: int | None = None,
+    output: str | None = "bimodal",
+    input_format: str = "rgb01",
+) -> OrderedDict[str, Tensor]:
+    """Convert an official SMD-Nets (PSMNet + SMD head) state dict to our SMDNet's.
+
+    Args:
+        state_dict: ``checkpoint["state_dict"]`` of the official code, or the checkpoint dict
+            itself; ``module.`` components in names are ignored.
+        max_disp: the official ``--maxdisp`` (input px); None reads it from the head's input
+            dimension (4 * (in_dim - 32)). A value that disagrees raises.
+        output: "bimodal", "unimodal" or "disparity" (official "standard"); it must agree with
+            the head's output width. None accepts whatever the checkpoint holds.
+        input_format: "rgb01" (default: our RGB [0, 1] inputs, the official BGR [0, 255]
+            convention folded into the first conv) or "bgr255" (weights copied unchanged).
+
+    Returns:
+        OrderedDict in the order of ``SMDNet.state_dict()`` of the model built by
+        :func:`load_official_checkpoint`; loads with ``strict=True``.
+
+    Raises:
+        ValueError: naming the first official parameter without a counterpart, mapped twice,
+            of another shape, or the first of our parameters left unfilled.
+    """
+    if input_format not in _INPUT_FORMATS:
+        raise ValueError(f"input_format must be one of {_INPUT_FORMATS}, got {input_format!r}")
+    sd = _unwrap(state_dict)
+    arch = _resolve(inspect_official(sd), max_disp, output)
+    first = sd[_FIRST_CONV]
+    if first.ndim != 4 or first.shape[1] != 3:
+        raise ValueError(
+            f"official parameter {_FIRST_CONV!r} has shape {tuple(first.shape)}; the official "
+            "PSMNet takes 3-channel images (expected (32, 3, 3, 3))"
+        )
+    target = _target_layout(arch)
+
+    out: dict[str, Tensor] = {}
+    source: dict[str, str] = {}
+    for name, value in sd.items():
+        ours, kind = map_name(name)
+        if ours not in target:
+            raise ValueError(
+                f"official parameter {name!r} maps to {ours!r}, which our SMDNet (PSMNet full, "
+                f"max_disp {arch.max_disp}, {arch.output} head {arch.hidden}) does not have"
+            )
+        if ours in out:
+            raise ValueError(
+                f"official parameters {source[ours]!r} and {name!r} both map to {ours!r}"
+            )
+        converted = _transform(kind, value, input_format)
+        want = target[ours][0]
+        if tuple(converted.shape) != want:
+            raise ValueError(
+                f"shape mismatch at official parameter {name!r}: {tuple(value.shape)} cannot "
+                f"fill our {ours!r} {want} (max_disp {arch.max_disp}, output {arch.output!r}, "
+                f"hidden {arch.hidden}); is this a checkpoint of another configuration?"
+            )
+        out[ours] = converted
+        source[ours] = name
+    result: OrderedDict[str, Tensor] = OrderedDict()
+    for ours, ref in target.items():
+        if ours in out:
+            result[ours] = out[ours]
+        elif ours.endswith("num_batches_tracked"):
+            result[ours] = torch.zeros((), dtype=ref[1])  # older checkpoints lack it
+        else:
+            missing = [k for k in target if k not in out and not k.endswith("num_batches_tracked")]
+            raise ValueError(
+                f"our parameter {ours!r} has no official counterpart in this state dict "
+                f"({len(missing)} missing, first {missing[:3]}); the checkpoint is incomplete"
+            )
+    return result
+
+
+def _read_official(path: str | Path, *, trust: bool = False) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"official checkpoint not found: {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=not trust)
+    except Exception as exc:  # any unpickling problem: reported with the fix
+        hint = "" if trust else "; if you trust the file, retry with trust=True (--trust)"
+        raise ValueError(
+            f"cannot read official checkpoint {path} ({type(exc).__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''}){hint}"
+        ) from exc
+
+
+def load_official_checkpoint(
+    path: str | Path,
+    *,
+    max_disp: int | None = None,
+    output: str | None = None,
+    device: str | torch.device = "cpu",
+    input_format: str = "rgb01",
+    activation: str = "sine",
+    trust: bool = False,
+):
+    """Build our SMDNet with the official architecture and load an official checkpoint strictly.
+
+    Args:
+        path: the official file (``torch.save`` of {"state_dict": ..., ...} or a state dict).
+        max_disp: official ``--maxdisp``; None reads it from the weights.
+        output: expected output kind; None reads it from the weights.
+        device: where the model goes.
+        input_format: see :func:`official_to_smdnet`.
+        activation: "sine" (official default) or "leaky_relu" (heads trained with --no_sine).
+        trust: load with ``weights_only=False`` (only for files you trust).
+
+    Returns:
+        SMDNet in eval mode: ``create_backbone("psm", width="full", max_disp=...)`` +
+        ``SMDHead(feature_dim, output, hidden, max_disp=..., scale_map="clamp")``.
+    """
+    from smdnets.checkpoint import load_model_state
+
+    raw = _read_official(path, trust=trust)
+    state = official_to_smdnet(raw, max_disp=max_disp, output=output, input_format=input_format)
+    arch = _resolve(inspect_official(raw), max_disp, output)
+    model = _build(arch, activation=activation, scale_map="clamp")
+    load_model_state(model, state)
+    return model.to(device).eval()
+
+
+_PRESETS = {"bimodal": "psm-bimodal-dda10", "unimodal": "psm-unimodal-random",
+            "disparity": "psm-disparity-random"}  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m smdnets.convert OFFICIAL.pth OUT.pt``: write a checkpoint of this package."""
+    from smdnets.builders import build_model
+    from smdnets.checkpoint import load_model_state, save_checkpoint
+    from smdnets.config import get_preset, override, to_dict
+
+    p = argparse.ArgumentParser(
+        prog="python -m smdnets.convert",
+        description="Convert an official SMD-Nets checkpoint (PSMNet + SMD head) for "
+        "'smdnets predict --checkpoint OUT.pt'.",
+    )
+    p.add_argument("official", help="official checkpoint (apps/train.py's net_latest / .pth)")
+    p.add_argument("out", help="output checkpoint (smdnets format)")
+    p.add_argument("--max-disp", type=int, default=None, help="official --maxdisp (default: read)")
+    p.add_argument("--trust", action="store_true", help="torch.load with weights_only=False")
+    args = p.parse_args(argv)
+    try:
+        raw = _read_official(args.official, trust=args.trust)
+        arch = _resolve(inspect_official(raw), args.max_disp, None)
+        state = official_to_smdnet(raw, max_disp=arch.max_disp, output=arch.output)
+        config = override(
+            get_preset(_PRESETS[arch.output], "paper"),
+            {"model.max_disp": arch.max_disp, "model.output": arch.output,
+             "model.head_hidden": arch.hidden, "model.scale_floor": arch.scale_floor,
+             "model.scale_map": "clamp"},
+        )  # fmt: skip
+        load_model_state(build_model(config), state)  # exactly what `smdnets predict` builds
+        meta = raw if isinstance(raw, Mapping) and "state_dict" in raw else {}
+        save_checkpoint(
+            args.out,
+            {
+                "model": state,
+                "config": to_dict(config),
+                "step": 0,
+                "source": {
+                    "official": str(Path(args.official).resolve()),
+                    "epoch": int(meta["epoch"]) if "epoch" in meta else -1,
+                    "input_format": "rgb01",
+                },
+            },
+        )
+    except (ValueError, TypeError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    n = sum(v.numel() for k, v in state.items() if not k.endswith("num_batches_tracked"))
+    print(
+        f"wrote {args.out}: PSMNet + {arch.output} head {arch.hidden}, max_disp {arch.max_disp}, "
+        f"{len(state)} tensors, {n:,} values"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,258 @@
+"""The run store: ``run(preset) -> Run`` trains if needed, evaluates, and caches on disk.
+
+Notebooks and the CLI share runs through this module, as the paper's tables share rows (Table
+1's PSM bimodal row is Table 2's "Random" row, BF and SM are post-processing of the original
+backbone's run). A run directory is keyed by what determines the trained weights
+(``config_hash(config, scope="train")``), so presets that differ only in evaluation reuse the
+same weights::
+
+    runs/<preset>-<profile>-<train hash>/
+        config.json      the resolved config that trained it
+        env.json         package / torch versions, device, git SHA
+        checkpoint.pt    weights, optimiser, scheduler, RNG states (smdnets.train)
+        train_log.csv    the training log
+        metrics.json     {evaluation key: aggregated metrics}, one entry per evaluation
+        per_image.csv    per-image rows of every evaluation (column ``eval``)
+
+The store is ``runs/`` in the working directory, or ``runs_dir=`` / ``$SMDNETS_RUNS``. Two
+processes asking for the same run serialise on a lock file: the second waits, then reuses what
+the first wrote. Every file is written atomically (temporary file + rename).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import platform
+import subprocess
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+from . import __version__
+from .checkpoint import atomic_write_bytes, atomic_write_json, load_checkpoint, load_model_state
+from .config import ExperimentConfig, config_hash, get_preset, override
+
+
+def runs_root(runs_dir: str | Path | None = None) -> Path:
+    """The run store: ``runs_dir``, else ``$SMDNETS_RUNS``, else ``./runs``."""
+    return Path(runs_dir or os.environ.get("SMDNETS_RUNS") or "runs").resolve()
+
+
+def resolve(preset_or_config, profile: str | None = None, overrides: dict | None = None):
+    """An :class:`ExperimentConfig` from a preset name (in ``profile``) or a config."""
+    if isinstance(preset_or_config, ExperimentConfig):
+        if profile is not None and profile != preset_or_config.profile:
+            raise ValueError(
+                f"profile={profile!r} conflicts with the config's profile "
+                f"{preset_or_config.profile!r}; pass a preset name to pick a profile"
+            )
+        config = preset_or_config
+    else:
+        config = get_preset(preset_or_config, profile or os.environ.get("SMDNETS_PROFILE", "cpu"))
+    return override(config, overrides) if overrides else config
+
+
+def run_dir_for(config: ExperimentConfig, runs_dir: str | Path | None = None) -> Path:
+    """The directory of the run that trains ``config``'s weights (existing one reused)."""
+    root = runs_root(runs_dir)
+    key = f"{config.profile}-{config_hash(config, scope='train')}"
+    existing = sorted(root.glob(f"*-{key}")) if root.is_dir() else []
+    if existing:
+        return existing[0]
+    return root / f"{config.preset or 'custom'}-{key}"
+
+
+def _write_csv(path: Path, frame: pd.DataFrame) -> None:
+    atomic_write_bytes(path, frame.to_csv(index=False).encode())
+
+
+def environment() -> dict:
+    """Versions, device and git SHA, for ``env.json`` and provenance cells."""
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).resolve().parent,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        sha = None
+    cuda = torch.cuda.is_available()
+    return {
+        "smdnets": __version__,
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "device": torch.cuda.get_device_name(0) if cuda else "cpu",
+        "threads": torch.get_num_threads(),
+        "git_sha": sha,
+    }
+
+
+@contextmanager
+def locked(run_dir: Path):
+    """Hold an exclusive lock on ``run_dir`` (blocks while another process holds it)."""
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        handle = open(run_dir / ".lock", "w")
+    except OSError as err:  # permission, a file in place of a folder, read-only fs, disk full
+        raise type(err)(
+            err.errno,
+            f"cannot write to the run store at {run_dir}: {err.strerror}; "
+            "set --runs-dir or SMDNETS_RUNS to a writable directory",
+        ) from err
+    with handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def eval_key(split: str, postprocess: str, resolution: str) -> str:
+    """Name of one evaluation of a run, e.g. ``test/none/gt``."""
+    return f"{split}/{postprocess}/{resolution}"
+
+
+@dataclass
+class Run:
+    """A trained run on disk: its config, checkpoint and evaluations."""
+
+    dir: Path
+    config: ExperimentConfig
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.dir / "checkpoint.pt"
+
+    @property
+    def metrics(self) -> dict[str, dict]:
+        """{evaluation key: aggregated metrics} of every evaluation done so far."""
+        path = self.dir / "metrics.json"
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    @property
+    def per_image(self) -> pd.DataFrame:
+        """Per-image rows of every evaluation (column ``eval`` holds the evaluation key)."""
+        path = self.dir / "per_image.csv"
+        return pd.read_csv(path) if path.is_file() else pd.DataFrame()
+
+    @property
+    def train_log(self) -> pd.DataFrame:
+        path = self.dir / "train_log.csv"
+        return pd.read_csv(path) if path.is_file() else pd.DataFrame()
+
+    def load_model(self, device: str | torch.device = "cpu"):
+        """The trained model, in eval mode."""
+        from .builders import build_model
+
+        model = build_model(self.config)
+        state = load_checkpoint(self.checkpoint, config=self.config, map_location=device)
+        load_model_state(model, state["model"])
+        return model.to(device).eval()
+
+    def evaluate(
+        self,
+        *,
+        split: str | None = None,
+        postprocess: str | None = None,
+        resolution: str = "gt",
+        dataset: str | None = None,
+        dataset_kw: dict | None = None,
+        device: str | torch.device = "cpu",
+        force: bool = False,
+        progress: bool = False,
+    ) -> dict:
+        """Aggregated metrics of one evaluation (cached in metrics.json / per_image.csv).
+
+        Args:
+            split: dataset split (default: the config's eval / test split).
+            postprocess: ``none`` | ``bf`` | ``sm`` (default: the config's).
+            resolution: ``gt`` (the paper's protocol) or ``input``.
+            dataset: evaluate on another registered dataset (e.g. ``middlebury``, Table 7)
+                instead of the training one; ``dataset_kw`` are its options (``root`` etc.).
+            device: where to run.
+            force: recompute even if cached.
+            progress: progress bar.
+        """
+        from .builders import build_dataset
+        from .data import create_dataset
+        from .evaluate import evaluate
+        from .metrics import aggregate
+
+        cfg = self.config
+        if dataset is None:
+            split = split or cfg.eval.split or cfg.data.test_split
+        postprocess = postprocess or cfg.eval.postprocess
+        key = eval_key(split if dataset is None else f"{dataset}:{split}", postprocess, resolution)
+        if not force and key in self.metrics:
+            return self.metrics[key]
+        with locked(self.dir):
+            if not force and key in self.metrics:
+                return self.metrics[key]
+            model = self.load_model(device)
+            if dataset is None:
+                data = build_dataset(cfg, split, train=False)
+            else:
+                data = create_dataset(dataset, split=split, **(dataset_kw or {}))
+            rows = evaluate(
+                model,
+                data,
+                method="smd" if cfg.model.method == "smd" else "original",
+                postprocess_name=postprocess,
+                resolution=resolution,
+                chunk=cfg.eval.chunk,
+                max_images=cfg.eval.max_images,
+                progress=progress,
+            )
+            summary = aggregate(rows.drop(columns=["name"]).to_dict("records"))
+            metrics = {**self.metrics, key: summary}
+            rows.insert(0, "eval", key)
+            previous = self.per_image
+            if len(previous):
+                previous = previous[previous["eval"] != key]
+            _write_csv(self.dir / "per_image.csv", pd.concat([previous, rows], ignore_index=True))
+            atomic_write_json(self.dir / "metrics.json", metrics)
+        return summary
+
+
+def run(
+    preset_or_config,
+    profile: str | None = None,
+    *,
+    overrides: dict | None = None,
+    runs_dir: str | Path | None = None,
+    evaluate: bool = True,
+    split: str | None = None,
+    resolution: str = "gt",
+    progress: bool = True,
+) -> Run:
+    """Train (if not already trained) and evaluate one experiment; returns its :class:`Run`.
+
+    Args:
+        preset_or_config: a preset name (see :func:`smdnets.config.list_presets`) or a config.
+        profile: ``tiny`` | ``cpu`` | ``paper`` (default ``$SMDNETS_PROFILE`` or ``cpu``).
+        overrides: dotted keys to change, e.g. ``{"sampling.rho": 20}``.
+        runs_dir: the run store (default ``$SMDNETS_RUNS`` or ``./runs``).
+        evaluate: also run the config's evaluation (cached).
+        split, resolution: which evaluation (default: the config's test split, GT grid).
+        progress: progress bars.
+    """
+    from .train import fit
+
+    config = resolve(preset_or_config, profile, overrides)
+    run_dir = run_dir_for(config, runs_dir)
+    with locked(run_dir):
+        if not (run_dir / "env.json").is_file():
+            atomic_write_json(run_dir / "env.json", environment())
+        fit(config, run_dir, progress=progress)
+    result = Run(dir=run_dir, config=config)
+    if evaluate:
+        result.evaluate(split=split, resolution=resolution, progress=progress)
+    return result

@@ -1,0 +1,302 @@
+"""Which runs make which row of the paper's tables, and the reproduced tables themselves.
+
+Each table of the paper is a list of :class:`Row`: the paper's keys (split, task, backbone,
+variant, exactly as in ``reported.csv``) and how to get the number: a preset (trained once per
+profile and seed through :mod:`smdnets.experiments`) and an evaluation of it (split,
+post-processing, output grid). Rows share runs as the paper's tables do: Table 1's PSM bimodal
+row is Table 2's "random" row, Table 2's rho = 10 row is Table 3's 4K/4K row and Table 4's
+"+Ours", and BF and SM are post-processing of the ``original`` run. :func:`reproduce` returns a
+long frame in the layout of :func:`smdnets.report.load_reported`, ready for
+:func:`smdnets.report.side_by_side` and the claim checks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from . import experiments
+from .config import config_hash
+from .report import TABLES
+
+METRICS = ["SEE3_avg", "SEE3_s1", "SEE3_s2", "SEE5_avg", "SEE5_s1", "SEE5_s2", "EPE_avg", "EPE_s3"]
+METRICS_TABLE4 = METRICS[:-1] + ["EPE_s1", "EPE_s2", "EPE_s3"]
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of a paper table and the run + evaluation that reproduces it."""
+
+    split: str
+    task: str
+    backbone: str
+    variant: str
+    preset: str
+    eval_split: str | None = None  # None: the config's test split
+    postprocess: str | None = None  # None: the preset's
+    resolution: str = "gt"
+    dataset: str | None = None  # evaluate on another dataset (Table 7)
+    dataset_kw: dict = field(default_factory=dict, hash=False)
+
+
+_OUT = {"disparity": "dim1 disparity (L1)", "unimodal": "dim2 unimodal", "bimodal": "dim5 bimodal"}
+_IN = "in-domain"
+
+TABLE_ROWS: dict[str, list[Row]] = {
+    "table1": [
+        Row(_IN, task, backbone, _OUT[out], f"{prefix}-{out}-random")
+        for task, backbone, prefix in (
+            ("binocular", "unet", "unet"),
+            ("binocular", "psm", "psm"),
+            ("monocular", "unet", "unet-mono"),
+            ("active", "hsm", "hsm-active"),
+        )
+        for out in ("disparity", "unimodal", "bimodal")
+    ],
+    "table2": [
+        Row(_IN, "binocular", "psm", "random", "psm-bimodal-random"),
+        *[Row(_IN, "binocular", "psm", f"dda rho={r}", f"psm-bimodal-dda{r}") for r in (0, 10, 20)],
+    ],
+    "table3": [
+        Row(_IN, "binocular", "psm", f"eval {ev} / train {tr}", preset, resolution=res)
+        for ev, res in (("3840x2160", "gt"), ("960x540", "input"))
+        for tr, preset in (
+            ("3840x2160", "psm-bimodal-dda10"),
+            ("960x540", "psm-bimodal-dda10-lowres-gt"),
+        )
+    ],
+    "table4": [
+        Row(split, "binocular", b, variant, preset, eval_split=eval_split)
+        for split, eval_split in ((_IN, None), ("out-of-domain", "ood"))
+        for b in ("psm", "hsm")
+        for variant, preset in (
+            ("original", f"{b}-original"),
+            ("+BF", f"{b}-original-bf"),
+            ("+SM", f"{b}-original-sm"),
+            ("+CE+SM", f"{b}-ce-sm"),
+            ("+Ours", f"{b}-bimodal-dda10"),
+        )
+    ],
+}
+
+#: What a profile's numbers stand for, said beside every reproduced table.
+PROFILE_NOTES = {
+    "tiny": "tiny profile: a few training steps on a handful of synthetic pairs; the numbers "
+    "only show that the pipeline runs and are noise.",
+    "cpu": "cpu profile: small models trained on 2 CPU cores on the procedural synthetic "
+    "benchmark (input 64x128, GT 256x512); trends are comparable with the paper, magnitudes "
+    "are not.",
+    "paper": "paper profile: the published settings on the real datasets (GPU).",
+}
+
+
+def rows(table: str) -> list[Row]:
+    """The rows of ``table`` (``table1`` .. ``table4``)."""
+    if table not in TABLE_ROWS:
+        raise ValueError(f"no reproduction defined for {table!r}; valid: {sorted(TABLE_ROWS)}")
+    return TABLE_ROWS[table]
+
+
+def presets(table: str) -> list[str]:
+    """The distinct presets a table trains (in row order)."""
+    return list(dict.fromkeys(r.preset for r in rows(table)))
+
+
+def evaluate_row(
+    row: Row, *, profile: str, seed: int = 0, runs_dir=None, overrides=None, progress=False
+) -> dict:
+    """Train (if needed) and evaluate the run of one row for one seed: aggregated metrics."""
+    changes = {"optim.seed": seed, **(overrides or {})}
+    run = experiments.run(
+        row.preset, profile, overrides=changes, runs_dir=runs_dir, evaluate=False, progress=progress
+    )
+    return run.evaluate(
+        split=row.eval_split,
+        postprocess=row.postprocess,
+        resolution=row.resolution,
+        dataset=row.dataset,
+        dataset_kw=row.dataset_kw or None,
+        progress=progress,
+    )
+
+
+def reproduce(
+    table: str,
+    *,
+    profile: str,
+    seeds=(0,),
+    runs_dir=None,
+    overrides: dict | None = None,
+    progress: bool = False,
+) -> pd.DataFrame:
+    """The reproduced numbers of ``table`` as a long frame (mean and std over seeds).
+
+    Args:
+        table: ``table1`` .. ``table4``.
+        profile: ``tiny`` | ``cpu`` | ``paper``.
+        seeds: training seeds; each row is trained once per seed (runs shared across tables).
+        runs_dir: the run store (default ``$SMDNETS_RUNS`` or ``./runs``).
+        overrides: config keys applied to every row (e.g. ``{"data.root": ...}``).
+        progress: progress bars.
+
+    Returns:
+        DataFrame with columns table, split, task, backbone, variant, metric, value (mean over
+        seeds), std (over seeds, NaN for one seed), n (seeds), preset, profile.
+    """
+    records = []
+    for row in rows(table):
+        per_seed = [
+            evaluate_row(
+                row,
+                profile=profile,
+                seed=s,
+                runs_dir=runs_dir,
+                overrides=overrides,
+                progress=progress,
+            )
+            for s in seeds
+        ]
+        for metric in METRICS_TABLE4 if table == "table4" else METRICS:
+            values = np.array([m.get(metric, np.nan) for m in per_seed], dtype=float)
+            records.append(
+                {
+                    "table": TABLES[table],
+                    "split": row.split,
+                    "task": row.task,
+                    "backbone": row.backbone,
+                    "variant": row.variant,
+                    "metric": metric,
+                    "value": float(np.nanmean(values)) if np.isfinite(values).any() else np.nan,
+                    "std": float(np.std(values, ddof=1)) if len(values) > 1 else np.nan,
+                    "n": len(values),
+                    "preset": row.preset,
+                    "profile": profile,
+                }
+            )
+    return pd.DataFrame(records)
+
+
+#: Training seeds per profile: as many as the profile's budget allows (spread shown when > 1).
+DEFAULT_SEEDS = {"tiny": (0,), "cpu": (0,), "paper": (0,)}
+
+
+def default_seeds(profile: str) -> tuple[int, ...]:
+    """The seeds a profile trains every row with (fixed before looking at results)."""
+    return DEFAULT_SEEDS[profile]
+
+
+def provenance(table: str, *, profile: str, seeds=(0,), runs_dir=None) -> pd.DataFrame:
+    """The runs behind a reproduced table: preset, seed, run directory, steps, test images."""
+    records = []
+    for preset in presets(table):
+        for seed in seeds:
+            config = experiments.resolve(preset, profile, {"optim.seed": seed})
+            run_dir = experiments.run_dir_for(config, runs_dir)
+            run = experiments.Run(dir=run_dir, config=config)
+            n_images = {k: int(v.get("n_images", 0)) for k, v in run.metrics.items()}
+            log = run.train_log
+            records.append(
+                {
+                    "preset": preset,
+                    "seed": seed,
+                    "run": run_dir.name,
+                    "steps": int(log["step"].max()) if len(log) else 0,
+                    "dataset": config.data.dataset,
+                    "test images": n_images,
+                }
+            )
+    return pd.DataFrame(records)
+
+
+def plot_comparison(results: pd.DataFrame, table: str, *, metric: str = "SEE3_avg", ax=None):
+    """Grouped bars of one metric: reproduced (with seed spread) beside the paper's value."""
+    import matplotlib.pyplot as plt
+
+    from .report import paper_rows
+
+    sel = results[results["metric"] == metric].reset_index(drop=True)
+    paper = paper_rows(table)
+    paper = paper[paper["metric"] == metric]
+    keys = ["split", "task", "backbone", "variant"]
+    merged = sel.merge(paper[keys + ["value"]], on=keys, how="left", suffixes=("", "_paper"))
+    labels = [
+        " ".join(v for v in (r.split if r.split != _IN else "", r.task, r.backbone, r.variant) if v)
+        for r in merged.itertuples()
+    ]
+    if ax is None:
+        _, ax = plt.subplots(figsize=(max(6, 0.55 * len(labels)), 3.6))
+    x = np.arange(len(labels))
+    ax.bar(x - 0.2, merged["value"], 0.4, yerr=merged["std"].fillna(0), label="reproduced")
+    ax.bar(x + 0.2, merged["value_paper"], 0.4, label="paper", alpha=0.7)
+    ax.set_xticks(x, labels, rotation=60, ha="right", fontsize=8)
+    ax.set_ylabel(metric)
+    ax.legend()
+    ax.figure.tight_layout()
+    return ax.figure
+
+
+def _prefetch_one(args) -> tuple[str, int, float]:
+    import time
+
+    import torch
+
+    row, profile, seed, runs_dir, threads = args
+    torch.set_num_threads(threads)
+    start = time.perf_counter()
+    evaluate_row(row, profile=profile, seed=seed, runs_dir=runs_dir)
+    return row.preset, seed, time.perf_counter() - start
+
+
+def prefetch(
+    tables_: list[str] | None = None,
+    *,
+    profile: str,
+    seeds=None,
+    runs_dir=None,
+    workers: int = 2,
+    log=print,
+) -> None:
+    """Train and evaluate every row of the given tables in parallel worker processes.
+
+    The notebooks then only read cached runs. Each worker runs one training at a time with one
+    thread: on a few cores, independent single-threaded runs use them better than one run with
+    several threads. Rows that share a run wait on its lock instead of training it twice.
+    """
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    seeds = default_seeds(profile) if seeds is None else seeds
+    names = list(TABLE_ROWS) if tables_ is None else tables_
+    jobs, seen = [], set()
+    for table in names:
+        for row in rows(table):
+            for seed in seeds:
+                key = (row, seed)
+                if key not in seen:
+                    seen.add(key)
+                    jobs.append((row, profile, seed, runs_dir, 1))
+    # train the distinct runs first (rows of one run share it), the extra evaluations after
+    first = {}
+    for job in jobs:
+        config = experiments.resolve(job[0].preset, profile, {"optim.seed": job[2]})
+        first.setdefault(config_hash(config, scope="train"), job)
+    ordered = list(first.values()) + [j for j in jobs if j not in first.values()]
+    # generate each synthetic benchmark once, here, rather than racing in several workers
+    from .builders import build_dataset, data_root
+
+    roots = {}
+    for job in first.values():
+        config = experiments.resolve(job[0].preset, profile, {"optim.seed": job[2]})
+        roots.setdefault(data_root(config), config)
+    for root, config in roots.items():
+        n_test = len(build_dataset(config, config.data.test_split))
+        log(f"[prefetch] data {root}: {n_test} test pairs")
+    log(f"[prefetch] {len(first)} runs, {len(ordered)} evaluations, {workers} workers")
+    if workers <= 1:
+        for job in ordered:
+            log("[prefetch] {} seed {} done in {:.0f} s".format(*_prefetch_one(job)))
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for future in as_completed([pool.submit(_prefetch_one, job) for job in ordered]):
+            log("[prefetch] {} seed {} done in {:.0f} s".format(*future.result()))

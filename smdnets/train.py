@@ -1,0 +1,433 @@
+"""Training: ``fit(config, run_dir)``, resumable, deterministic, AMP on CUDA, DDP under torchrun.
+
+The loop is deliberately plain (nanoGPT style): build model / data / loss from the config
+(:mod:`smdnets.builders`), then ``step`` from the checkpoint's step to ``optim.steps``:
+forward + loss, backward, clip, Adam, MultiStepLR. What makes it reproducible:
+
+- **Data order**: :class:`ResumableSampler` yields ``(index, draw)`` keys; the permutation of
+  epoch e is derived from ``(seed, e)`` and every item's augmentation and points from
+  ``(seed, draw)`` (:class:`smdnets.builders.TrainItems`). Resuming at step s restarts the
+  stream at draw ``s * batch_size``: the same batches as an uninterrupted run, for any
+  ``num_workers`` (tiny/cpu use 0 workers: on 2 cores worker start-up costs more than it saves).
+- **State**: ``run_dir/checkpoint.pt`` (atomic, :mod:`smdnets.checkpoint`) holds model,
+  optimiser, scheduler, step, config and the torch / numpy / python / CUDA RNG states, so a
+  run killed at any moment and resumed ends with bit-identical weights on CPU.
+- **Idempotence**: a finished run (``summary.json`` with ``finished``) is returned as is.
+
+Files in ``run_dir``: ``config.json``, ``checkpoint.pt``, ``train_log.csv`` (step, loss = mean
+over the logging interval, lr, grad_norm, time = cumulative training seconds) and
+``summary.json``. Under ``torchrun`` (env RANK / WORLD_SIZE) the global batch is split across
+ranks (gloo on CPU, nccl on CUDA), BatchNorm uses global-batch statistics (SyncBatchNorm on
+CUDA, an all-reduce BatchNorm on CPU) so the loss curve matches one process with the same global
+batch, and only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import random
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import DataLoader
+from tqdm.auto import tqdm
+
+from smdnets.builders import (
+    ResumableSampler,
+    build_dataset,
+    build_loss,
+    build_model,
+    sync_batchnorm,
+)
+from smdnets.checkpoint import (
+    atomic_write_json,
+    check_config,
+    load_checkpoint,
+    load_model_state,
+    save_checkpoint,
+)
+from smdnets.config import (
+    ExperimentConfig,
+    config_hash,
+    get_preset,
+    override,
+    parse_set,
+    resolve_milestones,
+    to_dict,
+)
+
+__all__ = ["ResumableSampler", "fit", "main"]
+
+LOG_FIELDS = ("step", "loss", "lr", "grad_norm", "time")
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers: distributed set-up, RNG state, logs
+
+
+def _setup_distributed() -> tuple[int, int, bool]:
+    """(rank, world_size, initialised here) from torchrun's environment."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, False
+    if dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size(), False
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    if backend == "nccl":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    dist.init_process_group(backend=backend)
+    return dist.get_rank(), dist.get_world_size(), True
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (1 << 32))  # noqa: NPY002 (the global state is what we pin)
+    torch.manual_seed(seed)
+
+
+def _rng_state() -> dict:
+    """Global RNG states as plain lists (picklable for all_gather_object and weights_only)."""
+    np_state = np.random.get_state()  # noqa: NPY002
+    py_version, py_internal, py_gauss = random.getstate()
+    state = {
+        "torch": torch.get_rng_state().tolist(),
+        "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
+        "python": [py_version, list(py_internal), py_gauss],
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = [s.tolist() for s in torch.cuda.get_rng_state_all()]
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
+    name, keys, *rest = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))  # noqa: NPY002
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
+
+
+def _worker_init(worker_id: int) -> None:
+    # Items are seeded by their draw index; this only pins stray global randomness in workers.
+    seed = torch.initial_seed() % (1 << 32)
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002
+
+
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop log rows written after the checkpoint we resume from (they will be redone)."""
+    if not path.is_file():
+        return
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _autocast(device: torch.device, enabled: bool):
+    """(context, dtype): bf16 autocast on CUDA where supported, else fp16; off on CPU."""
+    if not (enabled and device.type == "cuda"):
+        return nullcontext(), None
+    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return torch.autocast(device_type="cuda", dtype=dtype), dtype
+
+
+def _resolve_init(init_from: str, config: ExperimentConfig, run_dir: Path, world: int) -> Path:
+    """Checkpoint of ``optim.init_from``: a file, or the run of that preset in the same store
+    (``run_dir``'s parent, see :mod:`smdnets.experiments`), trained first if needed."""
+    if Path(init_from).is_file():
+        return Path(init_from)
+    from smdnets import experiments
+
+    parent = get_preset(init_from, config.profile)  # ValueError lists presets if unknown
+    path = experiments.run_dir_for(parent, run_dir.parent) / "checkpoint.pt"
+    if world > 1 and not path.is_file():  # ranks would contend for the parent's run lock
+        raise ValueError(
+            f"optim.init_from={init_from!r}: its run {path.parent} is not trained; train it "
+            "first (a single process, or its own torchrun) or pass a checkpoint path"
+        )
+    if world == 1:
+        experiments.run(parent, runs_dir=run_dir.parent, evaluate=False, progress=False)
+    return path
+
+
+def _fp32_head(model: nn.Module) -> None:
+    """Run the SMD head outside autocast: in bf16, mu = max_disp * sigmoid would be quantized
+    to ~1 px at max_disp 256 (8-bit mantissa). Instance attribute: the state dict is unchanged."""
+    forward = model.head.forward
+
+    def head_forward(features: torch.Tensor):
+        with torch.autocast(device_type="cuda", enabled=False):
+            return forward(features.float())
+
+    model.head.forward = head_forward
+
+
+class _Step(nn.Module):
+    """model + objective in one module, so DDP sees the loss computation as its forward."""
+
+    def __init__(self, model: nn.Module, objective: nn.Module) -> None:
+        super().__init__()
+        self.model, self.objective = model, objective
+
+    def forward(self, batch: dict) -> torch.Tensor:
+        return self.objective(self.model, batch)
+
+
+# ---------------------------------------------------------------------------------------------
+# fit
+
+
+def fit(config: ExperimentConfig, run_dir: str | os.PathLike, *, progress: bool = True,
+        max_steps: int | None = None) -> dict:  # fmt: skip
+    """Train ``config`` in ``run_dir`` (resuming if a checkpoint exists); return the summary.
+
+    Args:
+        config: the experiment (see :func:`smdnets.config.get_preset`).
+        run_dir: folder of this run (created). A finished run returns its summary at once; an
+            interrupted one resumes from ``checkpoint.pt``; another config's run is refused.
+        progress: tqdm progress bar (rank 0).
+        max_steps: stop (with a checkpoint) once this many steps are done in total, without
+            marking the run finished; the schedule still follows ``optim.steps``.
+    Returns:
+        the summary dict (also ``run_dir/summary.json``).
+    """
+    run_dir = Path(run_dir)
+    o = config.optim
+    rank, world, own_pg = _setup_distributed()
+    try:
+        if o.batch_size % world:
+            raise ValueError(f"optim.batch_size={o.batch_size} is not divisible by {world} ranks")
+        ckpt_path, summary_path = run_dir / "checkpoint.pt", run_dir / "summary.json"
+        train_hash = config_hash(config, scope="train")
+        if summary_path.is_file() and ckpt_path.is_file():
+            summary = json.loads(summary_path.read_text())
+            if summary.get("train_hash") != train_hash:
+                raise ValueError(
+                    f"{run_dir} holds a run of another config (train hash "
+                    f"{summary.get('train_hash')} vs {train_hash}); use another run directory"
+                )
+            if summary.get("finished"):
+                return summary
+        return _train(config, run_dir, rank=rank, world=world, progress=progress,
+                      max_steps=max_steps, train_hash=train_hash)  # fmt: skip
+    finally:
+        if own_pg:
+            dist.destroy_process_group()
+
+
+def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash) -> dict:
+    o = config.optim
+    is_main = rank == 0
+    ckpt_path, log_path = run_dir / "checkpoint.pt", run_dir / "train_log.csv"
+    if torch.cuda.is_available():
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.backends.cudnn.benchmark = True  # fixed crop sizes: autotuned kernels pay off
+    else:
+        device = torch.device("cpu")
+    if is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(run_dir / "config.json", to_dict(config))
+
+    _seed_everything(o.seed)
+    model = build_model(config).to(device)
+    objective = build_loss(config)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=o.lr, betas=(0.9, 0.999), weight_decay=o.weight_decay)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(
+        optimizer, milestones=resolve_milestones(o), gamma=o.gamma
+    )
+    step, elapsed, acc = 0, 0.0, [0.0, 0]  # acc: loss sum and count of the logging interval
+    if ckpt_path.is_file():
+        state = load_checkpoint(ckpt_path, map_location=device)
+        check_config(state["config"], config, keys=_train_keys(config), where=str(ckpt_path))
+        load_model_state(model, state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        step, elapsed, acc = int(state["step"]), float(state["elapsed"]), list(state["acc"])
+        rngs = state["rng"]
+        _set_rng_state(rngs[rank] if rank < len(rngs) else rngs[0])
+    elif o.init_from:
+        path = _resolve_init(o.init_from, config, run_dir, world)
+        init = load_checkpoint(path, map_location=device)
+        check_config(init["config"], config, where=f"init_from {o.init_from}")
+        load_model_state(model, init["model"])
+    if is_main:
+        _truncate_log(log_path, step)
+
+    net: nn.Module = _Step(model, objective)
+    if world > 1:
+        net = sync_batchnorm(net, device)
+        net = nn.parallel.DistributedDataParallel(
+            net, device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=True,  # the head is idle for baselines, aux layers for SMD
+        )  # fmt: skip
+    autocast, amp_dtype = _autocast(device, o.amp)
+    if amp_dtype is not None:
+        _fp32_head(model)
+    scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
+
+    dataset = build_dataset(config, train=True)
+    sampler = ResumableSampler(len(dataset), batch_size=o.batch_size, seed=o.seed,
+                               start_step=step, rank=rank, world_size=world)  # fmt: skip
+    loader = DataLoader(
+        dataset, batch_size=o.batch_size // world, sampler=sampler, num_workers=o.num_workers,
+        collate_fn=_collate(), worker_init_fn=_worker_init, pin_memory=device.type == "cuda",
+        generator=torch.Generator().manual_seed(o.seed), persistent_workers=o.num_workers > 0,
+    )  # fmt: skip
+    end = o.steps if max_steps is None else min(o.steps, int(max_steps))
+    bar = tqdm(total=o.steps, initial=step, disable=not (progress and is_main),
+               desc=config.preset or "train", dynamic_ncols=True)  # fmt: skip
+    batches = iter(loader)
+    start_time, start_step = time.perf_counter(), step
+    net.train()
+    log_file = open(log_path, "a", newline="") if is_main else None
+    try:
+        writer = csv.DictWriter(log_file, fieldnames=LOG_FIELDS) if log_file else None
+        if writer and log_path.stat().st_size == 0:
+            writer.writeheader()
+        while step < end:
+            batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
+                     for k, v in next(batches).items()}  # fmt: skip
+            lr = optimizer.param_groups[0]["lr"]
+            with autocast:
+                loss = net(batch)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(
+                    f"non-finite loss {loss.item()} at step {step + 1}; lower optim.lr, enable "
+                    "optim.grad_clip or check the data (NaN/inf in GT?)"
+                )
+            optimizer.zero_grad(set_to_none=True)
+            (scaler.scale(loss) if scaler else loss).backward()
+            if scaler:
+                scaler.unscale_(optimizer)
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, o.grad_clip or math.inf)
+            if scaler:
+                scaler.step(optimizer)
+                scaler.update()
+            else:
+                optimizer.step()
+            scheduler.step()
+            step += 1
+            acc[0] += loss.item()
+            acc[1] += 1
+            bar.update()
+            if step % o.log_every == 0 or step == end:
+                mean = torch.tensor([acc[0] / acc[1]], dtype=torch.float64)
+                if world > 1:
+                    dist.all_reduce(mean)
+                    mean /= world
+                if writer:
+                    row = {"step": step, "loss": repr(mean.item()), "lr": repr(lr),
+                           "grad_norm": repr(float(grad_norm)),
+                           "time": f"{elapsed + time.perf_counter() - start_time:.3f}"}  # fmt: skip
+                    writer.writerow(row)
+                    log_file.flush()
+                    bar.set_postfix(loss=f"{mean.item():.4g}")
+                acc = [0.0, 0]
+            if step % o.ckpt_every == 0 or step == end:
+                now = elapsed + time.perf_counter() - start_time
+                rngs = [None] * world
+                if world > 1:
+                    dist.all_gather_object(rngs, _rng_state())
+                else:
+                    rngs = [_rng_state()]
+                if is_main:
+                    save_checkpoint(ckpt_path, {
+                        "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                        "scheduler": scheduler.state_dict(), "step": step, "elapsed": now,
+                        "acc": acc, "config": to_dict(config), "rng": rngs,
+                    })  # fmt: skip
+                if world > 1:
+                    dist.barrier()
+    finally:
+        bar.close()
+        del batches  # shuts the loader's worker processes down, also on errors
+        if log_file:
+            log_file.close()
+    session = time.perf_counter() - start_time
+    summary = _summary(
+        config,
+        run_dir,
+        step=step,
+        session=session,
+        done=step - start_step,
+        world=world,
+        device=device,
+        amp=amp_dtype,
+        train_hash=train_hash,
+    )
+    if is_main:
+        atomic_write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def _train_keys(config: ExperimentConfig) -> tuple[str, ...]:
+    """Config keys a resumed checkpoint must share with the requested config."""
+    d = to_dict(config)
+    skip = {"optim.num_workers", "optim.log_every", "optim.ckpt_every", "data.root"}
+    return tuple(
+        f"{s}.{k}" for s in ("model", "data", "sampling", "optim") for k in d[s]
+        if f"{s}.{k}" not in skip
+    )  # fmt: skip
+
+
+def _collate():
+    from smdnets.data import collate
+
+    return collate
+
+
+def _summary(config, run_dir, *, step, session, done, world, device, amp, train_hash):
+    last = None
+    log = Path(run_dir) / "train_log.csv"
+    if log.is_file():
+        with open(log, newline="") as f:
+            rows = list(csv.DictReader(f))
+        last = float(rows[-1]["loss"]) if rows else None
+    return {
+        "preset": config.preset, "profile": config.profile, "train_hash": train_hash,
+        "step": step, "steps": config.optim.steps, "finished": step >= config.optim.steps,
+        "final_loss": last, "session_seconds": round(session, 3),
+        "steps_per_second": round(done / session, 4) if session > 0 and done else None,
+        "world_size": world, "device": str(device), "amp_dtype": str(amp) if amp else None,
+        "threads": torch.get_num_threads(), "torch": torch.__version__,
+        "cudnn": {"benchmark": torch.backends.cudnn.benchmark,
+                  "deterministic": torch.backends.cudnn.deterministic,
+                  "allow_tf32": torch.backends.cudnn.allow_tf32,
+                  "matmul_tf32": torch.backends.cuda.matmul.allow_tf32},
+    }  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m smdnets.train --preset NAME --profile P --run-dir DIR [--set k=v ...]``."""
+    p = argparse.ArgumentParser(prog="python -m smdnets.train", description=main.__doc__)
+    p.add_argument("--preset", required=True, help="preset name (smdnets.config.list_presets())")
+    p.add_argument("--profile", default="cpu", help="tiny | cpu | paper")
+    p.add_argument("--run-dir", required=True, help="run folder (resumed if it has a checkpoint)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    config = override(get_preset(args.preset, args.profile), parse_set(args.set))
+    summary = fit(config, args.run_dir, progress=not args.no_progress, max_steps=args.max_steps)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

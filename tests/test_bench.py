@@ -1,0 +1,57 @@
+"""Smoke tests of the benchmark runner: tables and CSV columns, never timings."""
+
+import json
+
+import pandas as pd
+import pytest
+
+from smdnets.bench import BENCHMARKS, interleave, run_benchmarks, summarize, time_calls
+from smdnets.bench_cases import ConvCatReference
+
+
+def test_head_benchmark_writes_csv_with_expected_columns(tmp_path):
+    out = run_benchmarks(quick=True, only=["head"], out_dir=tmp_path, smoke=True, verbose=False)
+    df = pd.read_csv(tmp_path / "head.csv")
+    expected = {
+        "impl", "pass", "points", "median_s", "min_s", "points_per_s", "gflops",
+        "frac_of_matmul", "ratio_ref_over_smd", "max_abs_diff", "flops_per_point",
+    }  # fmt: skip
+    assert expected <= set(df.columns)
+    assert list(out) == ["head"]
+    assert set(df["pass"]) >= {"fwd", "fwd+bwd"}
+    assert len(df) == 5  # matmul + 2 impls x 2 passes
+    # the reference formulation computes the same function (agreement column, not a timing)
+    assert (df["max_abs_diff"].dropna() < 1e-4).all()
+    assert (df["median_s"] > 0).all()
+    info = json.loads((tmp_path / "machine.json").read_text())
+    assert {"date", "cpu", "torch_threads", "mode"} <= set(info)
+    assert (tmp_path / "head.txt").read_text().strip()
+
+
+def test_unknown_benchmark_name_lists_valid_ones(tmp_path):
+    with pytest.raises(ValueError, match="valid names"):
+        run_benchmarks(quick=True, only=["nope"], out_dir=tmp_path)
+    assert set(BENCHMARKS) == {"head", "predict", "train_gt", "sampling", "data", "e2e"}
+
+
+def test_timing_helpers_count_calls():
+    calls = []
+    times = time_calls(lambda: calls.append(1), repeats=3, warmup=2)
+    assert len(times) == 3 and len(calls) == 5
+    res = interleave({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, 2)
+    assert set(res) == {"a", "b"} and all(len(v) == 2 for v in res.values())
+    assert calls[-4:] == ["a", "b", "a", "b"]  # interleaved rounds
+    s = summarize([3.0, 1.0, 2.0])
+    assert s == {"median_s": 2.0, "min_s": 1.0, "repeats": 3}
+
+
+def test_conv_reference_matches_head():
+    import torch
+
+    from smdnets.head import SMDHead
+
+    torch.manual_seed(0)
+    head = SMDHead(7, hidden=(16, 8))
+    x = torch.randn(2, 11, 7)
+    ref = ConvCatReference(head)(x.transpose(1, 2)).transpose(1, 2)
+    torch.testing.assert_close(ref, head.raw(x), atol=1e-6, rtol=1e-6)
