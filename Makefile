@@ -21,14 +21,21 @@ $(STAMP): pyproject.toml $(CONSTRAINTS)
 	touch $(STAMP)
 
 # Execute every notebook with papermill in $(PROFILE), then build the HTML with -W.
+# DATA_ROOT (paper profile): the folder holding unrealstereo4k-paper/, kitti2015-paper/, ...
+BOOK_ENV := SMDNETS_PROFILE=$(PROFILE) SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(if $(DATA_ROOT),$(DATA_ROOT),$(CURDIR)/data) MPLBACKEND=Agg
+
 notebooks: $(STAMP)
-	SMDNETS_PROFILE=$(PROFILE) SMDNETS_DATA_ROOT=$(DATA_ROOT) $(PY) -m smdnets.book_build --profile $(PROFILE) --execute-only
+	$(BOOK_ENV) $(PY) -m smdnets.book_build --profile $(PROFILE) --execute-only
 
 book: $(STAMP)
-	SMDNETS_PROFILE=$(PROFILE) SMDNETS_DATA_ROOT=$(DATA_ROOT) $(PY) -m smdnets.book_build --profile $(PROFILE)
+	$(BOOK_ENV) $(PY) -m smdnets.book_build --profile $(PROFILE)
+
+# nbval runs every notebook in the tiny profile; the stores are pinned to absolute paths because
+# notebooks execute in notebooks/. One thread per process: the suite runs on 2 shared cores.
+TEST_ENV := SMDNETS_PROFILE=tiny SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(CURDIR)/data OMP_NUM_THREADS=1 MPLBACKEND=Agg
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(TEST_ENV) $(PY) -m pytest -q tests notebooks --nbval-lax
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check smdnets tests data_scripts benchmarks

@@ -39,6 +39,7 @@ sphinx:
     napoleon_numpy_docstring: false
     nitpick_ignore_regex:
       - ["py:class", ".*"]
+      - ["py:(func|meth|mod|attr)", "(os|torch|numpy|np|cv2|pandas|pd)\\..*"]
       - ["py:obj", ".*"]
       - ["py:exc", ".*"]
       - ["py:data", ".*"]

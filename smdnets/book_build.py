@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -19,8 +20,6 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 TOC = REPO / "book" / "_toc.yml"
-EXECUTED = REPO / "book" / "notebooks"
-SOURCES = REPO / "notebooks"
 
 
 def toc_notebooks(toc: Path = TOC) -> list[str]:
@@ -42,28 +41,46 @@ def toc_notebooks(toc: Path = TOC) -> list[str]:
     return [Path(f).name for f in files if Path(f).parent.as_posix() == "book/notebooks"]
 
 
+def copy_sources(workdir: Path, repo: Path = REPO) -> Path:
+    """Copy the book's sources (config, pages, notebooks) into ``workdir`` for a separate build.
+
+    Used by the tests to build a tiny book without touching the repository's own ``_build`` and
+    ``book/notebooks``; the run store stays shared through ``$SMDNETS_RUNS``.
+    """
+    workdir.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(repo / "_config.yml", workdir / "_config.yml")
+    ignore = shutil.ignore_patterns("notebooks", ".ipynb_checkpoints")
+    shutil.copytree(repo / "book", workdir / "book", ignore=ignore, dirs_exist_ok=True)
+    shutil.copytree(repo / "notebooks", workdir / "notebooks", dirs_exist_ok=True)
+    return workdir
+
+
 def execute_notebooks(
-    names: list[str], *, profile: str, out_dir: Path = EXECUTED, log=print
+    names: list[str], *, profile: str, root: Path = REPO, log=print
 ) -> dict[str, float]:
-    """Execute ``notebooks/<name>.ipynb`` into ``out_dir`` with papermill; returns seconds each."""
+    """Execute ``<root>/notebooks/<name>.ipynb`` into ``<root>/book/notebooks`` with papermill.
+
+    Returns the seconds each notebook took.
+    """
     import papermill
 
+    out_dir = root / "book" / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     timings = {}
     for name in names:
-        src = SOURCES / f"{name}.ipynb"
+        src = root / "notebooks" / f"{name}.ipynb"
         if not src.is_file():
             raise FileNotFoundError(f"book/_toc.yml lists {name} but {src} does not exist")
         dst = out_dir / f"{name}.ipynb"
         tmp = dst.with_suffix(".partial.ipynb")
         start = time.perf_counter()
-        log(f"[book] executing {src.relative_to(REPO)} (profile={profile})")
+        log(f"[book] executing notebooks/{name}.ipynb (profile={profile})")
         papermill.execute_notebook(
             str(src),
             str(tmp),
             parameters={"profile": profile},
             kernel_name="python3",
-            cwd=str(REPO),
+            cwd=str(root),
             progress_bar=False,
         )
         os.replace(tmp, dst)
@@ -72,12 +89,14 @@ def execute_notebooks(
     return timings
 
 
-def build_html(*, builder: str = "html") -> None:
-    """Run ``jupyter-book build`` over the repository with warnings as errors."""
+def build_html(*, root: Path = REPO, builder: str = "html") -> Path:
+    """Run ``jupyter-book build`` over ``root`` with warnings as errors; returns the HTML dir."""
     exe = Path(sys.executable).with_name("jupyter-book")
-    cmd = [str(exe), "build", str(REPO), "--toc", str(TOC), "-W", "-n", "--keep-going"]
+    toc = root / "book" / "_toc.yml"
+    cmd = [str(exe), "build", str(root), "--toc", str(toc), "-W", "-n", "--keep-going"]
     cmd += ["--builder", builder]
-    subprocess.run(cmd, check=True, cwd=REPO)
+    subprocess.run(cmd, check=True, cwd=root)
+    return root / "_build" / "html"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,14 +105,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--execute-only", action="store_true", help="skip the HTML build")
     parser.add_argument("--html-only", action="store_true", help="skip notebook execution")
     parser.add_argument("--only", nargs="*", help="execute only these notebooks")
+    parser.add_argument("--workdir", type=Path, help="build a copy of the book in this folder")
+    parser.add_argument("--workers", type=int, default=2, help="parallel trainings (prefetch)")
+    parser.add_argument("--no-prefetch", action="store_true", help="train inside the notebooks")
     args = parser.parse_args(argv)
     os.environ["SMDNETS_PROFILE"] = args.profile
+    # notebooks run with their own working directory: pin the stores to absolute paths
+    os.environ.setdefault("SMDNETS_RUNS", str(REPO / "runs"))
+    os.environ.setdefault("SMDNETS_DATA", str(REPO / "data"))
+    root = copy_sources(args.workdir.resolve()) if args.workdir else REPO
     start = time.perf_counter()
     if not args.html_only:
-        names = args.only or toc_notebooks()
-        execute_notebooks(names, profile=args.profile)
+        if not args.no_prefetch and not args.only:
+            from .tables import prefetch
+
+            prefetch(profile=args.profile, workers=args.workers)
+        names = args.only or toc_notebooks(root / "book" / "_toc.yml")
+        execute_notebooks(names, profile=args.profile, root=root)
     if not args.execute_only:
-        build_html()
+        build_html(root=root)
     print(f"[book] done in {time.perf_counter() - start:.0f} s (profile={args.profile})")
     return 0
 

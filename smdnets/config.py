@@ -511,3 +511,18 @@ def get_preset(name: str, profile: str = "cpu") -> ExperimentConfig:
 def list_presets() -> list[str]:
     """Names of all presets (paper rows), in table order."""
     return list(PRESETS)
+
+
+def resolve_profile(profile: str | None = None) -> str:
+    """The profile to use: ``profile``, else ``$SMDNETS_PROFILE``, else ``"cpu"``.
+
+    Notebooks call this on their ``profile`` parameter, so ``papermill -p profile tiny`` and
+    ``SMDNETS_PROFILE=tiny`` both work and an explicit parameter wins.
+    """
+    import os
+
+    name = profile if profile is not None else (os.environ.get("SMDNETS_PROFILE") or "cpu")
+    if name not in PROFILES:
+        source = "the argument" if profile is not None else "$SMDNETS_PROFILE"
+        raise ValueError(f"unknown profile {name!r} (from {source}); valid: {list(PROFILES)}")
+    return name

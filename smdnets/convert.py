@@ -55,8 +55,8 @@ Differences outside the weights (outputs agree only where these agree; not conve
 - Query coordinates: the official test queries output pixel indices p = 0 .. W_out - 1 at
   ``u = 2 p / (W_out - 1) - 1`` with ``grid_sample(align_corners=False)``, i.e. at our
   ``x = p * W / (W_out - 1)`` input px (W: padded input width, W_out = W * superes_factor);
-  :meth:`SMDNet.predict` queries pixel centres ``x = (p + 0.5) * W / W_out``. Query
-  :meth:`SMDNet.forward` at those x to reproduce official samples.
+  :meth:`smdnets.model.SMDNet.predict` queries pixel centres ``x = (p + 0.5) * W / W_out``. Query
+  :meth:`smdnets.model.SMDNet.forward` at those x to reproduce official samples.
 - Padding: official test pads to a multiple of 64 at the top/right by edge replication; ours
   pads to 16 at the bottom/right. SPP windows: ours are clamped on maps smaller than a window
   (where the official code fails); identical when every window fits with > 1 cell.

@@ -82,7 +82,7 @@ def _check_reduction(reduction: str) -> None:
 
 
 def epe(pred, gt, valid_mask=None, reduction: str = "mean") -> Tensor:
-    """End-point error: mean |pred - gt| over valid pixels (paper, "EPE Avg").
+    """End-point error: mean ``|pred - gt|`` over valid pixels (paper, "EPE Avg").
 
     Args:
         pred, gt: (H, W) or (B, H, W) disparities, same units (px).
@@ -96,7 +96,7 @@ def epe(pred, gt, valid_mask=None, reduction: str = "mean") -> Tensor:
 
 
 def bad(pred, gt, threshold: float, valid_mask=None, reduction: str = "mean") -> Tensor:
-    """Bad-pixel rate: percent of valid pixels with |pred - gt| > ``threshold`` (paper EPE sigma).
+    """Bad-pixel rate: percent of valid pixels with ``|pred - gt|`` > ``threshold`` (paper EPE sigma).
 
     Args:
         pred, gt: (H, W) or (B, H, W) disparities (px); threshold in the same units.
@@ -146,7 +146,7 @@ def soft_edge_error(
 
     Args:
         pred, gt: (H, W) or (B, H, W) disparities (px).
-        k: odd window size (paper: 3 and 5); k = 1 gives |gt - pred| on the edges.
+        k: odd window size (paper: 3 and 5); k = 1 gives ``|gt - pred|`` on the edges.
         valid_mask: optional bool mask of valid GT.
         edges: optional bool mask of edge pixels (e.g. KITTI instance boundaries); default
             ``boundary_mask(gt, threshold, valid)`` (4-connected GT jumps > ``threshold``).

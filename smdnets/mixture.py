@@ -129,7 +129,7 @@ def bimodal_log_prob(d: Tensor, params: MixtureParams) -> Tensor:
         params: bimodal :class:`MixtureParams`.
     Returns:
         (...) ``log(pi L(d; mu1, b1) + (1 - pi) L(d; mu2, b2))``; finite for b >= 1e-6 and
-        |d - mu| <= 1e3 in float32 and float64 (gradients too).
+        ``|d - mu| <= 1e3`` in float32 and float64 (gradients too).
     """
     _require(params, "bimodal", "bimodal_log_prob")
     lw1, lw2 = _log_weights(params.pi)

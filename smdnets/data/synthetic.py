@@ -119,7 +119,7 @@ def render_scene(scene: dict, supersample: int = 2, active=None, max_samples: in
     """Render both views and their GT at GT resolution (H, W), row band by row band.
 
     Args:
-        scene: from :func:`sample_scene`. supersample: samples per GT pixel per axis (images).
+        scene: from :func:`smdnets.data.textures.sample_scene`. supersample: samples per GT pixel per axis (images).
         active: None, or (pattern_seed, cell GT px, projector width GT px) for the active
             variant. max_samples: bound on the samples held at once (memory).
     Returns: dict: ``image0``/``image1`` float32 (H, W, C) in [0, 1] (active: C = 1, image1 = the
@@ -172,7 +172,7 @@ SYNTHETIC_PROFILES: dict[str, dict] = {
 # fmt: on
 """Sizes (input (h, w); GT = input * gt_scale), frame counts per split, disparity ranges in
 INPUT px, foreground object count range, image samples per GT pixel and axis (the input
-pixel averages gt_scale**2 * supersample**2 samples in any case)."""
+pixel averages ``gt_scale**2 * supersample**2`` samples in any case)."""
 VARIANTS = ("binocular", "monocular", "active")
 UNITS = ("Disp0/Disp1 .npy: float32 disparity in GT pixels (divide by gt_scale for input "
          "pixels); images: 8-bit PNG at input resolution")  # fmt: skip
@@ -289,7 +289,7 @@ def generate_benchmark(
     Args:
         root: output folder. profile: key of SYNTHETIC_PROFILES. variant: one of VARIANTS.
         seed: dataset seed. workers: processes (None = all CPUs, 1 = in-process).
-        progress: tqdm bar. **overrides: see :func:`resolve_config`.
+        progress: tqdm bar. overrides: see :func:`resolve_config`.
     Raises:
         ValueError: ``root`` already holds a benchmark generated with another config.
     """
@@ -388,7 +388,7 @@ def left_right_check(disp, disp_right, scale: float = 1.0, tol: float | None = N
     Args:
         disp, disp_right: (H, W) tensors, left/right disparity in INPUT px on the GT grid.
         scale: GT px per input px (the match of GT pixel centre x is x - disp * scale).
-        tol: allowed |disp_right(match) - disp| in input px (default: 1 GT px = 1 / scale).
+        tol: allowed ``|disp_right(match) - disp|`` in input px (default: 1 GT px = 1 / scale).
     Returns: True where the nearest right pixel agrees; False where the match leaves the image.
     """
     W = disp.shape[1]
