@@ -80,6 +80,10 @@ def _atomic_write(path: str | os.PathLike, write) -> Path:
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
+        # a process killed mid-write leaves its temporary file behind; writers of one path are
+        # serialised (rank 0 under the run lock), so any such file is stale
+        for stale in path.parent.glob(f".{path.name}.*.tmp"):
+            stale.unlink(missing_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:
         raise OSError(

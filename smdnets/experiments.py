@@ -13,6 +13,7 @@ same weights::
         train_log.csv    the training log
         metrics.json     {evaluation key: aggregated metrics}, one entry per evaluation
         per_image.csv    per-image rows of every evaluation (column ``eval``)
+        timings.json     seconds per image of each evaluation (kept apart: not deterministic)
 
 The store is ``runs/`` in the working directory, or ``runs_dir=`` / ``$SMDNETS_RUNS``. Two
 processes asking for the same run serialise on a lock file: the second waits, then reuses what
@@ -211,6 +212,12 @@ class Run:
                 max_images=cfg.eval.max_images,
                 progress=progress,
             )
+            # wall-clock times go to timings.json: metrics of identical runs must be identical
+            seconds = rows.pop("seconds")
+            timings_path = self.dir / "timings.json"
+            timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
+            timings[key] = {"seconds_per_image": float(seconds.mean()), "images": len(seconds)}
+            atomic_write_json(timings_path, timings)
             summary = aggregate(rows.drop(columns=["name"]).to_dict("records"))
             metrics = {**self.metrics, key: summary}
             rows.insert(0, "eval", key)

@@ -26,6 +26,21 @@ def _bin_index(n: int, like: Tensor) -> Tensor:
     return torch.arange(n, device=like.device, dtype=like.dtype)
 
 
+def _check_logits(logits, dim: int, where: str) -> None:
+    """Clear errors for non-tensor / non-float logits and an empty bin axis."""
+    if not isinstance(logits, Tensor):
+        raise TypeError(f"{where}: logits must be a torch.Tensor, got {type(logits).__name__}")
+    if not logits.is_floating_point():
+        raise TypeError(
+            f"{where}: logits must be floating point (scores over disparity bins), got "
+            f"{logits.dtype}; convert with .float()"
+        )
+    if logits.dim() == 0 or logits.shape[dim] == 0:
+        raise ValueError(
+            f"{where}: logits need a non-empty bin axis dim={dim}, got shape {tuple(logits.shape)}"
+        )
+
+
 def soft_argmin(logits: Tensor, dim: int = 1) -> Tensor:
     """Expected bin index under ``softmax(logits)`` (PSMNet's disparity regression).
 
@@ -37,6 +52,7 @@ def soft_argmin(logits: Tensor, dim: int = 1) -> Tensor:
     Returns:
         disparity in bins (= px at the cost-volume resolution), ``logits`` shape without ``dim``.
     """
+    _check_logits(logits, dim, "soft_argmin")
     x = logits.movedim(dim, -1)
     p = torch.softmax(x, dim=-1)
     return (p * _bin_index(x.shape[-1], x)).sum(-1)
@@ -60,6 +76,7 @@ def single_modal(logits: Tensor, dim: int = 1) -> Tensor:
     Returns:
         disparity in bins, ``logits`` shape without ``dim``.
     """
+    _check_logits(logits, dim, "single_modal")
     x = logits.movedim(dim, -1)
     n = x.shape[-1]
     p = torch.softmax(x, dim=-1)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import math
 import os
@@ -49,6 +50,7 @@ from smdnets.builders import (
     sync_batchnorm,
 )
 from smdnets.checkpoint import (
+    atomic_write_bytes,
     atomic_write_json,
     check_config,
     load_checkpoint,
@@ -131,10 +133,11 @@ def _truncate_log(path: Path, step: int) -> None:
         return
     with open(path, newline="") as f:
         rows = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=LOG_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_bytes(path, text.getvalue().encode())  # a kill here must not lose the log
 
 
 def _autocast(device: torch.device, enabled: bool):

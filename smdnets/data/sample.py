@@ -112,10 +112,11 @@ class StereoSample:
 
 
 def check_pair(left: Tensor, right: Tensor | None, *, channels: tuple[int, ...] = (1, 3)) -> None:
-    """Check a left/right image pair: (C, h, w) float tensors of the same size and channels.
+    """Check a left/right image pair: finite (C, h, w) float tensors of the same size and channels.
 
     Raises:
-        TypeError: not tensors / not floating point. ValueError: shape or channel mismatch.
+        TypeError: not tensors / not floating point. ValueError: shape or channel mismatch,
+        NaN or inf values.
     """
     for label, img in (("left", left), ("right", right)):
         if img is None:
@@ -132,6 +133,11 @@ def check_pair(left: Tensor, right: Tensor | None, *, channels: tuple[int, ...] 
             raise ValueError(
                 f"{label} must have {' or '.join(map(str, channels))} channels, got "
                 f"{img.shape[0]} (shape {tuple(img.shape)})"
+            )
+        if not bool(torch.isfinite(img).all()):
+            raise ValueError(
+                f"{label} image contains NaN or inf values; images must be finite floats in "
+                "[0, 1] (check the decoder or the normalisation)"
             )
     if right is not None and left.shape != right.shape:
         raise ValueError(
