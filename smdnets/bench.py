@@ -1,7 +1,8 @@
 """Benchmark runner of ``smdnets bench``: timing and memory helpers, tables, CSV files.
 
-The benchmarks themselves live in :mod:`smdnets.bench_cases` (one function per benchmark, see
-:data:`BENCHMARKS`). Every benchmark returns a table that is printed and written to
+The benchmarks themselves live in :mod:`smdnets.bench_model`, :mod:`smdnets.bench_predict` and
+:mod:`smdnets.bench_data` (one function per benchmark, see :data:`BENCHMARKS`; shared helpers in
+:mod:`smdnets.bench_common`). Every benchmark returns a table that is printed and written to
 ``<out_dir>/<name>.csv``; notes (what was measured, how) go to ``<out_dir>/<name>.txt`` and
 the machine description to ``<out_dir>/machine.json``.
 
@@ -52,14 +53,14 @@ __all__ = [
     "time_calls",
 ]
 
-#: Benchmark name -> function name in :mod:`smdnets.bench_cases` (run in this order).
+#: Benchmark name -> ``module:function`` that runs it (run in this order).
 BENCHMARKS = {
-    "head": "bench_head",
-    "predict": "bench_predict",
-    "train_gt": "bench_train_gt",
-    "sampling": "bench_sampling",
-    "data": "bench_data",
-    "e2e": "bench_e2e",
+    "head": "smdnets.bench_model:bench_head",
+    "predict": "smdnets.bench_predict:bench_predict",
+    "train_gt": "smdnets.bench_model:bench_train_gt",
+    "sampling": "smdnets.bench_data:bench_sampling",
+    "data": "smdnets.bench_data:bench_data",
+    "e2e": "smdnets.bench_model:bench_e2e",
 }
 
 _RESULT_TAG = "SMDNETS_BENCH_RESULT "
@@ -326,7 +327,9 @@ def run_benchmarks(
     Returns:
         benchmark name -> its table.
     """
-    from smdnets import bench_cases
+    import importlib
+
+    from smdnets import bench_common
 
     names = list(BENCHMARKS) if not only else list(dict.fromkeys(only))
     unknown = [n for n in names if n not in BENCHMARKS]
@@ -347,7 +350,8 @@ def run_benchmarks(
     try:
         for name in names:
             start = time.perf_counter()
-            df, notes = getattr(bench_cases, BENCHMARKS[name])(ctx)
+            module, function = BENCHMARKS[name].split(":")
+            df, notes = getattr(importlib.import_module(module), function)(ctx)
             wall = time.perf_counter() - start
             results[name] = df
             write_csv(df, ctx.out_dir, name)
@@ -355,11 +359,11 @@ def run_benchmarks(
             (ctx.out_dir / f"{name}.txt").write_text("\n".join(notes) + "\n")
             if verbose:
                 print(f"\n== {name} ==")
-                print(format_table(df, bench_cases.DISPLAY.get(name)), flush=True)
+                print(format_table(df, bench_common.DISPLAY.get(name)), flush=True)
                 for line in notes:
                     print("  " + line)
     finally:
-        bench_cases.cleanup(ctx)
+        bench_common.cleanup(ctx)
     return results
 
 

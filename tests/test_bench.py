@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 
 from smdnets.bench import BENCHMARKS, interleave, run_benchmarks, summarize, time_calls
-from smdnets.bench_cases import ConvCatReference
+from smdnets.bench_model import ConvCatReference
 
 
 def test_head_benchmark_writes_csv_with_expected_columns(tmp_path):

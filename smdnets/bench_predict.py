@@ -1,0 +1,243 @@
+"""Benchmark of dense prediction vs output size: time and peak memory of ``SMDNet.predict``
+against the original backbone's upsampling, each configuration in a fresh child process.
+
+Part of ``smdnets bench`` (runner: :mod:`smdnets.bench`; shared helpers:
+:mod:`smdnets.bench_common`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from smdnets.bench import PeakRSS, interleave, rss_anon_bytes, ru_maxrss_bytes, run_child
+from smdnets.bench_common import _CPU_HIDDEN, _med, _mib, _scratch
+
+# =============================================================================================
+# 2. dense prediction vs output size (children run in fresh processes)
+
+
+def _predict_model(in_size, max_disp, hidden, seed=0):
+    from smdnets.backbones import create_backbone
+    from smdnets.head import SMDHead
+    from smdnets.model import SMDNet
+
+    torch.manual_seed(seed)
+    bb = create_backbone("psm", width="tiny", max_disp=max_disp)
+    head = SMDHead(bb.feature_dim, hidden=tuple(hidden), max_disp=float(max_disp))
+    model = SMDNet(bb, head).eval()
+    g = torch.Generator().manual_seed(seed)
+    left = torch.rand(1, 3, *in_size, generator=g)
+    right = torch.roll(left, shifts=-4, dims=-1)
+    return model, left, right
+
+
+def child_predict(
+    *, in_size, scale, max_disp, hidden, chunk, repeats, folder, method="smd", seed=0
+) -> dict:
+    """One (method, scale) measurement in a fresh process: times and peak memory.
+
+    ``method="smd"``: ``SMDNet.predict`` of every output into ``np.lib.format.open_memmap``
+    files. ``method="original"``: the backbone's cost logits upsampled (trilinear) to the
+    output size and soft-argmin (PSMNet's own full-resolution regression), result copied into
+    a memory-mapped file.
+    """
+    from smdnets.backbones.psm_blocks import soft_argmin, upsample_logits
+
+    model, left, right = _predict_model(in_size, max_disp, hidden, seed)
+    out_size = model.output_size(tuple(in_size), None, float(scale))
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    keys = model.available_outputs() if method == "smd" else ["disparity"]
+    mm = {
+        k: np.lib.format.open_memmap(
+            folder / f"{method}_{scale}_{k}.npy", mode="w+", dtype=np.float32, shape=(1, *out_size)
+        )
+        for k in keys
+    }
+    # warm-up (lazy initialisation, oneDNN primitives of the backbone) on an 8x8 output, so
+    # that the timed calls measure steady-state work; the memory baseline is taken after it
+    model.predict(left, right, out_size=(8, 8), chunk=chunk, keys=["disparity"])
+    base = rss_anon_bytes()
+    times = []
+    with PeakRSS() as peak:
+        for _ in range(repeats):
+            start = time.perf_counter()
+            if method == "smd":
+                model.predict(left, right, scale=float(scale), chunk=chunk, outputs=mm)
+            else:
+                with torch.inference_mode():
+                    cost = model.backbone(left, right).features[0]
+                    disp = soft_argmin(upsample_logits(cost, max_disp, tuple(out_size)))
+                    mm["disparity"][...] = disp.numpy()
+                    del cost, disp
+            times.append(time.perf_counter() - start)
+    finite = bool(np.isfinite(mm["disparity"][0, :: max(1, out_size[0] // 64)]).all())
+    for k in list(mm):
+        mm[k].flush()
+        del mm[k]
+    for p in folder.glob(f"{method}_{scale}_*.npy"):
+        p.unlink()
+    return {"times": times, "peak_anon": peak.peak, "base_anon": base,
+            "ru_maxrss": ru_maxrss_bytes(), "out_size": list(out_size), "finite": finite,
+            "keys": keys}  # fmt: skip
+
+
+def _plot_memory_time(df: pd.DataFrame, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    styles = {"smd": ("C0", "o", "SMD head, chunk 65536, memmap outputs"),
+              "smd chunk=": ("C2", "^", "SMD head, chunk {chunk}, memmap outputs"),
+              "original": ("C3", "s", "original: cost volume upsampled + soft-argmin")}  # fmt: skip
+    for method, (color, marker, label) in styles.items():
+        if method.endswith("="):
+            names = [m for m in df["method"].unique() if m.startswith(method)]
+            if not names:
+                continue
+            method = names[0]
+            label = label.format(chunk=method.split("=")[1])
+        sel = df[(df["method"] == method) & df["median_s"].notna()].sort_values("out_mpx")
+        if sel.empty:
+            continue
+        ax1.plot(sel["out_mpx"], sel["peak_anon_mib"], marker=marker, color=color, label=label)
+        ax2.plot(sel["out_mpx"], sel["median_s"], marker=marker, color=color, label=label)
+        if method == "smd":
+            ax1.plot(sel["out_mpx"], sel["ru_maxrss_mib"], ls=":", color=color,
+                     label="SMD, ru_maxrss (incl. mapped output pages)")  # fmt: skip
+    ax1.set(xscale="log", xlabel="output pixels (Mpx)", ylabel="peak memory (MiB)",
+            title="peak resident memory (fresh process)")  # fmt: skip
+    ax1.set_ylim(bottom=0)
+    ax2.set(xscale="log", yscale="log", xlabel="output pixels (Mpx)", ylabel="time (s)",
+            title="time (median)")  # fmt: skip
+    smd = df[(df["method"] == "smd")].sort_values("out_mpx")
+    if len(smd):
+        x = np.array([smd["out_mpx"].min(), smd["out_mpx"].max()])
+        k = float(smd["s_per_mpx"].iloc[-1])
+        ax2.plot(x, k * x, ls="--", color="grey", label="linear in output pixels")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _chunk_sweep(ctx, in_size, max_disp, hidden) -> list[dict]:
+    """In-process, interleaved: SMDNet.predict time at x4 for several ``chunk`` sizes."""
+    model, left, right = _predict_model(in_size, max_disp, hidden)
+    chunks = ctx.pick((4096, 8192, 16384, 65536), (8192, 16384, 65536), (1024, 65536))
+    model.predict(left, right, out_size=(8, 8))
+    fns = {c: (lambda c=c: model.predict(left, right, scale=4.0, chunk=c)) for c in chunks}
+    times = interleave(fns, ctx.pick(3, 3, 1))
+    ho, wo = 4 * in_size[0], 4 * in_size[1]
+    ref = _med(times[65536])
+    rows = []
+    for c, t in times.items():
+        rows.append({"method": f"sweep chunk={c}", "chunk": c, "scale": 4.0,
+                     "out_size": f"{ho}x{wo}", "out_mpx": ho * wo / 1e6, "median_s": _med(t),
+                     "min_s": min(t), "repeats": len(t), "s_per_mpx": _med(t) / (ho * wo / 1e6),
+                     "note": f"time / time(chunk 65536) = {_med(t) / ref:.2f}"})  # fmt: skip
+    return rows
+
+
+def bench_predict(ctx):
+    """Time and peak memory of SMDNet.predict vs output scale, against the original upsampling."""
+    from smdnets.report import claim_constant_memory
+
+    in_size = ctx.pick((540, 960), (64, 128), (32, 64))
+    scales = ctx.pick((1, 2, 2.5, 4, 8, 16), (1, 2, 2.5, 4, 8, 16), (1, 2))
+    max_disp = 64
+    hidden = ctx.pick(_CPU_HIDDEN, _CPU_HIDDEN, (32, 16))
+    chunk = 65536
+    budget = ctx.pick(8, 3, 0.5) * 2**30  # largest estimated original volume to run (bytes)
+    folder = _scratch(ctx, "predict")
+    # second SMD series: a chunk that the x1 output fills exactly (quick mode) or 16384, so
+    # that every scale runs full chunks (the default 65536 is not filled by a small x1 output)
+    small = min(16384, in_size[0] * in_size[1])
+    series = [("smd", chunk), (f"smd chunk={small}", small), ("original", chunk)]
+    rows = []
+    for method, ck in series:
+        # quick mode: the default-chunk series at 3 scales only (each scale = a fresh process)
+        three = [x for x in scales if x in (1, 4, max(scales))]
+        todo = three if method == "smd" and ctx.quick else scales
+        for s in todo:
+            ho, wo = round(in_size[0] * s), round(in_size[1] * s)
+            px = ho * wo
+            row = {"method": method, "chunk": ck, "scale": float(s), "out_size": f"{ho}x{wo}",
+                   "out_mpx": px / 1e6}  # fmt: skip
+            est = 3 * max_disp * px * 4  # logits + softmax + product, float32
+            if method == "original" and est > budget:
+                row.update(median_s=math.nan, note=f"skipped: est. {est / 2**30:.1f} GiB volume")
+                rows.append(row)
+                continue
+            reps = 1 if px > 2e6 or ctx.quick else 3
+            res = run_child("smdnets.bench_predict:child_predict", {
+                "in_size": list(in_size), "scale": s, "max_disp": max_disp,
+                "hidden": list(hidden), "chunk": ck, "repeats": reps, "folder": str(folder),
+                "method": method.split()[0]}, threads=ctx.threads)  # fmt: skip
+            t = _med(res["times"])
+            row.update(
+                median_s=t, min_s=min(res["times"]), repeats=len(res["times"]),
+                s_per_mpx=t / (px / 1e6), peak_anon_mib=_mib(res["peak_anon"]),
+                base_anon_mib=_mib(res["base_anon"]),
+                delta_anon_mib=_mib(res["peak_anon"] - res["base_anon"]),
+                ru_maxrss_mib=_mib(res["ru_maxrss"]), finite=res["finite"],
+                outputs="+".join(res["keys"]), note="",
+            )  # fmt: skip
+            rows.append(row)
+    rows += _chunk_sweep(ctx, in_size, max_disp, hidden)
+    df = pd.DataFrame(rows)
+    for method, _ in series:
+        sel = (df["method"] == method) & (df["scale"] == 1.0)
+        if sel.any() and "peak_anon_mib" in df:
+            mine = df["method"] == method
+            ref = df.loc[sel, "peak_anon_mib"].iloc[0]
+            df.loc[mine, "vs_x1"] = df.loc[mine, "peak_anon_mib"] / ref
+    smd = df[df["method"] == "smd"].set_index("scale")
+    smd_small = df[df["method"] == f"smd chunk={small}"].set_index("scale")
+
+    def claim_of(frame, column):
+        return claim_constant_memory({float(k): float(v) for k, v in frame[column].items()})
+
+    claim, claim_delta = claim_of(smd, "peak_anon_mib"), claim_of(smd, "delta_anon_mib")
+    claim_small = claim_of(smd_small, "peak_anon_mib")
+    top = max(scales)
+    second = sorted(scales)[-2]
+    lin = smd_small.loc[top, "s_per_mpx"] / smd_small.loc[second, "s_per_mpx"]
+    plot = ctx.out_dir / "bench_memory_time.png"
+    _plot_memory_time(df, plot, f"tiny PSM + SMD head {hidden}, input {in_size[0]}x{in_size[1]}, "
+                      f"{ctx.threads} threads ({ctx.mode} mode)")  # fmt: skip
+    notes = [
+        f"input {in_size[0]}x{in_size[1]}, tiny PSMNet (max_disp {max_disp}) + SMDHead{hidden}, "
+        f"chunk {chunk} points, untrained weights; outputs {smd['outputs'].iloc[0]} written into "
+        "np.lib.format.open_memmap files; one FRESH process per (method, scale).",
+        "peak_anon = peak anonymous RSS (heap+tensors, sampled every 2 ms) of the whole process "
+        "(python + torch + model + prediction); delta_anon = peak minus the RSS before predict; "
+        "ru_maxrss also counts the pages of the memory-mapped outputs it wrote.",
+        f"constant-memory claim (report.claim_constant_memory on peak_anon): held={claim.held}; "
+        f"{claim.evidence}",
+        f"  on delta_anon (working memory of predict only): held={claim_delta.held}; "
+        f"{claim_delta.evidence}",
+        f"  with chunk={small} (full chunks at every scale): held={claim_small.held}; "
+        f"{claim_small.evidence}",
+        f"time linearity (chunk={small}): s/Mpx at x{top:g} / s/Mpx at x{second:g} = {lin:.2f}",
+        "original = PSMNet's own full-resolution output computed at the output size "
+        "(trilinear upsampling of the cost logits to (max_disp, H_out, W_out) + soft-argmin); "
+        f"skipped where the estimated volume exceeds {budget / 2**30:.0f} GiB.",
+        "rows 'sweep chunk=C': SMDNet.predict at x4 with chunk C, same process, interleaved "
+        "(the default chunk of SMDNet.predict is 65536).",
+        f"plot: {plot}",
+    ]
+    ctx.claim_memory = {"chunk": chunk, "claim": claim, f"chunk={small}": claim_small}
+    return df, notes
