@@ -23,6 +23,7 @@ the first wrote. Every file is written atomically (temporary file + rename).
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import os
 import platform
@@ -191,7 +192,12 @@ class Run:
         if dataset is None:
             split = split or cfg.eval.split or cfg.data.test_split
         postprocess = postprocess or cfg.eval.postprocess
-        key = eval_key(split if dataset is None else f"{dataset}:{split}", postprocess, resolution)
+        source = split
+        if dataset is not None:
+            # options such as input_scale change the numbers: they are part of the cache key
+            options = json.dumps(dataset_kw or {}, sort_keys=True, default=str)
+            source = f"{dataset}:{split}:{hashlib.sha256(options.encode()).hexdigest()[:8]}"
+        key = eval_key(source, postprocess, resolution)
         if not force and key in self.metrics:
             return self.metrics[key]
         with locked(self.dir):

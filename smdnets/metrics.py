@@ -96,7 +96,7 @@ def epe(pred, gt, valid_mask=None, reduction: str = "mean") -> Tensor:
 
 
 def bad(pred, gt, threshold: float, valid_mask=None, reduction: str = "mean") -> Tensor:
-    """Bad-pixel rate: percent of valid pixels with ``|pred - gt|`` > ``threshold`` (paper EPE sigma).
+    """Bad-pixel rate: percent of valid pixels with ``|pred - gt| > threshold`` (EPE sigma).
 
     Args:
         pred, gt: (H, W) or (B, H, W) disparities (px); threshold in the same units.

@@ -82,7 +82,9 @@ def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges
     nrows = (n + ncols - 1) // ncols
     first = _np(next(iter(panels.values())))
     aspect = first.shape[0] / first.shape[1]
-    fig, axes = plt.subplots(nrows, ncols, figsize=(size * ncols, size * aspect * nrows + 0.4 * nrows), squeeze=False)
+    fig, axes = plt.subplots(
+        nrows, ncols, figsize=(size * ncols, size * aspect * nrows + 0.4 * nrows), squeeze=False
+    )
     for ax in axes.ravel():
         ax.axis("off")
     for ax, (title, arr) in zip(axes.ravel(), panels.items()):
@@ -91,7 +93,9 @@ def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges
             ax.imshow(np.clip(a, 0, 1) if a.max() <= 1 else a.astype(np.uint8))
         else:
             vmin, vmax = ranges.get(title, (None, None))
-            im = ax.imshow(np.ma.masked_invalid(a), cmap=cmaps.get(title, "magma"), vmin=vmin, vmax=vmax)
+            im = ax.imshow(
+                np.ma.masked_invalid(a), cmap=cmaps.get(title, "magma"), vmin=vmin, vmax=vmax
+            )
             fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
         ax.set_title(title, fontsize=9)
     fig.tight_layout()

@@ -158,7 +158,9 @@ def flying_pixels(pred_disp, gt_disp, *, valid=None, rel_tol=0.05, band=3, thres
     pred = torch.as_tensor(_as_numpy(pred_disp), dtype=torch.float32)
     gt = torch.as_tensor(_as_numpy(gt_disp), dtype=torch.float32)
     if pred.shape != gt.shape:
-        raise ValueError(f"pred and gt must have the same shape, got {tuple(pred.shape)} and {tuple(gt.shape)}")
+        raise ValueError(
+            f"pred and gt must have the same shape, got {tuple(pred.shape)} and {tuple(gt.shape)}"
+        )
     ok = torch.isfinite(gt) & (gt > 0)
     if valid is not None:
         ok &= torch.as_tensor(_as_numpy(valid), dtype=torch.bool)
@@ -167,4 +169,8 @@ def flying_pixels(pred_disp, gt_disp, *, valid=None, rel_tol=0.05, band=3, thres
     flying = region & (err > rel_tol * gt)
     n_band = int(region.sum())
     count = int(flying.sum())
-    return {"count": count, "band_pixels": n_band, "fraction": count / n_band if n_band else float("nan")}
+    return {
+        "count": count,
+        "band_pixels": n_band,
+        "fraction": count / n_band if n_band else float("nan"),
+    }

@@ -197,7 +197,7 @@ def claims_table2(df: pd.DataFrame) -> list[Claim]:
 
 
 def claims_table3(df: pd.DataFrame) -> list[Claim]:
-    """Table 3: training with high-resolution GT beats low-resolution GT at both eval resolutions."""
+    """Table 3: training on high-resolution GT beats low-resolution GT at both eval grids."""
     df = df[df["table"] == TABLES["table3"]] if "table" in df else df
     checks = []
     evals = sorted({v.split(" / ")[0] for v in df["variant"].unique()})
@@ -219,7 +219,8 @@ def claims_table3(df: pd.DataFrame) -> list[Claim]:
     return [
         _claim(
             "table3.gt_resolution",
-            "Supervision with high-resolution GT beats low-resolution GT at both evaluation resolutions.",
+            "Supervision with high-resolution GT beats low-resolution GT at both evaluation "
+            "resolutions.",
             checks,
         )
     ]
@@ -311,3 +312,14 @@ def claims_frame(claims: list[Claim]) -> pd.DataFrame:
             for c in claims
         ]
     )
+
+
+def claims_for(table: str, df: pd.DataFrame) -> list[Claim]:
+    """The claims of one table (``table1`` .. ``table5``, ``table7``) checked on ``df``."""
+    checks = {"table1": claims_table1, "table2": claims_table2, "table3": claims_table3,
+              "table4": claims_table4}  # fmt: skip
+    if table in checks:
+        return checks[table](df)
+    if table in ("table5", "table7"):
+        return claims_real(df, table)
+    raise ValueError(f"no claims defined for {table!r}; valid: {[*checks, 'table5', 'table7']}")

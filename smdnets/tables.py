@@ -7,7 +7,8 @@ post-processing, output grid). Rows share runs as the paper's tables do: Table 1
 row is Table 2's "random" row, Table 2's rho = 10 row is Table 3's 4K/4K row and Table 4's
 "+Ours", and BF and SM are post-processing of the ``original`` run. :func:`reproduce` returns a
 long frame in the layout of :func:`smdnets.report.load_reported`, ready for
-:func:`smdnets.report.side_by_side` and the claim checks.
+:func:`smdnets.report.side_by_side` and the claim checks. One ablation variant beside its
+closest row is :mod:`smdnets.ablation`; the status of every claim is :mod:`smdnets.status`.
 """
 
 from __future__ import annotations
@@ -143,7 +144,8 @@ def reproduce(
 
     Returns:
         DataFrame with columns table, split, task, backbone, variant, metric, value (mean over
-        seeds), std (over seeds, NaN for one seed), n (seeds), preset, profile.
+        seeds), std (over seeds, NaN for one seed), n (seeds), n_images (test pairs of the
+        evaluation, the smallest over seeds), preset, profile.
     """
     records = []
     for row in rows(table):
@@ -171,6 +173,7 @@ def reproduce(
                     "value": float(np.nanmean(values)) if np.isfinite(values).any() else np.nan,
                     "std": float(np.std(values, ddof=1)) if len(values) > 1 else np.nan,
                     "n": len(values),
+                    "n_images": min(int(m.get("n_images", 0)) for m in per_seed),
                     "preset": row.preset,
                     "profile": profile,
                 }
@@ -300,3 +303,125 @@ def prefetch(
     with ProcessPoolExecutor(max_workers=workers) as pool:
         for future in as_completed([pool.submit(_prefetch_one, job) for job in ordered]):
             log("[prefetch] {} seed {} done in {:.0f} s".format(*future.result()))
+
+
+# ---------------------------------------------------------------------------------------------
+# What the notebooks say beside a reproduced table
+
+ROW_KEYS = ["split", "task", "backbone", "variant"]
+
+
+def resolve_seeds(seeds, profile: str) -> tuple[int, ...]:
+    """The training seeds of a notebook: ``seeds`` (an int or a list), else the profile's."""
+    if seeds is None:
+        return default_seeds(profile)
+    if isinstance(seeds, int | np.integer):
+        return (int(seeds),)
+    out = tuple(int(s) for s in seeds)
+    if not out:
+        raise ValueError("seeds is empty: give at least one training seed, or None")
+    return out
+
+
+def table_metrics(table: str) -> list[str]:
+    """The metric columns reproduced for ``table`` (Table 4 also has EPE sigma(1), sigma(2))."""
+    rows(table)
+    return METRICS_TABLE4 if table == "table4" else METRICS
+
+
+def data_description(table: str, *, profile: str, results: pd.DataFrame | None = None) -> str:
+    """Which data made a reproduced table: dataset, root folder, test split and pairs."""
+    from .builders import data_root
+
+    seen: dict[tuple, set] = {}
+    for row in rows(table):
+        config = experiments.resolve(row.preset, profile)
+        split = row.eval_split or config.eval.split or config.data.test_split
+        key = (config.data.dataset, data_root(config).name, split)
+        n = set()
+        if results is not None and "n_images" in results:
+            sel = results
+            for column in ROW_KEYS:
+                sel = sel[sel[column] == getattr(row, column)]
+            n = {int(v) for v in sel["n_images"].unique()}
+        seen.setdefault(key, set()).update(n)
+    kind = {"synthetic": f"the synthetic benchmark of the {profile} profile"}
+    parts = []
+    for (dataset, root, split), n in seen.items():
+        count = "/".join(str(v) for v in sorted(n)) if n else "?"
+        parts.append(f"{kind.get(dataset, dataset)} (`{root}`), split `{split}`: {count} pairs")
+    return "; ".join(parts)
+
+
+def describe(results: pd.DataFrame, table: str, *, profile: str, seeds) -> str:
+    """A markdown paragraph stating the profile, the data (test pairs) and the seeds."""
+    seeds = tuple(seeds)
+    noun = "seed" if len(seeds) == 1 else "seeds"
+    spread = (
+        "one training run per row, no spread to show"
+        if len(seeds) == 1
+        else f"mean over {len(seeds)} training runs per row, error bars = std over seeds"
+    )
+    lines = [
+        f"**Profile** `{profile}`: {PROFILE_NOTES[profile]}",
+        f"**Data**: {data_description(table, profile=profile, results=results)}.",
+        f"**Training {noun}**: {', '.join(map(str, seeds))} ({spread}).",
+    ]
+    if profile == "tiny":
+        lines.append(
+            "**These numbers are noise**: tiny runs train for a few steps only; the claims "
+            "below are evaluated anyway and their verdicts mean nothing in this profile."
+        )
+    return "\n\n".join(lines)
+
+
+def resolution_note(table: str, *, profile: str) -> str:
+    """Markdown: which grids of this profile the paper's resolution labels stand for."""
+    from .builders import build_dataset
+
+    config = experiments.resolve(rows(table)[0].preset, profile)
+    sample = build_dataset(config, config.data.test_split)[0]
+    (h, w), (H, W) = sample.left.shape[-2:], sample.disp.shape[-2:]
+    return (
+        f"The paper's labels name UnrealStereo4K's grids: here `3840x2160` stands for the GT grid "
+        f"of the {profile} test pairs ({W}x{H}) and `960x540` for the network input ({w}x{h}), "
+        f"a factor of {W / w:g}. Disparities are in input pixels throughout."
+    )
+
+
+def problems(results: pd.DataFrame, table: str) -> list[str]:
+    """What must hold for a reproduced table in every profile; empty when all is well.
+
+    Every row of the table is present with every metric finite, and was evaluated on at least
+    one test pair (``n_images > 0``).
+    """
+    out = []
+    for row in rows(table):
+        sel = results
+        for column in ROW_KEYS:
+            sel = sel[sel[column] == getattr(row, column)]
+        label = f"{row.split}/{row.backbone}/{row.task}/{row.variant}"
+        if len(sel) == 0:
+            out.append(f"{label}: missing")
+            continue
+        for metric in table_metrics(table):
+            values = sel.loc[sel["metric"] == metric, "value"]
+            if len(values) == 0 or not np.isfinite(values.to_numpy(dtype=float)).all():
+                out.append(f"{label}: {metric} missing or not finite")
+        if "n_images" in sel and (sel["n_images"] <= 0).any():
+            out.append(f"{label}: evaluated on no test pair")
+    return out
+
+
+def seed_table(results: pd.DataFrame, metrics: list[str] | None = None) -> pd.DataFrame:
+    """Reproduced values as ``mean ± std`` strings over seeds (``mean`` alone for one seed)."""
+    sel = results if metrics is None else results[results["metric"].isin(metrics)]
+    text = [
+        f"{v:.2f}" if not np.isfinite(s) else f"{v:.2f} ± {s:.2f}"
+        for v, s in zip(sel["value"], sel["std"].fillna(np.nan))
+    ]
+    wide = sel.assign(text=text).pivot_table(
+        index=ROW_KEYS, columns="metric", values="text", aggfunc="first", sort=False
+    )
+    order = metrics or list(dict.fromkeys(sel["metric"]))
+    return wide.reindex(columns=order)

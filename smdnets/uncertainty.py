@@ -34,7 +34,9 @@ def sparsification_curve(error, uncertainty, *, steps: int = 20, valid=None):
     """
     err, unc = _flat(error), _flat(uncertainty)
     if err.shape != unc.shape:
-        raise ValueError(f"error and uncertainty must have the same size, got {err.size} and {unc.size}")
+        raise ValueError(
+            f"error and uncertainty must have the same size, got {err.size} and {unc.size}"
+        )
     keep = np.isfinite(err) & np.isfinite(unc)
     if valid is not None:
         keep &= _flat(valid).astype(bool)

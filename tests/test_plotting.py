@@ -36,5 +36,7 @@ def test_zoom_clips_to_image():
 
 
 def test_show_maps_makes_one_axis_per_panel():
-    fig = plotting.show_maps({"a": np.zeros((4, 8)), "b": np.ones((4, 8)), "img": np.zeros((4, 8, 3))}, ncols=2)
+    fig = plotting.show_maps(
+        {"a": np.zeros((4, 8)), "b": np.ones((4, 8)), "img": np.zeros((4, 8, 3))}, ncols=2
+    )
     assert len([ax for ax in fig.axes if ax.get_title()]) == 3

@@ -14,7 +14,9 @@ def test_depth_closed_form_and_invalid():
     assert depth[1, 0] == pytest.approx(2.5)
     assert np.isinf(depth[0, 1]) and np.isinf(depth[1, 1])
     # Middlebury doffs shifts the disparity before inversion
-    assert pointcloud.disparity_to_depth(disp, focal=100.0, baseline=0.5, doffs=10.0)[0, 0] == pytest.approx(2.5)
+    assert pointcloud.disparity_to_depth(disp, focal=100.0, baseline=0.5, doffs=10.0)[
+        0, 0
+    ] == pytest.approx(2.5)
 
 
 def test_back_projection_of_pixel_centres():

@@ -1,0 +1,183 @@
+"""Reproduction status: every claim of DESIGN section 7 for one profile, held or not.
+
+Tables 1-4 come from :func:`smdnets.tables.reproduce`, Tables 5 and 7 from
+:mod:`smdnets.realtables`, Fig. 5 from a measured peak-memory table (:func:`fig5_claim`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import pandas as pd
+
+from . import experiments
+from .tables import PROFILE_NOTES, TABLE_ROWS, reproduce, resolve_seeds
+
+#: DESIGN section 7 claim number of each claim id.
+CLAIM_NUMBER = {
+    "table1.see": 1,
+    "table1.unimodal_epe": 2,
+    "table1.bimodal_epe": 2,
+    "table2.dda": 3,
+    "table2.rho10": 3,
+    "table2.rho0_epe": 3,
+    "table3.gt_resolution": 4,
+    "table4.ours": 5,
+    "table4.post_see": 5,
+    "table4.post_epe": 5,
+    "table5.see": 6,
+    "table7.see": 6,
+    "fig5.memory": 7,
+}
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: Fallback Fig. 5 measurements when the Fig. 5 notebook has not written its table: the
+#: ``smdnets bench`` predict table (repository-relative).
+FIG5_BENCH_CSV = "bench_results/predict.csv"
+
+
+def fig5_csv_candidates(*, profile: str, runs_dir=None) -> list[Path]:
+    """Where the Fig. 5 peak-memory table may be, first existing wins: the table that
+    ``notebooks/fig5_ultra_resolution.ipynb`` writes (``<runs_dir>/fig5_memory_<profile>.csv``,
+    :func:`smdnets.figures.fig5_memory_path`), then :data:`FIG5_BENCH_CSV`."""
+    return [experiments.runs_root(runs_dir) / f"fig5_memory_{profile}.csv", REPO / FIG5_BENCH_CSV]
+
+
+def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
+    """The Fig. 5 constant-memory claim from a measured table, or "not measured in this build".
+
+    Args:
+        csv: the table; None = the first of :func:`fig5_csv_candidates` that exists. It has a
+            ``scale`` column and a peak-memory column (``peak_anon_mib``, ``peak_mib`` or
+            ``peak_bytes``); with a ``method`` column only the SMD rows count (``SMD`` / ``smd``).
+        profile, runs_dir: where the Fig. 5 notebook of that profile wrote its table.
+    """
+    from .report import Claim, claim_constant_memory
+
+    text = "Memory does not grow with output resolution."
+    paths = (
+        [Path(csv)] if csv is not None else fig5_csv_candidates(profile=profile, runs_dir=runs_dir)
+    )
+    found = next((p for p in paths if p.is_file()), None)
+    if found is None:
+        return Claim("fig5.memory", text, None, "not measured in this build")
+    df = pd.read_csv(found)
+    if "method" in df:
+        df = df[df["method"].astype(str).str.lower() == "smd"]
+    column = next((c for c in ("peak_anon_mib", "peak_mib", "peak_bytes") if c in df), None)
+    if column is None or "scale" not in df or df[column].isna().all():
+        return Claim("fig5.memory", text, None, f"{found.name}: no scale / peak-memory columns")
+    df = df.dropna(subset=[column])
+    peaks = {float(k): float(v) for k, v in df.groupby("scale")[column].median().items()}
+    claim = claim_constant_memory(peaks)
+    rel = found.relative_to(REPO) if found.is_relative_to(REPO) else found
+    return Claim(claim.id, claim.text, claim.held, f"{claim.evidence} (from {rel})")
+
+
+def _real_claims(profile: str, seeds, runs_dir, data_root=None) -> list:
+    """Tables 5 and 7 through :mod:`smdnets.realtables` (when this build has it)."""
+    import importlib.util
+
+    from .report import Claim, claims_real
+
+    text = "Ours improves SEE over the original backbone on real data."
+    if importlib.util.find_spec("smdnets.realtables") is None:
+        return [
+            Claim(f"{t}.see", text, None, "missing: smdnets.realtables is not in this build")
+            for t in ("table5", "table7")
+        ]
+    from . import realtables
+
+    out = []
+    for table, plan_of in (("table5", realtables.table5_plan), ("table7", realtables.table7_plan)):
+        try:
+            plan = plan_of(profile=profile, data_root=data_root, runs_dir=runs_dir, seed=seeds[0])
+            frame = realtables.reproduce_real(plan, profile=profile, seeds=seeds, runs_dir=runs_dir)
+        except (FileNotFoundError, ValueError) as err:  # real data absent or unusable
+            out.append(Claim(f"{table}.see", text, None, f"missing: {err}"))
+            continue
+        found = claims_real(frame, table)
+        n = int(frame["n_images"].min()) if "n_images" in frame and len(frame) else 0
+        source = plan.data.get("source", "")
+        out += [replace(c, evidence=f"{c.evidence} ({n} pairs; {source})") for c in found]
+    return out
+
+
+def status(
+    *, profile: str, seeds=None, runs_dir=None, data_root=None, fig5_csv=None
+) -> pd.DataFrame:
+    """Every claim of DESIGN section 7 for ``profile``: held / not held / missing, with numbers.
+
+    Tables 1-4 are reproduced through :func:`smdnets.tables.reproduce` (cached runs; trains
+    what is missing), Tables 5 and 7 through :mod:`smdnets.realtables` on ``data_root`` (None:
+    its default, the real samples beside the repository), Fig. 5 from :func:`fig5_claim`.
+
+    Returns:
+        DataFrame with columns claim # (DESIGN section 7), source, id, claim, held, evidence.
+    """
+    from .report import claims_for, claims_frame
+
+    seeds = resolve_seeds(seeds, profile)
+    claims, sources = [], []
+    for table in TABLE_ROWS:
+        found = claims_for(table, reproduce(table, profile=profile, seeds=seeds, runs_dir=runs_dir))
+        claims += found
+        sources += [table.replace("table", "Table ")] * len(found)
+    real = _real_claims(profile, seeds, runs_dir, data_root)
+    claims += real
+    sources += [c.id.split(".")[0].replace("table", "Table ") for c in real]
+    claims.append(fig5_claim(fig5_csv, profile=profile, runs_dir=runs_dir))
+    sources.append("Fig. 5")
+    frame = claims_frame(claims)
+    frame.insert(0, "source", sources)
+    frame.insert(0, "claim #", [CLAIM_NUMBER.get(c.id, 0) for c in claims])
+    return frame
+
+
+#: DESIGN section 7, claim by claim (the claims of the paper checked by :func:`status`).
+DESIGN_CLAIMS = {
+    1: "Table 1: the bimodal head has the lowest SEE (k = 3 and 5) for every backbone and task.",
+    2: "Table 1: the unimodal head pays in EPE; the bimodal head's EPE is on par with L1.",
+    3: "Table 2: DDA beats random sampling on SEE; rho = 10 is best; rho = 0 is worse on EPE.",
+    4: "Table 3: high-resolution GT supervision beats low-resolution GT at both eval grids.",
+    5: "Table 4: Ours has the lowest SEE for both backbones, in and out of domain; BF and SM "
+    "improve SEE a little and cost EPE.",
+    6: "Tables 5 and 7: on real data Ours improves SEE over the original backbone.",
+    7: "Figure 5: memory does not grow with output resolution.",
+}
+
+
+def status_by_claim(frame: pd.DataFrame) -> pd.DataFrame:
+    """One line per DESIGN section 7 claim: its checks held / not held / missing, and a verdict.
+
+    The verdict is ``held`` when every check held, ``not held`` when any check failed,
+    ``missing`` when none could be evaluated, else ``partly missing``.
+    """
+    records = []
+    for number, text in DESIGN_CLAIMS.items():
+        held = frame.loc[frame["claim #"] == number, "held"]
+        counts = {k: int((held == k).sum()) for k in ("held", "not held", "missing")}
+        if counts["not held"]:
+            verdict = "not held"
+        elif len(held) == 0 or counts["missing"] == len(held):
+            verdict = "missing"
+        elif counts["missing"]:
+            verdict = "partly missing"
+        else:
+            verdict = "held"
+        records.append({"claim #": number, "claim": text, **counts, "verdict": verdict})
+    return pd.DataFrame(records).set_index("claim #")
+
+
+def status_summary(frame: pd.DataFrame, *, profile: str) -> str:
+    """Markdown: how many claims held, did not hold, or could not be checked, and what the
+    profile's numbers stand for."""
+    counts = frame["held"].value_counts()
+    held, not_held, missing = (int(counts.get(k, 0)) for k in ("held", "not held", "missing"))
+    return (
+        f"**Profile** `{profile}`: {held} of {len(frame)} checks held, {not_held} did not hold, "
+        f"{missing} could not be checked (numbers missing in this build).\n\n"
+        f"{PROFILE_NOTES[profile]}"
+    )

@@ -1,0 +1,59 @@
+"""`smdnets predict` on your own images with the shipped model: files, sizes, units."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from smdnets.cli import main
+from smdnets.data.io import read_disparity
+from smdnets.pointcloud import read_ply
+from smdnets.predict import load_model_from_checkpoint, shipped_checkpoint
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    """A 48x80 textured pair with a constant 3 px disparity (right = left shifted)."""
+    rng = np.random.default_rng(0)
+    wide = (rng.uniform(size=(48, 83, 3)) * 255).astype(np.uint8)
+    wide = cv2.GaussianBlur(wide, (3, 3), 0)
+    folder = tmp_path_factory.mktemp("pair")
+    cv2.imwrite(str(folder / "left.png"), wide[:, 3:])
+    cv2.imwrite(str(folder / "right.png"), wide[:, :-3])
+    return folder
+
+
+def test_shipped_checkpoint_has_provenance():
+    path = shipped_checkpoint()
+    sidecar = json.loads(path.with_suffix(".json").read_text())
+    assert sidecar["preset"] == "psm-bimodal-dda10" and sidecar["profile"] == "cpu"
+    model, config = load_model_from_checkpoint(path)
+    assert config.model.output == "bimodal" and model.head.output == "bimodal"
+
+
+def test_predict_writes_maps_at_a_non_integer_scale(pair, tmp_path, capsys):
+    out = tmp_path / "out"
+    args = ["predict", str(pair / "left.png"), str(pair / "right.png"), "--scale", "2.5"]
+    assert main([*args, "--out", str(out), "--focal", "100", "--baseline", "0.1"]) == 0
+    disp = np.load(out / "disparity.npy")
+    assert disp.shape == (120, 200)  # round(48 * 2.5), round(80 * 2.5)
+    assert np.isfinite(disp).all() and (disp >= 0).all() and disp.max() <= 64
+    pfm, valid = read_disparity(out / "disparity.pfm")
+    np.testing.assert_array_equal(pfm, disp)
+    assert valid.all()
+    entropy = np.load(out / "entropy.npy")
+    assert entropy.shape == disp.shape and np.isfinite(entropy).all()
+    points, colors = read_ply(out / "points.ply")
+    assert len(points) == disp.size and colors.shape == points.shape
+    # depth = focal * baseline / disparity (input px), whatever the output grid
+    np.testing.assert_allclose(np.sort(points[:, 2]), np.sort((10.0 / disp).ravel()), rtol=1e-4)
+    assert "disparity.pfm" in capsys.readouterr().out
+
+
+def test_predict_explicit_size_and_conflicts(pair, tmp_path, capsys):
+    args = ["predict", str(pair / "left.png"), str(pair / "right.png")]
+    assert main([*args, "--out-size", "50x70", "--out", str(tmp_path / "o")]) == 0
+    assert np.load(tmp_path / "o" / "disparity.npy").shape == (50, 70)
+    assert main([*args, "--out-size", "0x70", "--out", str(tmp_path / "p")]) == 2
+    assert "must be positive" in capsys.readouterr().err

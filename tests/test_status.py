@@ -1,0 +1,42 @@
+"""Reproduction status: the claim checks, the Fig. 5 memory claim and the summary."""
+
+import pandas as pd
+import pytest
+
+from smdnets import report, status, tables
+
+
+def test_claims_for_dispatches_and_rejects_unknown():
+    df = report.load_reported()
+    assert [c.id for c in report.claims_for("table3", df)] == ["table3.gt_resolution"]
+    assert report.claims_for("table7", df)[0].held is True
+    with pytest.raises(ValueError, match="valid"):
+        report.claims_for("table6", df)
+
+
+def test_fig5_claim_from_csv(tmp_path):
+    flat = tmp_path / "flat.csv"
+    pd.DataFrame(
+        {"method": ["smd"] * 3 + ["original"] * 2, "scale": [1, 4, 16, 1, 4],
+         "peak_anon_mib": [100.0, 104.0, 110.0, 100.0, 900.0]}
+    ).to_csv(flat, index=False)  # fmt: skip
+    claim = status.fig5_claim(flat)
+    assert claim.held is True and "x16 / x1 = 1.100" in claim.evidence
+    grows = tmp_path / "grows.csv"
+    pd.DataFrame({"scale": [1, 2], "peak_mib": [100.0, 300.0]}).to_csv(grows, index=False)
+    assert status.fig5_claim(grows).held is False
+    # the table the Fig. 5 notebook writes into the run store is found by profile
+    pd.DataFrame(
+        {"method": ["SMD", "SMD"], "scale": [1.0, 4.0], "peak_anon_mib": [50.0, 51.0]}
+    ).to_csv(tmp_path / "fig5_memory_tiny.csv", index=False)
+    found = status.fig5_claim(profile="tiny", runs_dir=tmp_path)
+    assert found.held is True and "fig5_memory_tiny.csv" in found.evidence
+    absent = status.fig5_claim(tmp_path / "nope.csv")
+    assert absent.held is None and absent.evidence == "not measured in this build"
+
+
+def test_status_summary_counts():
+    frame = pd.DataFrame({"held": ["held", "not held", "missing", "held"]})
+    text = status.status_summary(frame, profile="cpu")
+    assert "2 of 4 checks held, 1 did not hold, 1 could not be checked" in text
+    assert tables.PROFILE_NOTES["cpu"] in text

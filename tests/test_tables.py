@@ -1,0 +1,109 @@
+"""Reproduced tables: checks, descriptions and the Fig. 6 helpers."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from smdnets import qualitative, report, tables
+
+
+def _fake_results(table: str, n_images: int = 4) -> pd.DataFrame:
+    """The paper's own numbers in the layout of ``tables.reproduce`` (one seed)."""
+    df = report.paper_rows(table)
+    df = df[df["metric"].isin(tables.table_metrics(table))].copy()
+    df["std"], df["n"], df["n_images"] = np.nan, 1, n_images
+    return df
+
+
+def test_resolve_seeds():
+    assert tables.resolve_seeds(None, "tiny") == tables.default_seeds("tiny")
+    assert tables.resolve_seeds(3, "cpu") == (3,)
+    assert tables.resolve_seeds([0, 1], "cpu") == (0, 1)
+    with pytest.raises(ValueError, match="empty"):
+        tables.resolve_seeds([], "cpu")
+
+
+@pytest.mark.parametrize("table", ["table1", "table2", "table3", "table4"])
+def test_problems_empty_on_complete_results(table):
+    assert tables.problems(_fake_results(table), table) == []
+
+
+def test_problems_names_missing_rows_nan_values_and_no_images():
+    df = _fake_results("table2")
+    df = df[df["variant"] != "dda rho=0"]
+    df.loc[(df["variant"] == "random") & (df["metric"] == "EPE_avg"), "value"] = np.nan
+    df.loc[df["variant"] == "dda rho=20", "n_images"] = 0
+    found = tables.problems(df, "table2")
+    assert any("dda rho=0: missing" in p for p in found)
+    assert any("random: EPE_avg missing or not finite" in p for p in found)
+    assert any("dda rho=20: evaluated on no test pair" in p for p in found)
+    assert len(found) == 3
+
+
+def test_describe_states_profile_data_seeds_and_noise():
+    df = _fake_results("table4", n_images=7)
+    text = tables.describe(df, "table4", profile="tiny", seeds=(0,))
+    assert tables.PROFILE_NOTES["tiny"] in text
+    assert "synthetic-tiny" in text and "split `test`: 7 pairs" in text
+    assert "split `ood`: 7 pairs" in text  # Table 4's out-of-domain rows
+    assert "noise" in text.lower()
+    text = tables.describe(df, "table4", profile="cpu", seeds=(0, 1))
+    assert "std over seeds" in text and "These numbers are noise" not in text
+
+
+def test_seed_table_shows_spread():
+    df = pd.DataFrame(
+        [
+            {"split": "s", "task": "t", "backbone": "b", "variant": "v", "metric": "EPE_avg",
+             "value": 1.234, "std": 0.5},
+            {"split": "s", "task": "t", "backbone": "b", "variant": "w", "metric": "EPE_avg",
+             "value": 2.0, "std": np.nan},
+        ]
+    )  # fmt: skip
+    wide = tables.seed_table(df)
+    assert wide.loc[("s", "t", "b", "v"), "EPE_avg"] == "1.23 ± 0.50"
+    assert wide.loc[("s", "t", "b", "w"), "EPE_avg"] == "2.00"
+
+
+def test_discontinuity_center_is_on_the_largest_jump():
+    gt = np.full((40, 60), 5.0, dtype=np.float32)
+    gt[:, 30:] = 6.5  # a small step at x = 30
+    gt[10:20, 10:20] = 25.0  # a square with a large jump
+    x, y = qualitative.discontinuity_center(gt, patch=9)
+    assert 6 <= x <= 24 and 6 <= y <= 24  # near the square, not the small step
+    # its window reaches the square's boundary
+    assert gt[max(y - 4, 0) : y + 5, max(x - 4, 0) : x + 5].max() == 25.0
+    flat = np.ones((20, 20), dtype=np.float32)
+    assert qualitative.discontinuity_center(flat, patch=5) == (10, 10)
+
+
+@pytest.mark.slow
+def test_reproduce_table2_then_checks_and_claims(tmp_path):
+    results = tables.reproduce(
+        "table2",
+        profile="tiny",
+        runs_dir=tmp_path,
+        overrides={"optim.steps": 2, "eval.max_images": 1},
+    )
+    assert tables.problems(results, "table2") == []
+    assert (results["n_images"] > 0).all()
+    claims = report.claims_for("table2", results)
+    assert len(claims) == 3 and all(c.held is not None for c in claims)
+    wide = report.side_by_side(results, "table2", metrics=tables.METRICS)
+    assert np.isfinite(wide.xs("paper", axis=1, level=1).to_numpy(dtype=float)).all()
+
+
+@pytest.mark.slow
+def test_fig6_maps_and_figure(tmp_path):
+    q = qualitative.fig6_maps(profile="tiny", runs_dir=tmp_path, overrides={"optim.steps": 2})
+    assert list(q.disparity) == ["original", "+BF", "+SM", "+CE+SM", "+Ours"]
+    H, W = q.gt.shape
+    for m in q.disparity:
+        assert q.disparity[m].shape == (H, W) and np.isfinite(q.disparity[m]).all()
+        err = q.error[m]
+        assert np.isnan(err[~q.valid]).all() and np.isfinite(err[q.valid]).all()
+    assert q.image.shape == (H, W, 3)
+    assert np.isfinite(q.metrics["SEE3_avg"]).all()
+    assert q.runs["original"] == q.runs["+BF"] == q.runs["+SM"]  # post-processing, one run
+    fig = qualitative.plot_fig6(q)
+    assert len(fig.axes) >= 4 * 6
