@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 EPILOG = "Run 'smdnets COMMAND --help' for the options of each command."
@@ -30,25 +31,43 @@ def _parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def _common_store(args) -> None:
-    if getattr(args, "runs_dir", None):
-        os.environ["SMDNETS_RUNS"] = str(args.runs_dir)
-    if getattr(args, "data_dir", None):
-        os.environ["SMDNETS_DATA"] = str(args.data_dir)
+@contextmanager
+def _stores(args):
+    """Point the run and data stores at ``--runs-dir`` / ``--data-dir`` for one command.
+
+    The variables are restored afterwards, so ``main`` called in-process (tests, notebooks)
+    leaves the caller's environment as it was.
+    """
+    changes = {
+        "SMDNETS_RUNS": getattr(args, "runs_dir", None),
+        "SMDNETS_DATA": getattr(args, "data_dir", None),
+    }
+    saved = {k: os.environ.get(k) for k in changes}
+    try:
+        for key, value in changes.items():
+            if value:
+                os.environ[key] = str(Path(value).resolve())
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def cmd_train(args) -> int:
     from .config import parse_set
     from .experiments import run
 
-    _common_store(args)
-    result = run(
-        args.preset,
-        args.profile,
-        overrides=parse_set(args.set) if args.set else None,
-        evaluate=not args.no_eval,
-        progress=not args.quiet,
-    )
+    with _stores(args):
+        result = run(
+            args.preset,
+            args.profile,
+            overrides=parse_set(args.set) if args.set else None,
+            evaluate=not args.no_eval,
+            progress=not args.quiet,
+        )
     print(f"run: {result.dir}")
     for key, metrics in result.metrics.items():
         shown = {k: round(v, 3) for k, v in metrics.items() if k in ("SEE3_avg", "EPE_avg")}
