@@ -54,7 +54,7 @@ import pandas as pd
 
 from . import experiments
 from .report import TABLES
-from .tables import METRICS, PROFILE_NOTES, Row
+from .tables import METRICS, PROFILE_NOTES, Row, seed_records
 
 __all__ = [
     "KITTI_SPLIT_LABEL",
@@ -604,24 +604,7 @@ def reproduce_real(
             )
             for s in seeds
         ]
-        for metric in METRICS:
-            values = np.array([m.get(metric, np.nan) for m in per_seed], dtype=float)
-            records.append(
-                {
-                    "table": TABLES[plan.table],
-                    "split": row.split,
-                    "task": row.task,
-                    "backbone": row.backbone,
-                    "variant": row.variant,
-                    "metric": metric,
-                    "value": float(np.nanmean(values)) if np.isfinite(values).any() else np.nan,
-                    "std": float(np.std(values, ddof=1)) if len(values) > 1 else np.nan,
-                    "n": len(values),
-                    "n_images": int(per_seed[0].get("n_images", 0)),
-                    "preset": row.preset,
-                    "profile": profile,
-                }
-            )
+        records += seed_records(TABLES[plan.table], row, per_seed, metrics=METRICS, profile=profile)
     return pd.DataFrame(records)
 
 

@@ -160,25 +160,41 @@ def reproduce(
             )
             for s in seeds
         ]
-        for metric in METRICS_TABLE4 if table == "table4" else METRICS:
-            values = np.array([m.get(metric, np.nan) for m in per_seed], dtype=float)
-            records.append(
-                {
-                    "table": TABLES[table],
-                    "split": row.split,
-                    "task": row.task,
-                    "backbone": row.backbone,
-                    "variant": row.variant,
-                    "metric": metric,
-                    "value": float(np.nanmean(values)) if np.isfinite(values).any() else np.nan,
-                    "std": float(np.std(values, ddof=1)) if len(values) > 1 else np.nan,
-                    "n": len(values),
-                    "n_images": min(int(m.get("n_images", 0)) for m in per_seed),
-                    "preset": row.preset,
-                    "profile": profile,
-                }
-            )
+        metrics = METRICS_TABLE4 if table == "table4" else METRICS
+        records += seed_records(TABLES[table], row, per_seed, metrics=metrics, profile=profile)
     return pd.DataFrame(records)
+
+
+def seed_records(table_id: str, row: Row, per_seed: list[dict], *, metrics, profile: str):
+    """Long-format records of one row: the mean and std over seeds of each metric.
+
+    Args:
+        table_id: the paper table's id in ``reported.csv``.
+        row: the row (its paper keys are copied).
+        per_seed: the aggregated metrics of each seed's evaluation.
+        metrics: the metric names to report.
+        profile: the profile that made them.
+    """
+    records = []
+    for metric in metrics:
+        values = np.array([m.get(metric, np.nan) for m in per_seed], dtype=float)
+        records.append(
+            {
+                "table": table_id,
+                "split": row.split,
+                "task": row.task,
+                "backbone": row.backbone,
+                "variant": row.variant,
+                "metric": metric,
+                "value": float(np.nanmean(values)) if np.isfinite(values).any() else np.nan,
+                "std": float(np.std(values, ddof=1)) if len(values) > 1 else np.nan,
+                "n": len(values),
+                "n_images": min(int(m.get("n_images", 0)) for m in per_seed),
+                "preset": row.preset,
+                "profile": profile,
+            }
+        )
+    return records
 
 
 #: Training seeds per profile: as many as the profile's budget allows (spread shown when > 1).
