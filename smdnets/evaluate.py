@@ -30,6 +30,8 @@ from .query import DEFAULT_CHUNK
 METHODS = ("smd", "original")
 POSTPROCESS = ("none", "bf", "sm")
 RESOLUTIONS = ("gt", "input")
+#: Disparity labels of the BF weighted median (Ma et al. filter one label slice each).
+BF_LABELS = 128
 
 
 def _check(name: str, value: str, valid: tuple[str, ...]) -> None:
@@ -94,8 +96,10 @@ def predict_sample(
         disp = postprocess.single_modal(logits, dim=1)
     elif postprocess_name == "bf":
         guide = left.mean(dim=1) if left.shape[1] > 1 else left[:, 0]
+        # network output is continuous: quantise it to BF_LABELS labels between its min and max
+        options = {"num_labels": BF_LABELS, **(bf_kw or {})}
         disp = torch.stack(
-            [postprocess.weighted_median(d, g, **(bf_kw or {})) for d, g in zip(disp, guide)]
+            [postprocess.weighted_median(d, g, **options) for d, g in zip(disp, guide)]
         )
     return {"disparity": resize_nearest(disp, out_size)}
 
