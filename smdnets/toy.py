@@ -22,7 +22,6 @@ grid step for the mixture. Everything runs on the CPU and is deterministic by ``
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,6 +30,7 @@ import torch
 from torch import Tensor
 
 from smdnets.head import SMDHead
+from smdnets.losses import bimodal_nll, l1
 from smdnets.mixture import MixtureParams, bimodal_log_prob, mode
 
 __all__ = [
@@ -44,40 +44,20 @@ __all__ = [
     "bleeding_table",
     "make_step",
     "plot_toy",
-    "resolve_profile",
 ]
 
 KINDS = ("l1", "bimodal")
-PROFILE_NAMES = ("tiny", "cpu", "paper")
 
 #: Settings per profile (keyword arguments of :func:`fit_toy`). The toy runs on the CPU in every
 #: profile: ``tiny`` is a smoke test (about a second per fit; numbers are noise), ``cpu`` the
-#: default (about 10 s per fit on 2 idle cores), ``paper`` a wider head, twice the samples and
-#: the steps and a 2048-px row (about 1 min per fit). The paper's own head (1024, 512, 256, 128)
-#: is not needed to show the effect.
+#: default (10-50 s per fit on 2 shared cores), ``paper`` twice the samples and the steps and a
+#: 2048-px row (about 4x ``cpu``). The paper's own head widths (1024, 512, 256, 128) are not
+#: needed to show the effect and cost minutes per fit on a CPU.
 TOY_PROFILES: dict[str, dict[str, Any]] = {
     "tiny": {"steps": 200, "n": 256, "hidden": (32, 32), "num_eval": 256, "lr": 3e-3},
     "cpu": {"steps": 1500, "n": 1024, "hidden": (64, 64), "num_eval": 1024, "lr": 3e-3},
-    "paper": {"steps": 3000, "n": 2048, "hidden": (128, 64), "num_eval": 2048, "lr": 3e-3},
+    "paper": {"steps": 3000, "n": 2048, "hidden": (64, 64), "num_eval": 2048, "lr": 3e-3},
 }
-
-
-def resolve_profile(profile: str | None = None) -> str:
-    """The profile name to use: ``profile``, else ``$SMDNETS_PROFILE``, else ``"cpu"``.
-
-    Args:
-        profile: ``"tiny"``, ``"cpu"``, ``"paper"`` or ``None``.
-
-    Returns:
-        One of ``"tiny"``, ``"cpu"``, ``"paper"``.
-    """
-    name = profile if profile is not None else (os.environ.get("SMDNETS_PROFILE") or "cpu")
-    if name not in PROFILE_NAMES:
-        source = "the argument" if profile is not None else "$SMDNETS_PROFILE"
-        raise ValueError(
-            f"unknown profile {name!r} (from {source}); valid profiles are {list(PROFILE_NAMES)}"
-        )
-    return name
 
 
 @dataclass(frozen=True)
@@ -168,21 +148,6 @@ def fourier_features(x: Tensor, bands: int = 6) -> Tensor:
     k = torch.arange(1, bands + 1, dtype=x.dtype, device=x.device)
     arg = math.pi * x[..., None] * k
     return torch.cat([2 * x[..., None] - 1, torch.cos(arg), torch.sin(arg)], dim=-1)
-
-
-def _losses():
-    """(l1, bimodal_nll) from :mod:`smdnets.losses`, or the same formulas if it is absent."""
-    try:
-        from smdnets.losses import bimodal_nll, l1
-    except ImportError:  # pragma: no cover - only while smdnets.losses is not in the tree
-
-        def l1(pred, target, valid=None):
-            return (pred - target).abs().mean()
-
-        def bimodal_nll(params, target, valid=None):
-            return -bimodal_log_prob(target, params).mean()
-
-    return l1, bimodal_nll
 
 
 @dataclass
@@ -323,7 +288,6 @@ def fit_toy(
             f"the step's disparities span [{lo:.1f}, {hi:.1f}] px, outside the head's range "
             f"[0, max_disp={max_disp}]; raise max_disp"
         )
-    l1, bimodal_nll = _losses()
     output = "disparity" if kind == "l1" else "bimodal"
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))

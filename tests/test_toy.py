@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from smdnets.config import resolve_profile
 from smdnets.toy import (
     TOY_PROFILES,
     ToyStep,
@@ -13,7 +14,6 @@ from smdnets.toy import (
     fourier_features,
     make_step,
     plot_toy,
-    resolve_profile,
 )
 
 # A fast setting (a few seconds per fit on 2 cores) at which the claim holds for seeds 0..7.
