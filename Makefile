@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml $(CONSTRAINTS)
 
 # Execute every notebook with papermill in $(PROFILE), then build the HTML with -W.
 # DATA_ROOT (paper profile): the folder holding unrealstereo4k-paper/, kitti2015-paper/, ...
-BOOK_ENV := SMDNETS_PROFILE=$(PROFILE) SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(if $(DATA_ROOT),$(DATA_ROOT),$(CURDIR)/data) MPLBACKEND=Agg
+BOOK_ENV := SMDNETS_PROFILE=$(PROFILE) SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(if $(DATA_ROOT),$(DATA_ROOT),$(CURDIR)/data)
 
 notebooks: $(STAMP)
 	$(BOOK_ENV) $(PY) -m smdnets.book_build --profile $(PROFILE) --execute-only
@@ -32,7 +32,7 @@ book: $(STAMP)
 
 # nbval runs every notebook in the tiny profile; the stores are pinned to absolute paths because
 # notebooks execute in notebooks/. One thread per process: the suite runs on 2 shared cores.
-TEST_ENV := SMDNETS_PROFILE=tiny SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(CURDIR)/data OMP_NUM_THREADS=1 MPLBACKEND=Agg
+TEST_ENV := SMDNETS_PROFILE=tiny SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(CURDIR)/data OMP_NUM_THREADS=1
 
 test: $(STAMP)
 	$(TEST_ENV) $(PY) -m pytest -q tests notebooks --nbval-lax

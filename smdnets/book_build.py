@@ -113,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     # notebooks run with their own working directory: pin the stores to absolute paths
     os.environ.setdefault("SMDNETS_RUNS", str(REPO / "runs"))
     os.environ.setdefault("SMDNETS_DATA", str(REPO / "data"))
+    # a non-interactive MPLBACKEND would override the kernels' inline backend: no figures
+    os.environ.pop("MPLBACKEND", None)
     root = copy_sources(args.workdir.resolve()) if args.workdir else REPO
     start = time.perf_counter()
     if not args.html_only:

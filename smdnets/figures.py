@@ -219,7 +219,7 @@ def map_statistics(maps: dict[str, np.ndarray], sample, *, band: int = 3) -> pd.
 
     Returns:
         DataFrame indexed by region (``boundary band``, ``elsewhere``) with pixels, mean
-        entropy (nats), mean mode separation |mu1 - mu2| (input px), the share of pixels whose
+        entropy (nats), mean mode separation ``|mu1 - mu2|`` (input px), the share of pixels whose
         estimate is mu1, and the EPE of the estimate (input px).
     """
     from .sampling import boundary_mask, dilate

@@ -30,7 +30,7 @@ class Qualitative:
         name: the test pair.
         image: (H, W, 3) left image, nearest-upsampled from the input to the GT grid.
         gt, valid: (H, W) ground truth and its validity.
-        disparity, error: method -> (H, W) predicted disparity and |pred - gt| (NaN where
+        disparity, error: method -> (H, W) predicted disparity and ``|pred - gt|`` (NaN where
             the GT is invalid).
         metrics: per-method metrics of this pair (rows = methods; SEE3_avg, EPE_avg, ...).
         center: (x, y) GT px of the zoom patch centre; patch: its side in GT px.
