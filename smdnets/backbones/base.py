@@ -22,6 +22,7 @@ plus one ``from . import name`` line in ``smdnets/backbones/__init__.py``.
 
 from __future__ import annotations
 
+import abc
 import operator
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -104,7 +105,7 @@ def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
-class Backbone(nn.Module):
+class Backbone(nn.Module, abc.ABC):
     """Base class: stores the contract attributes and validates inputs.
 
     Subclasses set ``modes`` (supported settings), call ``super().__init__`` and implement
@@ -206,7 +207,8 @@ class Backbone(nn.Module):
                 f"its stride {self.stride}, got {h}x{w}; pad the images (SMDNet.predict does)"
             )
 
+    @abc.abstractmethod
     def forward(
         self, left: Tensor, right: Tensor | None = None, *, original: bool = False
-    ) -> BackboneOutput:  # pragma: no cover - abstract
-        raise NotImplementedError
+    ) -> BackboneOutput:
+        """Feature maps for the head (and, with ``original``, the backbone's own outputs)."""
