@@ -54,34 +54,9 @@ class SMDNet(nn.Module):
     # -- inputs -------------------------------------------------------------------------------
     def _check_inputs(self, left: Tensor, right: Tensor | None) -> None:
         """Clear errors for wrong types, shapes, channel counts and missing/extra views."""
-        if not isinstance(left, Tensor):
-            raise TypeError(f"left must be a torch.Tensor (B, C, H, W), got {type(left).__name__}")
-        if left.ndim != 4:
-            raise ValueError(f"left must have shape (B, C, H, W), got {tuple(left.shape)}")
-        if not left.is_floating_point():
-            raise TypeError(f"images must be floating point in [0, 1], got dtype {left.dtype}")
+        self.backbone.check_views(left, right)  # the backbone knows its mode and channels
         if left.shape[-2] == 0 or left.shape[-1] == 0:
             raise ValueError(f"left must have a positive height and width, got {tuple(left.shape)}")
-        mode = getattr(self.backbone, "mode", "binocular")
-        if mode == "monocular" and right is not None:
-            raise ValueError("this model is monocular: call it with right=None")
-        if mode != "monocular":
-            if right is None:
-                what = "the reference pattern" if mode == "active" else "the right image"
-                raise ValueError(f"this {mode} model needs {what} as `right`, got None")
-            if not isinstance(right, Tensor):
-                raise TypeError(f"right must be a torch.Tensor, got {type(right).__name__}")
-            if right.shape != left.shape:
-                raise ValueError(
-                    f"left and right must have the same shape (B, C, H, W), got "
-                    f"{tuple(left.shape)} and {tuple(right.shape)}"
-                )
-        channels = getattr(self.backbone, "in_channels", None)
-        if channels is not None and left.shape[1] != channels:
-            raise ValueError(
-                f"the backbone expects {channels} channel(s) per view, got left with "
-                f"{left.shape[1]} (shape {tuple(left.shape)})"
-            )
 
     def _pad(self, x: Tensor | None) -> Tensor | None:
         """Replicate-pad (B, C, h, w) on the bottom/right to a multiple of backbone.stride."""

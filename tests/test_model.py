@@ -7,17 +7,19 @@ from torch import nn
 
 from smdnets import mixture
 from smdnets.backbones import BackboneOutput
+from smdnets.backbones.base import Backbone
 from smdnets.head import SMDHead
 from smdnets.model import SMDNet
 from smdnets.query import dense_coords
 
 
-class ConvBackbone(nn.Module):
+class ConvBackbone(Backbone):
     """A tiny backbone obeying the contract; refuses inputs that are not stride multiples."""
 
+    modes = ("binocular", "monocular", "active")
+
     def __init__(self, mode: str = "binocular", stride: int = 4, in_channels: int = 3) -> None:
-        super().__init__()
-        self.mode, self.stride, self.in_channels, self.max_disp = mode, stride, in_channels, 16
+        super().__init__(mode=mode, max_disp=16, stride=stride, in_channels=in_channels)
         views = 1 if mode == "monocular" else 2
         self.full = nn.Conv2d(views * in_channels, 5, 3, padding=1)
         self.coarse = nn.Conv2d(5, 3, 3, stride=stride, padding=1)

@@ -163,8 +163,13 @@ class Backbone(nn.Module, abc.ABC):
         """Images per sample: 1 for monocular, 2 otherwise."""
         return 1 if self.mode == "monocular" else 2
 
-    def check_inputs(self, left: Tensor, right: Tensor | None) -> None:
-        """Raise a clear TypeError/ValueError if the inputs do not fit this backbone."""
+    def check_views(self, left: Tensor, right: Tensor | None) -> None:
+        """Raise a clear TypeError/ValueError if the views do not fit this backbone's mode.
+
+        Checks types, (B, C, H, W) shapes, that a right view is given exactly when the mode needs
+        one, that both views match in shape, dtype and device, finiteness and channel count. Any
+        size is accepted (``SMDNet`` pads to the stride; see :meth:`check_inputs`).
+        """
         if not isinstance(left, Tensor):
             raise TypeError(f"left must be a torch.Tensor (B, C, H, W), got {type(left).__name__}")
         if left.dim() != 4:
@@ -179,7 +184,7 @@ class Backbone(nn.Module, abc.ABC):
         else:
             if right is None:
                 what = "the reference pattern" if self.mode == "active" else "the right image"
-                raise ValueError(f"a {self.mode} backbone needs {what} as `right`, got None")
+                raise ValueError(f"a {self.mode} model needs {what} as `right`, got None")
             if not isinstance(right, Tensor):
                 raise TypeError(f"right must be a torch.Tensor, got {type(right).__name__}")
             if right.shape != left.shape:
@@ -195,12 +200,17 @@ class Backbone(nn.Module, abc.ABC):
         for what, img in (("left", left), ("right", right)):
             if img is not None and not bool(torch.isfinite(img).all()):
                 raise ValueError(f"{what} image contains NaN or inf values; clean the input")
-        c, h, w = left.shape[1:]
+        c = left.shape[1]
         if c != self.in_channels:
             raise ValueError(
                 f"{type(self).__name__} ({self.mode}) expects {self.in_channels} channel(s) per "
-                f"view, got {c}"
+                f"view, got left with {c} (shape {tuple(left.shape)})"
             )
+
+    def check_inputs(self, left: Tensor, right: Tensor | None) -> None:
+        """:meth:`check_views`, and sizes that are positive multiples of ``stride``."""
+        self.check_views(left, right)
+        h, w = left.shape[-2:]
         if h % self.stride or w % self.stride or h == 0 or w == 0:
             raise ValueError(
                 f"{type(self).__name__} needs input height and width to be positive multiples of "
