@@ -23,19 +23,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from smdnets.sampling import _as_tensor as _tensor  # one numpy/tensor conversion
 from smdnets.sampling import boundary_mask
 
 __all__ = ["epe", "bad", "soft_edge_error", "d1_kitti", "paper_metrics", "aggregate"]
 
 _REDUCTIONS = ("mean", "none", "sum")
-
-
-def _tensor(x, name: str) -> Tensor:
-    if isinstance(x, Tensor):
-        return x
-    if isinstance(x, np.ndarray):
-        return torch.from_numpy(np.array(x, copy=not x.flags.writeable))
-    raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(x).__name__}")
 
 
 def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
