@@ -194,6 +194,35 @@ class _Step(nn.Module):
 # fit
 
 
+#: Set to ``1`` to trade CUDA speed for run-to-run agreement (see :func:`configure_cuda`).
+DETERMINISTIC_ENV = "SMDNETS_DETERMINISTIC"
+
+
+def configure_cuda(*, deterministic: bool = False) -> None:
+    """The documented CUDA settings of a training run (recorded in ``summary.json``).
+
+    Default (fast): cuDNN autotuning on (crops have a fixed size, so the tuned kernels pay
+    off), TF32 as PyTorch defaults it. ``deterministic=True`` (``SMDNETS_DETERMINISTIC=1``):
+    autotuning off, deterministic cuDNN/cuBLAS algorithms (``CUBLAS_WORKSPACE_CONFIG``), TF32
+    off, and :func:`torch.use_deterministic_algorithms` in warn-only mode. Warn-only because
+    the backward passes of ``grid_sample`` (the head's feature queries) and trilinear
+    interpolation (PSMNet's logits) accumulate with atomic adds on CUDA and have no
+    deterministic kernel: even then runs agree to float rounding, not bit for bit; the stated
+    tolerance is checked by ``tests/test_determinism.py::test_cuda_run_to_run`` on a GPU.
+    """
+    if deterministic:
+        # must be set before the first cuBLAS handle is created; harmless if already set
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.backends.cudnn.benchmark = False
+        torch.backends.cudnn.deterministic = True
+        torch.backends.cudnn.allow_tf32 = False
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    else:
+        torch.backends.cudnn.benchmark = True
+        torch.backends.cudnn.deterministic = False
+
+
 def fit(config: ExperimentConfig, run_dir: str | os.PathLike, *, progress: bool = True,
         max_steps: int | None = None) -> dict:  # fmt: skip
     """Train ``config`` in ``run_dir`` (resuming if a checkpoint exists); return the summary.
@@ -238,7 +267,7 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash) -> 
     ckpt_path, log_path = run_dir / "checkpoint.pt", run_dir / "train_log.csv"
     if torch.cuda.is_available():
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        torch.backends.cudnn.benchmark = True  # fixed crop sizes: autotuned kernels pay off
+        configure_cuda(deterministic=os.environ.get(DETERMINISTIC_ENV, "") == "1")
     else:
         device = torch.device("cpu")
     if is_main:
@@ -412,6 +441,7 @@ def _summary(config, run_dir, *, step, session, done, world, device, amp, train_
                   "deterministic": torch.backends.cudnn.deterministic,
                   "allow_tf32": torch.backends.cudnn.allow_tf32,
                   "matmul_tf32": torch.backends.cuda.matmul.allow_tf32},
+        "deterministic_algorithms": torch.are_deterministic_algorithms_enabled(),
     }  # fmt: skip
 
 
