@@ -407,11 +407,13 @@ PROFILES: dict[str, dict[str, Any]] = {
     },
     # The book build (DESIGN 9 probe sizes): measured fwd+bwd+Adam of the tiny widths on one
     # core ~0.3 s/step (PSM), ~0.13 (HSM), ~0.11 (U-Net): 1000 steps keep ~20 runs near an hour
-    # on 2 cores (the head effect shows after ~500 steps, DESIGN 9).
+    # on 2 cores (the head effect shows after ~500 steps, DESIGN 9). lr 1e-3, not the paper's
+    # 1e-4: with 1e-4, 1000 steps left the tiny PSMNet undertrained and every head equal
+    # (psm-bimodal-dda10 SEE3 1.74 vs the L1 head 1.79, seed 0); with 1e-3 1.28 vs 1.81.
     "cpu": {
         "model.width": "tiny", "model.max_disp": 64, "model.head_hidden": (256, 128, 64),
         "data.dataset": "synthetic", "data.crop": (64, 128), "sampling.n_points": 2048,
-        "optim.batch_size": 4, "optim.steps": 1000, "optim.log_every": 10,
+        "optim.lr": 1e-3, "optim.batch_size": 4, "optim.steps": 1000, "optim.log_every": 10,
         "optim.ckpt_every": 250,
     },
     # The published recipe on a GPU: 2048x1536 GT crops = 512x384 input (x4), N = 50,000.
