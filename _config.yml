@@ -9,6 +9,10 @@ exclude_patterns:
   - .venv
   - venv
   - "**/.ipynb_checkpoints"
+  - .pytest_cache
+  - .ruff_cache
+  - "**/.pytest_cache"
+  - "**/.ruff_cache"
   - runs
   - data
   - notebooks

@@ -80,7 +80,10 @@ def side_by_side(reproduced: pd.DataFrame, table: str, metrics: list[str] | None
     wide = merged.pivot_table(
         index=KEYS[1:], columns="metric", values=["reproduced", "paper", "diff"], dropna=False
     )
-    wide = wide.swaplevel(0, 1, axis=1)
+    # dropna=False keeps rows the paper did not report, but also builds the full product of the
+    # index levels (e.g. active x psm): keep only the reproduced rows, in their order
+    rows = pd.MultiIndex.from_frame(rep[KEYS[1:]].drop_duplicates())
+    wide = wide.reindex(rows).swaplevel(0, 1, axis=1)
     order = metrics or [m for m in dict.fromkeys(rep["metric"])]
     columns = [(m, kind) for m in order for kind in ("reproduced", "paper", "diff")]
     return wide.reindex(columns=pd.MultiIndex.from_tuples(columns)).round(2)

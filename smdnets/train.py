@@ -40,7 +40,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader
-from tqdm.auto import tqdm
+from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
 from smdnets.builders import (
     ResumableSampler,

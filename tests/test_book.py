@@ -74,3 +74,27 @@ def test_tiny_book_builds_with_warnings_as_errors(tmp_path):
     for page in ("intro", "method", "api"):
         assert (html / "book" / f"{page}.html").is_file()
     assert broken_links(html) == []
+
+
+@pytest.mark.parametrize("name", toc_notebooks())
+def test_papermill_reads_every_parameter(name):
+    """`papermill --help-notebook` lists every parameter (an `=` inside a comment hides one)."""
+    import ast
+
+    import nbformat
+    import papermill
+
+    path = REPO / "notebooks" / f"{name}.ipynb"
+    cells = [
+        c
+        for c in nbformat.read(path, as_version=4).cells
+        if "parameters" in c.metadata.get("tags", [])
+    ]
+    assert len(cells) == 1, f"{name}: exactly one cell tagged 'parameters'"
+    assigned = {
+        t.id
+        for node in ast.parse(cells[0].source).body
+        if isinstance(node, ast.Assign)
+        for t in node.targets
+    }
+    assert assigned and set(papermill.inspect_notebook(str(path))) == assigned

@@ -68,6 +68,21 @@ def test_side_by_side_difference():
     assert row[("SEE3_avg", "diff")] == pytest.approx(0.48)
 
 
+def test_side_by_side_has_only_the_reproduced_rows_in_their_order():
+    def record(task, backbone, value):
+        return {"split": "in-domain", "task": task, "backbone": backbone,
+                "variant": "dim5 bimodal", "metric": "SEE3_avg", "value": value}  # fmt: skip
+
+    rep = pd.DataFrame([record("binocular", "unet", 1.0), record("active", "hsm", 2.0),
+                        record("binocular", "psm", 3.0)])  # fmt: skip
+    wide = report.side_by_side(rep, "table1")
+    # no (active, psm) or (binocular, hsm) rows from the product of the index levels
+    assert [i[1:3] for i in wide.index] == [("binocular", "unet"), ("active", "hsm"),
+                                            ("binocular", "psm")]  # fmt: skip
+    assert list(wide[("SEE3_avg", "reproduced")]) == [1.0, 2.0, 3.0]
+    assert wide[("SEE3_avg", "paper")].notna().all()
+
+
 def test_unknown_table_lists_valid_ones():
     with pytest.raises(ValueError, match="table1"):
         report.paper_rows("table9")
