@@ -11,8 +11,6 @@ exclude_patterns:
   - "**/.ipynb_checkpoints"
   - .pytest_cache
   - .ruff_cache
-  - "**/.pytest_cache"
-  - "**/.ruff_cache"
   - runs
   - data
   - notebooks
