@@ -9,7 +9,7 @@ DATA_ROOT ?=
 PIP_C := $(if $(CONSTRAINTS),-c $(CONSTRAINTS),)
 STAMP := $(VENV)/.smdnets-installed
 
-.PHONY: book test lint format notebooks bench clean venv
+.PHONY: book test lint format notebooks bench clean venv browser
 
 venv: $(STAMP)
 
@@ -34,8 +34,15 @@ book: $(STAMP)
 # notebooks execute in notebooks/. One thread per process: the suite runs on 2 shared cores.
 TEST_ENV := SMDNETS_PROFILE=tiny SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(CURDIR)/data OMP_NUM_THREADS=1
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(TEST_ENV) $(PY) -m pytest -q tests notebooks --nbval-lax
+
+# Debian's chromium renders the built book headless (tests/test_book.py: formulas typeset
+# offline). Installed when absent and possible (root + apt); otherwise that one test skips.
+browser:
+	@command -v chromium >/dev/null 2>&1 || (apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium \
+	  >/dev/null) || echo "chromium could not be installed: the offline-rendering test will skip"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check smdnets tests data_scripts benchmarks

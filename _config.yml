@@ -31,10 +31,14 @@ html:
   use_issues_button: false
 sphinx:
   extra_extensions:
+    # MathJax 3 served from _static (the extension copies its bundled files into the HTML), so
+    # the built book typesets formulas without a network; the default is a CDN.
+    - sphinx-mathjax-offline
     - sphinx.ext.autodoc
     - sphinx.ext.napoleon
     - sphinx.ext.viewcode
   config:
+    mathjax_path: mathjax/tex-chtml.js
     autodoc_typehints: none
     autodoc_member_order: bysource
     napoleon_google_docstring: true

@@ -18,11 +18,14 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-TOC = REPO / "book" / "_toc.yml"
+
+def _repo() -> Path:
+    from .repository import require_source_root
+
+    return require_source_root("the book build")
 
 
-def toc_notebooks(toc: Path = TOC) -> list[str]:
+def toc_notebooks(toc: Path | None = None) -> list[str]:
     """Names (without suffix) of the executed notebooks the table of contents refers to."""
     import yaml
 
@@ -37,16 +40,18 @@ def toc_notebooks(toc: Path = TOC) -> list[str]:
             for item in node:
                 yield from walk(item)
 
+    toc = toc or _repo() / "book" / "_toc.yml"
     files = walk(yaml.safe_load(toc.read_text()))
     return [Path(f).name for f in files if Path(f).parent.as_posix() == "book/notebooks"]
 
 
-def copy_sources(workdir: Path, repo: Path = REPO) -> Path:
+def copy_sources(workdir: Path, repo: Path | None = None) -> Path:
     """Copy the book's sources (config, pages, notebooks) into ``workdir`` for a separate build.
 
     Used by the tests to build a tiny book without touching the repository's own ``_build`` and
     ``book/notebooks``; the run store stays shared through ``$SMDNETS_RUNS``.
     """
+    repo = repo or _repo()
     workdir.mkdir(parents=True, exist_ok=True)
     shutil.copy2(repo / "_config.yml", workdir / "_config.yml")
     ignore = shutil.ignore_patterns("notebooks", ".ipynb_checkpoints")
@@ -56,7 +61,7 @@ def copy_sources(workdir: Path, repo: Path = REPO) -> Path:
 
 
 def execute_notebooks(
-    names: list[str], *, profile: str, root: Path = REPO, log=print
+    names: list[str], *, profile: str, root: Path | None = None, log=print
 ) -> dict[str, float]:
     """Execute ``<root>/notebooks/<name>.ipynb`` into ``<root>/book/notebooks`` with papermill.
 
@@ -64,6 +69,7 @@ def execute_notebooks(
     """
     import papermill
 
+    root = root or _repo()
     out_dir = root / "book" / "notebooks"
     out_dir.mkdir(parents=True, exist_ok=True)
     timings = {}
@@ -89,8 +95,9 @@ def execute_notebooks(
     return timings
 
 
-def build_html(*, root: Path = REPO, builder: str = "html") -> Path:
+def build_html(*, root: Path | None = None, builder: str = "html") -> Path:
     """Run ``jupyter-book build`` over ``root`` with warnings as errors; returns the HTML dir."""
+    root = root or _repo()
     exe = Path(sys.executable).with_name("jupyter-book")
     toc = root / "book" / "_toc.yml"
     cmd = [str(exe), "build", str(root), "--toc", str(toc), "-W", "-n", "--keep-going"]
@@ -109,13 +116,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="parallel trainings (prefetch)")
     parser.add_argument("--no-prefetch", action="store_true", help="train inside the notebooks")
     args = parser.parse_args(argv)
+    repo = _repo()
     os.environ["SMDNETS_PROFILE"] = args.profile
     # notebooks run with their own working directory: pin the stores to absolute paths
-    os.environ.setdefault("SMDNETS_RUNS", str(REPO / "runs"))
-    os.environ.setdefault("SMDNETS_DATA", str(REPO / "data"))
+    os.environ.setdefault("SMDNETS_RUNS", str(repo / "runs"))
+    os.environ.setdefault("SMDNETS_DATA", str(repo / "data"))
     # a non-interactive MPLBACKEND would override the kernels' inline backend: no figures
     os.environ.pop("MPLBACKEND", None)
-    root = copy_sources(args.workdir.resolve()) if args.workdir else REPO
+    root = copy_sources(args.workdir.resolve()) if args.workdir else repo
     start = time.perf_counter()
     if not args.html_only:
         if not args.no_prefetch and not args.only:

@@ -2,7 +2,7 @@
 
 An :class:`ExperimentConfig` fully describes one training run and its evaluation. It is built
 from a preset (a paper row, e.g. ``psm-bimodal-dda10`` = Table 2's DDA rho=10 row) in a profile
-(``tiny``, ``cpu`` or ``paper``, DESIGN section 5)::
+(``tiny``, ``cpu`` or ``paper``, see :data:`PROFILES`)::
 
     cfg = get_preset("psm-bimodal-dda10", profile="cpu")
     cfg = override(cfg, {"sampling.rho": 20})            # or parse_set(["sampling.rho=20"])
@@ -390,8 +390,8 @@ def config_hash(config: ExperimentConfig, *, scope: str = "all", length: int = 1
 # ---------------------------------------------------------------------------------------------
 # Profiles and presets
 
-#: Paper recipe (DESIGN 5): UnrealStereo4K has 7720 training pairs; at batch 4 an epoch is
-#: ceil(7720 / 4) = 1930 steps, so 200 epochs = 386,000 steps and the lr drops (x0.1) at epochs
+#: Paper recipe (Sec. 4 of the paper): UnrealStereo4K has 7720 training pairs; at batch 4 an epoch
+#: is ceil(7720 / 4) = 1930 steps, so 200 epochs = 386,000 steps and the lr drops (x0.1) at epochs
 #: 150 and 175 = fractions 0.75 and 0.875 (steps 289,500 and 337,750).
 PAPER_STEPS_PER_EPOCH = 1930
 
@@ -405,9 +405,9 @@ PROFILES: dict[str, dict[str, Any]] = {
         "optim.batch_size": 2, "optim.steps": 20, "optim.log_every": 1, "optim.ckpt_every": 10,
         "eval.max_images": 4, "eval.chunk": 16384,
     },
-    # The book build (DESIGN 9 probe sizes): measured fwd+bwd+Adam of the tiny widths on one
-    # core ~0.3 s/step (PSM), ~0.13 (HSM), ~0.11 (U-Net): 1000 steps keep ~20 runs near an hour
-    # on 2 cores (the head effect shows after ~500 steps, DESIGN 9). lr 1e-3, not the paper's
+    # The book build (sized by a CPU feasibility probe): measured fwd+bwd+Adam of the tiny widths on
+    # one core ~0.3 s/step (PSM), ~0.13 (HSM), ~0.11 (U-Net): 1000 steps keep ~20 runs near an hour
+    # on 2 cores (in that probe the head effect showed after ~500 steps). lr 1e-3, not the paper's
     # 1e-4: with 1e-4, 1000 steps left the tiny PSMNet undertrained and every head equal
     # (psm-bimodal-dda10 SEE3 1.74 vs the L1 head 1.79, seed 0); with 1e-3 1.28 vs 1.81.
     "cpu": {

@@ -7,9 +7,10 @@ the long frame of :func:`smdnets.tables.reproduce` (ready for
 
 Data (:func:`resolve_data_root`): ``data_root`` (a folder holding ``kitti2015/`` and
 ``middlebury2014/`` in their official layouts, or the dataset folder itself), else
-``$SMDNETS_DATA_ROOT``, else the real samples in ``../shared/realdata`` beside the repository
-when present. The samples hold 2 KITTI 2015 frames (000000 and 000046, both in the shipped
-160-frame train list) and 8 MiddEval3 trainingQ scenes.
+``$SMDNETS_DATA_ROOT``, else the real samples shipped in the repository under
+``data_scripts/samples`` (:func:`smdnets.repository.samples_root`). The samples hold 2 KITTI
+2015 frames (000000 and 000046, both in the shipped 160-frame train list) and 8 MiddEval3
+trainingQ scenes.
 
 - **Table 5** (:func:`table5_plan`): the ``*-kitti-ft`` presets fine-tune the synthetic runs
   (``optim.init_from``) on the KITTI train frames and are evaluated on the validation frames.
@@ -59,7 +60,6 @@ from .tables import METRICS, PROFILE_NOTES, Row, seed_records
 __all__ = [
     "KITTI_SPLIT_LABEL",
     "MIDDLEBURY_SPLIT_LABEL",
-    "REALDATA",
     "SUBMISSION_FOLDERS",
     "RealPlan",
     "TABLE5_PRESETS",
@@ -86,8 +86,6 @@ __all__ = [
     "write_kitti_submission",
 ]
 
-#: ``../shared/realdata`` beside the repository (the default real data when present).
-REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 
 #: variant (the paper's row name) -> preset.
 TABLE5_PRESETS = {
@@ -125,22 +123,25 @@ _OF_Q = {"trainingQ": 1.0, "trainingH": 0.5, "trainingF": 0.25}
 def resolve_data_root(data_root=None) -> tuple[Path, str]:
     """The real-data folder and a sentence saying where it came from.
 
-    ``data_root``, else ``$SMDNETS_DATA_ROOT`` (ignored when empty), else :data:`REALDATA`.
+    ``data_root``, else ``$SMDNETS_DATA_ROOT`` (ignored when empty), else the real samples
+    shipped in the source repository (``data_scripts/samples``, see ``SOURCES.md`` there).
     """
+    from .repository import SAMPLES, samples_root
+
     if data_root:
         source = "data_root parameter"
         root = Path(data_root)
     elif os.environ.get("SMDNETS_DATA_ROOT"):
         source = "$SMDNETS_DATA_ROOT"
         root = Path(os.environ["SMDNETS_DATA_ROOT"])
-    elif REALDATA.is_dir():
-        return REALDATA, f"the real samples in {REALDATA} (../shared/realdata)"
+    elif (samples := samples_root()) is not None:
+        return samples, f"the real samples shipped in the repository ({SAMPLES})"
     else:
         raise FileNotFoundError(
-            f"no real data: {REALDATA} does not exist and neither data_root nor "
-            "$SMDNETS_DATA_ROOT is set; pass data_root=<folder with kitti2015/ and "
-            "middlebury2014/ in their official layouts> (data_scripts/download_kitti.py, "
-            "download_middlebury.py)"
+            "no real data: neither data_root nor $SMDNETS_DATA_ROOT is set, and this smdnets "
+            f"has no source repository with its samples ({SAMPLES}); pass data_root=<folder "
+            "with kitti2015/ and middlebury2014/ in their official layouts> "
+            "(data_scripts/download_kitti.py, download_middlebury.py)"
         )
     if not root.is_dir():
         raise FileNotFoundError(f"{source} {root} is not a directory")

@@ -1,12 +1,11 @@
 """Reproduced numbers beside the paper's, and the paper's claims checked one by one.
 
-Every number printed in the paper's tables is shipped in ``smdnets/resources/reported.csv``
-(444 rows: table, split, task, backbone, variant, metric, value, note). Reproduced results use
-the same long format, so a table is a join on (table, split, task, backbone, variant, metric).
-The claims of the paper (DESIGN section 7) are predicates over such a frame: each can be
+Every number printed in the paper's tables is shipped in ``smdnets/resources/reported.csv`` (444
+rows: table, split, task, backbone, variant, metric, value, note). Reproduced results use the same
+long format, so a table is a join on (table, split, task, backbone, variant, metric). The seven
+claims of the paper (:data:`smdnets.status.CLAIMS`) are predicates over such a frame: each can be
 evaluated on the paper's own numbers (they all hold there; the tests check that) and on the
-reproduced ones, where the answer is reported as it comes out, never hidden.
-"""
+reproduced ones, where the answer is reported as it comes out, never hidden."""
 
 from __future__ import annotations
 
@@ -56,7 +55,38 @@ def paper_rows(table: str, **filters: str) -> pd.DataFrame:
     return df.reset_index(drop=True)
 
 
-def side_by_side(reproduced: pd.DataFrame, table: str, metrics: list[str] | None = None):
+#: Metric families: a book table shows one family at a time so that it fits the page.
+METRIC_FAMILIES = {"SEE3": "SEE3_", "SEE5": "SEE5_", "EPE": "EPE_"}
+
+
+def metric_groups(metrics: list[str]) -> dict[str, list[str]]:
+    """``metrics`` split by family (SEE3, SEE5, EPE; anything else under its own name).
+
+    Example: ``["SEE3_avg", "SEE3_s1", "EPE_avg"]`` -> ``{"SEE3": [...2], "EPE": ["EPE_avg"]}``.
+    """
+    out: dict[str, list[str]] = {}
+    for metric in metrics:
+        family = next((f for f, pre in METRIC_FAMILIES.items() if metric.startswith(pre)), metric)
+        out.setdefault(family, []).append(metric)
+    return out
+
+
+def _compact_rows(wide: pd.DataFrame) -> pd.DataFrame:
+    """One row label made of the index levels that vary (constant ones say nothing per row)."""
+    names = list(wide.index.names)
+    keep = [i for i in range(len(names)) if wide.index.get_level_values(i).nunique() > 1]
+    keep = keep or [len(names) - 1]
+    labels = [" / ".join(str(key[i]) for i in keep) for key in wide.index]
+    return wide.set_axis(pd.Index(labels, name=" / ".join(names[i] for i in keep)), axis=0)
+
+
+def side_by_side(
+    reproduced: pd.DataFrame,
+    table: str,
+    metrics: list[str] | None = None,
+    *,
+    compact: bool = False,
+):
     """Wide table of reproduced | paper | difference for every row of ``reproduced``.
 
     Args:
@@ -65,10 +95,13 @@ def side_by_side(reproduced: pd.DataFrame, table: str, metrics: list[str] | None
             be the paper's (see ``paper_rows(table).variant.unique()``).
         table: the paper table (``"table1"`` or its full id).
         metrics: metric columns to show, in order (default: all reproduced metrics).
+        compact: label each row by the keys that vary across the table only (one index
+            column, e.g. ``psm / dim5 bimodal``), so that a book page fits it.
 
     Returns:
-        DataFrame indexed by (split, task, backbone, variant) with a column MultiIndex
-        (metric, ["reproduced", "paper", "diff"]); ``diff`` = reproduced - paper.
+        DataFrame indexed by (split, task, backbone, variant) (one label with ``compact``) with
+        a column MultiIndex (metric, ["reproduced", "paper", "diff"]); ``diff`` = reproduced -
+        paper.
     """
     table_id = _table_id(table)
     rep = reproduced.copy()
@@ -86,7 +119,8 @@ def side_by_side(reproduced: pd.DataFrame, table: str, metrics: list[str] | None
     wide = wide.reindex(rows).swaplevel(0, 1, axis=1)
     order = metrics or [m for m in dict.fromkeys(rep["metric"])]
     columns = [(m, kind) for m in order for kind in ("reproduced", "paper", "diff")]
-    return wide.reindex(columns=pd.MultiIndex.from_tuples(columns)).round(2)
+    wide = wide.reindex(columns=pd.MultiIndex.from_tuples(columns)).round(2)
+    return _compact_rows(wide) if compact else wide
 
 
 @dataclass(frozen=True)

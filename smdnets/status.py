@@ -1,4 +1,4 @@
-"""Reproduction status: every claim of DESIGN section 7 for one profile, held or not.
+"""Reproduction status: the seven claims of the paper (:data:`CLAIMS`) for one profile.
 
 Tables 1-4 come from :func:`smdnets.tables.reproduce`, Tables 5 and 7 from
 :mod:`smdnets.realtables`, Fig. 5 from a measured peak-memory table (:func:`fig5_claim`).
@@ -14,7 +14,7 @@ import pandas as pd
 from . import experiments
 from .tables import PROFILE_NOTES, TABLE_ROWS, reproduce, resolve_seeds
 
-#: DESIGN section 7 claim number of each claim id.
+#: The number (in :data:`CLAIMS`) of the claim each check id belongs to.
 CLAIM_NUMBER = {
     "table1.see": 1,
     "table1.unimodal_epe": 2,
@@ -31,10 +31,8 @@ CLAIM_NUMBER = {
     "fig5.memory": 7,
 }
 
-REPO = Path(__file__).resolve().parents[1]
-
 #: Fallback Fig. 5 measurements when the Fig. 5 notebook has not written its table: the
-#: ``smdnets bench`` predict table (repository-relative).
+#: ``smdnets bench`` predict table (relative to the source repository, when there is one).
 FIG5_BENCH_CSV = "bench_results/predict.csv"
 
 
@@ -42,7 +40,12 @@ def fig5_csv_candidates(*, profile: str, runs_dir=None) -> list[Path]:
     """Where the Fig. 5 peak-memory table may be, first existing wins: the table that
     ``notebooks/fig5_ultra_resolution.ipynb`` writes (``<runs_dir>/fig5_memory_<profile>.csv``,
     :func:`smdnets.figures.fig5_memory_path`), then :data:`FIG5_BENCH_CSV`."""
-    return [experiments.runs_root(runs_dir) / f"fig5_memory_{profile}.csv", REPO / FIG5_BENCH_CSV]
+    from .repository import source_root
+
+    out = [experiments.runs_root(runs_dir) / f"fig5_memory_{profile}.csv"]
+    if (repo := source_root()) is not None:
+        out.append(repo / FIG5_BENCH_CSV)
+    return out
 
 
 def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
@@ -66,13 +69,26 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
     df = pd.read_csv(found)
     if "method" in df:
         df = df[df["method"].astype(str).str.lower() == "smd"]
+    if "chunk" in df:
+        # the claim is about SMDNet.predict as users call it: its default chunk, not a sweep
+        from .query import DEFAULT_CHUNK
+
+        df = df[df["chunk"] == DEFAULT_CHUNK]
+        if df.empty:
+            return Claim(
+                "fig5.memory", text, None,
+                f"{found.name}: no SMD rows at the default chunk {DEFAULT_CHUNK}",
+            )  # fmt: skip
     column = next((c for c in ("peak_anon_mib", "peak_mib", "peak_bytes") if c in df), None)
     if column is None or "scale" not in df or df[column].isna().all():
         return Claim("fig5.memory", text, None, f"{found.name}: no scale / peak-memory columns")
     df = df.dropna(subset=[column])
     peaks = {float(k): float(v) for k, v in df.groupby("scale")[column].median().items()}
     claim = claim_constant_memory(peaks)
-    rel = found.relative_to(REPO) if found.is_relative_to(REPO) else found
+    from .repository import source_root
+
+    repo = source_root()
+    rel = found.relative_to(repo) if repo is not None and found.is_relative_to(repo) else found
     return Claim(claim.id, claim.text, claim.held, f"{claim.evidence} (from {rel})")
 
 
@@ -108,14 +124,14 @@ def _real_claims(profile: str, seeds, runs_dir, data_root=None) -> list:
 def status(
     *, profile: str, seeds=None, runs_dir=None, data_root=None, fig5_csv=None
 ) -> pd.DataFrame:
-    """Every claim of DESIGN section 7 for ``profile``: held / not held / missing, with numbers.
+    """Every claim of :data:`CLAIMS` for ``profile``: held / not held / missing, with numbers.
 
     Tables 1-4 are reproduced through :func:`smdnets.tables.reproduce` (cached runs; trains
     what is missing), Tables 5 and 7 through :mod:`smdnets.realtables` on ``data_root`` (None:
     its default, the real samples beside the repository), Fig. 5 from :func:`fig5_claim`.
 
     Returns:
-        DataFrame with columns claim # (DESIGN section 7), source, id, claim, held, evidence.
+        DataFrame with columns claim # (:data:`CLAIMS`), source, id, claim, held, evidence.
     """
     from .report import claims_for, claims_frame
 
@@ -136,8 +152,8 @@ def status(
     return frame
 
 
-#: DESIGN section 7, claim by claim (the claims of the paper checked by :func:`status`).
-DESIGN_CLAIMS = {
+#: The seven claims of the paper checked by :func:`status`, by number.
+CLAIMS = {
     1: "Table 1: the bimodal head has the lowest SEE (k = 3 and 5) for every backbone and task.",
     2: "Table 1: the unimodal head pays in EPE; the bimodal head's EPE is on par with L1.",
     3: "Table 2: DDA beats random sampling on SEE; rho = 10 is best; rho = 0 is worse on EPE.",
@@ -149,14 +165,43 @@ DESIGN_CLAIMS = {
 }
 
 
+def claim_checks() -> pd.DataFrame:
+    """Every claim of :data:`CLAIMS` with its checks, evaluated on the paper's own numbers.
+
+    This is what the status page lists before any reproduced result: the wording of each claim,
+    the checks it is made of and what each compares, with the paper's values (every check holds
+    on them; ``tests/test_report.py`` asserts it). Fig. 5 has no printed numbers: its check is
+    stated in words.
+
+    Returns:
+        DataFrame with columns claim #, claim, check id, check, on the paper's numbers.
+    """
+    from .report import TABLES, claim_constant_memory, claims_for, load_reported
+
+    paper = load_reported()
+    found = []
+    for table in (*TABLE_ROWS, "table5", "table7"):
+        found += claims_for(table, paper[paper["table"] == TABLES[table]])
+    memory = claim_constant_memory({1.0: 1.0, 16.0: 1.0})
+    records = [
+        {"claim #": CLAIM_NUMBER[c.id], "claim": CLAIMS[CLAIM_NUMBER[c.id]], "check id": c.id,
+         "check": c.text, "on the paper's numbers": c.evidence}
+        for c in found
+    ]  # fmt: skip
+    records.append({"claim #": 7, "claim": CLAIMS[7], "check id": memory.id, "check": memory.text,
+                    "on the paper's numbers": "peak memory at x16 / x1 <= 1.15 (Fig. 5 plots "
+                    "memory, it prints no number)"})  # fmt: skip
+    return pd.DataFrame(records).sort_values("claim #", kind="stable").reset_index(drop=True)
+
+
 def status_by_claim(frame: pd.DataFrame) -> pd.DataFrame:
-    """One line per DESIGN section 7 claim: its checks held / not held / missing, and a verdict.
+    """One line per claim of :data:`CLAIMS`: its checks held / not held / missing, and a verdict.
 
     The verdict is ``held`` when every check held, ``not held`` when any check failed,
     ``missing`` when none could be evaluated, else ``partly missing``.
     """
     records = []
-    for number, text in DESIGN_CLAIMS.items():
+    for number, text in CLAIMS.items():
         held = frame.loc[frame["claim #"] == number, "held"]
         counts = {k: int((held == k).sum()) for k in ("held", "not held", "missing")}
         if counts["not held"]:

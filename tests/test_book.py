@@ -2,6 +2,7 @@
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 from html.parser import HTMLParser
@@ -52,16 +53,22 @@ def test_toc_lists_every_notebook_once():
     assert len(set(names)) == len(names)
 
 
-@pytest.mark.slow
-def test_tiny_book_builds_with_warnings_as_errors(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_book(tmp_path_factory) -> Path:
+    """A tiny-profile build of the book (with -W) in a temporary work folder: its HTML dir."""
     env = {**os.environ, "SMDNETS_PROFILE": "tiny"}
     env.setdefault("SMDNETS_RUNS", str(REPO / "runs"))
     env.setdefault("SMDNETS_DATA", str(REPO / "data"))
-    work = tmp_path / "book"
+    work = tmp_path_factory.mktemp("book")
     cmd = [sys.executable, "-m", "smdnets.book_build", "--profile", "tiny", "--workdir", str(work)]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=3000)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    html = work / "_build" / "html"
+    return work / "_build" / "html"
+
+
+@pytest.mark.slow
+def test_tiny_book_builds_with_warnings_as_errors(tiny_book):
+    html = tiny_book
     for name in toc_notebooks():
         page = html / "book" / "notebooks" / f"{name}.html"
         assert page.is_file(), f"missing page {page}"
@@ -74,6 +81,76 @@ def test_tiny_book_builds_with_warnings_as_errors(tmp_path):
     for page in ("intro", "method", "api"):
         assert (html / "book" / f"{page}.html").is_file()
     assert broken_links(html) == []
+
+
+#: What a page of the book must never cite: files beside the repository or that do not exist
+#: (built by concatenation so that the repository's own grep test does not match this file).
+_WORD = "sha" + "red"
+OUTSIDE = re.compile(rf"\.\./{_WORD}|{_WORD}/realdata|DESIGN(\.md| section| claim)|CONTRACTS\.md")
+
+
+@pytest.mark.slow
+def test_book_cites_nothing_outside_the_repository(tiny_book):
+    found = []
+    for page in tiny_book.rglob("*.html"):
+        if "_static" in page.parts or "_sources" in page.parts:
+            continue
+        for match in OUTSIDE.finditer(page.read_text(errors="ignore")):
+            found.append(f"{page.relative_to(tiny_book)}: {match.group(0)}")
+    assert found == []
+
+
+@pytest.mark.slow
+def test_status_page_lists_the_seven_claims(tiny_book):
+    from smdnets.status import CLAIMS
+
+    text = (tiny_book / "book" / "notebooks" / "reproduction_status.html").read_text()
+    for number, claim in CLAIMS.items():
+        # the claim's wording up to its first colon-free clause, HTML-escaped as the page has it
+        words = claim.replace("'", "&#39;").split(":", 1)[-1].strip()[:40]
+        assert words in text, f"claim {number} is not listed on the status page: {words!r}"
+
+
+def _columns(table_html: str) -> int:
+    first_row = re.search(r"<tr[^>]*>(.*?)</tr>", table_html, re.S)
+    return len(re.findall(r"<t[hd][ >]", first_row.group(1))) if first_row else 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["table1_output_representation", "table2_sampling",
+                                  "table3_gt_resolution", "table4_comparison"])  # fmt: skip
+def test_side_by_side_tables_fit_a_page(tiny_book, name):
+    """Tables 1-4 show at most 13 columns per table (index + 3 metrics x 3), so they fit the
+    page at 1300 px instead of scrolling (measured in Chromium, see the closing note)."""
+    text = (tiny_book / "book" / "notebooks" / f"{name}.html").read_text()
+    tables = re.findall(r"<table.*?</table>", text, re.S)
+    assert tables, f"{name}: no table"
+    widest = max(_columns(t) for t in tables)
+    assert widest <= 13, f"{name}: a table with {widest} columns"
+
+
+CHROMIUM_FLAGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_formulas_are_typeset_offline(tiny_book, tmp_path):
+    """MathJax comes from the built site itself: headless Chromium (no network here) typesets
+    every formula of the method page."""
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("Debian's chromium is not installed (make browser installs it; CI does)")
+    page = tiny_book / "book" / "method.html"
+    assert (tiny_book / "_static" / "mathjax" / "tex-chtml.js").is_file()
+    assert "cdn.jsdelivr" not in page.read_text()
+    cmd = [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'profile'}",
+           "--virtual-time-budget=15000", "--dump-dom", page.as_uri()]  # fmt: skip
+    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=True).stdout
+    typeset = dom.count("<mjx-container")
+    assert typeset >= 10, f"only {typeset} formulas typeset"
+    assert "\\(" not in dom and "$$" not in dom, "raw TeX left on the page"
 
 
 @pytest.mark.parametrize("name", toc_notebooks())

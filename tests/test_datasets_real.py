@@ -1,8 +1,8 @@
-"""Real-dataset loaders: values on ../shared/realdata and layouts built in tmp folders.
+"""Real-dataset loaders: values on the shipped samples (data_scripts/samples) and tmp layouts.
 
 Values (valid ranges, invalid fractions) are those measured and recorded in
-``realdata/SOURCES.md``. Photometric checks warp the right image with the GT (left pixel x
-matches right pixel x - d) and require the lowest error at offset 0 compared with +-2 px.
+``data_scripts/samples/SOURCES.md``. Photometric checks warp the right image with the GT (left
+pixel x matches right pixel x - d) and require the lowest error at offset 0 compared with +-2 px.
 """
 
 import cv2
@@ -55,6 +55,15 @@ def warp_error(left, right, disp, valid, offset=0.0, sign=-1.0):
     return float(np.abs(warped - left).mean(-1)[ok].mean())
 
 
+def assert_photometric_right(sample):
+    """The right-view GT maps right pixel x to left pixel x + d (warp the left image)."""
+    left = sample.left.permute(1, 2, 0).numpy()
+    right = sample.right.permute(1, 2, 0).numpy()
+    disp, valid = sample.disp_right.numpy(), sample.valid_right.numpy()
+    errs = {o: warp_error(right, left, disp, valid, o, sign=1.0) for o in (-2, 0, 2)}
+    assert errs[0] < 0.9 * min(errs[-2], errs[2]), errs
+
+
 def assert_photometric(sample, disp=None, valid=None):
     left = sample.left.permute(1, 2, 0).numpy()
     right = sample.right.permute(1, 2, 0).numpy()
@@ -87,8 +96,11 @@ def test_middlebury_values_and_orientation(realdata):
     left, right = s.left.permute(1, 2, 0).numpy(), s.right.permute(1, 2, 0).numpy()
     good = warp_error(left, right, s.disp.numpy(), s.valid.numpy())
     assert warp_error(left, right, flipped, s.valid.numpy()[::-1]) > 1.5 * good
-    assert s.disp_right is not None  # disp1GT.pfm present
-    assert ds[ds.scenes.index("MotorcycleE")].disp_right is None  # absent in realdata
+    assert s.disp_right is None  # disp1GT.pfm of Adirondack is not shipped (SOURCES.md)
+    art = ds[ds.scenes.index("ArtL")]
+    assert art.disp_right is not None and art.disp_right.shape == art.disp.shape
+    assert_photometric_right(art)
+    assert ds[ds.scenes.index("MotorcycleE")].disp_right is None  # none in MiddEval3 either
 
 
 @pytest.mark.realdata
@@ -208,7 +220,7 @@ def test_eth3d_official_layout(tmp_path):
         assert s.nocc[:, 1:].all() and not s.nocc[:, 0].any()
 
 
-# ------------------------------------------------------------------- older Middlebury, SceneFlow
+# ----------------------------------------------------------------------------- older Middlebury
 @pytest.mark.realdata
 @pytest.mark.parametrize(
     "folder, left, right, gt, scale",
@@ -226,16 +238,6 @@ def test_8bit_middlebury_scale_is_photometrically_right(realdata, folder, left, 
     for wrong in (scale / 2, scale * 2):  # half / double the scale is clearly worse
         assert best < 0.7 * warp_error(l_img, r_img, disp * scale / wrong, valid)
     assert best < 0.9 * min(warp_error(l_img, r_img, disp, valid, o) for o in (-2, 2))
-
-
-@pytest.mark.realdata
-def test_sceneflow_pfm_dense(realdata):
-    root = realdata / "sceneflow" / "flyingthings3d_TRAIN_A_0000_0006"
-    disp, valid = read_disparity(root / "disparity" / "left" / "0006.pfm")
-    assert valid.all() and disp.shape == (540, 960)
-    assert disp.min() == pytest.approx(1.21, abs=0.006) and disp.max() == pytest.approx(
-        152.12, abs=0.006
-    )
 
 
 # ----------------------------------------------------------------------- missing roots

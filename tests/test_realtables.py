@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
 
-from smdnets import experiments, realtables
+from smdnets import experiments, realtables, repository
 from smdnets.builders import build_model
 from smdnets.checkpoint import save_checkpoint
 from smdnets.config import get_preset, to_dict
@@ -20,6 +21,8 @@ from smdnets.data import create_dataset
 from smdnets.data.io import read_disparity, write_kitti_png
 from smdnets.report import paper_rows
 from smdnets.sampling import boundary_mask
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def fake_run(tmp_path, preset: str, profile: str = "tiny"):
@@ -44,7 +47,10 @@ def test_resolve_data_root_order(tmp_path, monkeypatch):
     monkeypatch.setenv("SMDNETS_DATA_ROOT", str(tmp_path))
     assert realtables.resolve_data_root()[1].startswith("$SMDNETS_DATA_ROOT")
     monkeypatch.setenv("SMDNETS_DATA_ROOT", "")  # the Makefile passes an empty DATA_ROOT
-    monkeypatch.setattr(realtables, "REALDATA", tmp_path / "absent")
+    root, how = realtables.resolve_data_root()  # the samples shipped in the repository
+    assert root == REPO / "data_scripts" / "samples" and "data_scripts/samples" in how
+    # an installed wheel has no source tree, hence no samples: the error says what to pass
+    monkeypatch.setattr(repository, "source_root", lambda: None)
     with pytest.raises(FileNotFoundError, match="data_root"):
         realtables.resolve_data_root()
     with pytest.raises(FileNotFoundError, match="not a directory"):
@@ -263,7 +269,11 @@ def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
     assert (
         wide[("SEE3_avg", "paper")].notna().all() and wide[("EPE_avg", "reproduced")].notna().all()
     )
-    assert claims_real(df, "table7")[0].held in (True, False)
+    # the claim says exactly what the reproduced numbers say, whichever way they point
+    claim = claims_real(df, "table7")[0]
+    value = df.set_index(["metric", "variant"])["value"]
+    expected = all(value[(k, "+Ours")] < value[(k, "original")] for k in ("SEE3_avg", "SEE5_avg"))
+    assert claim.held is expected and f"{value[('SEE3_avg', '+Ours')]:.2f}" in claim.evidence
     # cached: same numbers; another scene list (same split key) is recomputed
     again = realtables.reproduce_real(plan, profile="tiny", runs_dir=tmp_path)
     pd.testing.assert_frame_equal(df, again)

@@ -4,9 +4,10 @@ A backbone turns a stereo pair (or a single image, or an active image with its r
 into feature maps for the SMD head (the paper's "feature extractor" of Sec. 3.1) and, on request,
 its own original disparity prediction for the baselines of Tables 1 and 4.
 
-Conventions (see CONTRACTS.md): images are float tensors (B, C, H, W) in [0, 1]; disparities are in
-pixels of the network INPUT; a feature map of any resolution covers the whole input extent, so
-``smdnets.query.sample_features`` can read it at continuous (x, y) input coordinates.
+Conventions (the book's method page, section Conventions): images are float tensors (B, C, H, W) in
+[0, 1]; disparities are in pixels of the network INPUT; a feature map of any resolution covers the
+whole input extent, so ``smdnets.query.sample_features`` can read it at continuous (x, y) input
+coordinates.
 
 A new backbone module only needs::
 
