@@ -25,10 +25,10 @@ $(STAMP): pyproject.toml $(CONSTRAINTS)
 BOOK_ENV := SMDNETS_PROFILE=$(PROFILE) SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(if $(DATA_ROOT),$(DATA_ROOT),$(CURDIR)/data)
 
 notebooks: $(STAMP)
-	$(BOOK_ENV) $(PY) -m smdnets.book_build --profile $(PROFILE) --execute-only
+	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build --profile $(PROFILE) --execute-only
 
 book: $(STAMP)
-	$(BOOK_ENV) $(PY) -m smdnets.book_build --profile $(PROFILE)
+	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build --profile $(PROFILE)
 
 # nbval runs every notebook in the tiny profile; the stores are pinned to absolute paths because
 # notebooks execute in notebooks/. One thread per process: the suite runs on 2 shared cores.
@@ -45,11 +45,11 @@ browser:
 	  >/dev/null) || echo "chromium could not be installed: the offline-rendering test will skip"
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check smdnets tests data_scripts benchmarks
-	$(VENV)/bin/ruff format --check smdnets tests data_scripts benchmarks
+	$(VENV)/bin/ruff check smdnets tests data_scripts
+	$(VENV)/bin/ruff format --check smdnets tests data_scripts
 
 format: $(STAMP)
-	$(VENV)/bin/ruff format smdnets tests data_scripts benchmarks
+	$(VENV)/bin/ruff format smdnets tests data_scripts
 
 bench: $(STAMP)
 	$(PY) -m smdnets bench --quick

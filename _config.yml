@@ -17,7 +17,7 @@ exclude_patterns:
   - tests
   - README.md
 execute:
-  # Notebooks are executed by papermill (smdnets.book_build) before the build; the book renders
+  # Notebooks are executed by papermill (smdnets.paper.book_build) before the build; the book renders
   # those executed copies as they are and never re-executes or caches them itself.
   execute_notebooks: "off"
 parse:

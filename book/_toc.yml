@@ -1,6 +1,6 @@
 # Table of contents of the companion book (Jupyter Book 1.x, built from the repository root).
 # Pages under book/notebooks/ are the notebooks of notebooks/, executed by papermill in the
-# chosen profile by `python -m smdnets.book_build` (what `make book` runs).
+# chosen profile by `python -m smdnets.paper.book_build` (what `make book` runs).
 format: jb-book
 root: book/intro
 parts:

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import torch
 
-from smdnets import experiments
-from smdnets.checkpoint import load_checkpoint, save_checkpoint
-from smdnets.config import to_dict
-from smdnets.predict import DEFAULT_CHECKPOINT
+from smdnets.engine import experiments
+from smdnets.engine.checkpoint import load_checkpoint, save_checkpoint
+from smdnets.engine.config import to_dict
+from smdnets.engine.predict import DEFAULT_CHECKPOINT
 
 WEIGHTS = Path(__file__).resolve().parents[1] / "smdnets" / "resources" / "weights"
 

@@ -1,8 +1,8 @@
 """Command line: ``smdnets train | evaluate | predict | bench`` (also ``python -m smdnets``).
 
-Thin over :mod:`smdnets.experiments`, :mod:`smdnets.model` and :mod:`smdnets.bench`. Errors are
-printed as one line naming the problem and the exit status is non-zero; ``--debug`` shows the
-traceback instead.
+Thin over :mod:`smdnets.engine.experiments`, :mod:`smdnets.model` and :mod:`smdnets.bench.runner`.
+Errors are printed as one line naming the problem and the exit status is non-zero; ``--debug`` shows
+the traceback instead.
 """
 
 from __future__ import annotations

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from smdnets import ablation, experiments, report, tables
-from smdnets.config import config_hash, get_preset
+from smdnets.engine import experiments
+from smdnets.engine.config import config_hash, get_preset
+from smdnets.paper import ablation, report, tables
 
 
 def test_ablation_default_is_the_table2_rho10_run():

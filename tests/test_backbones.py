@@ -182,7 +182,7 @@ def test_bad_configuration() -> None:
 
 @pytest.mark.parametrize("name", NAMES)
 def test_tiny_forward_backward_is_fast(name: str) -> None:
-    # The figure is reported by benchmarks/bench_backbones.py; this only catches blow-ups.
+    # The figure is reported by smdnets/bench/backbones.py; this only catches blow-ups.
     net = _make(name).train()
     left, right = _inputs(net, b=1)
     _head_like_loss(net(left, right, original=True)).backward()  # warm-up

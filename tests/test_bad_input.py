@@ -25,14 +25,19 @@ import numpy as np
 import pytest
 import torch
 
-from smdnets import config as C
 from smdnets import metrics, postprocess, query, sampling
 from smdnets.backbones import create_backbone, list_backbones
-from smdnets.checkpoint import CheckpointError, load_checkpoint, load_model_state, save_checkpoint
 from smdnets.cli import main as cli_main
 from smdnets.data import check_pair, create_dataset, read_disparity, read_image, write_pfm
 from smdnets.data.kitti import KITTI
 from smdnets.data.middlebury import Middlebury
+from smdnets.engine import config as C
+from smdnets.engine.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_model_state,
+    save_checkpoint,
+)
 from smdnets.head import SMDHead
 from smdnets.model import SMDNet
 
@@ -76,7 +81,7 @@ def ckpt_dir(tmp_path_factory):
     """A checkpoint of the tiny U-Net bimodal preset, and a left/right PNG pair of 64x64."""
     d = tmp_path_factory.mktemp("ckpt")
     cfg = C.get_preset("unet-bimodal-random", "tiny")
-    from smdnets.builders import build_model
+    from smdnets.engine.builders import build_model
 
     torch.manual_seed(0)
     save_checkpoint(d / "checkpoint.pt", {"model": build_model(cfg).state_dict(),
@@ -617,7 +622,7 @@ def test_checkpoint_of_another_output_type(ckpt_dir):
 
 
 def test_weights_into_a_model_of_another_output_type(ckpt_dir):
-    from smdnets.builders import build_model
+    from smdnets.engine.builders import build_model
 
     state = load_checkpoint(ckpt_dir / "checkpoint.pt")["model"]
     unimodal = build_model(C.get_preset("unet-unimodal-random", "tiny"))
@@ -626,7 +631,7 @@ def test_weights_into_a_model_of_another_output_type(ckpt_dir):
 
 
 def test_weights_into_another_backbone(ckpt_dir):
-    from smdnets.builders import build_model
+    from smdnets.engine.builders import build_model
 
     state = load_checkpoint(ckpt_dir / "checkpoint.pt")["model"]
     psm = build_model(C.get_preset("psm-bimodal-random", "tiny"))

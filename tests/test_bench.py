@@ -5,8 +5,8 @@ import json
 import pandas as pd
 import pytest
 
-from smdnets.bench import BENCHMARKS, interleave, run_benchmarks, summarize, time_calls
-from smdnets.bench_model import ConvCatReference
+from smdnets.bench.model import ConvCatReference
+from smdnets.bench.runner import BENCHMARKS, interleave, run_benchmarks, summarize, time_calls
 
 
 def test_head_benchmark_writes_csv_with_expected_columns(tmp_path):

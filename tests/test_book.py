@@ -11,7 +11,7 @@ from urllib.parse import unquote, urlparse
 
 import pytest
 
-from smdnets.book_build import toc_notebooks
+from smdnets.paper.book_build import toc_notebooks
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -60,7 +60,15 @@ def tiny_book(tmp_path_factory) -> Path:
     env.setdefault("SMDNETS_RUNS", str(REPO / "runs"))
     env.setdefault("SMDNETS_DATA", str(REPO / "data"))
     work = tmp_path_factory.mktemp("book")
-    cmd = [sys.executable, "-m", "smdnets.book_build", "--profile", "tiny", "--workdir", str(work)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "smdnets.paper.book_build",
+        "--profile",
+        "tiny",
+        "--workdir",
+        str(work),
+    ]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=3000)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return work / "_build" / "html"
@@ -102,7 +110,7 @@ def test_book_cites_nothing_outside_the_repository(tiny_book):
 
 @pytest.mark.slow
 def test_status_page_lists_the_seven_claims(tiny_book):
-    from smdnets.status import CLAIMS
+    from smdnets.paper.status import CLAIMS
 
     text = (tiny_book / "book" / "notebooks" / "reproduction_status.html").read_text()
     for number, claim in CLAIMS.items():

@@ -7,8 +7,8 @@ import sys
 import pytest
 import torch
 
-from smdnets import checkpoint as ck
-from smdnets.config import (
+from smdnets.engine import checkpoint as ck
+from smdnets.engine.config import (
     KITTI_FT,
     PRESETS,
     PROFILES,
@@ -139,7 +139,7 @@ def test_parse_set_coerces_types():
 def test_config_hash_is_stable_across_processes():
     cfg = get_preset("psm-bimodal-dda10", "cpu")
     code = (
-        "from smdnets.config import get_preset, config_hash;"
+        "from smdnets.engine.config import get_preset, config_hash;"
         "print(config_hash(get_preset('psm-bimodal-dda10', 'cpu')))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

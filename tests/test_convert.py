@@ -1,4 +1,4 @@
-"""Tests of the official-checkpoint converter (smdnets.convert).
+"""Tests of the official-checkpoint converter (smdnets.engine.convert).
 
 The official layout below is written from the official code (github.com/fabiotosi92/SMD-Nets:
 lib/backbone/PSMNet/submodule.py + stackhourglass.py, lib/model/Regressor.py, SMDHead.py), NOT
@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from smdnets import mixture
-from smdnets.convert import (
+from smdnets.engine.convert import (
     inspect_official,
     load_official_checkpoint,
     main,
@@ -121,7 +121,7 @@ def sd256() -> OrderedDict:
 
 def converted_model(sd, **kw):
     """Our model built like load_official_checkpoint, ``sd`` converted and loaded strictly."""
-    from smdnets.convert import _build, _resolve
+    from smdnets.engine.convert import _build, _resolve
 
     arch = _resolve(inspect_official(sd), kw.get("max_disp"), kw.get("output"))
     state = official_to_smdnet(sd, **kw)
@@ -321,7 +321,7 @@ def test_load_official_checkpoint_and_cli(tmp_path, sd256):
 
     out = tmp_path / "converted.pt"
     assert main([str(src), str(out)]) == 0
-    from smdnets.predict import load_model_from_checkpoint
+    from smdnets.engine.predict import load_model_from_checkpoint
 
     loaded, config = load_model_from_checkpoint(out)
     assert (config.model.backbone, config.model.output, config.model.max_disp) == (
@@ -338,7 +338,7 @@ def test_cli_module_entry(tmp_path):
     torch.save({"state_dict": official_state(64, 2)}, src)
     out = tmp_path / "out.pt"
     res = subprocess.run(
-        [sys.executable, "-m", "smdnets.convert", str(src), str(out)],
+        [sys.executable, "-m", "smdnets.engine.convert", str(src), str(out)],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr

@@ -9,14 +9,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from smdnets import checkpoint as ck
+from smdnets.engine import checkpoint as ck
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "psm-bimodal-dda10"  # has BatchNorm: checks the global-batch statistics across ranks
 
 
 def _args(run_dir, data_root):
-    return ["-m", "smdnets.train", "--preset", PRESET, "--profile", "tiny", "--run-dir",
+    return ["-m", "smdnets.engine.train", "--preset", PRESET, "--profile", "tiny", "--run-dir",
             str(run_dir), "--no-progress", "--set", f"data.root={data_root}", "optim.steps=4",
             "optim.batch_size=2", "optim.log_every=1", "optim.ckpt_every=2",
             "optim.milestones=3"]  # fmt: skip

@@ -1,4 +1,4 @@
-"""The documented CUDA settings (``smdnets.train.configure_cuda``) and run-to-run agreement.
+"""The documented CUDA settings (``smdnets.engine.train.configure_cuda``) and run-to-run agreement.
 
 CPU determinism (bit for bit, across processes and after kills) is tested in test_train.py and
 test_faults.py. On CUDA the deterministic mode cannot be bitwise (grid_sample / trilinear
@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from smdnets import checkpoint as ck
-from smdnets.config import get_preset, override
-from smdnets.train import DETERMINISTIC_ENV, configure_cuda, fit
+from smdnets.engine import checkpoint as ck
+from smdnets.engine.config import get_preset, override
+from smdnets.engine.train import DETERMINISTIC_ENV, configure_cuda, fit
 
 #: Run-to-run tolerance of two deterministic-mode CUDA trainings (tiny profile, 30 steps):
 #: relative L2 difference of all weights, and of the final logged loss.

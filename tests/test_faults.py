@@ -3,10 +3,10 @@ unwritable run stores, and determinism across processes (issue 8, "Faults" and "
 
 Everything runs on CPU in the ``tiny`` profile with a short schedule (STEPS steps) on one
 pre-generated synthetic benchmark. The module-scoped ``store`` fixture starts three
-``smdnets.experiments.run`` processes AT ONCE: two on the same run store (A: one must train, the
-other wait and reuse) and one on a fresh store (B: the same seed must give exactly the same
-metrics in another process). While they run it keeps reading ``metrics.json`` and
-``per_image.csv`` to catch half-written files.
+``smdnets.engine.experiments.run`` processes AT ONCE: two on the same run store (A: one must train,
+the other wait and reuse) and one on a fresh store (B: the same seed must give exactly the same
+metrics in another process). While they run it keeps reading ``metrics.json`` and ``per_image.csv``
+to catch half-written files.
 
 Wall-clock times live in timings.json, apart from the results, so metrics.json and
 per_image.csv of identical runs compare equal as they are.
@@ -35,8 +35,8 @@ import pandas as pd
 import pytest
 import torch
 
-from smdnets import checkpoint as ck
-from smdnets import experiments
+from smdnets.engine import checkpoint as ck
+from smdnets.engine import experiments
 
 pytestmark = pytest.mark.slow
 
@@ -48,7 +48,7 @@ SEED = int(os.environ.get("SMDNETS_FAULT_SEED", random.randrange(1_000_000)))
 
 RUN_SCRIPT = """
 import json, sys
-from smdnets import experiments
+from smdnets.engine import experiments
 r = experiments.run(sys.argv[1], "tiny", overrides=json.loads(sys.argv[2]), runs_dir=sys.argv[3],
                     progress=False)
 print(json.dumps({"dir": str(r.dir)}))
@@ -99,7 +99,7 @@ def run_proc(store: Path, data_root: str) -> subprocess.Popen:
 def train_proc(run_dir: Path, data_root: str, stderr) -> subprocess.Popen:
     sets = [f"{k}={','.join(map(str, v)) if isinstance(v, list) else v}"
             for k, v in overrides(data_root).items()]  # fmt: skip
-    cmd = [sys.executable, "-m", "smdnets.train", "--preset", PRESET, "--profile", "tiny",
+    cmd = [sys.executable, "-m", "smdnets.engine.train", "--preset", PRESET, "--profile", "tiny",
            "--run-dir", str(run_dir), "--no-progress", "--set", *sets]  # fmt: skip
     # stderr to a file, not a pipe: a full pipe would block the trainer and stall the test
     return subprocess.Popen(cmd, env=env(), stdout=subprocess.DEVNULL, stderr=stderr)
@@ -141,7 +141,7 @@ def assert_same_weights(a: Path, b: Path) -> None:
 
 def n_test_images(data_root: str) -> int:
     cfg = config(data_root)
-    from smdnets.builders import build_dataset
+    from smdnets.engine.builders import build_dataset
 
     return min(len(build_dataset(cfg, cfg.data.test_split, train=False)), cfg.eval.max_images)
 
@@ -329,7 +329,7 @@ def test_checkpoint_write_interrupted_mid_file_keeps_the_previous_one(tmp_path, 
 
 KILL_SCRIPT = """
 import sys, torch
-from smdnets.checkpoint import save_checkpoint
+from smdnets.engine.checkpoint import save_checkpoint
 save_checkpoint(sys.argv[1], {"step": 1, "w": torch.arange(10.0)})
 print("saved", flush=True)
 save_checkpoint(sys.argv[1], {"step": 2, "w": torch.ones(48 * 2**20)})  # 192 MB
@@ -360,7 +360,7 @@ def test_sigkill_during_a_large_checkpoint_write_keeps_the_previous_one(tmp_path
 def test_disk_full_during_training_names_the_problem_and_resumes(
     tmp_path, data_root, monkeypatch, one_thread
 ):
-    from smdnets.train import fit
+    from smdnets.engine.train import fit
 
     cfg = config(data_root)
     calls = []

@@ -1,5 +1,5 @@
-"""Figure helpers (smdnets.figures): Fig. 3 maps, Fig. 5 scales / zooms / memory, Figs. 1 and 7
-point clouds. Untrained tiny models stand in for trained runs (a checkpoint of their initial
+"""Figure helpers (smdnets.paper.figures): Fig. 3 maps, Fig. 5 scales / zooms / memory, Figs. 1 and
+7 point clouds. Untrained tiny models stand in for trained runs (a checkpoint of their initial
 weights is written into a temporary run directory), so nothing here trains."""
 
 from __future__ import annotations
@@ -13,12 +13,13 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from smdnets import experiments, figures  # noqa: E402
-from smdnets.builders import build_model  # noqa: E402
-from smdnets.checkpoint import save_checkpoint  # noqa: E402
-from smdnets.config import get_preset, to_dict  # noqa: E402
 from smdnets.data.sample import StereoSample  # noqa: E402
-from smdnets.report import claim_constant_memory  # noqa: E402
+from smdnets.engine import experiments  # noqa: E402
+from smdnets.engine.builders import build_model  # noqa: E402
+from smdnets.engine.checkpoint import save_checkpoint  # noqa: E402
+from smdnets.engine.config import get_preset, to_dict  # noqa: E402
+from smdnets.paper import figures  # noqa: E402
+from smdnets.paper.report import claim_constant_memory  # noqa: E402
 
 
 def fake_run(tmp_path, preset: str, seed: int = 0):
@@ -56,7 +57,7 @@ def psm(tmp_path_factory):
 
 
 def test_presets_are_the_papers_rows():
-    from smdnets.config import PRESETS
+    from smdnets.engine.config import PRESETS
 
     used = [figures.FIG3_PRESET, *figures.FIG5_PRESETS.values()]
     used += [p for task in figures.CLOUD_PRESETS.values() for p in task.values()]

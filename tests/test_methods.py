@@ -6,10 +6,10 @@ import math
 import pytest
 import torch
 
-from smdnets.builders import build_dataset, build_loss, build_model
-from smdnets.config import get_preset, override
 from smdnets.data import collate
-from smdnets.evaluate import evaluate
+from smdnets.engine.builders import build_dataset, build_loss, build_model
+from smdnets.engine.config import get_preset, override
+from smdnets.engine.evaluate import evaluate
 
 METHODS = {  # preset -> how evaluate reads it
     "psm-bimodal-dda10": ("smd", "none"),  # Ours

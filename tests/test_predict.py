@@ -8,8 +8,8 @@ import pytest
 
 from smdnets.cli import main
 from smdnets.data.io import read_disparity
+from smdnets.engine.predict import load_model_from_checkpoint, shipped_checkpoint
 from smdnets.pointcloud import read_ply
-from smdnets.predict import load_model_from_checkpoint, shipped_checkpoint
 
 
 @pytest.fixture(scope="module")

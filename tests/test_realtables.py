@@ -1,4 +1,4 @@
-"""Real-data tables (smdnets.realtables): data roots, the KITTI split / preparation / sparse
+"""Real-data tables (smdnets.paper.realtables): data roots, the KITTI split / preparation / sparse
 edges, the Middlebury set-up, the plans' rows, the KITTI submission writer, and (slow) the
 tiny end-to-end Tables 5 and 7 on the real samples."""
 
@@ -13,13 +13,14 @@ import pandas as pd
 import pytest
 import torch
 
-from smdnets import experiments, realtables, repository
-from smdnets.builders import build_model
-from smdnets.checkpoint import save_checkpoint
-from smdnets.config import get_preset, to_dict
 from smdnets.data import create_dataset
 from smdnets.data.io import read_disparity, write_kitti_png
-from smdnets.report import paper_rows
+from smdnets.engine import experiments
+from smdnets.engine.builders import build_model
+from smdnets.engine.checkpoint import save_checkpoint
+from smdnets.engine.config import get_preset, to_dict
+from smdnets.paper import realtables, repository
+from smdnets.paper.report import paper_rows
 from smdnets.sampling import boundary_mask
 
 REPO = Path(__file__).resolve().parents[1]
@@ -252,7 +253,7 @@ def test_submission_d1_is_zero_for_the_gt(realdata, tmp_path):
 
 @pytest.mark.slow
 def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
-    from smdnets.report import claims_real, side_by_side
+    from smdnets.paper.report import claims_real, side_by_side
 
     monkeypatch.setenv("SMDNETS_DATA", str(tmp_path / "data"))
     common = {"optim.steps": 2, "optim.ckpt_every": 2, "optim.milestones": (1,)}

@@ -3,7 +3,7 @@
 import pandas as pd
 import pytest
 
-from smdnets import report
+from smdnets.paper import report
 
 
 def test_reported_has_every_row():

@@ -3,7 +3,7 @@
 import pandas as pd
 import pytest
 
-from smdnets import report, status, tables
+from smdnets.paper import report, status, tables
 
 
 def test_claims_for_dispatches_and_rejects_unknown():

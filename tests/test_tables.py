@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from smdnets import qualitative, report, tables
+from smdnets.paper import qualitative, report, tables
 
 
 def _fake_results(table: str, n_images: int = 4) -> pd.DataFrame:

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from smdnets.config import resolve_profile
-from smdnets.toy import (
+from smdnets.engine.config import resolve_profile
+from smdnets.paper.toy import (
     TOY_PROFILES,
     ToyStep,
     bleeding_table,

@@ -11,12 +11,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from smdnets import checkpoint as ck
-from smdnets import train as train_mod
-from smdnets.builders import build_dataset, build_loss, build_model
-from smdnets.config import get_preset, override
 from smdnets.data import collate
-from smdnets.train import ResumableSampler, fit
+from smdnets.engine import checkpoint as ck
+from smdnets.engine import train as train_mod
+from smdnets.engine.builders import build_dataset, build_loss, build_model
+from smdnets.engine.config import get_preset, override
+from smdnets.engine.train import ResumableSampler, fit
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "psm-bimodal-dda10"  # the paper's model (tiny width); other presets: test_objectives
@@ -150,7 +150,7 @@ def test_interrupted_checkpoint_write_resumes_from_the_previous_one(
 
 
 def _train_cmd(run_dir, data_root, steps):
-    return [sys.executable, "-m", "smdnets.train", "--preset", PRESET, "--profile", "tiny",
+    return [sys.executable, "-m", "smdnets.engine.train", "--preset", PRESET, "--profile", "tiny",
             "--run-dir", str(run_dir), "--no-progress", "--set", f"data.root={data_root}",
             f"optim.steps={steps}", "optim.ckpt_every=2", "optim.log_every=1",
             "optim.milestones=4"]  # fmt: skip

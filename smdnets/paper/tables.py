@@ -1,14 +1,14 @@
 """Which runs make which row of the paper's tables, and the reproduced tables themselves.
 
-Each table of the paper is a list of :class:`Row`: the paper's keys (split, task, backbone,
-variant, exactly as in ``reported.csv``) and how to get the number: a preset (trained once per
-profile and seed through :mod:`smdnets.experiments`) and an evaluation of it (split,
-post-processing, output grid). Rows share runs as the paper's tables do: Table 1's PSM bimodal
-row is Table 2's "random" row, Table 2's rho = 10 row is Table 3's 4K/4K row and Table 4's
-"+Ours", and BF and SM are post-processing of the ``original`` run. :func:`reproduce` returns a
-long frame in the layout of :func:`smdnets.report.load_reported`, ready for
-:func:`smdnets.report.side_by_side` and the claim checks. One ablation variant beside its
-closest row is :mod:`smdnets.ablation`; the status of every claim is :mod:`smdnets.status`.
+Each table of the paper is a list of :class:`Row`: the paper's keys (split, task, backbone, variant,
+exactly as in ``reported.csv``) and how to get the number: a preset (trained once per profile and
+seed through :mod:`smdnets.engine.experiments`) and an evaluation of it (split, post-processing,
+output grid). Rows share runs as the paper's tables do: Table 1's PSM bimodal row is Table 2's
+"random" row, Table 2's rho = 10 row is Table 3's 4K/4K row and Table 4's "+Ours", and BF and SM are
+post-processing of the ``original`` run. :func:`reproduce` returns a long frame in the layout of
+:func:`smdnets.paper.report.load_reported`, ready for :func:`smdnets.paper.report.side_by_side` and
+the claim checks. One ablation variant beside its closest row is :mod:`smdnets.paper.ablation`; the
+status of every claim is :mod:`smdnets.paper.status`.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from . import experiments
-from .config import config_hash
-from .report import TABLES
+from smdnets.engine import experiments
+from smdnets.engine.config import config_hash
+from smdnets.paper.report import TABLES
 
 METRICS = ["SEE3_avg", "SEE3_s1", "SEE3_s2", "SEE5_avg", "SEE5_s1", "SEE5_s2", "EPE_avg", "EPE_s3"]
 METRICS_TABLE4 = METRICS[:-1] + ["EPE_s1", "EPE_s2", "EPE_s3"]
@@ -233,7 +233,7 @@ def plot_comparison(results: pd.DataFrame, table: str, *, metric: str = "SEE3_av
     """Grouped bars of one metric: reproduced (with seed spread) beside the paper's value."""
     import matplotlib.pyplot as plt
 
-    from .report import paper_rows
+    from smdnets.paper.report import paper_rows
 
     sel = results[results["metric"] == metric].reset_index(drop=True)
     paper = paper_rows(table)
@@ -302,7 +302,7 @@ def prefetch(
         first.setdefault(config_hash(config, scope="train"), job)
     ordered = list(first.values()) + [j for j in jobs if j not in first.values()]
     # generate each synthetic benchmark once, here, rather than racing in several workers
-    from .builders import build_dataset, data_root
+    from smdnets.engine.builders import build_dataset, data_root
 
     roots = {}
     for job in first.values():
@@ -347,7 +347,7 @@ def table_metrics(table: str) -> list[str]:
 
 def data_description(table: str, *, profile: str, results: pd.DataFrame | None = None) -> str:
     """Which data made a reproduced table: dataset, root folder, test split and pairs."""
-    from .builders import data_root
+    from smdnets.engine.builders import data_root
 
     seen: dict[tuple, set] = {}
     for row in rows(table):
@@ -393,7 +393,7 @@ def describe(results: pd.DataFrame, table: str, *, profile: str, seeds) -> str:
 
 def resolution_note(table: str, *, profile: str) -> str:
     """Markdown: which grids of this profile the paper's resolution labels stand for."""
-    from .builders import build_dataset
+    from smdnets.engine.builders import build_dataset
 
     config = experiments.resolve(rows(table)[0].preset, profile)
     sample = build_dataset(config, config.data.test_split)[0]

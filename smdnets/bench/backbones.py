@@ -1,8 +1,8 @@
 """Parameter counts and CPU forward times of every registered backbone (full and tiny widths).
 
-Usage::
+Run as ``smdnets bench --only backbones`` (:func:`bench_backbones`) or on its own::
 
-    .venv/bin/python benchmarks/bench_backbones.py [--repeats 3] [--threads 2] [--quick]
+    python -m smdnets.bench.backbones [--repeats 3] [--threads 2] [--quick]
         [--full-size 256x512] [--tiny-size 64x128] [--out bench_results/backbones.csv]
 
 For each backbone and width it reports the parameter count, the median (and min) over ``repeats``
@@ -24,15 +24,13 @@ import argparse
 import csv
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
+import pandas as pd
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from smdnets.backbones import count_parameters, create_backbone, list_backbones  # noqa: E402
+from smdnets.backbones import count_parameters, create_backbone, list_backbones
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -97,6 +95,24 @@ def bench_one(name: str, width: str, size: tuple[int, int], repeats: int, max_di
 
         row["fwd_bwd_median_s"], row["fwd_bwd_min_s"], row["fwd_bwd_cpu_s"] = _time(step, repeats)
     return row
+
+
+def bench_backbones(ctx) -> tuple[pd.DataFrame, list[str]]:
+    """``smdnets bench`` entry: every registered backbone, tiny width (quick) or both widths."""
+    repeats = ctx.pick(3, 2, smoke=1)
+    widths = ("tiny",) if ctx.quick else ("full", "tiny")
+    sizes = {"full": (256, 512), "tiny": ctx.pick((64, 128), (64, 128), smoke=(32, 64))}
+    rows = [
+        bench_one(name, width, sizes[width], repeats, ctx.pick(192, 192, smoke=32))
+        for name in list_backbones()
+        for width in widths
+    ]
+    notes = [
+        f"median of {repeats} runs after 1 warm-up, {ctx.threads} threads, random 1x3xHxW inputs",
+        "fwd: eval forward (features only); fwd_orig: with the backbone's own disparity; "
+        "fwd_bwd: training forward + backward (tiny width)",
+    ]
+    return pd.DataFrame(rows), notes
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

@@ -211,7 +211,7 @@ def _flat(config: Any) -> dict[str, Any]:
     if config is None:
         return {}
     if not isinstance(config, dict):
-        from smdnets.config import to_dict
+        from smdnets.engine.config import to_dict
 
         config = to_dict(config)
     out = {}

@@ -1,8 +1,8 @@
 """Benchmarks of the model: SMD head throughput (with its Conv1d reference formulation),
 training cost vs GT resolution, and end-to-end training and inference per backbone.
 
-Part of ``smdnets bench`` (runner: :mod:`smdnets.bench`; shared helpers:
-:mod:`smdnets.bench_common`).
+Part of ``smdnets bench`` (runner: :mod:`smdnets.bench.runner`; shared helpers:
+:mod:`smdnets.bench.common`).
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import pandas as pd
 import torch
 from torch import nn
 
-from smdnets.bench import interleave
-from smdnets.bench_common import _CPU_HIDDEN, _PAPER_HIDDEN, _med, _scratch
-from smdnets.bench_data import _hand_step, bench_config
+from smdnets.bench.common import _CPU_HIDDEN, _PAPER_HIDDEN, _med, _scratch
+from smdnets.bench.data import _hand_step, bench_config
+from smdnets.bench.runner import interleave
 
 # =============================================================================================
 # 1. head
@@ -193,7 +193,7 @@ def _train_gt_rows(left, right, gts, in_size, n, hidden, repeats) -> list[dict]:
 
 def bench_train_gt(ctx):
     """One training step (DDA sampling + forward + backward + NLL) with GT at x1 and x4."""
-    from smdnets.builders import gt_at_input
+    from smdnets.engine.builders import gt_at_input
 
     in_size = ctx.pick((128, 256), (64, 128), (32, 64))
     configs = ctx.pick([(2048, _CPU_HIDDEN), (50_000, _PAPER_HIDDEN)], [(2048, _CPU_HIDDEN)],
@@ -223,12 +223,12 @@ def bench_train_gt(ctx):
 
 def _e2e_row(ctx, config, run_dir, warm: int, steps: int, reps: int) -> dict:
     """Training it/s (fit, else a hand loop) and inference ms of one preset/profile."""
-    from smdnets.builders import build_dataset, build_model
     from smdnets.data import collate
+    from smdnets.engine.builders import build_dataset, build_model
 
     row: dict = {}
     try:
-        from smdnets.train import fit
+        from smdnets.engine.train import fit
 
         fit(config, run_dir, progress=False, max_steps=warm)
         summary = fit(config, run_dir, progress=False, max_steps=warm + steps)
@@ -266,7 +266,7 @@ def _e2e_row(ctx, config, run_dir, warm: int, steps: int, reps: int) -> dict:
 
 
 def bench_e2e(ctx):
-    """Training iterations/s per backbone and profile (smdnets.train.fit), inference ms/pair."""
+    """Training iterations/s per backbone and profile (``engine.train.fit``), inference ms/pair."""
     backbones = {"unet": "unet-bimodal-random", "psm": "psm-bimodal-dda10",
                  "hsm": "hsm-bimodal-dda10"}  # fmt: skip
     profiles = ctx.pick(("tiny", "cpu"), ("tiny", "cpu"), ("tiny",))
@@ -289,7 +289,7 @@ def bench_e2e(ctx):
                 row.update(via=f"error: {type(exc).__name__}: {str(exc)[:120]}")
             rows.append(row)
     notes = [
-        f"training: smdnets.train.fit(max_steps) on per-run synthetic data of the profile "
+        f"training: smdnets.engine.train.fit(max_steps) on per-run synthetic data of the profile "
         f"(8 training pairs), {warm} warm-up step(s) in a first call, then {steps} timed steps "
         "in a resumed call (its steps_per_second; data loading with num_workers=0 included); "
         "a hand loop over the builders is used if fit fails (column via).",

@@ -2,15 +2,15 @@
 Figs. 1 / 7 (point clouds and flying pixels).
 
 The notebooks only orchestrate; everything they compute lives here, with tests
-(``tests/test_figures.py``). Runs come from the run store (:mod:`smdnets.experiments`), so the
-figure notebooks reuse the weights the table notebooks trained:
+(``tests/test_figures.py``). Runs come from the run store (:mod:`smdnets.engine.experiments`), so
+the figure notebooks reuse the weights the table notebooks trained:
 
 - Fig. 3: :func:`output_maps` of ``psm-bimodal-dda10`` on one test pair, at the GT resolution.
 - Fig. 5: :func:`multires_predictions` of one input at increasing output scales (Eq. 6 at any
-  continuous location), :func:`zoom_panels` for the side-by-side zoom levels against the
-  original PSM nearest-upsampled, and :func:`measure_memory`: the peak memory of one
-  prediction per output scale, each in a FRESH process through :func:`smdnets.bench.run_child`
-  and :class:`smdnets.bench.PeakRSS` (the ``smdnets bench`` machinery). The table is written to
+  continuous location), :func:`zoom_panels` for the side-by-side zoom levels against the original
+  PSM nearest-upsampled, and :func:`measure_memory`: the peak memory of one prediction per output
+  scale, each in a FRESH process through :func:`smdnets.engine.measure.run_child` and
+  :class:`smdnets.engine.measure.PeakRSS` (the ``smdnets bench`` machinery). The table is written to
   :func:`fig5_memory_path` = ``<runs_dir>/fig5_memory_<profile>.csv``.
 - Figs. 1 / 7: :func:`cloud_comparison` back-projects the GT-resolution predictions of the
   original backbone and of SMD to 3D points (:mod:`smdnets.pointcloud`), counts flying pixels,
@@ -33,9 +33,9 @@ import numpy as np
 import pandas as pd
 import torch
 
-from . import experiments
-from .bench import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child, write_csv
-from .evaluate import predict_sample, resize_nearest
+from smdnets.engine import experiments
+from smdnets.engine.evaluate import predict_sample, resize_nearest
+from smdnets.engine.measure import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child, write_csv
 
 __all__ = [
     "CLOUD_PRESETS",
@@ -107,7 +107,7 @@ def load_runs(
 
 def test_pair(run: experiments.Run, index: int = 0, split: str | None = None):
     """Test pair ``index`` of a run's dataset (default: its test split), a StereoSample."""
-    from .builders import build_dataset
+    from smdnets.engine.builders import build_dataset
 
     data = build_dataset(run.config, split)
     if not 0 <= index < len(data):
@@ -116,7 +116,7 @@ def test_pair(run: experiments.Run, index: int = 0, split: str | None = None):
 
 
 def method_of(run: experiments.Run) -> tuple[str, str]:
-    """(method, postprocess) of :func:`smdnets.evaluate.predict_sample` for a run's config."""
+    """(method, postprocess) of :func:`~smdnets.engine.evaluate.predict_sample` for a config."""
     cfg = run.config
     method = "smd" if cfg.model.method == "smd" else "original"
     return method, cfg.eval.postprocess if method == "original" else "none"
@@ -180,7 +180,7 @@ def output_maps(model, sample, *, out_size=None, chunk: int | None = None) -> di
 
 def plot_fig3(sample, maps: dict[str, np.ndarray], *, title: str = ""):
     """Fig. 3 panels: left image, GT, mu1, mu2, pi, 1 - pi, entropy and the estimate d."""
-    from .plotting import show_maps
+    from smdnets.plotting import show_maps
 
     gt = sample.disp.numpy().astype(np.float64).copy()
     gt[~sample.valid.numpy()] = np.nan
@@ -222,7 +222,7 @@ def map_statistics(maps: dict[str, np.ndarray], sample, *, band: int = 3) -> pd.
         entropy (nats), mean mode separation ``|mu1 - mu2|`` (input px), the share of pixels whose
         estimate is mu1, and the EPE of the estimate (input px).
     """
-    from .sampling import boundary_mask, dilate
+    from smdnets.sampling import boundary_mask, dilate
 
     valid = sample.valid.numpy()
     near = dilate(boundary_mask(sample.disp, valid=sample.valid), band).numpy() & valid
@@ -297,7 +297,7 @@ def zoom_center(
         window: side of the region in input px (default: a quarter of the input height).
         threshold: disparity jump (input px) that marks a boundary.
     """
-    from .sampling import boundary_mask
+    from smdnets.sampling import boundary_mask
 
     h, w = sample.left.shape[-2:]
     window = int(window or max(4, h // 4))
@@ -313,7 +313,7 @@ def zoom_center(
 
 def _window(arr: np.ndarray, center, size_in: float, scale: float) -> np.ndarray:
     """Square crop of ``size_in`` input px around ``center`` (input px) of a map at ``scale``."""
-    from .plotting import zoom
+    from smdnets.plotting import zoom
 
     return zoom(arr, (center[0] * scale, center[1] * scale), max(1, int(round(size_in * scale))))
 
@@ -398,9 +398,9 @@ def child_memory(
     ``method="smd"``: ``SMDNet.predict`` of the disparity into a memory-mapped ``.npy`` file.
     ``method="original"``: the backbone's prediction at input resolution, nearest-upsampled to
     the output size (a full-size tensor, as a competitor must produce it), copied into a
-    memory-mapped file. Peak anonymous RSS is sampled by :class:`smdnets.bench.PeakRSS`.
+    memory-mapped file. Peak anonymous RSS is sampled by :class:`smdnets.engine.measure.PeakRSS`.
     """
-    from .config import from_dict
+    from smdnets.engine.config import from_dict
 
     cfg = from_dict(config)
     run = experiments.Run(dir=Path(checkpoint).parent, config=cfg)
@@ -478,12 +478,12 @@ def measure_memory(
         np.savez(inputs, **arrays)
         rows = []
         for label, run in runs.items():
-            from .config import to_dict
+            from smdnets.engine.config import to_dict
 
             method = "smd" if run.config.model.method == "smd" else "original"
             for s in scales:
                 res = run_child(
-                    "smdnets.figures:child_memory",
+                    "smdnets.paper.figures:child_memory",
                     {
                         "config": to_dict(run.config),
                         "checkpoint": str(run.checkpoint),
@@ -529,7 +529,7 @@ def measure_memory(
 
 
 def memory_peaks(df: pd.DataFrame, method: str = "SMD", column: str = "peak_anon_mib") -> dict:
-    """{scale: peak} of one method, the input of :func:`smdnets.report.claim_constant_memory`."""
+    """{scale: peak} of one method: the input of ``report.claim_constant_memory``."""
     sel = df[df["method"] == method]
     if sel.empty:
         raise ValueError(f"no rows of method {method!r}; methods: {sorted(df['method'].unique())}")
@@ -602,7 +602,7 @@ def point_cloud(disp, sample, *, camera: dict | None = None, valid=None):
     Returns:
         (points (M, 3), colours (M, 3) uint8, flat pixel index (M,)).
     """
-    from .pointcloud import depth_to_points, disparity_to_depth
+    from smdnets.pointcloud import depth_to_points, disparity_to_depth
 
     cam = camera or nominal_camera(sample)
     d_gt = np.asarray(disp, dtype=np.float64) * float(sample.scale)  # GT-grid px
@@ -638,8 +638,8 @@ def cloud_comparison(
         "flying_map"}}``: ``flying`` flags the points (pixels of zero or negative disparity
         have no point), ``flying_map`` is the (H, W) mask counted in the table).
     """
-    from .pointcloud import flying_pixels, write_ply
-    from .sampling import boundary_mask, dilate
+    from smdnets.pointcloud import flying_pixels, write_ply
+    from smdnets.sampling import boundary_mask, dilate
 
     cam = camera or nominal_camera(sample)
     gt, valid = sample.disp.numpy(), sample.valid.numpy()

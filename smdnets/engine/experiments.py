@@ -9,7 +9,7 @@ same weights::
     runs/<preset>-<profile>-<train hash>/
         config.json      the resolved config that trained it
         env.json         package / torch versions, device, git SHA
-        checkpoint.pt    weights, optimiser, scheduler, RNG states (smdnets.train)
+        checkpoint.pt    weights, optimiser, scheduler, RNG states (smdnets.engine.train)
         train_log.csv    the training log
         metrics.json     {evaluation key: aggregated metrics}, one entry per evaluation
         per_image.csv    per-image rows of every evaluation (column ``eval``)
@@ -35,9 +35,14 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from . import __version__
-from .checkpoint import atomic_write_bytes, atomic_write_json, load_checkpoint, load_model_state
-from .config import ExperimentConfig, config_hash, get_preset, override
+from smdnets import __version__
+from smdnets.engine.checkpoint import (
+    atomic_write_bytes,
+    atomic_write_json,
+    load_checkpoint,
+    load_model_state,
+)
+from smdnets.engine.config import ExperimentConfig, config_hash, get_preset, override
 
 
 def runs_root(runs_dir: str | Path | None = None) -> Path:
@@ -152,7 +157,7 @@ class Run:
 
     def load_model(self, device: str | torch.device = "cpu"):
         """The trained model, in eval mode."""
-        from .builders import build_model
+        from smdnets.engine.builders import build_model
 
         model = build_model(self.config)
         state = load_checkpoint(self.checkpoint, config=self.config, map_location=device)
@@ -183,10 +188,10 @@ class Run:
             force: recompute even if cached.
             progress: progress bar.
         """
-        from .builders import build_dataset
-        from .data import create_dataset
-        from .evaluate import evaluate
-        from .metrics import aggregate
+        from smdnets.data import create_dataset
+        from smdnets.engine.builders import build_dataset
+        from smdnets.engine.evaluate import evaluate
+        from smdnets.metrics import aggregate
 
         cfg = self.config
         if dataset is None:
@@ -249,7 +254,7 @@ def run(
     """Train (if not already trained) and evaluate one experiment; returns its :class:`Run`.
 
     Args:
-        preset_or_config: a preset name (see :func:`smdnets.config.list_presets`) or a config.
+        preset_or_config: a preset name (:func:`smdnets.engine.config.list_presets`) or a config.
         profile: ``tiny`` | ``cpu`` | ``paper`` (default ``$SMDNETS_PROFILE`` or ``cpu``).
         overrides: dotted keys to change, e.g. ``{"sampling.rho": 20}``.
         runs_dir: the run store (default ``$SMDNETS_RUNS`` or ``./runs``).
@@ -257,7 +262,7 @@ def run(
         split, resolution: which evaluation (default: the config's test split, GT grid).
         progress: progress bars.
     """
-    from .train import fit
+    from smdnets.engine.train import fit
 
     config = resolve(preset_or_config, profile, overrides)
     run_dir = run_dir_for(config, runs_dir)

@@ -1,11 +1,11 @@
 """Build the companion book: execute the notebooks with papermill, then run Jupyter Book.
 
-``python -m smdnets.book_build --profile cpu`` is what ``make book`` calls. Every notebook named
-in ``book/_toc.yml`` under ``book/notebooks/`` is executed from its source in ``notebooks/`` into
-``book/notebooks/`` with the chosen profile injected as the ``profile`` parameter, so the book
+``python -m smdnets.paper.book_build --profile cpu`` is what ``make book`` calls. Every notebook
+named in ``book/_toc.yml`` under ``book/notebooks/`` is executed from its source in ``notebooks/``
+into ``book/notebooks/`` with the chosen profile injected as the ``profile`` parameter, so the book
 always renders notebooks executed by this run (runs themselves are cached by
-:mod:`smdnets.experiments`, which is what keeps a second build to minutes). The HTML build runs
-with ``-W -n --keep-going`` so any warning, broken reference or failed page fails the build.
+:mod:`smdnets.engine.experiments`, which is what keeps a second build to minutes). The HTML build
+runs with ``-W -n --keep-going`` so any warning, broken reference or failed page fails the build.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 
 
 def _repo() -> Path:
-    from .repository import require_source_root
+    from smdnets.paper.repository import require_source_root
 
     return require_source_root("the book build")
 
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     if not args.html_only:
         if not args.no_prefetch and not args.only:
-            from .tables import prefetch
+            from smdnets.paper.tables import prefetch
 
             prefetch(profile=args.profile, workers=args.workers)
         names = args.only or toc_notebooks(root / "book" / "_toc.yml")

@@ -1,7 +1,7 @@
 """Reproduction status: the seven claims of the paper (:data:`CLAIMS`) for one profile.
 
-Tables 1-4 come from :func:`smdnets.tables.reproduce`, Tables 5 and 7 from
-:mod:`smdnets.realtables`, Fig. 5 from a measured peak-memory table (:func:`fig5_claim`).
+Tables 1-4 come from :func:`smdnets.paper.tables.reproduce`, Tables 5 and 7 from
+:mod:`smdnets.paper.realtables`, Fig. 5 from a measured peak-memory table (:func:`fig5_claim`).
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from . import experiments
-from .tables import PROFILE_NOTES, TABLE_ROWS, reproduce, resolve_seeds
+from smdnets.engine import experiments
+from smdnets.paper.tables import PROFILE_NOTES, TABLE_ROWS, reproduce, resolve_seeds
 
 #: The number (in :data:`CLAIMS`) of the claim each check id belongs to.
 CLAIM_NUMBER = {
@@ -39,8 +39,8 @@ FIG5_BENCH_CSV = "bench_results/predict.csv"
 def fig5_csv_candidates(*, profile: str, runs_dir=None) -> list[Path]:
     """Where the Fig. 5 peak-memory table may be, first existing wins: the table that
     ``notebooks/fig5_ultra_resolution.ipynb`` writes (``<runs_dir>/fig5_memory_<profile>.csv``,
-    :func:`smdnets.figures.fig5_memory_path`), then :data:`FIG5_BENCH_CSV`."""
-    from .repository import source_root
+    :func:`smdnets.paper.figures.fig5_memory_path`), then :data:`FIG5_BENCH_CSV`."""
+    from smdnets.paper.repository import source_root
 
     out = [experiments.runs_root(runs_dir) / f"fig5_memory_{profile}.csv"]
     if (repo := source_root()) is not None:
@@ -57,7 +57,7 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
             ``peak_bytes``); with a ``method`` column only the SMD rows count (``SMD`` / ``smd``).
         profile, runs_dir: where the Fig. 5 notebook of that profile wrote its table.
     """
-    from .report import Claim, claim_constant_memory
+    from smdnets.paper.report import Claim, claim_constant_memory
 
     text = "Memory does not grow with output resolution."
     paths = (
@@ -71,7 +71,7 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
         df = df[df["method"].astype(str).str.lower() == "smd"]
     if "chunk" in df:
         # the claim is about SMDNet.predict as users call it: its default chunk, not a sweep
-        from .query import DEFAULT_CHUNK
+        from smdnets.query import DEFAULT_CHUNK
 
         df = df[df["chunk"] == DEFAULT_CHUNK]
         if df.empty:
@@ -85,7 +85,7 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
     df = df.dropna(subset=[column])
     peaks = {float(k): float(v) for k, v in df.groupby("scale")[column].median().items()}
     claim = claim_constant_memory(peaks)
-    from .repository import source_root
+    from smdnets.paper.repository import source_root
 
     repo = source_root()
     rel = found.relative_to(repo) if repo is not None and found.is_relative_to(repo) else found
@@ -93,18 +93,18 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
 
 
 def _real_claims(profile: str, seeds, runs_dir, data_root=None) -> list:
-    """Tables 5 and 7 through :mod:`smdnets.realtables` (when this build has it)."""
+    """Tables 5 and 7 through :mod:`smdnets.paper.realtables` (when this build has it)."""
     import importlib.util
 
-    from .report import Claim, claims_real
+    from smdnets.paper.report import Claim, claims_real
 
     text = "Ours improves SEE over the original backbone on real data."
-    if importlib.util.find_spec("smdnets.realtables") is None:
+    if importlib.util.find_spec("smdnets.paper.realtables") is None:
         return [
-            Claim(f"{t}.see", text, None, "missing: smdnets.realtables is not in this build")
+            Claim(f"{t}.see", text, None, "missing: smdnets.paper.realtables is not in this build")
             for t in ("table5", "table7")
         ]
-    from . import realtables
+    from smdnets.paper import realtables
 
     out = []
     for table, plan_of in (("table5", realtables.table5_plan), ("table7", realtables.table7_plan)):
@@ -126,14 +126,14 @@ def status(
 ) -> pd.DataFrame:
     """Every claim of :data:`CLAIMS` for ``profile``: held / not held / missing, with numbers.
 
-    Tables 1-4 are reproduced through :func:`smdnets.tables.reproduce` (cached runs; trains
-    what is missing), Tables 5 and 7 through :mod:`smdnets.realtables` on ``data_root`` (None:
+    Tables 1-4 are reproduced through :func:`smdnets.paper.tables.reproduce` (cached runs; trains
+    what is missing), Tables 5 and 7 through :mod:`smdnets.paper.realtables` on ``data_root`` (None:
     its default, the real samples beside the repository), Fig. 5 from :func:`fig5_claim`.
 
     Returns:
         DataFrame with columns claim # (:data:`CLAIMS`), source, id, claim, held, evidence.
     """
-    from .report import claims_for, claims_frame
+    from smdnets.paper.report import claims_for, claims_frame
 
     seeds = resolve_seeds(seeds, profile)
     claims, sources = [], []
@@ -176,7 +176,7 @@ def claim_checks() -> pd.DataFrame:
     Returns:
         DataFrame with columns claim #, claim, check id, check, on the paper's numbers.
     """
-    from .report import TABLES, claim_constant_memory, claims_for, load_reported
+    from smdnets.paper.report import TABLES, claim_constant_memory, claims_for, load_reported
 
     paper = load_reported()
     found = []

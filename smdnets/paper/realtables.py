@@ -1,14 +1,14 @@
 """Tables 5-7 on real data: KITTI 2015 fine-tuning (Table 5), the KITTI submission folder
 (Table 6) and generalization to Middlebury v3 (Table 7).
 
-Rows are :class:`smdnets.tables.Row` with the paper's keys, so :func:`reproduce_real` returns
-the long frame of :func:`smdnets.tables.reproduce` (ready for
-:func:`smdnets.report.side_by_side` and :func:`smdnets.report.claims_real`).
+Rows are :class:`smdnets.paper.tables.Row` with the paper's keys, so :func:`reproduce_real` returns
+the long frame of :func:`smdnets.paper.tables.reproduce` (ready for
+:func:`smdnets.paper.report.side_by_side` and :func:`smdnets.paper.report.claims_real`).
 
 Data (:func:`resolve_data_root`): ``data_root`` (a folder holding ``kitti2015/`` and
 ``middlebury2014/`` in their official layouts, or the dataset folder itself), else
 ``$SMDNETS_DATA_ROOT``, else the real samples shipped in the repository under
-``data_scripts/samples`` (:func:`smdnets.repository.samples_root`). The samples hold 2 KITTI
+``data_scripts/samples`` (:func:`smdnets.paper.repository.samples_root`). The samples hold 2 KITTI
 2015 frames (000000 and 000046, both in the shipped 160-frame train list) and 8 MiddEval3
 trainingQ scenes.
 
@@ -35,7 +35,7 @@ trainingQ scenes.
   their D1 with :func:`submission_d1`).
 - **Table 7** (:func:`table7_plan`): the synthetic-benchmark runs of ``psm-original``,
   ``psm-ce-sm`` and ``psm-bimodal-dda10`` (no fine-tuning), evaluated on the MiddEval3
-  training scenes with :meth:`smdnets.experiments.Run.evaluate` ``(dataset="middlebury")``.
+  training scenes with :meth:`smdnets.engine.experiments.Run.evaluate` ``(dataset="middlebury")``.
 
 Evaluations on another dataset are cached by the run store under ``<dataset>:<split>``; that key
 does not hold the dataset options (root, frames, input scale), so :func:`evaluate_real_row`
@@ -53,9 +53,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import experiments
-from .report import TABLES
-from .tables import METRICS, PROFILE_NOTES, Row, seed_records
+from smdnets.engine import experiments
+from smdnets.paper.report import TABLES
+from smdnets.paper.tables import METRICS, PROFILE_NOTES, Row, seed_records
 
 __all__ = [
     "KITTI_SPLIT_LABEL",
@@ -126,7 +126,7 @@ def resolve_data_root(data_root=None) -> tuple[Path, str]:
     ``data_root``, else ``$SMDNETS_DATA_ROOT`` (ignored when empty), else the real samples
     shipped in the source repository (``data_scripts/samples``, see ``SOURCES.md`` there).
     """
-    from .repository import SAMPLES, samples_root
+    from smdnets.paper.repository import SAMPLES, samples_root
 
     if data_root:
         source = "data_root parameter"
@@ -203,7 +203,7 @@ def kitti_split(root) -> KittiSplit:
     """The shipped 160/40 split restricted to the frames present; if that leaves no training
     or no validation frame (e.g. the 2 samples, both in the train list), the last available
     frame is held out for validation and the others fine-tune."""
-    from .data.kitti import shipped_split
+    from smdnets.data.kitti import shipped_split
 
     frames = kitti_frames(root)
     if len(frames) < 2:
@@ -330,7 +330,7 @@ def prepare_kitti_root(src, frames, dst=None, *, multiple: int = 4, min_height: 
     """
     import cv2
 
-    from .data.io import read_disparity
+    from smdnets.data.io import read_disparity
 
     src = Path(src).resolve()
     frames = sorted(frames)
@@ -389,7 +389,7 @@ class RealPlan:
 
 
 def _input_scale(preset: str, profile: str) -> float:
-    from .config import get_preset
+    from smdnets.engine.config import get_preset
 
     return float(get_preset(preset, profile).data.input_scale)
 
@@ -405,7 +405,7 @@ def table5_plan(*, profile: str, data_root=None, runs_dir=None, seed: int = 0) -
     the main store (``data.root`` does not enter the run hash, so runs fine-tuned on other
     frames must not share a store).
     """
-    from .config import get_preset
+    from smdnets.engine.config import get_preset
 
     root_all, source = resolve_data_root(data_root)
     root = dataset_root(root_all, "kitti2015")
@@ -474,7 +474,7 @@ def middlebury_setup(root, profile: str) -> tuple[str, float]:
 
 def table7_plan(*, profile: str, data_root=None, runs_dir=None, seed: int = 0) -> RealPlan:
     """Table 7: the synthetic-benchmark PSM runs evaluated on the MiddEval3 training scenes."""
-    from .data import create_dataset
+    from smdnets.data import create_dataset
 
     root_all, source = resolve_data_root(data_root)
     root = dataset_root(root_all, "middlebury")
@@ -524,10 +524,10 @@ def evaluate_real_row(
 ) -> dict:
     """Train (if needed) and evaluate one row on its dataset; aggregated metrics.
 
-    Like :func:`smdnets.tables.evaluate_row`, but the evaluation is recomputed when the
+    Like :func:`smdnets.paper.tables.evaluate_row`, but the evaluation is recomputed when the
     dataset options (root, frames, input scale) differ from those of the cached one.
     """
-    from .checkpoint import atomic_write_json
+    from smdnets.engine.checkpoint import atomic_write_json
 
     run = experiments.run(
         row.preset,
@@ -565,7 +565,7 @@ def row_overrides(plan: RealPlan, *, profile: str, runs_dir=None, progress=False
     For a sub-store plan each row's parent (``optim.init_from``) is trained in the main store
     first and referenced by its checkpoint path, so the sub-store does not retrain it.
     """
-    from .config import get_preset
+    from smdnets.engine.config import get_preset
 
     out = {}
     for row in plan.rows:
@@ -589,7 +589,7 @@ def reproduce_real(
 ) -> pd.DataFrame:
     """The reproduced numbers of a real-data table (long frame, mean/std over seeds).
 
-    Columns as :func:`smdnets.tables.reproduce`, plus ``n_images`` (evaluated pairs).
+    Columns as :func:`smdnets.paper.tables.reproduce`, plus ``n_images`` (evaluated pairs).
     """
     changes = row_overrides(plan, profile=profile, runs_dir=runs_dir, progress=progress)
     records = []
@@ -677,9 +677,9 @@ def write_kitti_submission(
     Returns:
         DataFrame: frame, path, height, width, min and max disparity (full-resolution px).
     """
-    from .data.io import KITTI_MAX_DISP, read_image, write_kitti_png
-    from .data.sample import image_to_tensor, resize_image, scaled_size
-    from .evaluate import predict_sample
+    from smdnets.data.io import KITTI_MAX_DISP, read_image, write_kitti_png
+    from smdnets.data.sample import image_to_tensor, resize_image, scaled_size
+    from smdnets.engine.evaluate import predict_sample
 
     folder = Path(root) / part
     if not (folder / "image_2").is_dir():
@@ -723,8 +723,8 @@ def submission_d1(out_dir, gt_root, frames=None) -> pd.DataFrame:
     """
     import torch
 
-    from .data.io import read_disparity
-    from .metrics import d1_kitti, epe
+    from smdnets.data.io import read_disparity
+    from smdnets.metrics import d1_kitti, epe
 
     sub = Path(out_dir) / "disp_0"
     if frames is None:
@@ -748,7 +748,7 @@ def submission_d1(out_dir, gt_root, frames=None) -> pd.DataFrame:
 
 def paper_table6() -> pd.DataFrame:
     """The paper's Table 6 (KITTI 2015 online test set, D1 in percent), one row per method."""
-    from .report import paper_rows
+    from smdnets.paper.report import paper_rows
 
     df = paper_rows("table6")
     wide = df.pivot_table(index=["backbone", "variant"], columns="metric", values="value",
@@ -758,5 +758,5 @@ def paper_table6() -> pd.DataFrame:
 
 
 def profile_note(profile: str) -> str:
-    """What the profile's numbers stand for (:data:`smdnets.tables.PROFILE_NOTES`)."""
+    """What the profile's numbers stand for (:data:`smdnets.paper.tables.PROFILE_NOTES`)."""
     return PROFILE_NOTES[profile]

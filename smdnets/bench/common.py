@@ -1,8 +1,8 @@
 """What the benchmarks of ``smdnets bench`` share: printed columns, scratch folders, inputs.
 
-The benchmarks are :mod:`smdnets.bench_model` (SMD head, training vs GT resolution, end to end),
-:mod:`smdnets.bench_predict` (dense prediction vs output size) and :mod:`smdnets.bench_data`
-(sampling and metrics at 4K, data loading); the runner is :mod:`smdnets.bench`. Each
+The benchmarks are :mod:`smdnets.bench.model` (SMD head, training vs GT resolution, end to end),
+:mod:`smdnets.bench.predict` (dense prediction vs output size) and :mod:`smdnets.bench.data`
+(sampling and metrics at 4K, data loading); the runner is :mod:`smdnets.bench.runner`. Each
 ``bench_<name>(ctx)`` returns ``(table, notes)``: a pandas DataFrame (one row per measured
 configuration, times in seconds) and a list of lines saying how it was measured. Reference
 implementations ("straightforward" formulations used as baselines) are defined next to the

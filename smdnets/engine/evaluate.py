@@ -24,8 +24,8 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
-from . import metrics, postprocess, uncertainty
-from .query import DEFAULT_CHUNK
+from smdnets import metrics, postprocess, uncertainty
+from smdnets.query import DEFAULT_CHUNK
 
 METHODS = ("smd", "original")
 POSTPROCESS = ("none", "bf", "sm")
@@ -184,8 +184,8 @@ def evaluate(
 
 
 def _save_prediction(save_dir: Path, name: str, pred, gt, valid) -> None:
-    from .data.io import write_pfm
-    from .plotting import colorize, save_png
+    from smdnets.data.io import write_pfm
+    from smdnets.plotting import colorize, save_png
 
     stem = save_dir / name.replace("/", "_")
     stem.parent.mkdir(parents=True, exist_ok=True)

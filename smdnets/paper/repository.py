@@ -27,7 +27,7 @@ _MARKERS = ("pyproject.toml", "book/_toc.yml", "notebooks")
 
 def source_root() -> Path | None:
     """The repository root holding this package, or None for an installed wheel."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     return root if all((root / m).exists() for m in _MARKERS) else None
 
 
@@ -39,7 +39,7 @@ def require_source_root(what: str) -> Path:
     """
     root = source_root()
     if root is None:
-        package = Path(__file__).resolve().parent
+        package = Path(__file__).resolve().parents[1]
         raise FileNotFoundError(
             f"{what} needs the smdnets source repository (book/, notebooks/, data_scripts/ "
             f"beside the package), but this smdnets is installed at {package} without it; "

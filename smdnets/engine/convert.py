@@ -65,9 +65,9 @@ Differences outside the weights (outputs agree only where these agree; not conve
 - The converted checkpoint's config sets ``model.scale_map="clamp"``, so ``build_model`` (and
   ``smdnets predict``) reproduce the official Laplacian scales b exactly.
 
-CLI: ``python -m smdnets.convert OFFICIAL.pth OUT.pt [--max-disp N]`` writes a checkpoint of this
-package (``smdnets.checkpoint`` format, config of the ``psm-<output>`` preset in the ``paper``
-profile) that ``smdnets predict --checkpoint OUT.pt`` reads.
+CLI: ``python -m smdnets.engine.convert OFFICIAL.pth OUT.pt [--max-disp N]`` writes a checkpoint of
+this package (``smdnets.engine.checkpoint`` format, config of the ``psm-<output>`` preset in the
+``paper`` profile) that ``smdnets predict --checkpoint OUT.pt`` reads.
 """
 
 from __future__ import annotations
@@ -448,7 +448,7 @@ def load_official_checkpoint(
         SMDNet in eval mode: ``create_backbone("psm", width="full", max_disp=...)`` +
         ``SMDHead(feature_dim, output, hidden, max_disp=..., scale_map="clamp")``.
     """
-    from smdnets.checkpoint import load_model_state
+    from smdnets.engine.checkpoint import load_model_state
 
     raw = _read_official(path, trust=trust)
     state = official_to_smdnet(raw, max_disp=max_disp, output=output, input_format=input_format)
@@ -463,13 +463,13 @@ _PRESETS = {"bimodal": "psm-bimodal-dda10", "unimodal": "psm-unimodal-random",
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m smdnets.convert OFFICIAL.pth OUT.pt``: write a checkpoint of this package."""
-    from smdnets.builders import build_model
-    from smdnets.checkpoint import load_model_state, save_checkpoint
-    from smdnets.config import get_preset, override, to_dict
+    """``python -m smdnets.engine.convert OFFICIAL.pth OUT.pt``: write a checkpoint of ours."""
+    from smdnets.engine.builders import build_model
+    from smdnets.engine.checkpoint import load_model_state, save_checkpoint
+    from smdnets.engine.config import get_preset, override, to_dict
 
     p = argparse.ArgumentParser(
-        prog="python -m smdnets.convert",
+        prog="python -m smdnets.engine.convert",
         description="Convert an official SMD-Nets checkpoint (PSMNet + SMD head) for "
         "'smdnets predict --checkpoint OUT.pt'.",
     )

@@ -2,7 +2,7 @@
 
 :func:`fig6_maps` predicts one test pair of the synthetic (or real) benchmark with the runs of
 Table 4's rows for one backbone (original, +BF, +SM, +CE+SM, +Ours), at the GT resolution and
-with the evaluation protocol of :func:`smdnets.evaluate.predict_sample` (competitors
+with the evaluation protocol of :func:`smdnets.engine.evaluate.predict_sample` (competitors
 nearest-upsampled). The zoomed patch is centred on a depth discontinuity chosen from the GT
 alone (:func:`discontinuity_center`), never from the predictions, so the choice cannot favour
 a method. :func:`plot_fig6` draws the figure: one row per method with the full disparity map,
@@ -18,8 +18,9 @@ import pandas as pd
 import torch
 import torch.nn.functional as F
 
-from . import experiments, metrics
-from .sampling import boundary_mask
+from smdnets import metrics
+from smdnets.engine import experiments
+from smdnets.sampling import boundary_mask
 
 
 @dataclass
@@ -101,11 +102,11 @@ def fig6_maps(
     The runs are those of Table 4 (trained if not cached). ``split`` is a Table 4 split
     (``in-domain`` or ``out-of-domain``); ``index`` the test pair; ``patch`` the zoom side in
     GT px (default: a quarter of the smaller GT side); ``overrides`` are config keys applied
-    to every run (as in :func:`smdnets.tables.reproduce`).
+    to every run (as in :func:`smdnets.paper.tables.reproduce`).
     """
-    from .builders import build_dataset
-    from .evaluate import predict_sample, resize_nearest
-    from .tables import rows
+    from smdnets.engine.builders import build_dataset
+    from smdnets.engine.evaluate import predict_sample, resize_nearest
+    from smdnets.paper.tables import rows
 
     selected = [r for r in rows("table4") if r.backbone == backbone and r.split == split]
     if not selected:
@@ -177,7 +178,7 @@ def plot_fig6(q: Qualitative, *, max_error: float | None = None, size: float = 2
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    from .plotting import zoom
+    from smdnets.plotting import zoom
 
     finite = q.gt[np.isfinite(q.gt)]
     lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)

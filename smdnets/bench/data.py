@@ -1,8 +1,8 @@
 """Benchmarks of the data side: sampling and metrics at 4K against their per-pixel reference
 implementations, and data loading (conversion, loader) vs a training step.
 
-Part of ``smdnets bench`` (runner: :mod:`smdnets.bench`; shared helpers:
-:mod:`smdnets.bench_common`).
+Part of ``smdnets bench`` (runner: :mod:`smdnets.bench.runner`; shared helpers:
+:mod:`smdnets.bench.common`).
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from smdnets.bench import interleave
-from smdnets.bench_common import _med, _scratch, piecewise_disparity, random_mixture
+from smdnets.bench.common import _med, _scratch, piecewise_disparity, random_mixture
+from smdnets.bench.runner import interleave
 
 # =============================================================================================
 # 4. sampling and metrics at 4K vs per-pixel reference implementations
@@ -218,7 +218,7 @@ def bench_sampling(ctx):
 
 def _convert_one():
     """``convert_one`` of data_scripts/convert_unrealstereo4k.py (fallback: same code here)."""
-    path = Path(__file__).resolve().parents[1] / "data_scripts" / "convert_unrealstereo4k.py"
+    path = Path(__file__).resolve().parents[2] / "data_scripts" / "convert_unrealstereo4k.py"
     if path.is_file():
         spec = importlib.util.spec_from_file_location("_convert_us4k", path)
         mod = importlib.util.module_from_spec(spec)
@@ -267,7 +267,7 @@ def profile_data(ctx, profile: str, train: int = 8) -> Path:
 
 def bench_config(ctx, preset: str, profile: str, **changes):
     """``get_preset(preset, profile)`` reading the per-run synthetic data through the loader."""
-    from smdnets.config import get_preset, override
+    from smdnets.engine.config import get_preset, override
 
     root = profile_data(ctx, profile)
     return override(get_preset(preset, profile), {
@@ -288,8 +288,8 @@ def _hand_step(model, batch, optimizer):
 
 def _data_vs_step(ctx, profile: str) -> dict:
     """Time to build one training batch of ``profile`` vs one training step on it."""
-    from smdnets.builders import build_dataset, build_model
     from smdnets.data import collate
+    from smdnets.engine.builders import build_dataset, build_model
 
     config = bench_config(ctx, "psm-bimodal-dda10", profile)
     items = build_dataset(config, train=True)

@@ -1,8 +1,8 @@
 """Benchmark runner of ``smdnets bench``: timing and memory helpers, tables, CSV files.
 
-The benchmarks themselves live in :mod:`smdnets.bench_model`, :mod:`smdnets.bench_predict` and
-:mod:`smdnets.bench_data` (one function per benchmark, see :data:`BENCHMARKS`; shared helpers in
-:mod:`smdnets.bench_common`). Every benchmark returns a table that is printed and written to
+The benchmarks themselves live in :mod:`smdnets.bench.model`, :mod:`smdnets.bench.predict` and
+:mod:`smdnets.bench.data` (one function per benchmark, see :data:`BENCHMARKS`; shared helpers in
+:mod:`smdnets.bench.common`). Every benchmark returns a table that is printed and written to
 ``<out_dir>/<name>.csv``; notes (what was measured, how) go to ``<out_dir>/<name>.txt`` and
 the machine description to ``<out_dir>/machine.json``.
 
@@ -26,11 +26,7 @@ from __future__ import annotations
 import json
 import os
 import platform
-import resource
 import statistics
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -39,6 +35,16 @@ from pathlib import Path
 
 import pandas as pd
 import torch
+
+# Peak-memory and child-process helpers live in the engine (the paper's Fig. 5 uses them too);
+# re-exported here for the benchmarks.
+from smdnets.engine.measure import (  # noqa: F401
+    PeakRSS,
+    rss_anon_bytes,
+    ru_maxrss_bytes,
+    run_child,
+    write_csv,
+)
 
 __all__ = [
     "BENCHMARKS",
@@ -55,15 +61,14 @@ __all__ = [
 
 #: Benchmark name -> ``module:function`` that runs it (run in this order).
 BENCHMARKS = {
-    "head": "smdnets.bench_model:bench_head",
-    "predict": "smdnets.bench_predict:bench_predict",
-    "train_gt": "smdnets.bench_model:bench_train_gt",
-    "sampling": "smdnets.bench_data:bench_sampling",
-    "data": "smdnets.bench_data:bench_data",
-    "e2e": "smdnets.bench_model:bench_e2e",
+    "head": "smdnets.bench.model:bench_head",
+    "predict": "smdnets.bench.predict:bench_predict",
+    "train_gt": "smdnets.bench.model:bench_train_gt",
+    "sampling": "smdnets.bench.data:bench_sampling",
+    "data": "smdnets.bench.data:bench_data",
+    "e2e": "smdnets.bench.model:bench_e2e",
+    "backbones": "smdnets.bench.backbones:bench_backbones",
 }
-
-_RESULT_TAG = "SMDNETS_BENCH_RESULT "
 
 
 @dataclass
@@ -170,105 +175,6 @@ def summarize(times: Sequence[float]) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
-# Memory
-
-
-def _status_kib(key: str) -> int | None:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1])
-    except OSError:
-        return None
-    return None
-
-
-def rss_anon_bytes() -> int:
-    """Anonymous resident memory of this process (heap, tensors), bytes.
-
-    Falls back to the whole RSS (``psutil``-free: ``/proc/self/status`` VmRSS, else
-    ``ru_maxrss``) where RssAnon is not reported.
-    """
-    kib = _status_kib("RssAnon")
-    if kib is None:
-        kib = _status_kib("VmRSS")
-    if kib is None:
-        return ru_maxrss_bytes()
-    return kib * 1024
-
-
-def ru_maxrss_bytes() -> int:
-    """High-water mark of this process's resident memory (all pages), bytes."""
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return rss if sys.platform == "darwin" else rss * 1024
-
-
-class PeakRSS:
-    """Context manager sampling :func:`rss_anon_bytes` in a thread; ``peak`` in bytes.
-
-    Torch kernels release the GIL, so the sampler runs during long operators. Short spikes
-    between samples (``interval`` seconds) can be missed; ``ru_maxrss`` (reported next to it
-    by the children) is the exact high-water mark of all resident pages.
-    """
-
-    def __init__(self, interval: float = 0.002) -> None:
-        self.interval = interval
-        self.peak = 0
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self.peak = max(self.peak, rss_anon_bytes())
-            self._stop.wait(self.interval)
-
-    def __enter__(self) -> PeakRSS:
-        self.peak = rss_anon_bytes()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-        self.peak = max(self.peak, rss_anon_bytes())
-
-
-def run_child(target: str, kwargs: dict, *, threads: int, timeout: float = 1800) -> dict:
-    """Run ``module:function(**kwargs)`` in a fresh Python process; return its dict result.
-
-    The function must return a JSON-serialisable dict. Raises RuntimeError with the child's
-    stderr tail if it fails.
-    """
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    root = str(Path(__file__).resolve().parents[1])
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    cmd = [sys.executable, "-m", "smdnets.bench", "--child", target, json.dumps(kwargs)]
-    proc = subprocess.run(
-        cmd, capture_output=True, text=True, timeout=timeout, env=env, check=False
-    )
-    for line in proc.stdout.splitlines()[::-1]:
-        if line.startswith(_RESULT_TAG):
-            return json.loads(line[len(_RESULT_TAG) :])
-    raise RuntimeError(
-        f"benchmark child {target} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}"
-    )
-
-
-def _child_main(target: str, kwargs_json: str) -> int:
-    import importlib
-
-    module, name = target.split(":")
-    threads = int(os.environ.get("OMP_NUM_THREADS", "0")) or torch.get_num_threads()
-    torch.set_num_threads(threads)
-    result = getattr(importlib.import_module(module), name)(**json.loads(kwargs_json))
-    print(_RESULT_TAG + json.dumps(result), flush=True)
-    return 0
-
-
-# ---------------------------------------------------------------------------------------------
 # Output
 
 
@@ -295,16 +201,6 @@ def format_table(df: pd.DataFrame, columns: Sequence[str] | None = None) -> str:
     return view.to_string(index=False, formatters={c: _fmt for c in view.columns})
 
 
-def write_csv(df: pd.DataFrame, out_dir: Path, name: str) -> Path:
-    """``<out_dir>/<name>.csv`` (full precision), written atomically."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{name}.csv"
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    df.to_csv(tmp, index=False)
-    os.replace(tmp, path)
-    return path
-
-
 def run_benchmarks(
     quick: bool = False,
     only: Sequence[str] | None = None,
@@ -329,7 +225,7 @@ def run_benchmarks(
     """
     import importlib
 
-    from smdnets import bench_common
+    from smdnets.bench import common as bench_common
 
     names = list(BENCHMARKS) if not only else list(dict.fromkeys(only))
     unknown = [n for n in names if n not in BENCHMARKS]
@@ -367,14 +263,15 @@ def run_benchmarks(
     return results
 
 
-if __name__ == "__main__":
-    if len(sys.argv) == 4 and sys.argv[1] == "--child":
-        sys.exit(_child_main(sys.argv[2], sys.argv[3]))
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m smdnets.bench``: same as ``smdnets bench``."""
     import argparse
 
     parser = argparse.ArgumentParser(description="smdnets benchmarks (same as `smdnets bench`)")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--only", nargs="*")
     parser.add_argument("--out", default="bench_results")
-    a = parser.parse_args()
-    run_benchmarks(quick=a.quick, only=a.only, out_dir=a.out)
+    parser.add_argument("--threads", type=int, default=None)
+    a = parser.parse_args(argv)
+    run_benchmarks(quick=a.quick, only=a.only, out_dir=a.out, threads=a.threads)
+    return 0

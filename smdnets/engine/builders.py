@@ -1,4 +1,4 @@
-"""Build the objects of a run from its :class:`~smdnets.config.ExperimentConfig`.
+"""Build the objects of a run from its :class:`~smdnets.engine.config.ExperimentConfig`.
 
 - :func:`build_model`: backbone (``create_backbone``) + SMD head (``SMDHead``) as an ``SMDNet``.
   Baseline methods (``original``, ``ce``) get the same SMDNet (their head is unused in training),
@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.data import Dataset, Sampler
 
-from smdnets.config import ExperimentConfig
+from smdnets.engine.config import ExperimentConfig
 
 __all__ = [
     "AllReduceBatchNorm",
@@ -120,7 +120,7 @@ def item_seed(seed: int, draw: int) -> int:
 class TrainItems(Dataset):
     """Training view of a dataset: crop, augment, flip, (low-res GT), sample N points.
 
-    Indexed by ``(index, draw)`` (from :class:`smdnets.train.ResumableSampler`) or by a plain
+    Indexed by ``(index, draw)`` (from :class:`smdnets.engine.train.ResumableSampler`) or by a plain
     ``index`` (then ``draw = index``). Every random choice of an item comes from a generator
     seeded by ``(seed, draw)``, so an item does not depend on the worker that loads it or on
     what was drawn before: a resumed run draws exactly the batches of an uninterrupted one.

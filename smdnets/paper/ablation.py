@@ -1,9 +1,9 @@
 """One SMD-head ablation variant beside the paper row closest to it (notebooks/ablation.ipynb).
 
 :func:`ablation_config` builds the variant's config exactly as the presets are built (so a
-variant that is a paper row shares its run with :mod:`smdnets.tables`), :func:`closest_row`
+variant that is a paper row shares its run with :mod:`smdnets.paper.tables`), :func:`closest_row`
 finds the paper row it is compared with and how it differs, :func:`ablation_results` lays its
-metrics out like that row for :func:`smdnets.report.side_by_side`.
+metrics out like that row for :func:`smdnets.paper.report.side_by_side`.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
-from .report import TABLES
-from .tables import METRICS, PROFILE_NOTES, Row, rows
+from smdnets.paper.report import TABLES
+from smdnets.paper.tables import METRICS, PROFILE_NOTES, Row, rows
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,7 @@ class PaperRow:
 
     @property
     def label(self) -> str:
-        from .report import TABLES as _T
+        from smdnets.paper.report import TABLES as _T
 
         number = self.table.replace("table", "Table ")
         return f"{number} ({_T[self.table]}), row {self.backbone} {self.task} {self.variant!r}"
@@ -68,7 +68,7 @@ def closest_row(setting: dict, *, profile: str = "cpu") -> PaperRow:
         setting: keys task, backbone, output, sampling, rho, gt_resolution.
         profile: the profile whose presets give the rows' settings.
     """
-    from .config import get_preset
+    from smdnets.engine.config import get_preset
 
     best, best_score, best_setting = None, None, None
     for table, row in _candidates():
@@ -105,7 +105,7 @@ def ablation_config(
 ):
     """The config of one SMD-head variant and the paper row closest to it.
 
-    The config is built exactly as the presets are (:data:`smdnets.config.PRESETS`), so a
+    The config is built exactly as the presets are (:data:`smdnets.engine.config.PRESETS`), so a
     variant that is a paper row shares its run with the tables (same training hash).
 
     Args:
@@ -122,7 +122,7 @@ def ablation_config(
     Returns:
         (ExperimentConfig, PaperRow).
     """
-    from . import config as C
+    from smdnets.engine import config as C
 
     profile = C.resolve_profile(profile)
     for name, value, valid in (
@@ -164,7 +164,7 @@ def ablation_config(
 
 def get_default_steps(profile: str) -> int:
     """Training steps of ``profile`` (every table row trains this long)."""
-    from .config import PROFILES, OptimConfig
+    from smdnets.engine.config import PROFILES, OptimConfig
 
     return int(PROFILES[profile].get("optim.steps", OptimConfig().steps))
 
@@ -199,7 +199,7 @@ def ablation_results(run, closest: PaperRow) -> pd.DataFrame:
 
 def describe_ablation(config, closest: PaperRow, results: pd.DataFrame | None = None) -> str:
     """Markdown: what the variant is, its data and seed, and how it differs from the paper row."""
-    from .builders import data_root
+    from smdnets.engine.builders import data_root
 
     s = _setting(config)
     sampling = f"DDA rho={s['rho']}" if s["sampling"] == "dda" else "random"

@@ -1,15 +1,15 @@
 """Training: ``fit(config, run_dir)``, resumable, deterministic, AMP on CUDA, DDP under torchrun.
 
 The loop is deliberately plain (nanoGPT style): build model / data / loss from the config
-(:mod:`smdnets.builders`), then ``step`` from the checkpoint's step to ``optim.steps``:
+(:mod:`smdnets.engine.builders`), then ``step`` from the checkpoint's step to ``optim.steps``:
 forward + loss, backward, clip, Adam, MultiStepLR. What makes it reproducible:
 
 - **Data order**: :class:`ResumableSampler` yields ``(index, draw)`` keys; the permutation of
   epoch e is derived from ``(seed, e)`` and every item's augmentation and points from
-  ``(seed, draw)`` (:class:`smdnets.builders.TrainItems`). Resuming at step s restarts the
+  ``(seed, draw)`` (:class:`smdnets.engine.builders.TrainItems`). Resuming at step s restarts the
   stream at draw ``s * batch_size``: the same batches as an uninterrupted run, for any
   ``num_workers`` (tiny/cpu use 0 workers: on 2 cores worker start-up costs more than it saves).
-- **State**: ``run_dir/checkpoint.pt`` (atomic, :mod:`smdnets.checkpoint`) holds model,
+- **State**: ``run_dir/checkpoint.pt`` (atomic, :mod:`smdnets.engine.checkpoint`) holds model,
   optimiser, scheduler, step, config and the torch / numpy / python / CUDA RNG states, so a
   run killed at any moment and resumed ends with bit-identical weights on CPU.
 - **Idempotence**: a finished run (``summary.json`` with ``finished``) is returned as is.
@@ -42,14 +42,14 @@ from torch import nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
-from smdnets.builders import (
+from smdnets.engine.builders import (
     ResumableSampler,
     build_dataset,
     build_loss,
     build_model,
     sync_batchnorm,
 )
-from smdnets.checkpoint import (
+from smdnets.engine.checkpoint import (
     atomic_write_bytes,
     atomic_write_json,
     check_config,
@@ -57,7 +57,7 @@ from smdnets.checkpoint import (
     load_model_state,
     save_checkpoint,
 )
-from smdnets.config import (
+from smdnets.engine.config import (
     ExperimentConfig,
     config_hash,
     get_preset,
@@ -150,10 +150,10 @@ def _autocast(device: torch.device, enabled: bool):
 
 def _resolve_init(init_from: str, config: ExperimentConfig, run_dir: Path, world: int) -> Path:
     """Checkpoint of ``optim.init_from``: a file, or the run of that preset in the same store
-    (``run_dir``'s parent, see :mod:`smdnets.experiments`), trained first if needed."""
+    (``run_dir``'s parent, see :mod:`smdnets.engine.experiments`), trained first if needed."""
     if Path(init_from).is_file():
         return Path(init_from)
-    from smdnets import experiments
+    from smdnets.engine import experiments
 
     parent = get_preset(init_from, config.profile)  # ValueError lists presets if unknown
     path = experiments.run_dir_for(parent, run_dir.parent) / "checkpoint.pt"
@@ -228,7 +228,7 @@ def fit(config: ExperimentConfig, run_dir: str | os.PathLike, *, progress: bool 
     """Train ``config`` in ``run_dir`` (resuming if a checkpoint exists); return the summary.
 
     Args:
-        config: the experiment (see :func:`smdnets.config.get_preset`).
+        config: the experiment (see :func:`smdnets.engine.config.get_preset`).
         run_dir: folder of this run (created). A finished run returns its summary at once; an
             interrupted one resumes from ``checkpoint.pt``; another config's run is refused.
         progress: tqdm progress bar (rank 0).
@@ -446,9 +446,11 @@ def _summary(config, run_dir, *, step, session, done, world, device, amp, train_
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m smdnets.train --preset NAME --profile P --run-dir DIR [--set k=v ...]``."""
-    p = argparse.ArgumentParser(prog="python -m smdnets.train", description=main.__doc__)
-    p.add_argument("--preset", required=True, help="preset name (smdnets.config.list_presets())")
+    """``python -m smdnets.engine.train --preset NAME --profile P --run-dir DIR [--set k=v]``."""
+    p = argparse.ArgumentParser(prog="python -m smdnets.engine.train", description=main.__doc__)
+    p.add_argument(
+        "--preset", required=True, help="preset name (smdnets.engine.config.list_presets())"
+    )
     p.add_argument("--profile", default="cpu", help="tiny | cpu | paper")
     p.add_argument("--run-dir", required=True, help="run folder (resumed if it has a checkpoint)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")

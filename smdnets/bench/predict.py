@@ -1,8 +1,8 @@
 """Benchmark of dense prediction vs output size: time and peak memory of ``SMDNet.predict``
 against the original backbone's upsampling, each configuration in a fresh child process.
 
-Part of ``smdnets bench`` (runner: :mod:`smdnets.bench`; shared helpers:
-:mod:`smdnets.bench_common`).
+Part of ``smdnets bench`` (runner: :mod:`smdnets.bench.runner`; shared helpers:
+:mod:`smdnets.bench.common`).
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from smdnets.bench import PeakRSS, interleave, rss_anon_bytes, ru_maxrss_bytes, run_child
-from smdnets.bench_common import _CPU_HIDDEN, _med, _mib, _scratch
+from smdnets.bench.common import _CPU_HIDDEN, _med, _mib, _scratch
+from smdnets.bench.runner import PeakRSS, interleave, rss_anon_bytes, ru_maxrss_bytes, run_child
 
 # =============================================================================================
 # 2. dense prediction vs output size (children run in fresh processes)
@@ -153,7 +153,7 @@ def _chunk_sweep(ctx, in_size, max_disp, hidden) -> list[dict]:
 
 def bench_predict(ctx):
     """Time and peak memory of SMDNet.predict vs output scale, against the original upsampling."""
-    from smdnets.report import claim_constant_memory
+    from smdnets.paper.report import claim_constant_memory
 
     in_size = ctx.pick((540, 960), (64, 128), (32, 64))
     scales = ctx.pick((1, 2, 2.5, 4, 8, 16), (1, 2, 2.5, 4, 8, 16), (1, 2))
@@ -182,7 +182,7 @@ def bench_predict(ctx):
                 rows.append(row)
                 continue
             reps = 1 if px > 2e6 or ctx.quick else 3
-            res = run_child("smdnets.bench_predict:child_predict", {
+            res = run_child("smdnets.bench.predict:child_predict", {
                 "in_size": list(in_size), "scale": s, "max_disp": max_disp,
                 "hidden": list(hidden), "chunk": ck, "repeats": reps, "folder": str(folder),
                 "method": method.split()[0]}, threads=ctx.threads)  # fmt: skip

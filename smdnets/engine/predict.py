@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .query import DEFAULT_CHUNK
+from smdnets.query import DEFAULT_CHUNK
 
 #: The small model shipped with the package (cpu profile, synthetic data): see its JSON sidecar.
 DEFAULT_CHECKPOINT = "psm-bimodal-dda10-cpu.pt"
@@ -36,9 +36,9 @@ def shipped_checkpoint() -> Path:
 
 def load_model_from_checkpoint(checkpoint: str | Path | None, device: str | torch.device = "cpu"):
     """(model in eval mode, its config) from a run's ``checkpoint.pt``."""
-    from .builders import build_model
-    from .checkpoint import load_checkpoint, load_model_state
-    from .config import from_dict
+    from smdnets.engine.builders import build_model
+    from smdnets.engine.checkpoint import load_checkpoint, load_model_state
+    from smdnets.engine.config import from_dict
 
     path = Path(checkpoint) if checkpoint else shipped_checkpoint()
     state = load_checkpoint(path, map_location=device)
@@ -49,7 +49,7 @@ def load_model_from_checkpoint(checkpoint: str | Path | None, device: str | torc
 
 
 def _load_pair(left_path, right_path, in_channels: int):
-    from .data.io import read_image
+    from smdnets.data.io import read_image
 
     left, right = read_image(left_path), read_image(right_path)
     if left.shape != right.shape:
@@ -99,8 +99,8 @@ def predict_files(
     Returns:
         The paths written.
     """
-    from .data.io import write_pfm
-    from .plotting import colorize, save_png
+    from smdnets.data.io import write_pfm
+    from smdnets.plotting import colorize, save_png
 
     model, config = load_model_from_checkpoint(checkpoint, device)
     left_t, right_t = _load_pair(left, right, model.backbone.in_channels)
@@ -145,8 +145,8 @@ def predict_files(
 def _point_cloud(out_dir, disp, left_path, size, input_size, calib, focal, baseline) -> Path:
     import cv2
 
-    from .data.io import read_calib, read_image
-    from .pointcloud import depth_to_points, disparity_to_depth, write_ply
+    from smdnets.data.io import read_calib, read_image
+    from smdnets.pointcloud import depth_to_points, disparity_to_depth, write_ply
 
     h, w = input_size
     s_y, s_x = size[0] / h, size[1] / w

@@ -1,0 +1,5 @@
+"""``python -m smdnets.bench``: the benchmark suite (same as ``smdnets bench``)."""
+
+from smdnets.bench.runner import main
+
+raise SystemExit(main())
