@@ -57,8 +57,8 @@ def _stores(args):
 
 
 def cmd_train(args) -> int:
-    from .config import parse_set
-    from .experiments import run
+    from smdnets.engine.config import parse_set
+    from smdnets.engine.experiments import run
 
     with _stores(args):
         result = run(
@@ -76,8 +76,8 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from .config import from_dict
-    from .experiments import Run
+    from smdnets.engine.config import from_dict
+    from smdnets.engine.experiments import Run
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "config.json").is_file():
@@ -98,7 +98,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    from .predict import predict_files
+    from smdnets.engine.predict import predict_files
 
     if args.scale is not None and args.out_size is not None:
         raise CLIError("--scale and --out-size conflict: give exactly one")
@@ -129,7 +129,7 @@ def cmd_predict(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import run_benchmarks
+    from smdnets.bench.runner import run_benchmarks
 
     run_benchmarks(quick=args.quick, only=args.only, out_dir=args.out)
     return 0

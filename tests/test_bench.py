@@ -31,7 +31,15 @@ def test_head_benchmark_writes_csv_with_expected_columns(tmp_path):
 def test_unknown_benchmark_name_lists_valid_ones(tmp_path):
     with pytest.raises(ValueError, match="valid names"):
         run_benchmarks(quick=True, only=["nope"], out_dir=tmp_path)
-    assert set(BENCHMARKS) == {"head", "predict", "train_gt", "sampling", "data", "e2e"}
+    assert set(BENCHMARKS) == {
+        "head",
+        "predict",
+        "train_gt",
+        "sampling",
+        "data",
+        "e2e",
+        "backbones",
+    }
 
 
 def test_timing_helpers_count_calls():

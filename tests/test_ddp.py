@@ -15,15 +15,21 @@ ROOT = Path(__file__).resolve().parents[1]
 PRESET = "psm-bimodal-dda10"  # has BatchNorm: checks the global-batch statistics across ranks
 
 
-def _args(run_dir, data_root):
-    return ["-m", "smdnets.engine.train", "--preset", PRESET, "--profile", "tiny", "--run-dir",
-            str(run_dir), "--no-progress", "--set", f"data.root={data_root}", "optim.steps=4",
-            "optim.batch_size=2", "optim.log_every=1", "optim.ckpt_every=2",
+def _args(store, data_root):
+    """``smdnets train`` as a user types it, the one training entry point (also under torchrun)."""
+    return ["-m", "smdnets", "train", "--preset", PRESET, "--profile", "tiny", "--runs-dir",
+            str(store), "--no-eval", "--quiet", "--set", f"data.root={data_root}",
+            "optim.steps=4", "optim.batch_size=2", "optim.log_every=1", "optim.ckpt_every=2",
             "optim.milestones=3"]  # fmt: skip
 
 
-def _log(run_dir):
-    with open(Path(run_dir) / "train_log.csv", newline="") as f:
+def _run_dir(store) -> Path:
+    (run_dir,) = [p for p in Path(store).iterdir() if p.is_dir()]
+    return run_dir
+
+
+def _log(store):
+    with open(_run_dir(store) / "train_log.csv", newline="") as f:
         return list(csv.DictReader(f))
 
 
@@ -48,8 +54,10 @@ def test_two_gloo_ranks_match_one_process(tmp_path):
         assert float(rb["loss"]) == pytest.approx(float(ra["loss"]), rel=1e-3)
         assert float(rb["grad_norm"]) == pytest.approx(float(ra["grad_norm"]), rel=1e-2)
         assert rb["lr"] == ra["lr"]
-    wa = ck.load_checkpoint(tmp_path / "single" / "checkpoint.pt")
-    wb = ck.load_checkpoint(tmp_path / "ddp" / "checkpoint.pt")
+    # the same run-store key: a torchrun run is found by `smdnets train` and the book build
+    assert _run_dir(tmp_path / "ddp").name == _run_dir(tmp_path / "single").name
+    wa = ck.load_checkpoint(_run_dir(tmp_path / "single") / "checkpoint.pt")
+    wb = ck.load_checkpoint(_run_dir(tmp_path / "ddp") / "checkpoint.pt")
     assert wb["step"] == 4 and len(wb["rng"]) == 2  # one RNG state per rank
     # Adam moves entries whose gradient is ~0 by up to lr per step with a noise-decided sign,
     # so weights agree to a few lr (1e-4) while the losses agree to 1e-3 relative.

@@ -5,6 +5,7 @@ tiny end-to-end Tables 5 and 7 on the real samples."""
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import json
 from pathlib import Path
 
@@ -293,4 +294,14 @@ def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
     runs = realtables.plan_runs(plan5, profile="tiny", runs_dir=tmp_path)
     prov = realtables.provenance_real(plan5, runs)
     assert (prov["evaluated pairs"] == "000046").all()
-    assert prov["init_from"].str.endswith("checkpoint.pt").all()
+    # the config names the parent preset (not a path), so moving the store keeps every run key
+    assert (prov["init_from"] == "psm-bimodal-dda10").any() and not prov["init_from"].str.contains(
+        "/"
+    ).any()
+    moved = tmp_path.parent / f"{tmp_path.name}-moved"
+    shutil.copytree(tmp_path, moved, symlinks=True)
+    plan5m = realtables.table5_plan(profile="tiny", data_root=realdata, runs_dir=moved)
+    plan5m.overrides.update(common)
+    runs_m = realtables.plan_runs(plan5m, profile="tiny", runs_dir=moved)
+    assert {v: r.dir.name for v, r in runs_m.items()} == {v: r.dir.name for v, r in runs.items()}
+    assert all(moved in r.dir.parents for r in runs_m.values())

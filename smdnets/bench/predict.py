@@ -153,8 +153,6 @@ def _chunk_sweep(ctx, in_size, max_disp, hidden) -> list[dict]:
 
 def bench_predict(ctx):
     """Time and peak memory of SMDNet.predict vs output scale, against the original upsampling."""
-    from smdnets.paper.report import claim_constant_memory
-
     in_size = ctx.pick((540, 960), (64, 128), (32, 64))
     scales = ctx.pick((1, 2, 2.5, 4, 8, 16), (1, 2, 2.5, 4, 8, 16), (1, 2))
     max_disp = 64
@@ -207,12 +205,13 @@ def bench_predict(ctx):
     smd = df[df["method"] == "smd"].set_index("scale")
     smd_small = df[df["method"] == f"smd chunk={small}"].set_index("scale")
 
-    def claim_of(frame, column):
-        return claim_constant_memory({float(k): float(v) for k, v in frame[column].items()})
-
-    claim, claim_delta = claim_of(smd, "peak_anon_mib"), claim_of(smd, "delta_anon_mib")
-    claim_small = claim_of(smd_small, "peak_anon_mib")
     top = max(scales)
+
+    def growth(frame, column) -> str:
+        """Peak at the largest scale over scale 1 (the Fig. 5 claim is judged by the status
+        page, with its tolerance; a benchmark only measures)."""
+        return f"peak at x{top:g} / x1 = {frame.loc[top, column] / frame.loc[1.0, column]:.3f}"
+
     second = sorted(scales)[-2]
     lin = smd_small.loc[top, "s_per_mpx"] / smd_small.loc[second, "s_per_mpx"]
     plot = ctx.out_dir / "bench_memory_time.png"
@@ -225,12 +224,9 @@ def bench_predict(ctx):
         "peak_anon = peak anonymous RSS (heap+tensors, sampled every 2 ms) of the whole process "
         "(python + torch + model + prediction); delta_anon = peak minus the RSS before predict; "
         "ru_maxrss also counts the pages of the memory-mapped outputs it wrote.",
-        f"constant-memory claim (report.claim_constant_memory on peak_anon): held={claim.held}; "
-        f"{claim.evidence}",
-        f"  on delta_anon (working memory of predict only): held={claim_delta.held}; "
-        f"{claim_delta.evidence}",
-        f"  with chunk={small} (full chunks at every scale): held={claim_small.held}; "
-        f"{claim_small.evidence}",
+        f"memory growth on peak_anon: {growth(smd, 'peak_anon_mib')}; on delta_anon (working "
+        f"memory of predict only): {growth(smd, 'delta_anon_mib')}; with chunk={small} (full "
+        f"chunks at every scale): {growth(smd_small, 'peak_anon_mib')}",
         f"time linearity (chunk={small}): s/Mpx at x{top:g} / s/Mpx at x{second:g} = {lin:.2f}",
         "original = PSMNet's own full-resolution output computed at the output size "
         "(trilinear upsampling of the cost logits to (max_disp, H_out, W_out) + soft-argmin); "

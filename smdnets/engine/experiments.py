@@ -28,7 +28,7 @@ import json
 import os
 import platform
 import subprocess
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -240,6 +240,35 @@ class Run:
         return summary
 
 
+def init_checkpoint(
+    config: ExperimentConfig, *, runs_dir: str | Path | None = None, progress: bool = False
+) -> Path | None:
+    """The checkpoint that ``config.optim.init_from`` names, training its run first if needed.
+
+    Args:
+        config: the run to start; ``optim.init_from`` is None, a checkpoint file, or a preset
+            name resolved in ``runs_dir`` in the same profile with this config's seed.
+        runs_dir: the run store of the parent run.
+    Returns:
+        None without ``init_from``, else the path of the parent's ``checkpoint.pt``.
+    """
+    name = config.optim.init_from
+    if not name:
+        return None
+    if Path(name).is_file():
+        return Path(name)
+    parent = override(get_preset(name, config.profile), {"optim.seed": config.optim.seed})
+    parent_dir = run_dir_for(parent, runs_dir)
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # ranks would contend for the parent's lock
+        if not (parent_dir / "checkpoint.pt").is_file():
+            raise ValueError(
+                f"optim.init_from={name!r}: its run {parent_dir} is not trained; train it first "
+                f"(smdnets train --preset {name} in one process, or its own torchrun)"
+            )
+        return parent_dir / "checkpoint.pt"
+    return run(parent, runs_dir=runs_dir, evaluate=False, progress=progress).checkpoint
+
+
 def run(
     preset_or_config,
     profile: str | None = None,
@@ -250,8 +279,12 @@ def run(
     split: str | None = None,
     resolution: str = "gt",
     progress: bool = True,
+    init_runs_dir: str | Path | None = None,
 ) -> Run:
     """Train (if not already trained) and evaluate one experiment; returns its :class:`Run`.
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) every rank calls this: rank 0 holds the run's lock
+    and evaluates, all ranks train together (:func:`smdnets.engine.train.fit`).
 
     Args:
         preset_or_config: a preset name (:func:`smdnets.engine.config.list_presets`) or a config.
@@ -261,16 +294,24 @@ def run(
         evaluate: also run the config's evaluation (cached).
         split, resolution: which evaluation (default: the config's test split, GT grid).
         progress: progress bars.
+        init_runs_dir: the store in which a preset named by ``optim.init_from`` is found (and
+            trained first if missing, with this run's seed); default ``runs_dir``. The config
+            keeps the preset's name, so a run's key does not depend on where the stores live.
     """
     from smdnets.engine.train import fit
 
     config = resolve(preset_or_config, profile, overrides)
     run_dir = run_dir_for(config, runs_dir)
-    with locked(run_dir):
-        if not (run_dir / "env.json").is_file():
+    rank = int(os.environ.get("RANK", "0"))
+    init = init_checkpoint(
+        config, runs_dir=runs_dir if init_runs_dir is None else init_runs_dir, progress=progress
+    )
+    # The ranks of one torchrun job are one training: only rank 0 takes the run's lock.
+    with locked(run_dir) if rank == 0 else nullcontext():
+        if rank == 0 and not (run_dir / "env.json").is_file():
             atomic_write_json(run_dir / "env.json", environment())
-        fit(config, run_dir, progress=progress)
+        fit(config, run_dir, progress=progress, init_checkpoint=init)
     result = Run(dir=run_dir, config=config)
-    if evaluate:
+    if evaluate and rank == 0:
         result.evaluate(split=split, resolution=resolution, progress=progress)
     return result

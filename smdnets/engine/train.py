@@ -148,23 +148,17 @@ def _autocast(device: torch.device, enabled: bool):
     return torch.autocast(device_type="cuda", dtype=dtype), dtype
 
 
-def _resolve_init(init_from: str, config: ExperimentConfig, run_dir: Path, world: int) -> Path:
-    """Checkpoint of ``optim.init_from``: a file, or the run of that preset in the same store
-    (``run_dir``'s parent, see :mod:`smdnets.engine.experiments`), trained first if needed."""
+def _init_path(init_from: str, init_checkpoint: str | Path | None) -> Path:
+    """The checkpoint that ``optim.init_from`` starts from: a file, or the one resolved for it."""
+    if init_checkpoint is not None:
+        return Path(init_checkpoint)
     if Path(init_from).is_file():
         return Path(init_from)
-    from smdnets.engine import experiments
-
-    parent = get_preset(init_from, config.profile)  # ValueError lists presets if unknown
-    path = experiments.run_dir_for(parent, run_dir.parent) / "checkpoint.pt"
-    if world > 1 and not path.is_file():  # ranks would contend for the parent's run lock
-        raise ValueError(
-            f"optim.init_from={init_from!r}: its run {path.parent} is not trained; train it "
-            "first (a single process, or its own torchrun) or pass a checkpoint path"
-        )
-    if world == 1:
-        experiments.run(parent, runs_dir=run_dir.parent, evaluate=False, progress=False)
-    return path
+    raise ValueError(
+        f"optim.init_from={init_from!r} is neither a checkpoint file nor resolved: a preset name "
+        "is resolved in the run store by smdnets.engine.experiments.run (or smdnets train); "
+        "calling fit directly, pass init_checkpoint=<path of its checkpoint.pt>"
+    )
 
 
 def _fp32_head(model: nn.Module) -> None:
@@ -224,7 +218,7 @@ def configure_cuda(*, deterministic: bool = False) -> None:
 
 
 def fit(config: ExperimentConfig, run_dir: str | os.PathLike, *, progress: bool = True,
-        max_steps: int | None = None) -> dict:  # fmt: skip
+        max_steps: int | None = None, init_checkpoint: str | os.PathLike | None = None) -> dict:  # fmt: skip
     """Train ``config`` in ``run_dir`` (resuming if a checkpoint exists); return the summary.
 
     Args:
@@ -234,6 +228,10 @@ def fit(config: ExperimentConfig, run_dir: str | os.PathLike, *, progress: bool 
         progress: tqdm progress bar (rank 0).
         max_steps: stop (with a checkpoint) once this many steps are done in total, without
             marking the run finished; the schedule still follows ``optim.steps``.
+        init_checkpoint: the checkpoint a fresh run starts from when ``optim.init_from`` names a
+            preset (:func:`smdnets.engine.experiments.run` resolves it in the run store); a file
+            path in ``optim.init_from`` needs none. Training only reads files: it never looks
+            for other runs.
     Returns:
         the summary dict (also ``run_dir/summary.json``).
     """
@@ -255,13 +253,14 @@ def fit(config: ExperimentConfig, run_dir: str | os.PathLike, *, progress: bool 
             if summary.get("finished"):
                 return summary
         return _train(config, run_dir, rank=rank, world=world, progress=progress,
-                      max_steps=max_steps, train_hash=train_hash)  # fmt: skip
+                      max_steps=max_steps, train_hash=train_hash,
+                      init_checkpoint=init_checkpoint)  # fmt: skip
     finally:
         if own_pg:
             dist.destroy_process_group()
 
 
-def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash) -> dict:
+def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, init_checkpoint):
     o = config.optim
     is_main = rank == 0
     ckpt_path, log_path = run_dir / "checkpoint.pt", run_dir / "train_log.csv"
@@ -293,7 +292,7 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash) -> 
         rngs = state["rng"]
         _set_rng_state(rngs[rank] if rank < len(rngs) else rngs[0])
     elif o.init_from:
-        path = _resolve_init(o.init_from, config, run_dir, world)
+        path = _init_path(o.init_from, init_checkpoint)
         init = load_checkpoint(path, map_location=device)
         check_config(init["config"], config, where=f"init_from {o.init_from}")
         load_model_state(model, init["model"])
@@ -443,26 +442,3 @@ def _summary(config, run_dir, *, step, session, done, world, device, amp, train_
                   "matmul_tf32": torch.backends.cuda.matmul.allow_tf32},
         "deterministic_algorithms": torch.are_deterministic_algorithms_enabled(),
     }  # fmt: skip
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m smdnets.engine.train --preset NAME --profile P --run-dir DIR [--set k=v]``."""
-    p = argparse.ArgumentParser(prog="python -m smdnets.engine.train", description=main.__doc__)
-    p.add_argument(
-        "--preset", required=True, help="preset name (smdnets.engine.config.list_presets())"
-    )
-    p.add_argument("--profile", default="cpu", help="tiny | cpu | paper")
-    p.add_argument("--run-dir", required=True, help="run folder (resumed if it has a checkpoint)")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    args = p.parse_args(argv)
-    config = override(get_preset(args.preset, args.profile), parse_set(args.set))
-    summary = fit(config, args.run_dir, progress=not args.no_progress, max_steps=args.max_steps)
-    if int(os.environ.get("RANK", "0")) == 0:
-        print(json.dumps(summary, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

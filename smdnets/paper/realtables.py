@@ -67,7 +67,6 @@ __all__ = [
     "dataset_root",
     "evaluate_real_row",
     "plan_runs",
-    "row_overrides",
     "SparseJumpEdges",
     "jump_edges",
     "kitti_crop_box",
@@ -520,12 +519,21 @@ def _signature(row: Row, run: experiments.Run) -> str:
 
 
 def evaluate_real_row(
-    row: Row, *, profile: str, seed: int = 0, runs_dir=None, overrides=None, progress=False
+    row: Row,
+    *,
+    profile: str,
+    seed: int = 0,
+    runs_dir=None,
+    overrides=None,
+    progress=False,
+    init_runs_dir=None,
 ) -> dict:
     """Train (if needed) and evaluate one row on its dataset; aggregated metrics.
 
     Like :func:`smdnets.paper.tables.evaluate_row`, but the evaluation is recomputed when the
     dataset options (root, frames, input scale) differ from those of the cached one.
+    ``init_runs_dir``: where the synthetic parent run of a fine-tuning row (``optim.init_from``)
+    lives, see :func:`smdnets.engine.experiments.run`.
     """
     from smdnets.engine.checkpoint import atomic_write_json
 
@@ -536,6 +544,7 @@ def evaluate_real_row(
         runs_dir=runs_dir,
         evaluate=False,
         progress=progress,
+        init_runs_dir=init_runs_dir,
     )
     post = row.postprocess or run.config.eval.postprocess
     key = experiments.eval_key(f"{row.dataset}:{row.eval_split}", post, row.resolution)
@@ -559,27 +568,6 @@ def evaluate_real_row(
     return metrics
 
 
-def row_overrides(plan: RealPlan, *, profile: str, runs_dir=None, progress=False) -> dict:
-    """{preset: training overrides} of a plan's rows.
-
-    For a sub-store plan each row's parent (``optim.init_from``) is trained in the main store
-    first and referenced by its checkpoint path, so the sub-store does not retrain it.
-    """
-    from smdnets.engine.config import get_preset
-
-    out = {}
-    for row in plan.rows:
-        overrides = dict(plan.overrides)
-        parent = get_preset(row.preset, profile).optim.init_from
-        if parent and plan.store is not None:
-            run = experiments.run(
-                parent, profile, runs_dir=runs_dir, evaluate=False, progress=progress
-            )
-            overrides["optim.init_from"] = str(run.checkpoint)
-        out[row.preset] = overrides
-    return out
-
-
 def _store(plan: RealPlan, runs_dir):
     return plan.store if plan.store is not None else runs_dir
 
@@ -591,7 +579,6 @@ def reproduce_real(
 
     Columns as :func:`smdnets.paper.tables.reproduce`, plus ``n_images`` (evaluated pairs).
     """
-    changes = row_overrides(plan, profile=profile, runs_dir=runs_dir, progress=progress)
     records = []
     for row in plan.rows:
         per_seed = [
@@ -600,8 +587,9 @@ def reproduce_real(
                 profile=profile,
                 seed=s,
                 runs_dir=_store(plan, runs_dir),
-                overrides=changes[row.preset],
+                overrides=plan.overrides,
                 progress=progress,
+                init_runs_dir=runs_dir,
             )
             for s in seeds
         ]
@@ -611,15 +599,15 @@ def reproduce_real(
 
 def plan_runs(plan: RealPlan, *, profile: str, seed: int = 0, runs_dir=None) -> dict:
     """{variant: Run} of a plan (trained if needed), e.g. for the submission writer."""
-    changes = row_overrides(plan, profile=profile, runs_dir=runs_dir)
     return {
         row.variant: experiments.run(
             row.preset,
             profile,
-            overrides={"optim.seed": seed, **changes[row.preset]},
+            overrides={"optim.seed": seed, **plan.overrides},
             runs_dir=_store(plan, runs_dir),
             evaluate=False,
             progress=False,
+            init_runs_dir=runs_dir,
         )
         for row in plan.rows
     }
