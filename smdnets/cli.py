@@ -2,7 +2,8 @@
 
 Thin over :mod:`smdnets.experiments`, :mod:`smdnets.model` and :mod:`smdnets.bench`. Errors are
 printed as one line naming the problem and the exit status is non-zero; ``--debug`` shows the
-traceback instead.
+traceback instead. Repeatable options accumulate (``--set a=1 --set b=2`` is ``--set a=1 b=2``);
+a ``--set`` key given twice is an error.
 """
 
 from __future__ import annotations
@@ -56,15 +57,44 @@ def _stores(args):
                 os.environ[key] = value
 
 
-def cmd_train(args) -> int:
+def parse_overrides(items: list[str] | None) -> dict[str, str]:
+    """The ``--set`` items as ``{key: value}``, in the order given.
+
+    Args:
+        items: ``KEY=VALUE`` strings, all ``--set`` occurrences together.
+    Raises:
+        CLIError: an item without ``=``, or a key given twice (the error names the key).
+    """
     from .config import parse_set
+
+    out: dict[str, str] = {}
+    for item in items or []:
+        try:
+            ((key, value),) = parse_set([item]).items()
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+        if key in out:
+            raise CLIError(
+                f"--set {key} given twice ({key}={out[key]} and {key}={value}); give each key once"
+            )
+        out[key] = value
+    return out
+
+
+def cmd_train(args) -> int:
+    """``smdnets train``: train (if needed) and evaluate a preset.
+
+    Args:
+        args: the parsed ``train`` options.
+    """
     from .experiments import run
 
+    overrides = parse_overrides(args.set)
     with _stores(args):
         result = run(
             args.preset,
             args.profile,
-            overrides=parse_set(args.set) if args.set else None,
+            overrides=overrides or None,
             evaluate=not args.no_eval,
             progress=not args.quiet,
         )
@@ -129,6 +159,11 @@ def cmd_predict(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    """``smdnets bench``: run the benchmarks (``--only`` names accumulate).
+
+    Args:
+        args: the parsed ``bench`` options.
+    """
     from .bench import run_benchmarks
 
     run_benchmarks(quick=args.quick, only=args.only, out_dir=args.out)
@@ -136,6 +171,7 @@ def cmd_bench(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``smdnets`` argument parser (its subcommands set ``func``)."""
     parser = argparse.ArgumentParser(
         prog="smdnets", description=__doc__.splitlines()[0], epilog=EPILOG
     )
@@ -155,7 +191,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--profile", default=None, help="tiny | cpu | paper (default $SMDNETS_PROFILE or cpu)"
     )
     p.add_argument(
-        "--set", nargs="*", metavar="KEY=VALUE", help="override config keys, e.g. sampling.rho=20"
+        "--set",
+        nargs="+",
+        action="extend",
+        metavar="KEY=VALUE",
+        help="override a config key, e.g. --set optim.steps=1500; repeatable (--set a=1 --set "
+        "b=2 is --set a=1 b=2); a key given twice is an error",
     )
     p.add_argument("--runs-dir", help="run store (default $SMDNETS_RUNS or ./runs)")
     p.add_argument("--data-dir", help="generated data store (default $SMDNETS_DATA or ./data)")
@@ -198,13 +239,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", parents=[common], help="benchmarks: print tables and write CSV")
     p.add_argument("--quick", action="store_true", help="small sizes, a few minutes on 2 cores")
-    p.add_argument("--only", nargs="*", help="run only these benchmarks")
+    p.add_argument(
+        "--only",
+        nargs="+",
+        action="extend",
+        metavar="NAME",
+        help="run only this benchmark; repeatable (--only a --only b is --only a b), a name "
+        "given twice runs once; an unknown name lists the valid ones",
+    )
     p.add_argument("--out", default="bench_results", help="CSV directory")
     p.set_defaults(func=cmd_bench)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line on ``argv`` (default ``sys.argv[1:]``); return the exit status.
+
+    Args:
+        argv: the arguments after ``smdnets``.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

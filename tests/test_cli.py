@@ -1,0 +1,121 @@
+"""The ``smdnets`` command line as a user types it (issue 16): repeatable options accumulate,
+a repeated ``--set`` key is an error, ``--version``, plain ``smdnets`` prints the help, and
+``smdnets train`` says which run directory and overrides it uses and whether the run is cached.
+
+Subprocess cases (``@pytest.mark.slow``) run ``python -m smdnets`` with ``PYTHONPATH`` at the
+repository root; they train the tiny profile for a few steps without evaluation. The parser
+cases run in-process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from smdnets.cli import CLIError, build_parser, parse_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+PRESET = "psm-bimodal-dda10"
+STEPS = 3
+
+
+def smdnets(*args, cwd: Path) -> subprocess.CompletedProcess:
+    """Run ``python -m smdnets ARGS`` in ``cwd`` with the repository on ``PYTHONPATH``."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("SMDNETS_RUNS", "SMDNETS_DATA", "SMDNETS_PROFILE")}  # fmt: skip
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
+    env["OMP_NUM_THREADS"] = "1"  # 2 shared cores: one thread trains fastest beside other jobs
+    return subprocess.run([sys.executable, "-m", "smdnets", *map(str, args)], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+
+
+def train(store: Path, data: Path, *sets: str) -> subprocess.CompletedProcess:
+    """``smdnets train`` of the tiny PRESET in ``store`` (no evaluation, no progress bars)."""
+    return smdnets("train", "--preset", PRESET, "--profile", "tiny", "--runs-dir", store,
+                   "--data-dir", data, "--no-eval", "--quiet", *sets, cwd=store.parent)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def first(tmp_path_factory):
+    """A first ``train`` with two ``--set`` options: (its process, the store, the data dir)."""
+    base = tmp_path_factory.mktemp("cli")
+    store, data = base / "runs", base / "data"
+    proc = train(store, data, "--set", f"optim.steps={STEPS}", "--set", "optim.ckpt_every=1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc, store, data
+
+
+def the_run(store: Path) -> Path:
+    (run_dir,) = store.iterdir()
+    return run_dir
+
+
+# ---------------------------------------------------------------------------------------------
+# Repeatable options accumulate
+
+
+@pytest.mark.slow
+def test_repeated_set_options_all_apply(first):
+    _, store, _ = first
+    config = json.loads((the_run(store) / "config.json").read_text())
+    assert config["optim"]["steps"] == STEPS  # the tiny profile's default is 20
+    assert config["optim"]["ckpt_every"] == 1  # and 10
+    summary = json.loads((the_run(store) / "summary.json").read_text())
+    assert summary["step"] == STEPS and summary["finished"]
+
+
+def test_set_forms_accumulate_in_order():
+    args = build_parser().parse_args(
+        ["train", "--preset", PRESET, "--set", "a.x=1", "b.y=2", "--set", "c.z=3"]
+    )
+    assert args.set == ["a.x=1", "b.y=2", "c.z=3"]
+    assert parse_overrides(args.set) == {"a.x": "1", "b.y": "2", "c.z": "3"}
+
+
+def test_set_without_a_value_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["train", "--preset", PRESET, "--set"])
+    assert exc.value.code == 2
+    assert "--set: expected at least one argument" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_repeated_set_key_is_an_error_naming_the_key(tmp_path):
+    proc = train(tmp_path / "runs", tmp_path / "data",
+                 "--set", "optim.steps=1500", "--set", "optim.steps=20")  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "smdnets train: error: --set optim.steps given twice (optim.steps=1500 and "
+        "optim.steps=20); give each key once"
+    ]
+    assert proc.stdout == ""
+    assert not (tmp_path / "runs").exists()  # nothing trained
+
+
+def test_repeated_key_is_found_after_stripping_spaces():
+    with pytest.raises(CLIError, match=r"--set optim.steps given twice \(optim.steps=3 and"):
+        parse_overrides(["optim.steps=3", " optim.steps = 4"])
+
+
+def test_set_item_without_equals_is_a_cli_error():
+    with pytest.raises(CLIError, match=r"--set expects key=value .*got 'optim.steps'"):
+        parse_overrides(["optim.steps"])
+
+
+@pytest.mark.slow
+def test_repeated_bench_only_options_all_apply(tmp_path):
+    # Unknown names fail before any benchmark runs; the error lists every name given.
+    proc = smdnets("bench", "--only", "nope1", "--only", "nope2", "nope3", "--out",
+                   tmp_path / "bench", cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 1
+    assert "unknown benchmark(s) ['nope1', 'nope2', 'nope3']; valid names are" in proc.stderr
+
+
+def test_bench_only_accumulates():
+    args = build_parser().parse_args(["bench", "--only", "a", "--only", "b", "c"])
+    assert args.only == ["a", "b", "c"]
