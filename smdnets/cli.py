@@ -3,7 +3,7 @@
 Thin over :mod:`smdnets.experiments`, :mod:`smdnets.model` and :mod:`smdnets.bench`. Errors are
 printed as one line naming the problem and the exit status is non-zero; ``--debug`` shows the
 traceback instead. Repeatable options accumulate (``--set a=1 --set b=2`` is ``--set a=1 b=2``);
-a ``--set`` key given twice is an error.
+a ``--set`` key given twice is an error. ``smdnets`` alone prints the help and exits 0.
 """
 
 from __future__ import annotations
@@ -15,6 +15,11 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
+from . import __version__
+
+DESCRIPTION = (
+    "SMD-Nets (Stereo Mixture Density Networks, CVPR 2021): train, evaluate, predict, bench."
+)
 EPILOG = "Run 'smdnets COMMAND --help' for the options of each command."
 
 
@@ -172,14 +177,20 @@ def cmd_bench(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``smdnets`` argument parser (its subcommands set ``func``)."""
-    parser = argparse.ArgumentParser(
-        prog="smdnets", description=__doc__.splitlines()[0], epilog=EPILOG
+    parser = argparse.ArgumentParser(prog="smdnets", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=f"smdnets {__version__}",
+        help="print the package version and exit",
     )
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     # --debug is accepted after the subcommand too; SUPPRESS keeps the top-level value otherwise
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
-    sub = parser.add_subparsers(dest="command", required=True)
+    common.add_argument(
+        "--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors"
+    )
+    sub = parser.add_subparsers(dest="command", title="commands", metavar="COMMAND")
 
     p = sub.add_parser(
         "train",
@@ -260,6 +271,9 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command is None:  # plain ``smdnets``: the help, as with -h
+        parser.print_help()
+        return 0
     try:
         return args.func(args)
     except KeyboardInterrupt:

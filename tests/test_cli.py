@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from smdnets import __version__
 from smdnets.cli import CLIError, build_parser, parse_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,3 +120,26 @@ def test_repeated_bench_only_options_all_apply(tmp_path):
 def test_bench_only_accumulates():
     args = build_parser().parse_args(["bench", "--only", "a", "--only", "b", "c"])
     assert args.only == ["a", "b", "c"]
+
+
+# ---------------------------------------------------------------------------------------------
+# --version, plain smdnets
+
+
+@pytest.mark.slow
+def test_version_prints_the_package_version(tmp_path):
+    proc = smdnets("--version", cwd=tmp_path)
+    assert proc.returncode == 0
+    assert proc.stdout == f"smdnets {__version__}\n"
+    assert proc.stderr == ""
+
+
+@pytest.mark.slow
+def test_no_command_prints_the_help_and_exits_0(tmp_path):
+    proc = smdnets(cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    assert proc.stdout.startswith("usage: smdnets ")
+    for command in ("train", "evaluate", "predict", "bench"):
+        assert any(line.split()[:1] == [command] for line in proc.stdout.splitlines()), command
+    assert proc.stdout == smdnets("-h", cwd=tmp_path).stdout
