@@ -21,6 +21,13 @@ DESCRIPTION = (
     "SMD-Nets (Stereo Mixture Density Networks, CVPR 2021): train, evaluate, predict, bench."
 )
 EPILOG = "Run 'smdnets COMMAND --help' for the options of each command."
+TRAIN_DESCRIPTION = (
+    "Train a preset (unless the run store holds it already) and evaluate it. Before training it "
+    "prints the run directory and the overrides applied. A run is keyed by what determines the "
+    "trained weights: when the store holds a finished run of the same training config it says "
+    "'cached run, not retrained'; to train afresh use another store (--runs-dir) or delete the "
+    "run directory."
+)
 
 
 class CLIError(Exception):
@@ -86,23 +93,71 @@ def parse_overrides(items: list[str] | None) -> dict[str, str]:
     return out
 
 
+def _stored_state(run_dir: Path, train_hash: str) -> str:
+    """``"cached"`` (finished run of ``train_hash``), ``"resume"`` (a checkpoint) or ``"new"``.
+
+    Args:
+        run_dir: the run directory :func:`smdnets.experiments.run_dir_for` resolved.
+        train_hash: ``config_hash(config, scope="train")`` of the requested config.
+    """
+    if not (run_dir / "checkpoint.pt").is_file():
+        return "new"
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return "resume"  # no or unreadable summary: training resumes from the checkpoint
+    finished = summary.get("finished") and summary.get("train_hash") == train_hash
+    return "cached" if finished else "resume"
+
+
+def _shown(config, key: str) -> str:
+    """The value ``key`` has in ``config`` after coercion, as a user would type it."""
+    from .config import to_dict
+
+    data = to_dict(config)
+    section, _, name = key.partition(".")
+    value = data[section][name] if name else data[section]
+    if isinstance(value, list):
+        return ",".join(map(str, value))
+    return str(value)
+
+
 def cmd_train(args) -> int:
-    """``smdnets train``: train (if needed) and evaluate a preset.
+    """``smdnets train``: print the run directory and overrides, then train and evaluate.
 
     Args:
         args: the parsed ``train`` options.
     """
-    from .experiments import run
+    from .config import NON_RESULT_KEYS, config_hash
+    from .experiments import resolve, run, run_dir_for
 
     overrides = parse_overrides(args.set)
     with _stores(args):
-        result = run(
-            args.preset,
-            args.profile,
-            overrides=overrides or None,
-            evaluate=not args.no_eval,
-            progress=not args.quiet,
-        )
+        config = resolve(args.preset, args.profile, overrides or None)
+        run_dir = run_dir_for(config)
+        state = _stored_state(run_dir, config_hash(config, scope="train"))
+        applied = ", ".join(f"{k}={_shown(config, k)}" for k in overrides)
+        print(f"run directory: {run_dir}")
+        print(f"overrides: {applied or 'none'}")
+        if state == "cached":
+            print(
+                "cached run, not retrained: the store holds a finished run of this training "
+                "config; to train it afresh, use another store (--runs-dir DIR or "
+                "SMDNETS_RUNS=DIR) or delete the run directory"
+            )
+            same = [k for k in overrides if k in NON_RESULT_KEYS]
+            if same:
+                verb, it = ("changes", "it is") if len(same) == 1 else ("change", "they are")
+                print(
+                    f"note: {', '.join(same)} only {verb} how a run trains, not its weights, "
+                    f"so {it} not part of the run key: no new run"
+                )
+        elif state == "resume":
+            print(f"resuming the unfinished run ({config.optim.steps} steps in all)")
+        else:
+            print(f"training {config.optim.steps} steps")
+        sys.stdout.flush()
+        result = run(config, evaluate=not args.no_eval, progress=not args.quiet)
     print(f"run: {result.dir}")
     for key, metrics in result.metrics.items():
         shown = {k: round(v, 3) for k, v in metrics.items() if k in ("SEE3_avg", "EPE_avg")}
@@ -196,6 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
         "train",
         parents=[common],
         help="train (if needed) and evaluate a preset; cached in the run store",
+        description=TRAIN_DESCRIPTION,
     )
     p.add_argument("--preset", required=True, help="a paper row, e.g. psm-bimodal-dda10")
     p.add_argument(

@@ -143,3 +143,73 @@ def test_no_command_prints_the_help_and_exits_0(tmp_path):
     for command in ("train", "evaluate", "predict", "bench"):
         assert any(line.split()[:1] == [command] for line in proc.stdout.splitlines()), command
     assert proc.stdout == smdnets("-h", cwd=tmp_path).stdout
+
+
+# ---------------------------------------------------------------------------------------------
+# smdnets train says what it does
+
+
+@pytest.mark.slow
+def test_train_prints_run_directory_and_overrides_before_training(first):
+    proc, store, _ = first
+    lines = proc.stdout.splitlines()
+    assert lines[:3] == [
+        f"run directory: {the_run(store)}",
+        f"overrides: optim.steps={STEPS}, optim.ckpt_every=1",
+        f"training {STEPS} steps",
+    ]
+    assert lines[-1] == f"run: {the_run(store)}"
+
+
+@pytest.mark.slow
+def test_train_of_a_stored_run_says_cached_and_how_to_retrain(first):
+    _, store, data = first
+    run_dir = the_run(store)
+    stamp = (run_dir / "checkpoint.pt").stat().st_mtime_ns
+    proc = train(store, data, "--set", f"optim.steps={STEPS}", "optim.ckpt_every=2")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.splitlines()
+    assert lines[:2] == [f"run directory: {run_dir}",
+                         f"overrides: optim.steps={STEPS}, optim.ckpt_every=2"]  # fmt: skip
+    assert lines[2].startswith("cached run, not retrained")
+    assert "use another store (--runs-dir DIR or SMDNETS_RUNS=DIR)" in lines[2]
+    # ckpt_every is not part of the run key: the user is told why the run is the stored one
+    assert lines[3].startswith("note: optim.ckpt_every only changes how a run trains")
+    assert (run_dir / "checkpoint.pt").stat().st_mtime_ns == stamp  # not retrained
+    assert json.loads((run_dir / "config.json").read_text())["optim"]["ckpt_every"] == 1
+
+
+@pytest.mark.slow
+def test_train_in_another_store_trains_afresh(first, tmp_path):
+    _, _, data = first
+    other = tmp_path / "other-runs"
+    proc = train(other, data, "--set", f"optim.steps={STEPS}", "optim.ckpt_every=1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.splitlines()[2] == f"training {STEPS} steps"
+    assert json.loads((the_run(other) / "summary.json").read_text())["step"] == STEPS
+
+
+@pytest.mark.slow
+def test_train_of_an_unfinished_run_says_it_resumes(first, tmp_path):
+    from smdnets.config import config_hash
+    from smdnets.experiments import resolve
+
+    _, _, data = first
+    store = tmp_path / "runs"
+    config = resolve(PRESET, "tiny", {"optim.steps": STEPS})
+    run_dir = store / f"{PRESET}-tiny-{config_hash(config, scope='train')}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1",
+           "SMDNETS_DATA": str(data)}  # fmt: skip
+    partial = subprocess.run([sys.executable, "-m", "smdnets.train", "--preset", PRESET,
+                              "--profile", "tiny", "--run-dir", str(run_dir), "--max-steps", "1",
+                              "--no-progress", "--set", f"optim.steps={STEPS}"],
+                             env=env, capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert partial.returncode == 0, partial.stderr[-3000:]
+    proc = train(store, data, "--set", f"optim.steps={STEPS}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.splitlines()[:3] == [
+        f"run directory: {run_dir}",
+        f"overrides: optim.steps={STEPS}",
+        f"resuming the unfinished run ({STEPS} steps in all)",
+    ]
+    assert json.loads((run_dir / "summary.json").read_text())["step"] == STEPS
