@@ -110,16 +110,33 @@ def _stored_state(run_dir: Path, train_hash: str) -> str:
     return "cached" if finished else "resume"
 
 
-def _shown(config, key: str) -> str:
-    """The value ``key`` has in ``config`` after coercion, as a user would type it."""
-    from .config import to_dict
+def _shown(data: dict, key: str) -> str:
+    """The value of dotted ``key`` in a config dict (:func:`smdnets.config.to_dict`), as typed.
 
-    data = to_dict(config)
+    Args:
+        data: a config as a nested dict (e.g. a run's ``config.json``).
+        key: a dotted key such as ``optim.steps`` (or ``preset`` / ``profile``).
+    """
     section, _, name = key.partition(".")
-    value = data[section][name] if name else data[section]
+    value = data.get(section, {}).get(name) if name else data.get(section)
     if isinstance(value, list):
         return ",".join(map(str, value))
     return str(value)
+
+
+def _stored_differences(run_dir: Path, requested: dict, keys: list[str]) -> list[str]:
+    """``key=value`` of the stored run's ``config.json`` for each of ``keys`` that differs.
+
+    Args:
+        run_dir: a finished run directory.
+        requested: the requested config as a dict.
+        keys: the dotted keys to compare.
+    """
+    try:
+        stored = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        return []
+    return [f"{k}={_shown(stored, k)}" for k in keys if _shown(stored, k) != _shown(requested, k)]
 
 
 def cmd_train(args) -> int:
@@ -128,7 +145,7 @@ def cmd_train(args) -> int:
     Args:
         args: the parsed ``train`` options.
     """
-    from .config import NON_RESULT_KEYS, config_hash
+    from .config import NON_RESULT_KEYS, config_hash, to_dict
     from .experiments import resolve, run, run_dir_for
 
     overrides = parse_overrides(args.set)
@@ -136,7 +153,8 @@ def cmd_train(args) -> int:
         config = resolve(args.preset, args.profile, overrides or None)
         run_dir = run_dir_for(config)
         state = _stored_state(run_dir, config_hash(config, scope="train"))
-        applied = ", ".join(f"{k}={_shown(config, k)}" for k in overrides)
+        requested = to_dict(config)
+        applied = ", ".join(f"{k}={_shown(requested, k)}" for k in overrides)
         print(f"run directory: {run_dir}")
         print(f"overrides: {applied or 'none'}")
         if state == "cached":
@@ -145,12 +163,13 @@ def cmd_train(args) -> int:
                 "config; to train it afresh, use another store (--runs-dir DIR or "
                 "SMDNETS_RUNS=DIR) or delete the run directory"
             )
-            same = [k for k in overrides if k in NON_RESULT_KEYS]
-            if same:
-                verb, it = ("changes", "it is") if len(same) == 1 else ("change", "they are")
+            outside = [k for k in overrides if k in NON_RESULT_KEYS]
+            differ = _stored_differences(run_dir, requested, outside)
+            if differ:
                 print(
-                    f"note: {', '.join(same)} only {verb} how a run trains, not its weights, "
-                    f"so {it} not part of the run key: no new run"
+                    f"note: the stored run was trained with {', '.join(differ)}; these keys only "
+                    "change how a run trains, not its weights, so they are not part of the run "
+                    "key and make no new run"
                 )
         elif state == "resume":
             print(f"resuming the unfinished run ({config.optim.steps} steps in all)")

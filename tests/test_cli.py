@@ -173,8 +173,9 @@ def test_train_of_a_stored_run_says_cached_and_how_to_retrain(first):
                          f"overrides: optim.steps={STEPS}, optim.ckpt_every=2"]  # fmt: skip
     assert lines[2].startswith("cached run, not retrained")
     assert "use another store (--runs-dir DIR or SMDNETS_RUNS=DIR)" in lines[2]
-    # ckpt_every is not part of the run key: the user is told why the run is the stored one
-    assert lines[3].startswith("note: optim.ckpt_every only changes how a run trains")
+    # ckpt_every is not part of the run key: the user is told the stored value and why
+    assert lines[3].startswith("note: the stored run was trained with optim.ckpt_every=1; ")
+    assert "not part of the run key" in lines[3]
     assert (run_dir / "checkpoint.pt").stat().st_mtime_ns == stamp  # not retrained
     assert json.loads((run_dir / "config.json").read_text())["optim"]["ckpt_every"] == 1
 
