@@ -2,7 +2,8 @@
 
 Thin over :mod:`smdnets.engine.experiments`, :mod:`smdnets.model` and :mod:`smdnets.bench.runner`.
 Errors are printed as one line naming the problem and the exit status is non-zero; ``--debug`` shows
-the traceback instead.
+the traceback instead. Repeatable options accumulate (``--set a=1 --set b=2`` is ``--set a=1 b=2``);
+a ``--set`` key given twice is an error. ``smdnets`` alone prints the help and exits 0.
 """
 
 from __future__ import annotations
@@ -14,7 +15,19 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
+from . import __version__
+
+DESCRIPTION = (
+    "SMD-Nets (Stereo Mixture Density Networks, CVPR 2021): train, evaluate, predict, bench."
+)
 EPILOG = "Run 'smdnets COMMAND --help' for the options of each command."
+TRAIN_DESCRIPTION = (
+    "Train a preset (unless the run store holds it already) and evaluate it. Before training it "
+    "prints the run directory and the overrides applied. A run is keyed by what determines the "
+    "trained weights: when the store holds a finished run of the same training config it says "
+    "'cached run, not retrained'; to train afresh use another store (--runs-dir) or delete the "
+    "run directory."
+)
 
 
 class CLIError(Exception):
@@ -56,18 +69,114 @@ def _stores(args):
                 os.environ[key] = value
 
 
-def cmd_train(args) -> int:
-    from smdnets.engine.config import parse_set
-    from smdnets.engine.experiments import run
+def parse_overrides(items: list[str] | None) -> dict[str, str]:
+    """The ``--set`` items as ``{key: value}``, in the order given.
 
+    Args:
+        items: ``KEY=VALUE`` strings, all ``--set`` occurrences together.
+    Raises:
+        CLIError: an item without ``=``, or a key given twice (the error names the key).
+    """
+    from smdnets.engine.config import parse_set
+
+    out: dict[str, str] = {}
+    for item in items or []:
+        try:
+            ((key, value),) = parse_set([item]).items()
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+        if key in out:
+            raise CLIError(
+                f"--set {key} given twice ({key}={out[key]} and {key}={value}); give each key once"
+            )
+        out[key] = value
+    return out
+
+
+def _stored_state(run_dir: Path, train_hash: str) -> str:
+    """``"cached"`` (finished run of ``train_hash``), ``"resume"`` (a checkpoint) or ``"new"``.
+
+    Args:
+        run_dir: the run directory :func:`smdnets.experiments.run_dir_for` resolved.
+        train_hash: ``config_hash(config, scope="train")`` of the requested config.
+    """
+    if not (run_dir / "checkpoint.pt").is_file():
+        return "new"
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return "resume"  # no or unreadable summary: training resumes from the checkpoint
+    finished = summary.get("finished") and summary.get("train_hash") == train_hash
+    return "cached" if finished else "resume"
+
+
+def _shown(data: dict, key: str) -> str:
+    """The value of dotted ``key`` in a config dict (:func:`smdnets.config.to_dict`), as typed.
+
+    Args:
+        data: a config as a nested dict (e.g. a run's ``config.json``).
+        key: a dotted key such as ``optim.steps`` (or ``preset`` / ``profile``).
+    """
+    section, _, name = key.partition(".")
+    value = data.get(section, {}).get(name) if name else data.get(section)
+    if isinstance(value, list):
+        return ",".join(map(str, value))
+    return str(value)
+
+
+def _stored_differences(run_dir: Path, requested: dict, keys: list[str]) -> list[str]:
+    """``key=value`` of the stored run's ``config.json`` for each of ``keys`` that differs.
+
+    Args:
+        run_dir: a finished run directory.
+        requested: the requested config as a dict.
+        keys: the dotted keys to compare.
+    """
+    try:
+        stored = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        return []
+    return [f"{k}={_shown(stored, k)}" for k in keys if _shown(stored, k) != _shown(requested, k)]
+
+
+def cmd_train(args) -> int:
+    """``smdnets train``: print the run directory and overrides, then train and evaluate.
+
+    Args:
+        args: the parsed ``train`` options.
+    """
+    from smdnets.engine.config import NON_RESULT_KEYS, config_hash, to_dict
+    from smdnets.engine.experiments import resolve, run, run_dir_for
+
+    overrides = parse_overrides(args.set)
     with _stores(args):
-        result = run(
-            args.preset,
-            args.profile,
-            overrides=parse_set(args.set) if args.set else None,
-            evaluate=not args.no_eval,
-            progress=not args.quiet,
-        )
+        config = resolve(args.preset, args.profile, overrides or None)
+        run_dir = run_dir_for(config)
+        state = _stored_state(run_dir, config_hash(config, scope="train"))
+        requested = to_dict(config)
+        applied = ", ".join(f"{k}={_shown(requested, k)}" for k in overrides)
+        print(f"run directory: {run_dir}")
+        print(f"overrides: {applied or 'none'}")
+        if state == "cached":
+            print(
+                "cached run, not retrained: the store holds a finished run of this training "
+                "config; to train it afresh, use another store (--runs-dir DIR or "
+                "SMDNETS_RUNS=DIR) or delete the run directory"
+            )
+            outside = [k for k in overrides if k in NON_RESULT_KEYS]
+            differ = _stored_differences(run_dir, requested, outside)
+            if differ:
+                print(
+                    f"note: the stored run was trained with {', '.join(differ)}; these keys only "
+                    "change how a run trains, not its weights, so they are not part of the run "
+                    "key and make no new run"
+                )
+        elif state == "resume":
+            print(f"resuming the unfinished run ({config.optim.steps} steps in all)")
+        else:
+            print(f"training {config.optim.steps} steps")
+        sys.stdout.flush()
+        result = run(config, evaluate=not args.no_eval, progress=not args.quiet)
     print(f"run: {result.dir}")
     for key, metrics in result.metrics.items():
         shown = {k: round(v, 3) for k, v in metrics.items() if k in ("SEE3_avg", "EPE_avg")}
@@ -129,6 +238,11 @@ def cmd_predict(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    """``smdnets bench``: run the benchmarks (``--only`` names accumulate).
+
+    Args:
+        args: the parsed ``bench`` options.
+    """
     from smdnets.bench.runner import run_benchmarks
 
     run_benchmarks(quick=args.quick, only=args.only, out_dir=args.out)
@@ -136,26 +250,39 @@ def cmd_bench(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="smdnets", description=__doc__.splitlines()[0], epilog=EPILOG
+    """The ``smdnets`` argument parser (its subcommands set ``func``)."""
+    parser = argparse.ArgumentParser(prog="smdnets", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=f"smdnets {__version__}",
+        help="print the package version and exit",
     )
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     # --debug is accepted after the subcommand too; SUPPRESS keeps the top-level value otherwise
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS)
-    sub = parser.add_subparsers(dest="command", required=True)
+    common.add_argument(
+        "--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors"
+    )
+    sub = parser.add_subparsers(dest="command", title="commands", metavar="COMMAND")
 
     p = sub.add_parser(
         "train",
         parents=[common],
         help="train (if needed) and evaluate a preset; cached in the run store",
+        description=TRAIN_DESCRIPTION,
     )
     p.add_argument("--preset", required=True, help="a paper row, e.g. psm-bimodal-dda10")
     p.add_argument(
         "--profile", default=None, help="tiny | cpu | paper (default $SMDNETS_PROFILE or cpu)"
     )
     p.add_argument(
-        "--set", nargs="*", metavar="KEY=VALUE", help="override config keys, e.g. sampling.rho=20"
+        "--set",
+        nargs="+",
+        action="extend",
+        metavar="KEY=VALUE",
+        help="override a config key, e.g. --set optim.steps=1500; repeatable (--set a=1 --set "
+        "b=2 is --set a=1 b=2); a key given twice is an error",
     )
     p.add_argument("--runs-dir", help="run store (default $SMDNETS_RUNS or ./runs)")
     p.add_argument("--data-dir", help="generated data store (default $SMDNETS_DATA or ./data)")
@@ -198,15 +325,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", parents=[common], help="benchmarks: print tables and write CSV")
     p.add_argument("--quick", action="store_true", help="small sizes, a few minutes on 2 cores")
-    p.add_argument("--only", nargs="*", help="run only these benchmarks")
+    p.add_argument(
+        "--only",
+        nargs="+",
+        action="extend",
+        metavar="NAME",
+        help="run only this benchmark; repeatable (--only a --only b is --only a b), a name "
+        "given twice runs once; an unknown name lists the valid ones",
+    )
     p.add_argument("--out", default="bench_results", help="CSV directory")
     p.set_defaults(func=cmd_bench)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line on ``argv`` (default ``sys.argv[1:]``); return the exit status.
+
+    Args:
+        argv: the arguments after ``smdnets``.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command is None:  # plain ``smdnets``: the help, as with -h
+        parser.print_help()
+        return 0
     try:
         return args.func(args)
     except KeyboardInterrupt:

@@ -5,8 +5,8 @@ tiny end-to-end Tables 5 and 7 on the real samples."""
 from __future__ import annotations
 
 import dataclasses
-import shutil
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np

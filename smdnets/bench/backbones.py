@@ -123,7 +123,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--tiny-size", type=_size, default=(64, 128))
     parser.add_argument("--max-disp", type=int, default=192)
     parser.add_argument("--quick", action="store_true", help="tiny widths only")
-    parser.add_argument("--backbones", nargs="*", default=None, help="default: all registered")
+    parser.add_argument(
+        "--backbones",
+        nargs="+",
+        action="extend",
+        default=None,
+        help="default: all registered (repeatable)",
+    )
     parser.add_argument("--out", type=Path, default=Path("bench_results/backbones.csv"))
     args = parser.parse_args(argv)
 

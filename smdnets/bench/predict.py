@@ -235,5 +235,4 @@ def bench_predict(ctx):
         "(the default chunk of SMDNet.predict is 65536).",
         f"plot: {plot}",
     ]
-    ctx.claim_memory = {"chunk": chunk, "claim": claim, f"chunk={small}": claim_small}
     return df, notes

@@ -269,7 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(description="smdnets benchmarks (same as `smdnets bench`)")
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--only", nargs="*")
+    parser.add_argument("--only", nargs="+", action="extend", help="repeatable")
     parser.add_argument("--out", default="bench_results")
     parser.add_argument("--threads", type=int, default=None)
     a = parser.parse_args(argv)

@@ -24,7 +24,6 @@ batch, and only rank 0 writes.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import json
@@ -60,14 +59,11 @@ from smdnets.engine.checkpoint import (
 from smdnets.engine.config import (
     ExperimentConfig,
     config_hash,
-    get_preset,
-    override,
-    parse_set,
     resolve_milestones,
     to_dict,
 )
 
-__all__ = ["ResumableSampler", "fit", "main"]
+__all__ = ["ResumableSampler", "fit"]
 
 LOG_FIELDS = ("step", "loss", "lr", "grad_norm", "time")
 
@@ -217,8 +213,14 @@ def configure_cuda(*, deterministic: bool = False) -> None:
         torch.backends.cudnn.deterministic = False
 
 
-def fit(config: ExperimentConfig, run_dir: str | os.PathLike, *, progress: bool = True,
-        max_steps: int | None = None, init_checkpoint: str | os.PathLike | None = None) -> dict:  # fmt: skip
+def fit(
+    config: ExperimentConfig,
+    run_dir: str | os.PathLike,
+    *,
+    progress: bool = True,
+    max_steps: int | None = None,
+    init_checkpoint: str | os.PathLike | None = None,
+) -> dict:
     """Train ``config`` in ``run_dir`` (resuming if a checkpoint exists); return the summary.
 
     Args:

@@ -111,7 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", default=os.environ.get("SMDNETS_PROFILE", "cpu"))
     parser.add_argument("--execute-only", action="store_true", help="skip the HTML build")
     parser.add_argument("--html-only", action="store_true", help="skip notebook execution")
-    parser.add_argument("--only", nargs="*", help="execute only these notebooks")
+    parser.add_argument(
+        "--only", nargs="+", action="extend", help="execute only these notebooks (repeatable)"
+    )
     parser.add_argument("--workdir", type=Path, help="build a copy of the book in this folder")
     parser.add_argument("--workers", type=int, default=2, help="parallel trainings (prefetch)")
     parser.add_argument("--no-prefetch", action="store_true", help="train inside the notebooks")

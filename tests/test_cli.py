@@ -1,0 +1,216 @@
+"""The ``smdnets`` command line as a user types it (issue 16): repeatable options accumulate,
+a repeated ``--set`` key is an error, ``--version``, plain ``smdnets`` prints the help, and
+``smdnets train`` says which run directory and overrides it uses and whether the run is cached.
+
+Subprocess cases (``@pytest.mark.slow``) run ``python -m smdnets`` with ``PYTHONPATH`` at the
+repository root; they train the tiny profile for a few steps without evaluation. The parser
+cases run in-process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from smdnets import __version__
+from smdnets.cli import CLIError, build_parser, parse_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+PRESET = "psm-bimodal-dda10"
+STEPS = 3
+
+
+def smdnets(*args, cwd: Path) -> subprocess.CompletedProcess:
+    """Run ``python -m smdnets ARGS`` in ``cwd`` with the repository on ``PYTHONPATH``."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("SMDNETS_RUNS", "SMDNETS_DATA", "SMDNETS_PROFILE")}  # fmt: skip
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
+    env["OMP_NUM_THREADS"] = "1"  # 2 shared cores: one thread trains fastest beside other jobs
+    return subprocess.run([sys.executable, "-m", "smdnets", *map(str, args)], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+
+
+def train(store: Path, data: Path, *sets: str) -> subprocess.CompletedProcess:
+    """``smdnets train`` of the tiny PRESET in ``store`` (no evaluation, no progress bars)."""
+    return smdnets("train", "--preset", PRESET, "--profile", "tiny", "--runs-dir", store,
+                   "--data-dir", data, "--no-eval", "--quiet", *sets, cwd=store.parent)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def first(tmp_path_factory):
+    """A first ``train`` with two ``--set`` options: (its process, the store, the data dir)."""
+    base = tmp_path_factory.mktemp("cli")
+    store, data = base / "runs", base / "data"
+    proc = train(store, data, "--set", f"optim.steps={STEPS}", "--set", "optim.ckpt_every=1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc, store, data
+
+
+def the_run(store: Path) -> Path:
+    (run_dir,) = store.iterdir()
+    return run_dir
+
+
+# ---------------------------------------------------------------------------------------------
+# Repeatable options accumulate
+
+
+@pytest.mark.slow
+def test_repeated_set_options_all_apply(first):
+    _, store, _ = first
+    config = json.loads((the_run(store) / "config.json").read_text())
+    assert config["optim"]["steps"] == STEPS  # the tiny profile's default is 20
+    assert config["optim"]["ckpt_every"] == 1  # and 10
+    summary = json.loads((the_run(store) / "summary.json").read_text())
+    assert summary["step"] == STEPS and summary["finished"]
+
+
+def test_set_forms_accumulate_in_order():
+    args = build_parser().parse_args(
+        ["train", "--preset", PRESET, "--set", "a.x=1", "b.y=2", "--set", "c.z=3"]
+    )
+    assert args.set == ["a.x=1", "b.y=2", "c.z=3"]
+    assert parse_overrides(args.set) == {"a.x": "1", "b.y": "2", "c.z": "3"}
+
+
+def test_set_without_a_value_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["train", "--preset", PRESET, "--set"])
+    assert exc.value.code == 2
+    assert "--set: expected at least one argument" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_repeated_set_key_is_an_error_naming_the_key(tmp_path):
+    proc = train(tmp_path / "runs", tmp_path / "data",
+                 "--set", "optim.steps=1500", "--set", "optim.steps=20")  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "smdnets train: error: --set optim.steps given twice (optim.steps=1500 and "
+        "optim.steps=20); give each key once"
+    ]
+    assert proc.stdout == ""
+    assert not (tmp_path / "runs").exists()  # nothing trained
+
+
+def test_repeated_key_is_found_after_stripping_spaces():
+    with pytest.raises(CLIError, match=r"--set optim.steps given twice \(optim.steps=3 and"):
+        parse_overrides(["optim.steps=3", " optim.steps = 4"])
+
+
+def test_set_item_without_equals_is_a_cli_error():
+    with pytest.raises(CLIError, match=r"--set expects key=value .*got 'optim.steps'"):
+        parse_overrides(["optim.steps"])
+
+
+@pytest.mark.slow
+def test_repeated_bench_only_options_all_apply(tmp_path):
+    # Unknown names fail before any benchmark runs; the error lists every name given.
+    proc = smdnets("bench", "--only", "nope1", "--only", "nope2", "nope3", "--out",
+                   tmp_path / "bench", cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 1
+    assert "unknown benchmark(s) ['nope1', 'nope2', 'nope3']; valid names are" in proc.stderr
+
+
+def test_bench_only_accumulates():
+    args = build_parser().parse_args(["bench", "--only", "a", "--only", "b", "c"])
+    assert args.only == ["a", "b", "c"]
+
+
+# ---------------------------------------------------------------------------------------------
+# --version, plain smdnets
+
+
+@pytest.mark.slow
+def test_version_prints_the_package_version(tmp_path):
+    proc = smdnets("--version", cwd=tmp_path)
+    assert proc.returncode == 0
+    assert proc.stdout == f"smdnets {__version__}\n"
+    assert proc.stderr == ""
+
+
+@pytest.mark.slow
+def test_no_command_prints_the_help_and_exits_0(tmp_path):
+    proc = smdnets(cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""
+    assert proc.stdout.startswith("usage: smdnets ")
+    for command in ("train", "evaluate", "predict", "bench"):
+        assert any(line.split()[:1] == [command] for line in proc.stdout.splitlines()), command
+    assert proc.stdout == smdnets("-h", cwd=tmp_path).stdout
+
+
+# ---------------------------------------------------------------------------------------------
+# smdnets train says what it does
+
+
+@pytest.mark.slow
+def test_train_prints_run_directory_and_overrides_before_training(first):
+    proc, store, _ = first
+    lines = proc.stdout.splitlines()
+    assert lines[:3] == [
+        f"run directory: {the_run(store)}",
+        f"overrides: optim.steps={STEPS}, optim.ckpt_every=1",
+        f"training {STEPS} steps",
+    ]
+    assert lines[-1] == f"run: {the_run(store)}"
+
+
+@pytest.mark.slow
+def test_train_of_a_stored_run_says_cached_and_how_to_retrain(first):
+    _, store, data = first
+    run_dir = the_run(store)
+    stamp = (run_dir / "checkpoint.pt").stat().st_mtime_ns
+    proc = train(store, data, "--set", f"optim.steps={STEPS}", "optim.ckpt_every=2")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.splitlines()
+    assert lines[:2] == [f"run directory: {run_dir}",
+                         f"overrides: optim.steps={STEPS}, optim.ckpt_every=2"]  # fmt: skip
+    assert lines[2].startswith("cached run, not retrained")
+    assert "use another store (--runs-dir DIR or SMDNETS_RUNS=DIR)" in lines[2]
+    # ckpt_every is not part of the run key: the user is told the stored value and why
+    assert lines[3].startswith("note: the stored run was trained with optim.ckpt_every=1; ")
+    assert "not part of the run key" in lines[3]
+    assert (run_dir / "checkpoint.pt").stat().st_mtime_ns == stamp  # not retrained
+    assert json.loads((run_dir / "config.json").read_text())["optim"]["ckpt_every"] == 1
+
+
+@pytest.mark.slow
+def test_train_in_another_store_trains_afresh(first, tmp_path):
+    _, _, data = first
+    other = tmp_path / "other-runs"
+    proc = train(other, data, "--set", f"optim.steps={STEPS}", "optim.ckpt_every=1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.splitlines()[2] == f"training {STEPS} steps"
+    assert json.loads((the_run(other) / "summary.json").read_text())["step"] == STEPS
+
+
+@pytest.mark.slow
+def test_train_of_an_unfinished_run_says_it_resumes(first, tmp_path):
+    from smdnets.config import config_hash
+    from smdnets.experiments import resolve
+
+    _, _, data = first
+    store = tmp_path / "runs"
+    config = resolve(PRESET, "tiny", {"optim.steps": STEPS})
+    run_dir = store / f"{PRESET}-tiny-{config_hash(config, scope='train')}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1",
+           "SMDNETS_DATA": str(data)}  # fmt: skip
+    partial = subprocess.run([sys.executable, "-m", "smdnets.train", "--preset", PRESET,
+                              "--profile", "tiny", "--run-dir", str(run_dir), "--max-steps", "1",
+                              "--no-progress", "--set", f"optim.steps={STEPS}"],
+                             env=env, capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert partial.returncode == 0, partial.stderr[-3000:]
+    proc = train(store, data, "--set", f"optim.steps={STEPS}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.splitlines()[:3] == [
+        f"run directory: {run_dir}",
+        f"overrides: optim.steps={STEPS}",
+        f"resuming the unfinished run ({STEPS} steps in all)",
+    ]
+    assert json.loads((run_dir / "summary.json").read_text())["step"] == STEPS
