@@ -99,8 +99,9 @@ def run_proc(store: Path, data_root: str) -> subprocess.Popen:
 def train_proc(run_dir: Path, data_root: str, stderr) -> subprocess.Popen:
     sets = [f"{k}={','.join(map(str, v)) if isinstance(v, list) else v}"
             for k, v in overrides(data_root).items()]  # fmt: skip
-    cmd = [sys.executable, "-m", "smdnets.engine.train", "--preset", PRESET, "--profile", "tiny",
-           "--run-dir", str(run_dir), "--no-progress", "--set", *sets]  # fmt: skip
+    # `smdnets train` as a user types it: the store is the run's parent (same run-store key)
+    cmd = [sys.executable, "-m", "smdnets", "train", "--preset", PRESET, "--profile", "tiny",
+           "--runs-dir", str(run_dir.parent), "--no-eval", "--quiet", "--set", *sets]  # fmt: skip
     # stderr to a file, not a pipe: a full pipe would block the trainer and stall the test
     return subprocess.Popen(cmd, env=env(), stdout=subprocess.DEVNULL, stderr=stderr)
 

@@ -149,11 +149,17 @@ def test_interrupted_checkpoint_write_resumes_from_the_previous_one(
     assert losses(tmp_path / "ref") == losses(tmp_path / "run")
 
 
-def _train_cmd(run_dir, data_root, steps):
-    return [sys.executable, "-m", "smdnets.engine.train", "--preset", PRESET, "--profile", "tiny",
-            "--run-dir", str(run_dir), "--no-progress", "--set", f"data.root={data_root}",
+def _train_cmd(store, data_root, steps):
+    """``smdnets train`` as a user types it; the run lands in the store ``store``."""
+    return [sys.executable, "-m", "smdnets", "train", "--preset", PRESET, "--profile", "tiny",
+            "--runs-dir", str(store), "--no-eval", "--quiet", "--set", f"data.root={data_root}",
             f"optim.steps={steps}", "optim.ckpt_every=2", "optim.log_every=1",
             "optim.milestones=4"]  # fmt: skip
+
+
+def _only_run(store) -> Path:
+    (run_dir,) = [p for p in Path(store).iterdir() if p.is_dir()]
+    return run_dir
 
 
 @pytest.mark.slow
@@ -163,9 +169,11 @@ def test_sigkill_and_resume_reach_the_same_weights(tmp_path, data_root):
     env = {**os.environ, "PYTHONPATH": pythonpath, "OMP_NUM_THREADS": "1"}
     subprocess.run(_train_cmd(tmp_path / "ref", data_root, steps), env=env, check=True,
                    capture_output=True, timeout=600)  # fmt: skip
-    run_dir = tmp_path / "killed"
+    ref = _only_run(tmp_path / "ref")
+    store = tmp_path / "killed"
+    run_dir = store / ref.name  # same config, same run-store key
     for kill_after in (1, 2):  # kill twice, after the first and after a later checkpoint
-        proc = subprocess.Popen(_train_cmd(run_dir, data_root, steps), env=env,
+        proc = subprocess.Popen(_train_cmd(store, data_root, steps), env=env,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
         ckpt, deadline, seen = run_dir / "checkpoint.pt", time.time() + 300, 0
         last = None
@@ -179,7 +187,7 @@ def test_sigkill_and_resume_reach_the_same_weights(tmp_path, data_root):
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         assert ck.load_checkpoint(ckpt)["step"] < steps
-    subprocess.run(_train_cmd(run_dir, data_root, steps), env=env, check=True,
+    subprocess.run(_train_cmd(store, data_root, steps), env=env, check=True,
                    capture_output=True, timeout=600)  # fmt: skip
-    assert_same_weights(weights(tmp_path / "ref"), weights(run_dir))
-    assert losses(tmp_path / "ref") == losses(run_dir)
+    assert_same_weights(weights(ref), weights(run_dir))
+    assert losses(ref) == losses(run_dir)

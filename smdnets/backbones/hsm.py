@@ -123,6 +123,10 @@ class HSMNet(Backbone):
     """
 
     modes = ("binocular", "active")
+    # HSMNet's four scales (1, 4, 16, 64) / 85, coarse to final, as its code weights them
+    supervision_weights = (1 / 85, 4 / 85, 16 / 85, 64 / 85)
+    original_loss = "smooth_l1"
+    has_cost_volume = True
 
     def __init__(
         self,

@@ -72,6 +72,10 @@ class PSMNet(Backbone):
     """
 
     modes = ("binocular", "active")
+    # PSMNet's three hourglasses, early to final, as its training code weights them
+    supervision_weights = (0.5, 0.7, 1.0)
+    original_loss = "smooth_l1"
+    has_cost_volume = True
 
     def __init__(
         self,

@@ -279,10 +279,6 @@ def sync_batchnorm(module: nn.Module, device: torch.device) -> nn.Module:
 # ---------------------------------------------------------------------------------------------
 # Objectives
 
-#: Deep-supervision weights of the backbones' own regressions (coarse/early -> final): PSMNet's
-#: three hourglasses (0.5, 0.7, 1.0); HSMNet's four scales (1, 4, 16, 64) / 85 as its code does.
-MULTI_WEIGHTS = {"psm": (0.5, 0.7, 1.0), "hsm": (1 / 85, 4 / 85, 16 / 85, 64 / 85)}
-
 
 def _pad(x: Tensor | None, stride: int) -> Tensor | None:
     """Replicate-pad (B, C, h, w) on the bottom/right to a multiple of ``stride``."""
@@ -298,17 +294,32 @@ class Objective(nn.Module):
     - ``smd``: :func:`smdnets.losses.nll` of the head's mixture at the sampled points (Eq. 8;
       L1 for the ``disparity`` output).
     - ``original``: the backbone's regression(s) vs the GT sampled at the input pixel centres:
-      :func:`smdnets.losses.psm_multi_loss` (smooth-L1, deep supervision) for PSM/HSM, L1 for
-      the U-Net; GT >= max_disp is ignored, as PSMNet does.
+      :func:`smdnets.losses.psm_multi_loss` (smooth-L1, deep supervision) when the backbone
+      class says ``original_loss = "smooth_l1"`` (PSM/HSM), L1 on the final output otherwise
+      (the U-Net); GT >= max_disp is ignored, as PSMNet does.
     - ``ce``: :func:`smdnets.losses.cost_volume_ce` on each cost-logit volume, with the same
       deep-supervision weights.
+
+    Args:
+        method: ``smd`` | ``original`` | ``ce``.
+        supervision_weights: the backbone class's weights of its outputs, coarse to final.
+        original_loss: the backbone class's ``original_loss``.
+        max_disp: disparity range in input px.
     """
 
-    def __init__(self, *, method: str, backbone: str, max_disp: int) -> None:
+    def __init__(
+        self,
+        *,
+        method: str,
+        max_disp: int,
+        supervision_weights: tuple[float, ...] = (1.0,),
+        original_loss: str = "l1",
+    ) -> None:
         super().__init__()
         self.method = method
-        self.backbone = backbone
         self.max_disp = max_disp
+        self.supervision_weights = tuple(supervision_weights)
+        self.original_loss = original_loss
 
     def forward(self, model: nn.Module, batch: dict) -> Tensor:
         from smdnets import losses
@@ -325,16 +336,14 @@ class Objective(nn.Module):
         valid = valid & (target < self.max_disp)
         if self.method == "original":
             preds = [p[..., :h, :w].float() for p in out.disparity]
-            if self.backbone == "unet":
+            if self.original_loss == "l1":
                 return losses.l1(preds[-1], target, valid)
-            weights = MULTI_WEIGHTS[self.backbone][-len(preds) :]
+            weights = self.supervision_weights[-len(preds) :]
             return losses.psm_multi_loss(preds, target, valid, weights=weights)
         logits = [c[..., :h, :w].float() for c in (out.cost_logits or [])]
         if not logits:
-            raise ValueError(
-                f"method 'ce' needs a cost volume; backbone {self.backbone!r} has none"
-            )
-        weights = MULTI_WEIGHTS.get(self.backbone, (1.0,))[-len(logits) :]
+            raise ValueError("method 'ce' needs a cost volume; this backbone returned none")
+        weights = self.supervision_weights[-len(logits) :]
         if len(weights) < len(logits):
             weights = (1.0,) * len(logits)
         return sum(wt * losses.cost_volume_ce(c, target, valid) for wt, c in zip(weights, logits))
@@ -342,7 +351,24 @@ class Objective(nn.Module):
 
 def build_loss(config: ExperimentConfig) -> Objective:
     """The :class:`Objective` of ``config.model.method``."""
+    from smdnets.backbones import get_backbone_class, list_backbones
+
     m = config.model
-    if m.method == "ce" and m.backbone == "unet":
-        raise ValueError("method 'ce' needs a cost volume (psm or hsm), the U-Net has none")
-    return Objective(method=m.method, backbone=m.backbone, max_disp=m.max_disp)
+    cls = get_backbone_class(m.backbone)
+    if m.method == "ce" and not cls.has_cost_volume:
+        with_volume = [n for n in list_backbones() if get_backbone_class(n).has_cost_volume]
+        raise ValueError(
+            f"method 'ce' needs a cost volume; backbone {m.backbone!r} has none "
+            f"(has_cost_volume is False); use one of {with_volume}"
+        )
+    if cls.original_loss not in ("l1", "smooth_l1"):
+        raise ValueError(
+            f"backbone {m.backbone!r}: original_loss must be 'l1' or 'smooth_l1', "
+            f"got {cls.original_loss!r}"
+        )
+    return Objective(
+        method=m.method,
+        max_disp=m.max_disp,
+        supervision_weights=cls.supervision_weights,
+        original_loss=cls.original_loss,
+    )

@@ -33,7 +33,6 @@ __all__ = ["DataConfig", "EvalConfig", "ExperimentConfig", "ModelConfig", "Optim
            "parse_set", "resolve_milestones", "to_dict", "KITTI_FT", "PRESETS", "PROFILES"]
 # fmt: on
 
-BACKBONES = ("unet", "psm", "hsm")
 MODES = ("binocular", "monocular", "active")
 METHODS = ("smd", "original", "ce")
 OUTPUTS = ("disparity", "unimodal", "bimodal")
@@ -96,12 +95,19 @@ class ModelConfig(_Section):
     scale_floor: float | None = None
     scale_map: str = "smooth"
 
-    _choices = {"backbone": BACKBONES, "width": WIDTHS, "mode": MODES, "method": METHODS,
-                "output": OUTPUTS, "scale_map": ("smooth", "clamp")}  # fmt: skip
+    _choices = {"width": WIDTHS, "mode": MODES, "method": METHODS, "output": OUTPUTS,
+                "scale_map": ("smooth", "clamp")}  # fmt: skip
     _positive, _ints = ("max_disp", "scale_floor"), ("max_disp",)
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        from smdnets.backbones import list_backbones  # the registry decides, not a list here
+
+        if self.backbone not in list_backbones():
+            raise ValueError(
+                f"model.backbone must be one of {list_backbones()} (registered with "
+                f"smdnets.backbones.register_backbone), got {self.backbone!r}"
+            )
         if not self.head_hidden or any(h <= 0 for h in self.head_hidden):
             raise ValueError(f"model.head_hidden must be positive ints, got {self.head_hidden!r}")
         if self.method != "smd" and self.output != "disparity":

@@ -122,11 +122,12 @@ def ablation_config(
     Returns:
         (ExperimentConfig, PaperRow).
     """
+    from smdnets.backbones import list_backbones
     from smdnets.engine import config as C
 
     profile = C.resolve_profile(profile)
     for name, value, valid in (
-        ("backbone", backbone, C.BACKBONES),
+        ("backbone", backbone, tuple(list_backbones())),
         ("output", output, C.OUTPUTS),
         ("sampling", sampling, C.SAMPLING_METHODS),
         ("gt_resolution", gt_resolution, C.GT_RESOLUTIONS),
