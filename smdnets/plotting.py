@@ -8,11 +8,11 @@ All functions take numpy arrays or tensors of shape (H, W).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from smdnets.files import atomic_write_bytes
 
 
 def _np(a) -> np.ndarray:
@@ -51,15 +51,10 @@ def save_png(path, rgb: np.ndarray) -> Path:
     """Write an (H, W, 3) uint8 RGB image as PNG, atomically."""
     import cv2
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".png")
-    os.close(fd)
-    if not cv2.imwrite(tmp, np.ascontiguousarray(rgb[..., ::-1])):
-        os.unlink(tmp)
-        raise OSError(f"could not write {path} (is the directory writable?)")
-    os.replace(tmp, path)
-    return path
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise OSError(f"could not encode {path} as PNG (an (H, W, 3) uint8 array?)")
+    return atomic_write_bytes(path, buf.tobytes())
 
 
 def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges=None, size=3.2):

@@ -14,11 +14,11 @@ depth discontinuity band, the failure that matters for 3D reconstruction.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from smdnets.files import atomic_write_bytes
 
 from .sampling import boundary_mask, dilate
 
@@ -103,14 +103,8 @@ def write_ply(path, points, colors=None) -> Path:
     if colors is not None:
         for i, n in enumerate(("red", "green", "blue")):
             records[n] = colors[:, i]
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(records.tobytes())
-    os.replace(tmp, path)
-    return path
+    head = ("\n".join(header) + "\n").encode("ascii")
+    return atomic_write_bytes(path, head + records.tobytes())
 
 
 def read_ply(path) -> tuple[np.ndarray, np.ndarray | None]:

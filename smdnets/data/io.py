@@ -18,35 +18,21 @@ Disparity formats handled by :func:`read_disparity` (every reader returns ``(dis
   scales reproduces the left view better than half or double the scale; see
   ``tests/test_datasets_real.py``).
 
-All writers are atomic (temporary file in the target folder, then :func:`os.replace`).
+All writers are atomic (:func:`smdnets.files.atomic_write_bytes`).
 """
 
 from __future__ import annotations
 
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from smdnets.files import atomic_write_bytes
+
 KITTI_MAX_DISP = 65535 / 256.0  # largest disparity a KITTI uint16 PNG can store (px)
-
-
-def _atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _require_file(path: Path) -> None:
@@ -115,7 +101,7 @@ def write_pfm(path: str | os.PathLike, disp: np.ndarray, valid: np.ndarray | Non
     h, w = out.shape
     header = f"Pf\n{w} {h}\n-1.0\n".encode("ascii")
     body = np.ascontiguousarray(out[::-1]).astype("<f4").tobytes()
-    _atomic_write_bytes(path, header + body)
+    atomic_write_bytes(path, header + body)
 
 
 # ------------------------------------------------------------------------------------- KITTI
@@ -145,7 +131,7 @@ def write_kitti_png(
     success, buf = cv2.imencode(".png", vals)
     if not success:
         raise ValueError(f"{path}: PNG encoding failed")
-    _atomic_write_bytes(path, buf.tobytes())
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def _imread(path: Path) -> np.ndarray:

@@ -45,6 +45,8 @@ import numpy as np
 import torch
 from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
+from smdnets.files import atomic_write_bytes, atomic_write_json, atomic_write_text
+
 from . import register_dataset
 from .sample import StereoSample
 from .textures import dot_pattern, sample_scene, shape_inside, texture_rgb
@@ -227,14 +229,6 @@ def make_frame(cfg: dict, split: str, index: int) -> dict:
     return out
 
 
-def _write(path: Path, data: bytes) -> None:
-    """Atomic write: a temporary name in the target folder, then os.replace."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def _png(img: np.ndarray) -> bytes:
     img = img[..., 0] if img.shape[-1] == 1 else img[..., ::-1]  # RGB -> OpenCV's BGR
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
@@ -259,10 +253,10 @@ def _job(args) -> None:
     out = make_frame(cfg, split, index)
     files = _frame_files(split, index)
     # images first, GT last: a frame counts as present once all four files exist
-    _write(root / files["Image0"], _png(out["input0"]))
-    _write(root / files["Image1"], _png(out["input1"]))
-    _write(root / files["Disp1"], _npy(out["disp1"]))
-    _write(root / files["Disp0"], _npy(out["disp0"]))
+    atomic_write_bytes(root / files["Image0"], _png(out["input0"]))
+    atomic_write_bytes(root / files["Image1"], _png(out["input1"]))
+    atomic_write_bytes(root / files["Disp1"], _npy(out["disp1"]))
+    atomic_write_bytes(root / files["Disp0"], _npy(out["disp0"]))
 
 
 def is_complete(root, cfg: dict) -> bool:
@@ -301,14 +295,14 @@ def generate_benchmark(
     if meta_path.is_file() and json.loads(meta_path.read_text()) != cfg:
         raise ValueError(f"{root} holds a synthetic benchmark with another config (see "
                          f"{meta_path}); choose another root or delete it")  # fmt: skip
-    _write(meta_path, (json.dumps(cfg, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_json(meta_path, cfg, indent=1)
     active = _active_args(cfg)
     if active:  # the reference pattern, at GT and at input resolution
         (H, W), ss, f = cfg["gt_size"], cfg["supersample"], cfg["gt_scale"]
         xs, ys = _grid(np.arange(H), W, ss)
         pat = dot_pattern(xs, ys, active[0], active[1]).reshape(H, ss, W, ss).mean((1, 3))
         for name, img in (("pattern_gt.png", pat), ("pattern.png", box_downsample(pat, f))):
-            _write(root / name, _png(np.round(255 * img).astype(np.uint8)[..., None]))
+            atomic_write_bytes(root / name, _png(np.round(255 * img).astype(np.uint8)[..., None]))
     jobs = [(root, cfg, s, i) for s, n in cfg["counts"].items() for i in range(n)
             if not all((root / p).is_file() for p in _frame_files(s, i).values())]  # fmt: skip
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
@@ -321,12 +315,12 @@ def generate_benchmark(
         for _ in pool.imap_unordered(_job, jobs, chunksize=2) if parallel else map(_job, jobs):
             bar.update()
     for s, n in cfg["counts"].items():
-        _write(root / "splits" / f"{s}.txt", "".join(f"{s}/{i:05d}\n" for i in range(n)).encode())
+        atomic_write_text(root / "splits" / f"{s}.txt", "".join(f"{s}/{i:05d}\n" for i in range(n)))
     files = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()
                    and p.name != "manifest.json" and not p.name.startswith("."))  # fmt: skip
     sha = {p: hashlib.sha256((root / p).read_bytes()).hexdigest() for p in files}
     manifest = {"config": cfg, "files": {p: [(root / p).stat().st_size, sha[p]] for p in files}}
-    _write(root / "manifest.json", (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_json(root / "manifest.json", manifest, indent=1)
     return root
 
 

@@ -4,9 +4,10 @@ A checkpoint is a plain ``torch.save`` dict (readable with ``torch.load``) holdi
 ``format``, ``digest`` and whatever the caller stores (train.py: model, optimizer, scheduler,
 step, config, rng). Guarantees:
 
-- **Atomic**: the file is written to a temporary name in the SAME folder, flushed and fsynced,
-  then ``os.replace``-d over the target (and the folder is fsynced). A crash or SIGKILL at any
-  moment leaves either the previous checkpoint or the new one, never a half-written file.
+- **Atomic**: written through :func:`smdnets.files.atomic_write` (a temporary name in the SAME
+  folder, flushed and fsynced, then ``os.replace``-d over the target, and the folder fsynced). A
+  crash or SIGKILL at any moment leaves either the previous checkpoint or the new one, never a
+  half-written file; a temporary file a killed writer left behind is deleted by the next save.
 - **Verified**: ``digest`` is a sha256 over every tensor's bytes and every other value, computed
   before saving and checked on load, so a truncated or bit-flipped file is rejected (torch's zip
   reader loads a flipped tensor byte silently).
@@ -20,16 +21,17 @@ from __future__ import annotations
 
 import collections
 import hashlib
-import json
 import os
 import pickle
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+# re-exported: these lived here before smdnets.files
+from smdnets.files import atomic_write, atomic_write_bytes, atomic_write_json
 
 __all__ = [
     "CheckpointError",
@@ -60,65 +62,6 @@ MODEL_KEYS = (
 
 class CheckpointError(ValueError):
     """A checkpoint file is truncated, corrupt, of an unknown format or incompatible."""
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:  # a folder fsync makes the rename durable; not possible on every platform
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: str | os.PathLike, write) -> Path:
-    """Run ``write(fileobj)`` on a temporary file beside ``path``, fsync, then rename over it."""
-    path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        # a process killed mid-write leaves its temporary file behind; writers of one path are
-        # serialised (rank 0 under the run lock), so any such file is stale
-        for stale in path.parent.glob(f".{path.name}.*.tmp"):
-            stale.unlink(missing_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise OSError(
-            exc.errno,
-            f"cannot write {path}: {exc.strerror}; check that the folder "
-            f"{path.parent} exists, is writable and has free space",
-        ) from exc
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(exc, OSError):
-            raise OSError(
-                exc.errno,
-                f"writing {path} failed: {exc.strerror} (disk full or no "
-                "permission?); the previous version of the file, if any, is unchanged",
-            ) from exc
-        raise
-    _fsync_dir(path.parent)
-    return path
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder + rename)."""
-    return _atomic_write(path, lambda f: f.write(data))
-
-
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON to ``path`` atomically."""
-    text = json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n"
-    return atomic_write_bytes(path, text.encode())
 
 
 def _digest(obj: Any) -> str:
@@ -156,7 +99,9 @@ def save_checkpoint(path: str | os.PathLike, state: dict[str, Any]) -> Path:
         raise TypeError(f"state must be a dict, got {type(state).__name__}")
     payload = {k: v for k, v in state.items() if k not in ("format", "digest")}
     full = {"format": FORMAT, "digest": _digest(payload), **payload}
-    return _atomic_write(path, lambda f: torch.save(full, f))
+    # writers of one checkpoint are serialised (rank 0 under the run lock): a temporary file
+    # beside it is what a killed writer left (up to the model's size), so it is deleted
+    return atomic_write(path, lambda f: torch.save(full, f), remove_stale=True)
 
 
 def load_checkpoint(

@@ -36,13 +36,9 @@ import pandas as pd
 import torch
 
 from smdnets import __version__
-from smdnets.engine.checkpoint import (
-    atomic_write_bytes,
-    atomic_write_json,
-    load_checkpoint,
-    load_model_state,
-)
+from smdnets.engine.checkpoint import load_checkpoint, load_model_state
 from smdnets.engine.config import ExperimentConfig, config_hash, get_preset, override
+from smdnets.files import atomic_write_json, atomic_write_text
 
 
 def runs_root(runs_dir: str | Path | None = None) -> Path:
@@ -75,7 +71,7 @@ def run_dir_for(config: ExperimentConfig, runs_dir: str | Path | None = None) ->
 
 
 def _write_csv(path: Path, frame: pd.DataFrame) -> None:
-    atomic_write_bytes(path, frame.to_csv(index=False).encode())
+    atomic_write_text(path, frame.to_csv(index=False), remove_stale=True)
 
 
 def environment() -> dict:
@@ -228,7 +224,7 @@ class Run:
             timings_path = self.dir / "timings.json"
             timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
             timings[key] = {"seconds_per_image": float(seconds.mean()), "images": len(seconds)}
-            atomic_write_json(timings_path, timings)
+            atomic_write_json(timings_path, timings, remove_stale=True)
             summary = aggregate(rows.drop(columns=["name"]).to_dict("records"))
             metrics = {**self.metrics, key: summary}
             rows.insert(0, "eval", key)
@@ -236,7 +232,7 @@ class Run:
             if len(previous):
                 previous = previous[previous["eval"] != key]
             _write_csv(self.dir / "per_image.csv", pd.concat([previous, rows], ignore_index=True))
-            atomic_write_json(self.dir / "metrics.json", metrics)
+            atomic_write_json(self.dir / "metrics.json", metrics, remove_stale=True)
         return summary
 
 
@@ -309,7 +305,7 @@ def run(
     # The ranks of one torchrun job are one training: only rank 0 takes the run's lock.
     with locked(run_dir) if rank == 0 else nullcontext():
         if rank == 0 and not (run_dir / "env.json").is_file():
-            atomic_write_json(run_dir / "env.json", environment())
+            atomic_write_json(run_dir / "env.json", environment(), remove_stale=True)
         fit(config, run_dir, progress=progress, init_checkpoint=init)
     result = Run(dir=run_dir, config=config)
     if evaluate and rank == 0:

@@ -21,6 +21,8 @@ from pathlib import Path
 import pandas as pd
 import torch
 
+from smdnets.files import atomic_write_text
+
 __all__ = ["PeakRSS", "rss_anon_bytes", "ru_maxrss_bytes", "run_child", "write_csv"]
 
 _RESULT_TAG = "SMDNETS_BENCH_RESULT "
@@ -127,12 +129,7 @@ def _child_main(target: str, kwargs_json: str) -> int:
 
 def write_csv(df: pd.DataFrame, out_dir: Path, name: str) -> Path:
     """``<out_dir>/<name>.csv`` (full precision), written atomically."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{name}.csv"
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    df.to_csv(tmp, index=False)
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(Path(out_dir) / f"{name}.csv", df.to_csv(index=False))
 
 
 if __name__ == "__main__":

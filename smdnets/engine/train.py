@@ -49,8 +49,6 @@ from smdnets.engine.builders import (
     sync_batchnorm,
 )
 from smdnets.engine.checkpoint import (
-    atomic_write_bytes,
-    atomic_write_json,
     check_config,
     load_checkpoint,
     load_model_state,
@@ -62,6 +60,7 @@ from smdnets.engine.config import (
     resolve_milestones,
     to_dict,
 )
+from smdnets.files import atomic_write_json, atomic_write_text
 
 __all__ = ["ResumableSampler", "fit"]
 
@@ -133,7 +132,8 @@ def _truncate_log(path: Path, step: int) -> None:
     writer = csv.DictWriter(text, fieldnames=LOG_FIELDS, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    atomic_write_bytes(path, text.getvalue().encode())  # a kill here must not lose the log
+    # a kill here must not lose the log; the run lock serialises writers: stale temps go
+    atomic_write_text(path, text.getvalue(), remove_stale=True)
 
 
 def _autocast(device: torch.device, enabled: bool):
@@ -273,7 +273,7 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
         device = torch.device("cpu")
     if is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(run_dir / "config.json", to_dict(config))
+        atomic_write_json(run_dir / "config.json", to_dict(config), remove_stale=True)
 
     _seed_everything(o.seed)
     model = build_model(config).to(device)
@@ -404,7 +404,7 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
         train_hash=train_hash,
     )
     if is_main:
-        atomic_write_json(run_dir / "summary.json", summary)
+        atomic_write_json(run_dir / "summary.json", summary, remove_stale=True)
     return summary
 
 

@@ -535,7 +535,7 @@ def evaluate_real_row(
     ``init_runs_dir``: where the synthetic parent run of a fine-tuning row (``optim.init_from``)
     lives, see :func:`smdnets.engine.experiments.run`.
     """
-    from smdnets.engine.checkpoint import atomic_write_json
+    from smdnets.files import atomic_write_json
 
     run = experiments.run(
         row.preset,
@@ -564,7 +564,7 @@ def evaluate_real_row(
     if force:
         sigs = json.loads(path.read_text()) if path.is_file() else {}
         sigs[key] = sig
-        atomic_write_json(path, sigs)
+        atomic_write_json(path, sigs, remove_stale=True)
     return metrics
 
 
