@@ -28,7 +28,15 @@ from smdnets import mixture
 from smdnets.mixture import MixtureParams
 from smdnets.query import DEFAULT_CHUNK, check_coords, predict_dense, sample_features
 
-__all__ = ["SMDNet"]
+__all__ = ["SMDNet", "pad_to_stride"]
+
+
+def pad_to_stride(x: Tensor | None, stride: int) -> Tensor | None:
+    """Replicate-pad (B, C, h, w) on the bottom/right to a multiple of ``stride`` (None stays)."""
+    if x is None:
+        return None
+    ph, pw = (-x.shape[-2]) % stride, (-x.shape[-1]) % stride
+    return F.pad(x, (0, pw, 0, ph), mode="replicate") if ph or pw else x
 
 
 class SMDNet(nn.Module):
@@ -59,12 +67,8 @@ class SMDNet(nn.Module):
             raise ValueError(f"left must have a positive height and width, got {tuple(left.shape)}")
 
     def _pad(self, x: Tensor | None) -> Tensor | None:
-        """Replicate-pad (B, C, h, w) on the bottom/right to a multiple of backbone.stride."""
-        if x is None:
-            return None
-        s = int(getattr(self.backbone, "stride", 1))
-        ph, pw = (-x.shape[-2]) % s, (-x.shape[-1]) % s
-        return F.pad(x, (0, pw, 0, ph), mode="replicate") if ph or pw else x
+        """:func:`pad_to_stride` with the backbone's stride."""
+        return pad_to_stride(x, int(getattr(self.backbone, "stride", 1)))
 
     def _features(self, left: Tensor, right: Tensor | None) -> tuple[list[Tensor], tuple]:
         """Backbone features on the padded inputs and the padded (H, W) they cover."""

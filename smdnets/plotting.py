@@ -12,13 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from smdnets.arrays import to_numpy
 from smdnets.files import atomic_write_bytes
-
-
-def _np(a) -> np.ndarray:
-    if hasattr(a, "detach"):
-        a = a.detach().float().cpu().numpy()
-    return np.asarray(a, dtype=np.float64)
 
 
 def colorize(values, *, cmap: str = "magma", vmin=None, vmax=None, invalid=None) -> np.ndarray:
@@ -32,12 +27,12 @@ def colorize(values, *, cmap: str = "magma", vmin=None, vmax=None, invalid=None)
     """
     import matplotlib
 
-    v = _np(values)
+    v = to_numpy(values, np.float64)
     if v.ndim != 2:
         raise ValueError(f"colorize expects an (H, W) map, got shape {v.shape}")
     bad = ~np.isfinite(v)
     if invalid is not None:
-        bad |= _np(invalid).astype(bool)
+        bad |= to_numpy(invalid, np.float64).astype(bool)
     good = v[~bad]
     lo = float(good.min()) if vmin is None and good.size else (vmin or 0.0)
     hi = float(good.max()) if vmax is None and good.size else (vmax if vmax is not None else 1.0)
@@ -75,7 +70,7 @@ def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges
     cmaps, ranges = cmaps or {}, ranges or {}
     n = len(panels)
     nrows = (n + ncols - 1) // ncols
-    first = _np(next(iter(panels.values())))
+    first = to_numpy(next(iter(panels.values())), np.float64)
     aspect = first.shape[0] / first.shape[1]
     fig, axes = plt.subplots(
         nrows, ncols, figsize=(size * ncols, size * aspect * nrows + 0.4 * nrows), squeeze=False
@@ -83,7 +78,7 @@ def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges
     for ax in axes.ravel():
         ax.axis("off")
     for ax, (title, arr) in zip(axes.ravel(), panels.items()):
-        a = _np(arr)
+        a = to_numpy(arr, np.float64)
         if a.ndim == 3:
             ax.imshow(np.clip(a, 0, 1) if a.max() <= 1 else a.astype(np.uint8))
         else:
@@ -99,7 +94,7 @@ def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges
 
 def zoom(arr, center, size: int):
     """Square crop of ``size`` pixels around ``center`` = (x, y), clipped to the image."""
-    a = _np(arr) if not isinstance(arr, np.ndarray) else arr
+    a = to_numpy(arr, np.float64) if not isinstance(arr, np.ndarray) else arr
     h, w = a.shape[:2]
     x0 = int(np.clip(center[0] - size // 2, 0, max(w - size, 0)))
     y0 = int(np.clip(center[1] - size // 2, 0, max(h - size, 0)))

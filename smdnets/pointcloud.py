@@ -18,15 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from smdnets.arrays import to_numpy
 from smdnets.files import atomic_write_bytes
 
 from .sampling import boundary_mask, dilate
-
-
-def _as_numpy(a) -> np.ndarray:
-    if hasattr(a, "detach"):
-        a = a.detach().cpu().numpy()
-    return np.asarray(a)
 
 
 def disparity_to_depth(disp, *, focal: float, baseline: float, doffs: float = 0.0, min_disp=1e-3):
@@ -44,7 +39,7 @@ def disparity_to_depth(disp, *, focal: float, baseline: float, doffs: float = 0.
     """
     if focal <= 0 or baseline <= 0:
         raise ValueError(f"focal and baseline must be positive, got {focal} and {baseline}")
-    d = _as_numpy(disp).astype(np.float64) + doffs
+    d = to_numpy(disp).astype(np.float64) + doffs
     depth = np.full(d.shape, np.inf)
     ok = np.isfinite(d) & (d > min_disp)
     depth[ok] = focal * baseline / d[ok]
@@ -62,7 +57,7 @@ def depth_to_points(depth, *, focal: float, cx: float | None = None, cy: float |
     Returns:
         (points (M, 3) float64, index (M,) flat pixel index of each point).
     """
-    depth = _as_numpy(depth).astype(np.float64)
+    depth = to_numpy(depth).astype(np.float64)
     h, w = depth.shape
     cx = w / 2 if cx is None else cx
     cy = h / 2 if cy is None else cy
@@ -149,15 +144,15 @@ def flying_pixels(pred_disp, gt_disp, *, valid=None, rel_tol=0.05, band=3, thres
     """
     import torch
 
-    pred = torch.as_tensor(_as_numpy(pred_disp), dtype=torch.float32)
-    gt = torch.as_tensor(_as_numpy(gt_disp), dtype=torch.float32)
+    pred = torch.as_tensor(to_numpy(pred_disp), dtype=torch.float32)
+    gt = torch.as_tensor(to_numpy(gt_disp), dtype=torch.float32)
     if pred.shape != gt.shape:
         raise ValueError(
             f"pred and gt must have the same shape, got {tuple(pred.shape)} and {tuple(gt.shape)}"
         )
     ok = torch.isfinite(gt) & (gt > 0)
     if valid is not None:
-        ok &= torch.as_tensor(_as_numpy(valid), dtype=torch.bool)
+        ok &= torch.as_tensor(to_numpy(valid), dtype=torch.bool)
     region = dilate(boundary_mask(gt, threshold=threshold, valid=ok), band) & ok
     err = (pred - gt).abs()
     flying = region & (err > rel_tol * gt)

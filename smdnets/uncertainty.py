@@ -13,11 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def _flat(a) -> np.ndarray:
-    if hasattr(a, "detach"):
-        a = a.detach().cpu().numpy()
-    return np.asarray(a, dtype=np.float64).ravel()
+from smdnets.arrays import to_numpy
 
 
 def sparsification_curve(error, uncertainty, *, steps: int = 20, valid=None):
@@ -32,14 +28,14 @@ def sparsification_curve(error, uncertainty, *, steps: int = 20, valid=None):
     Returns:
         (fractions (steps,), mean error of the kept pixels (steps,)).
     """
-    err, unc = _flat(error), _flat(uncertainty)
+    err, unc = to_numpy(error, np.float64).ravel(), to_numpy(uncertainty, np.float64).ravel()
     if err.shape != unc.shape:
         raise ValueError(
             f"error and uncertainty must have the same size, got {err.size} and {unc.size}"
         )
     keep = np.isfinite(err) & np.isfinite(unc)
     if valid is not None:
-        keep &= _flat(valid).astype(bool)
+        keep &= to_numpy(valid, np.float64).ravel().astype(bool)
     if not keep.any():
         raise ValueError("no valid pixels to rank (all masked out or non-finite)")
     err, unc = err[keep], unc[keep]

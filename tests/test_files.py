@@ -77,3 +77,19 @@ def test_stale_temporaries_are_removed_only_when_asked(tmp_path):
 def test_checkpoint_module_re_exports_the_same_writers():
     assert checkpoint.atomic_write_bytes is files.atomic_write_bytes
     assert checkpoint.atomic_write_json is files.atomic_write_json
+
+
+def test_to_numpy_detaches_moves_and_converts():
+    import numpy as np
+    import torch
+
+    from smdnets.arrays import to_numpy
+
+    t = torch.tensor([1.5, -2.0], requires_grad=True)
+    a = to_numpy(t * 2)
+    assert a.dtype == np.float32 and a.tolist() == [3.0, -4.0]
+    b = to_numpy(torch.tensor([0.5, 3.0], dtype=torch.bfloat16), np.float64)
+    assert b.dtype == np.float64 and b.tolist() == [0.5, 3.0]
+    assert to_numpy([[1, 2]], np.float64).shape == (1, 2)
+    x = np.arange(3)
+    assert to_numpy(x) is x  # an array of the right dtype is not copied

@@ -178,3 +178,15 @@ def test_input_errors():
         model(left[..., :14], right[..., :14], torch.tensor([[[15.0, 3.0]]]))
     with pytest.raises(ValueError, match="feature_dim"):
         SMDNet(ConvBackbone(), SMDHead(7, hidden=(4,)))
+
+
+def test_pad_to_stride_replicates_bottom_right_edges():
+    import torch
+
+    from smdnets.model import pad_to_stride
+
+    x = torch.arange(6.0).reshape(1, 1, 2, 3)
+    p = pad_to_stride(x, 4)
+    assert p.shape == (1, 1, 4, 4)
+    assert p[0, 0].tolist() == [[0, 1, 2, 2], [3, 4, 5, 5], [3, 4, 5, 5], [3, 4, 5, 5]]
+    assert pad_to_stride(x, 1) is x and pad_to_stride(None, 4) is None

@@ -19,11 +19,11 @@ import os
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.data import Dataset, Sampler
 
 from smdnets.engine.config import ExperimentConfig
+from smdnets.model import pad_to_stride
 
 __all__ = [
     "AllReduceBatchNorm",
@@ -280,14 +280,6 @@ def sync_batchnorm(module: nn.Module, device: torch.device) -> nn.Module:
 # Objectives
 
 
-def _pad(x: Tensor | None, stride: int) -> Tensor | None:
-    """Replicate-pad (B, C, h, w) on the bottom/right to a multiple of ``stride``."""
-    if x is None:
-        return None
-    ph, pw = (-x.shape[-2]) % stride, (-x.shape[-1]) % stride
-    return F.pad(x, (0, pw, 0, ph), mode="replicate") if ph or pw else x
-
-
 class Objective(nn.Module):
     """The training loss of a method, ``objective(model, batch) -> scalar`` (float32).
 
@@ -331,7 +323,9 @@ class Objective(nn.Module):
             return losses.nll(params, batch["values"].float())
         h, w = left.shape[-2:]
         stride = int(getattr(model.backbone, "stride", 1))
-        out = model.backbone(_pad(left, stride), _pad(right, stride), original=True)
+        out = model.backbone(
+            pad_to_stride(left, stride), pad_to_stride(right, stride), original=True
+        )
         target, valid = gt_at_input(batch["disp"], batch["valid"], (h, w))
         valid = valid & (target < self.max_disp)
         if self.method == "original":
