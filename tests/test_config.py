@@ -211,3 +211,14 @@ def test_checkpoint_of_another_architecture_is_refused(tmp_path):
         ck.load_checkpoint(path, config=get_preset("psm-unimodal-random", "tiny"))
     with pytest.raises(ck.CheckpointError, match="missing keys"):
         ck.load_model_state(torch.nn.Linear(2, 2), {"w": torch.zeros(1)})
+
+
+def test_experiments_resolve_takes_the_profile_from_resolve_profile(monkeypatch):
+    from smdnets.engine import experiments
+
+    monkeypatch.setenv("SMDNETS_PROFILE", "tiny")
+    assert experiments.resolve("psm-bimodal-dda10").profile == "tiny"
+    assert experiments.resolve("psm-bimodal-dda10", "cpu").profile == "cpu"
+    monkeypatch.setenv("SMDNETS_PROFILE", "huge")
+    with pytest.raises(ValueError, match=r"unknown profile 'huge' \(from \$SMDNETS_PROFILE\)"):
+        experiments.resolve("psm-bimodal-dda10")

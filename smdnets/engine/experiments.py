@@ -36,8 +36,13 @@ import pandas as pd
 import torch
 
 from smdnets import __version__
-from smdnets.engine.checkpoint import load_checkpoint, load_model_state
-from smdnets.engine.config import ExperimentConfig, config_hash, get_preset, override
+from smdnets.engine.config import (
+    ExperimentConfig,
+    config_hash,
+    get_preset,
+    override,
+    resolve_profile,
+)
 from smdnets.files import atomic_write_json, atomic_write_text
 
 
@@ -56,7 +61,7 @@ def resolve(preset_or_config, profile: str | None = None, overrides: dict | None
             )
         config = preset_or_config
     else:
-        config = get_preset(preset_or_config, profile or os.environ.get("SMDNETS_PROFILE", "cpu"))
+        config = get_preset(preset_or_config, resolve_profile(profile))
     return override(config, overrides) if overrides else config
 
 
@@ -152,13 +157,11 @@ class Run:
         return pd.read_csv(path) if path.is_file() else pd.DataFrame()
 
     def load_model(self, device: str | torch.device = "cpu"):
-        """The trained model, in eval mode."""
-        from smdnets.engine.builders import build_model
+        """The trained model, in eval mode (built from this run's config)."""
+        from smdnets.engine.predict import load_model_from_checkpoint
 
-        model = build_model(self.config)
-        state = load_checkpoint(self.checkpoint, config=self.config, map_location=device)
-        load_model_state(model, state["model"])
-        return model.to(device).eval()
+        model, _ = load_model_from_checkpoint(self.checkpoint, device, config=self.config)
+        return model
 
     def evaluate(
         self,

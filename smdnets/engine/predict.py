@@ -34,15 +34,25 @@ def shipped_checkpoint() -> Path:
     return path
 
 
-def load_model_from_checkpoint(checkpoint: str | Path | None, device: str | torch.device = "cpu"):
-    """(model in eval mode, its config) from a run's ``checkpoint.pt``."""
+def load_model_from_checkpoint(
+    checkpoint: str | Path | None, device: str | torch.device = "cpu", *, config=None
+):
+    """(model in eval mode, its config) from a run's ``checkpoint.pt``.
+
+    Args:
+        checkpoint: the file (None: :func:`shipped_checkpoint`).
+        device: where the model goes.
+        config: the ExperimentConfig to build (None: the one stored in the checkpoint); the
+            stored config must agree with it on the architecture keys
+            (:func:`smdnets.engine.checkpoint.check_config`).
+    """
     from smdnets.engine.builders import build_model
     from smdnets.engine.checkpoint import load_checkpoint, load_model_state
     from smdnets.engine.config import from_dict
 
     path = Path(checkpoint) if checkpoint else shipped_checkpoint()
-    state = load_checkpoint(path, map_location=device)
-    config = from_dict(state["config"])
+    state = load_checkpoint(path, map_location=device, config=config)
+    config = from_dict(state["config"]) if config is None else config
     model = build_model(config)
     load_model_state(model, state["model"])
     return model.to(device).eval(), config

@@ -108,7 +108,9 @@ def build_html(*, root: Path | None = None, builder: str = "html") -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--profile", default=os.environ.get("SMDNETS_PROFILE", "cpu"))
+    parser.add_argument(
+        "--profile", default=None, help="tiny | cpu | paper (default $SMDNETS_PROFILE or cpu)"
+    )
     parser.add_argument("--execute-only", action="store_true", help="skip the HTML build")
     parser.add_argument("--html-only", action="store_true", help="skip notebook execution")
     parser.add_argument(
@@ -118,6 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="parallel trainings (prefetch)")
     parser.add_argument("--no-prefetch", action="store_true", help="train inside the notebooks")
     args = parser.parse_args(argv)
+    from smdnets.engine.config import resolve_profile
+
+    args.profile = resolve_profile(args.profile)
     repo = _repo()
     os.environ["SMDNETS_PROFILE"] = args.profile
     # notebooks run with their own working directory: pin the stores to absolute paths
