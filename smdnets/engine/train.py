@@ -263,64 +263,35 @@ def fit(
 
 
 def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, init_checkpoint):
+    """Train ``config`` in ``run_dir`` on this rank (:func:`fit` checked the run directory).
+
+    Set-up (model, optimiser, resume, loader) runs in a fixed order, which is part of the
+    bitwise-resume contract: a resumed run draws the same random numbers as an uninterrupted
+    one. Returns the summary (written to ``summary.json`` by rank 0).
+    """
     o = config.optim
     is_main = rank == 0
     ckpt_path, log_path = run_dir / "checkpoint.pt", run_dir / "train_log.csv"
-    if torch.cuda.is_available():
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        configure_cuda(deterministic=os.environ.get(DETERMINISTIC_ENV, "") == "1")
-    else:
-        device = torch.device("cpu")
+    device = _train_device()
     if is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(run_dir / "config.json", to_dict(config), remove_stale=True)
 
-    _seed_everything(o.seed)
-    model = build_model(config).to(device)
-    objective = build_loss(config)
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=o.lr, betas=(0.9, 0.999), weight_decay=o.weight_decay)
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(
-        optimizer, milestones=resolve_milestones(o), gamma=o.gamma
-    )
-    step, elapsed, acc = 0, 0.0, [0.0, 0]  # acc: loss sum and count of the logging interval
-    if ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path, map_location=device)
-        check_config(state["config"], config, keys=_train_keys(config), where=str(ckpt_path))
-        load_model_state(model, state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        step, elapsed, acc = int(state["step"]), float(state["elapsed"]), list(state["acc"])
-        rngs = state["rng"]
-        _set_rng_state(rngs[rank] if rank < len(rngs) else rngs[0])
-    elif o.init_from:
-        path = _init_path(o.init_from, init_checkpoint)
-        init = load_checkpoint(path, map_location=device)
-        check_config(init["config"], config, where=f"init_from {o.init_from}")
-        load_model_state(model, init["model"])
+    model, objective, params, optimizer, scheduler = _setup_model_and_optim(config, device)
+    step, elapsed, acc = _resume_or_init(
+        config, ckpt_path, model, optimizer, scheduler,
+        device=device, rank=rank, init_checkpoint=init_checkpoint,
+    )  # fmt: skip
     if is_main:
         _truncate_log(log_path, step)
 
-    net: nn.Module = _Step(model, objective)
-    if world > 1:
-        net = sync_batchnorm(net, device)
-        net = nn.parallel.DistributedDataParallel(
-            net, device_ids=[device.index] if device.type == "cuda" else None,
-            find_unused_parameters=True,  # the head is idle for baselines, aux layers for SMD
-        )  # fmt: skip
+    net = _wrap_for_training(model, objective, world=world, device=device)
     autocast, amp_dtype = _autocast(device, o.amp)
     if amp_dtype is not None:
         _fp32_head(model)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
-    dataset = build_dataset(config, train=True)
-    sampler = ResumableSampler(len(dataset), batch_size=o.batch_size, seed=o.seed,
-                               start_step=step, rank=rank, world_size=world)  # fmt: skip
-    loader = DataLoader(
-        dataset, batch_size=o.batch_size // world, sampler=sampler, num_workers=o.num_workers,
-        collate_fn=_collate(), worker_init_fn=_worker_init, pin_memory=device.type == "cuda",
-        generator=torch.Generator().manual_seed(o.seed), persistent_workers=o.num_workers > 0,
-    )  # fmt: skip
+    loader = _train_loader(config, start_step=step, rank=rank, world=world, device=device)
     end = o.steps if max_steps is None else min(o.steps, int(max_steps))
     bar = tqdm(total=o.steps, initial=step, disable=not (progress and is_main),
                desc=config.preset or "train", dynamic_ncols=True)  # fmt: skip
@@ -336,56 +307,23 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
             batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
                      for k, v in next(batches).items()}  # fmt: skip
             lr = optimizer.param_groups[0]["lr"]
-            with autocast:
-                loss = net(batch)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(
-                    f"non-finite loss {loss.item()} at step {step + 1}; lower optim.lr, enable "
-                    "optim.grad_clip or check the data (NaN/inf in GT?)"
-                )
-            optimizer.zero_grad(set_to_none=True)
-            (scaler.scale(loss) if scaler else loss).backward()
-            if scaler:
-                scaler.unscale_(optimizer)
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, o.grad_clip or math.inf)
-            if scaler:
-                scaler.step(optimizer)
-                scaler.update()
-            else:
-                optimizer.step()
-            scheduler.step()
+            loss, grad_norm = _train_step(
+                net, batch, optimizer, scheduler, scaler,
+                params=params, autocast=autocast, grad_clip=o.grad_clip, step=step,
+            )  # fmt: skip
             step += 1
             acc[0] += loss.item()
             acc[1] += 1
             bar.update()
             if step % o.log_every == 0 or step == end:
-                mean = torch.tensor([acc[0] / acc[1]], dtype=torch.float64)
-                if world > 1:
-                    dist.all_reduce(mean)
-                    mean /= world
-                if writer:
-                    row = {"step": step, "loss": repr(mean.item()), "lr": repr(lr),
-                           "grad_norm": repr(float(grad_norm)),
-                           "time": f"{elapsed + time.perf_counter() - start_time:.3f}"}  # fmt: skip
-                    writer.writerow(row)
-                    log_file.flush()
-                    bar.set_postfix(loss=f"{mean.item():.4g}")
+                _log_interval(writer, log_file, bar, acc, step=step, lr=lr, grad_norm=grad_norm,
+                              world=world, elapsed=elapsed, start_time=start_time)  # fmt: skip
                 acc = [0.0, 0]
-            if step % o.ckpt_every == 0 or step == end:
-                now = elapsed + time.perf_counter() - start_time
-                rngs = [None] * world
-                if world > 1:
-                    dist.all_gather_object(rngs, _rng_state())
-                else:
-                    rngs = [_rng_state()]
-                if is_main:
-                    save_checkpoint(ckpt_path, {
-                        "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                        "scheduler": scheduler.state_dict(), "step": step, "elapsed": now,
-                        "acc": acc, "config": to_dict(config), "rng": rngs,
-                    })  # fmt: skip
-                if world > 1:
-                    dist.barrier()
+            _maybe_checkpoint(
+                ckpt_path, config, model, optimizer, scheduler,
+                step=step, end=end, acc=acc, world=world, is_main=is_main,
+                elapsed=elapsed, start_time=start_time,
+            )  # fmt: skip
     finally:
         bar.close()
         del batches  # shuts the loader's worker processes down, also on errors
@@ -406,6 +344,146 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
     if is_main:
         atomic_write_json(run_dir / "summary.json", summary, remove_stale=True)
     return summary
+
+
+def _train_device() -> torch.device:
+    """This rank's CUDA device (configured by :func:`configure_cuda`), else the CPU."""
+    if torch.cuda.is_available():
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        configure_cuda(deterministic=os.environ.get(DETERMINISTIC_ENV, "") == "1")
+        return device
+    return torch.device("cpu")
+
+
+def _setup_model_and_optim(config: ExperimentConfig, device: torch.device):
+    """Seed, then (model on ``device``, objective, trained params, Adam, MultiStepLR)."""
+    o = config.optim
+    _seed_everything(o.seed)
+    model = build_model(config).to(device)
+    objective = build_loss(config)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=o.lr, betas=(0.9, 0.999), weight_decay=o.weight_decay)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(
+        optimizer, milestones=resolve_milestones(o), gamma=o.gamma
+    )
+    return model, objective, params, optimizer, scheduler
+
+
+def _resume_or_init(
+    config, ckpt_path, model, optimizer, scheduler, *, device, rank, init_checkpoint
+) -> tuple[int, float, list]:
+    """Load the run's checkpoint (all state and this rank's RNG) or the ``init_from`` weights.
+
+    Returns ``(step, elapsed seconds, [loss sum, count] of the open logging interval)``:
+    zeros for a fresh run.
+    """
+    o = config.optim
+    if ckpt_path.is_file():
+        state = load_checkpoint(ckpt_path, map_location=device)
+        check_config(state["config"], config, keys=_train_keys(config), where=str(ckpt_path))
+        load_model_state(model, state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        rngs = state["rng"]
+        _set_rng_state(rngs[rank] if rank < len(rngs) else rngs[0])
+        return int(state["step"]), float(state["elapsed"]), list(state["acc"])
+    if o.init_from:
+        path = _init_path(o.init_from, init_checkpoint)
+        init = load_checkpoint(path, map_location=device)
+        check_config(init["config"], config, where=f"init_from {o.init_from}")
+        load_model_state(model, init["model"])
+    return 0, 0.0, [0.0, 0]
+
+
+def _wrap_for_training(model, objective, *, world: int, device: torch.device) -> nn.Module:
+    """The module a step calls: ``objective(model, batch)``, under DDP when ``world`` > 1."""
+    net: nn.Module = _Step(model, objective)
+    if world > 1:
+        net = sync_batchnorm(net, device)
+        net = nn.parallel.DistributedDataParallel(
+            net, device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=True,  # the head is idle for baselines, aux layers for SMD
+        )  # fmt: skip
+    return net
+
+
+def _train_loader(config, *, start_step, rank, world, device) -> DataLoader:
+    """This rank's share of the training batches, from ``start_step`` on (resumable order)."""
+    o = config.optim
+    dataset = build_dataset(config, train=True)
+    sampler = ResumableSampler(len(dataset), batch_size=o.batch_size, seed=o.seed,
+                               start_step=start_step, rank=rank, world_size=world)  # fmt: skip
+    return DataLoader(
+        dataset, batch_size=o.batch_size // world, sampler=sampler, num_workers=o.num_workers,
+        collate_fn=_collate(), worker_init_fn=_worker_init, pin_memory=device.type == "cuda",
+        generator=torch.Generator().manual_seed(o.seed), persistent_workers=o.num_workers > 0,
+    )  # fmt: skip
+
+
+def _train_step(
+    net, batch, optimizer, scheduler, scaler, *, params, autocast, grad_clip, step
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One optimiser and scheduler step on ``batch``; returns (loss, gradient norm).
+
+    Raises FloatingPointError on a non-finite loss (``step`` is the number of steps done).
+    """
+    with autocast:
+        loss = net(batch)
+    if not torch.isfinite(loss):
+        raise FloatingPointError(
+            f"non-finite loss {loss.item()} at step {step + 1}; lower optim.lr, enable "
+            "optim.grad_clip or check the data (NaN/inf in GT?)"
+        )
+    optimizer.zero_grad(set_to_none=True)
+    (scaler.scale(loss) if scaler else loss).backward()
+    if scaler:
+        scaler.unscale_(optimizer)
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip or math.inf)
+    if scaler:
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        optimizer.step()
+    scheduler.step()
+    return loss, grad_norm
+
+
+def _log_interval(writer, log_file, bar, acc, *, step, lr, grad_norm, world, elapsed, start_time):
+    """Log the mean loss of the interval (averaged over ranks) as a row of ``train_log.csv``."""
+    mean = torch.tensor([acc[0] / acc[1]], dtype=torch.float64)
+    if world > 1:
+        dist.all_reduce(mean)
+        mean /= world
+    if writer:
+        row = {"step": step, "loss": repr(mean.item()), "lr": repr(lr),
+               "grad_norm": repr(float(grad_norm)),
+               "time": f"{elapsed + time.perf_counter() - start_time:.3f}"}  # fmt: skip
+        writer.writerow(row)
+        log_file.flush()
+        bar.set_postfix(loss=f"{mean.item():.4g}")
+
+
+def _maybe_checkpoint(
+    ckpt_path, config, model, optimizer, scheduler,
+    *, step, end, acc, world, is_main, elapsed, start_time,
+) -> None:  # fmt: skip
+    """Every ``optim.ckpt_every`` steps and at ``end``: save all state and every rank's RNG."""
+    if not (step % config.optim.ckpt_every == 0 or step == end):
+        return
+    now = elapsed + time.perf_counter() - start_time
+    rngs = [None] * world
+    if world > 1:
+        dist.all_gather_object(rngs, _rng_state())
+    else:
+        rngs = [_rng_state()]
+    if is_main:
+        save_checkpoint(ckpt_path, {
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(), "step": step, "elapsed": now,
+            "acc": acc, "config": to_dict(config), "rng": rngs,
+        })  # fmt: skip
+    if world > 1:
+        dist.barrier()
 
 
 def _train_keys(config: ExperimentConfig) -> tuple[str, ...]:
