@@ -101,7 +101,7 @@ def atomic_write(
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, remove_stale: bool = False) -> Path:
-    """Write ``data`` to ``path`` atomically (see :func:`atomic_write`)."""
+    """Write ``data`` to ``path`` atomically (see :func:`smdnets.files.atomic_write`)."""
     return atomic_write(path, lambda f: f.write(data), remove_stale=remove_stale)
 
 

@@ -1,6 +1,8 @@
-"""Figure helpers (smdnets.paper.figures): Fig. 3 maps, Fig. 5 scales / zooms / memory, Figs. 1 and
-7 point clouds. Untrained tiny models stand in for trained runs (a checkpoint of their initial
-weights is written into a temporary run directory), so nothing here trains."""
+"""Figure helpers: Fig. 3 maps (smdnets.paper.fig3_maps), Fig. 5 scales / zooms / memory
+(fig5_resolution), Figs. 1 and 7 point clouds (fig1_point_clouds), the shared runs
+(figure_runs) and the compatibility module smdnets.paper.figures. Untrained tiny models stand
+in for trained runs (a checkpoint of their initial weights is written into a temporary run
+directory), so nothing here trains."""
 
 from __future__ import annotations
 
@@ -18,7 +20,12 @@ from smdnets.engine import experiments  # noqa: E402
 from smdnets.engine.builders import build_model  # noqa: E402
 from smdnets.engine.checkpoint import save_checkpoint  # noqa: E402
 from smdnets.engine.config import get_preset, to_dict  # noqa: E402
-from smdnets.paper import figures  # noqa: E402
+from smdnets.paper import (  # noqa: E402
+    fig1_point_clouds,
+    fig3_maps,
+    fig5_resolution,
+    figure_runs,  # noqa: E402
+)
 from smdnets.paper.report import claim_constant_memory  # noqa: E402
 
 
@@ -59,18 +66,21 @@ def psm(tmp_path_factory):
 def test_presets_are_the_papers_rows():
     from smdnets.engine.config import PRESETS
 
-    used = [figures.FIG3_PRESET, *figures.FIG5_PRESETS.values()]
-    used += [p for task in figures.CLOUD_PRESETS.values() for p in task.values()]
+    used = [fig3_maps.FIG3_PRESET, *fig5_resolution.FIG5_PRESETS.values()]
+    used += [p for task in fig1_point_clouds.CLOUD_PRESETS.values() for p in task.values()]
     assert all(p in PRESETS for p in used)
-    assert figures.FIG5_SCALES["tiny"] == (1, 2, 4) and max(figures.FIG5_SCALES["cpu"]) == 16
+    assert (
+        fig5_resolution.FIG5_SCALES["tiny"] == (1, 2, 4)
+        and max(fig5_resolution.FIG5_SCALES["cpu"]) == 16
+    )
     # paper: 540x960 input at the largest scale is >= 128 Mpx
-    assert 540 * 960 * max(figures.FIG5_SCALES["paper"]) ** 2 >= 128e6
+    assert 540 * 960 * max(fig5_resolution.FIG5_SCALES["paper"]) ** 2 >= 128e6
 
 
 def test_output_maps_shapes_and_mode(smd):
     _, model = smd
     sample = step_sample()
-    maps = figures.output_maps(model, sample)
+    maps = fig3_maps.output_maps(model, sample)
     assert set(maps) == {"mu1", "mu2", "pi", "1-pi", "b1", "b2", "entropy", "d"}
     for v in maps.values():
         assert v.shape == (64, 128) and np.isfinite(v).all()
@@ -78,21 +88,21 @@ def test_output_maps_shapes_and_mode(smd):
     # Eq. 6: the estimate is one of the two means at every pixel
     is_mode = np.isclose(maps["d"], maps["mu1"]) | np.isclose(maps["d"], maps["mu2"])
     assert is_mode.all()
-    fig = figures.plot_fig3(sample, maps, title="t")
+    fig = fig3_maps.plot_fig3(sample, maps, title="t")
     assert len(fig.axes) >= 8
     plt.close(fig)
 
 
 def test_output_maps_refuse_non_bimodal(psm):
     with pytest.raises(ValueError, match="bimodal"):
-        figures.output_maps(psm[1], step_sample())
+        fig3_maps.output_maps(psm[1], step_sample())
 
 
 def test_predict_gt_original_is_nearest_upsampled(psm):
     run, model = psm
     sample = step_sample()
-    full = figures.predict_gt(model, run, sample)
-    low = figures.original_prediction(model, run, sample)
+    full = figure_runs.predict_gt(model, run, sample)
+    low = fig5_resolution.original_prediction(model, run, sample)
     assert full.shape == (64, 128) and low.shape == (16, 32)
     np.testing.assert_array_equal(full, np.repeat(np.repeat(low, 4, 0), 4, 1))
 
@@ -100,48 +110,48 @@ def test_predict_gt_original_is_nearest_upsampled(psm):
 def test_multires_predictions_sizes_and_memmap(smd, tmp_path):
     _, model = smd
     sample = step_sample()
-    preds = figures.multires_predictions(model, sample, (1, 2, 2.5))
+    preds = fig5_resolution.multires_predictions(model, sample, (1, 2, 2.5))
     assert {s: p.shape for s, p in preds.items()} == {1.0: (16, 32), 2.0: (32, 64), 2.5: (40, 80)}
-    mm = figures.multires_predictions(model, sample, (2,), folder=tmp_path)
+    mm = fig5_resolution.multires_predictions(model, sample, (2,), folder=tmp_path)
     assert (tmp_path / "disparity_x2.npy").is_file()
     np.testing.assert_allclose(mm[2.0], preds[2.0], atol=1e-5)
 
 
 def test_zoom_center_finds_the_edge_and_panels_cover_same_region():
     sample = step_sample()
-    x, y = figures.zoom_center(sample, window=8)
+    x, y = fig5_resolution.zoom_center(sample, window=8)
     assert abs(x - 16) <= 4  # the step is at input x = 16
     preds = {1.0: np.arange(16 * 32, dtype=float).reshape(16, 32)}
     preds[2.0] = np.repeat(np.repeat(preds[1.0], 2, 0), 2, 1)
-    panels = figures.zoom_panels(preds, preds[1.0], (x, y), (8, 4))
+    panels = fig5_resolution.zoom_panels(preds, preds[1.0], (x, y), (8, 4))
     assert panels["SMD x2"][8].shape == (16, 16) and panels["SMD x1"][4].shape == (4, 4)
     # the same scene region at both scales: x2 crop = x1 crop nearest-upsampled
     np.testing.assert_array_equal(
         panels["SMD x2"][8], np.repeat(np.repeat(panels["SMD x1"][8], 2, 0), 2, 1)
     )
     np.testing.assert_array_equal(panels["original (nearest)"][8], panels["SMD x1"][8])
-    fig = figures.plot_zoom_levels(panels, vmin=0, vmax=600)
+    fig = fig5_resolution.plot_zoom_levels(panels, vmin=0, vmax=600)
     assert len(fig.axes) == 3 * 2
     plt.close(fig)
-    fig = figures.plot_scales(preds, preds[1.0])
+    fig = fig5_resolution.plot_scales(preds, preds[1.0])
     plt.close(fig)
 
 
 def test_nominal_camera_and_point_cloud_of_a_plane():
     sample = step_sample(near=4.0, far=4.0)
-    cam = figures.nominal_camera(sample)
+    cam = fig1_point_clouds.nominal_camera(sample)
     assert cam["focal"] == 128 and cam["baseline"] == 1.0 and "nominal" in cam["source"]
-    points, colors, index = figures.point_cloud(sample.disp.numpy(), sample)
+    points, colors, index = fig1_point_clouds.point_cloud(sample.disp.numpy(), sample)
     assert points.shape == (64 * 128, 3) and colors.dtype == np.uint8 and len(index) == 64 * 128
     # d = 4 input px = 16 GT px: Z = f B / d = 128 / 16 = 8 everywhere
     np.testing.assert_allclose(points[:, 2], 8.0)
     # Middlebury-style calibration (doffs) is used when present
     sample.calib = {"cam0": [[100, 0, 60], [0, 100, 30], [0, 0, 1]], "baseline": 200.0,
                     "doffs": 4.0, "width": 128}  # fmt: skip
-    cam = figures.nominal_camera(sample)
+    cam = fig1_point_clouds.nominal_camera(sample)
     assert cam == {"focal": 100.0, "baseline": 200.0, "doffs": 4.0, "cx": 60.0, "cy": 30.0,
                    "source": "calib.txt"}  # fmt: skip
-    points, _, _ = figures.point_cloud(sample.disp.numpy(), sample)
+    points, _, _ = fig1_point_clouds.point_cloud(sample.disp.numpy(), sample)
     np.testing.assert_allclose(points[:, 2], 100 * 200 / (16 + 4))
 
 
@@ -151,7 +161,7 @@ def test_cloud_comparison_counts_flying_pixels(smd, psm, tmp_path):
     runs = {"original": psm[0], "SMD": smd[0]}
     models = {"original": psm[1], "SMD": smd[1]}
     sample = step_sample()
-    table, clouds = figures.cloud_comparison(models, runs, sample, out_dir=tmp_path)
+    table, clouds = fig1_point_clouds.cloud_comparison(models, runs, sample, out_dir=tmp_path)
     assert list(table["method"]) == ["GT", "original", "SMD"]
     gt = table.set_index("method").loc["GT"]
     assert gt["flying"] == 0 and gt["EPE"] == 0 and gt["band_pixels"] > 0
@@ -161,7 +171,7 @@ def test_cloud_comparison_counts_flying_pixels(smd, psm, tmp_path):
         assert c["flying"].sum() <= c["flying_map"].sum()
         pts, _ = read_ply(tmp_path / f"{label}.ply")
         assert pts.shape == c["points"].shape
-    fig = figures.plot_point_clouds(clouds, max_points=500)
+    fig = fig1_point_clouds.plot_point_clouds(clouds, max_points=500)
     assert len(fig.axes) == 6
     plt.close(fig)
 
@@ -171,38 +181,49 @@ def test_memory_helpers(tmp_path):
 
     df = pd.DataFrame({"method": ["SMD"] * 3 + ["PSM"], "scale": [1.0, 2.0, 4.0, 1.0],
                        "peak_anon_mib": [100.0, 101.0, 104.0, 90.0]})  # fmt: skip
-    peaks = figures.memory_peaks(df)
+    peaks = fig5_resolution.memory_peaks(df)
     assert peaks == {1.0: 100.0, 2.0: 101.0, 4.0: 104.0}
     assert claim_constant_memory(peaks).held
     with pytest.raises(ValueError, match="methods"):
-        figures.memory_peaks(df, "nope")
-    path = figures.fig5_memory_path(tmp_path, "tiny")
+        fig5_resolution.memory_peaks(df, "nope")
+    path = fig5_resolution.fig5_memory_path(tmp_path, "tiny")
     assert path == tmp_path.resolve() / "fig5_memory_tiny.csv"
-    figures.write_memory_csv(df, path)
+    fig5_resolution.write_memory_csv(df, path)
     assert pd.read_csv(path).shape == df.shape
 
 
 @pytest.mark.slow
 def test_measure_memory_in_fresh_processes(smd, psm):
     sample = step_sample()
-    df = figures.measure_memory({"SMD": smd[0], "PSM": psm[0]}, sample, (1, 2), threads=1)
+    df = fig5_resolution.measure_memory({"SMD": smd[0], "PSM": psm[0]}, sample, (1, 2), threads=1)
     assert list(df["method"]) == ["SMD", "SMD", "PSM", "PSM"]
     assert list(df["out_size"]) == ["16x32", "32x64"] * 2
     assert df["finite"].all() and (df["peak_anon_mib"] > 10).all()
     assert (df["peak_anon_mib"] >= df["delta_anon_mib"]).all()
     assert df.loc[df["scale"] == 1.0, "vs_x1"].tolist() == [1.0, 1.0]
-    fig = figures.plot_memory(df)
+    fig = fig5_resolution.plot_memory(df)
     plt.close(fig)
 
 
 def test_map_statistics_regions(smd):
     _, model = smd
     sample = step_sample()
-    maps = figures.output_maps(model, sample)
-    stats = figures.map_statistics(maps, sample, band=3)
+    maps = fig3_maps.output_maps(model, sample)
+    stats = fig3_maps.map_statistics(maps, sample, band=3)
     assert list(stats.index) == ["boundary band", "elsewhere"]
     # the step at x = 64 of a 128-wide GT: band = columns 62..65 (2 boundary + 1 each side)
     assert stats.loc["boundary band", "pixels"] == 64 * 4
     assert stats["pixels"].sum() == 64 * 128
     assert ((stats["estimate = mu1"] >= 0) & (stats["estimate = mu1"] <= 1)).all()
     assert np.isfinite(stats.to_numpy(dtype=float)).all()
+
+
+def test_figures_module_re_exports_every_helper_from_its_figure_module():
+    from smdnets.paper import figures
+
+    assert figures.output_maps is fig3_maps.output_maps
+    assert figures.measure_memory is fig5_resolution.measure_memory
+    assert figures.cloud_comparison is fig1_point_clouds.cloud_comparison
+    assert figures.load_runs is figure_runs.load_runs
+    assert all(hasattr(figures, name) for name in figures.__all__)
+    assert len(figures.__all__) == 28

@@ -30,15 +30,14 @@ from typing import Any
 import numpy as np
 import torch
 
-# re-exported: these lived here before smdnets.files
-from smdnets.files import atomic_write, atomic_write_bytes, atomic_write_json
+from smdnets.files import atomic_write
+from smdnets.files import atomic_write_bytes as atomic_write_bytes  # lived here before files.py
+from smdnets.files import atomic_write_json as atomic_write_json  # (re-exported, documented there)
 
 __all__ = [
     "CheckpointError",
     "FORMAT",
     "MODEL_KEYS",
-    "atomic_write_bytes",
-    "atomic_write_json",
     "check_config",
     "load_checkpoint",
     "load_model_state",

@@ -1,0 +1,84 @@
+"""What the figure notebooks share: their runs, test pairs and GT-grid predictions.
+
+Runs come from the run store (:mod:`smdnets.engine.experiments`), so the figure notebooks reuse
+the weights the table notebooks trained. The figures themselves: :mod:`smdnets.paper.fig3_maps`
+(Fig. 3), :mod:`smdnets.paper.fig5_resolution` (Fig. 5) and :mod:`smdnets.paper.fig1_point_clouds`
+(Figs. 1 and 7); tests in ``tests/test_figures.py``.
+
+Coordinates follow the package convention (pixel (i, j) covers [j, j+1) x [i, i+1)).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from smdnets.engine import experiments
+from smdnets.engine.evaluate import predict_sample
+
+__all__ = [
+    "batch_of",
+    "load_runs",
+    "method_of",
+    "predict_gt",
+    "test_pair",
+]
+
+
+def load_runs(
+    presets: dict[str, str], *, profile: str, seed: int = 0, runs_dir=None, progress=False
+) -> dict[str, experiments.Run]:
+    """Train (if not cached) the runs of ``{label: preset}``; returns ``{label: Run}``."""
+    return {
+        label: experiments.run(
+            preset,
+            profile,
+            overrides={"optim.seed": seed},
+            runs_dir=runs_dir,
+            evaluate=False,
+            progress=progress,
+        )
+        for label, preset in presets.items()
+    }
+
+
+def test_pair(run: experiments.Run, index: int = 0, split: str | None = None):
+    """Test pair ``index`` of a run's dataset (default: its test split), a StereoSample."""
+    from smdnets.engine.builders import build_dataset
+
+    data = build_dataset(run.config, split)
+    if not 0 <= index < len(data):
+        raise ValueError(f"pair index {index} out of range: the split has {len(data)} pairs")
+    return data[index]
+
+
+def method_of(run: experiments.Run) -> tuple[str, str]:
+    """(method, postprocess) of :func:`~smdnets.engine.evaluate.predict_sample` for a config."""
+    cfg = run.config
+    method = "smd" if cfg.model.method == "smd" else "original"
+    return method, cfg.eval.postprocess if method == "original" else "none"
+
+
+def batch_of(sample):
+    left = sample.left[None]
+    right = None if sample.right is None else sample.right[None]
+    return left, right
+
+
+def predict_gt(model, run: experiments.Run, sample) -> np.ndarray:
+    """A run's prediction of ``sample`` on the GT grid (input px), as the paper evaluates it.
+
+    SMD is queried at the GT pixel centres; the original backbone predicts at the input
+    resolution and is nearest-upsampled (with the run's post-processing, e.g. SM).
+    """
+    method, post = method_of(run)
+    left, right = batch_of(sample)
+    out = predict_sample(
+        model,
+        left,
+        right,
+        out_size=tuple(sample.disp.shape),
+        method=method,
+        postprocess_name=post,
+        chunk=run.config.eval.chunk,
+    )
+    return out["disparity"][0].float().numpy()
