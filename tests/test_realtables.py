@@ -1,6 +1,6 @@
-"""Real-data tables (smdnets.paper.realtables): data roots, the KITTI split / preparation / sparse
-edges, the Middlebury set-up, the plans' rows, the KITTI submission writer, and (slow) the
-tiny end-to-end Tables 5 and 7 on the real samples."""
+"""Real-data tables (smdnets.paper.realtables, real_data, kitti_submission): data roots, the
+KITTI split / preparation / sparse edges, the Middlebury set-up, the plans' rows, the KITTI
+submission writer, and (slow) the tiny end-to-end Tables 5 and 7 on the real samples."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from smdnets.engine import experiments
 from smdnets.engine.builders import build_model
 from smdnets.engine.checkpoint import save_checkpoint
 from smdnets.engine.config import get_preset, to_dict
-from smdnets.paper import realtables, repository
+from smdnets.paper import kitti_submission, real_data, realtables, repository
 from smdnets.paper.report import paper_rows
 from smdnets.sampling import boundary_mask
 
@@ -44,30 +44,30 @@ def fake_run(tmp_path, preset: str, profile: str = "tiny"):
 
 def test_resolve_data_root_order(tmp_path, monkeypatch):
     monkeypatch.delenv("SMDNETS_DATA_ROOT", raising=False)
-    root, how = realtables.resolve_data_root(tmp_path)
+    root, how = real_data.resolve_data_root(tmp_path)
     assert root == tmp_path.resolve() and "data_root parameter" in how
     monkeypatch.setenv("SMDNETS_DATA_ROOT", str(tmp_path))
-    assert realtables.resolve_data_root()[1].startswith("$SMDNETS_DATA_ROOT")
+    assert real_data.resolve_data_root()[1].startswith("$SMDNETS_DATA_ROOT")
     monkeypatch.setenv("SMDNETS_DATA_ROOT", "")  # the Makefile passes an empty DATA_ROOT
-    root, how = realtables.resolve_data_root()  # the samples shipped in the repository
+    root, how = real_data.resolve_data_root()  # the samples shipped in the repository
     assert root == REPO / "data_scripts" / "samples" and "data_scripts/samples" in how
     # an installed wheel has no source tree, hence no samples: the error says what to pass
     monkeypatch.setattr(repository, "source_root", lambda: None)
     with pytest.raises(FileNotFoundError, match="data_root"):
-        realtables.resolve_data_root()
+        real_data.resolve_data_root()
     with pytest.raises(FileNotFoundError, match="not a directory"):
-        realtables.resolve_data_root(tmp_path / "nope")
+        real_data.resolve_data_root(tmp_path / "nope")
 
 
 def test_dataset_root(realdata, tmp_path):
-    assert realtables.dataset_root(realdata, "kitti2015") == realdata / "kitti2015"
-    assert realtables.dataset_root(realdata, "middlebury") == realdata / "middlebury2014"
+    assert real_data.dataset_root(realdata, "kitti2015") == realdata / "kitti2015"
+    assert real_data.dataset_root(realdata, "middlebury") == realdata / "middlebury2014"
     kitti = realdata / "kitti2015"
-    assert realtables.dataset_root(kitti, "kitti2015") == kitti  # the dataset folder itself
+    assert real_data.dataset_root(kitti, "kitti2015") == kitti  # the dataset folder itself
     with pytest.raises(FileNotFoundError, match="training/image_2"):
-        realtables.dataset_root(tmp_path, "kitti2015")
+        real_data.dataset_root(tmp_path, "kitti2015")
     with pytest.raises(ValueError, match="valid"):
-        realtables.dataset_root(realdata, "eth3d")
+        real_data.dataset_root(realdata, "eth3d")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -83,7 +83,7 @@ def _fake_kitti(root, frames):
 
 
 def test_kitti_split_holds_out_a_sample_frame(realdata):
-    split = realtables.kitti_split(realdata / "kitti2015")
+    split = real_data.kitti_split(realdata / "kitti2015")
     assert (split.train, split.val, split.shipped) == (["000000"], ["000046"], False)
     assert "held-out 000046" in split.how
 
@@ -94,27 +94,27 @@ def test_kitti_split_uses_the_shipped_lists(tmp_path):
     train, val = shipped_split("kitti2015_train"), shipped_split("kitti2015_val")
     assert len(train) == 160 and len(val) == 40 and not set(train) & set(val)
     root = _fake_kitti(tmp_path, train[:3] + val[:2])
-    split = realtables.kitti_split(root)
+    split = real_data.kitti_split(root)
     assert split.shipped and split.train == sorted(train[:3]) and split.val == sorted(val[:2])
     with pytest.raises(ValueError, match=">= 2 frames"):
-        realtables.kitti_split(_fake_kitti(tmp_path / "one", train[:1]))
+        real_data.kitti_split(_fake_kitti(tmp_path / "one", train[:1]))
 
 
 def test_kitti_crop_box():
     valid = np.zeros((375, 1242), dtype=bool)
     valid[142:] = True
-    top, width = realtables.kitti_crop_box(valid, multiple=4, min_height=128)
+    top, width = real_data.kitti_crop_box(valid, multiple=4, min_height=128)
     assert width == 1240 and (375 - top) % 4 == 0 and 139 <= top <= 142
     # a taller training crop keeps more rows (here all but the H % 4 top rows)
-    top, _ = realtables.kitti_crop_box(valid, multiple=4, min_height=372)
+    top, _ = real_data.kitti_crop_box(valid, multiple=4, min_height=372)
     assert top == 3
-    top, width = realtables.kitti_crop_box(valid, multiple=1, min_height=0)
+    top, width = real_data.kitti_crop_box(valid, multiple=1, min_height=0)
     assert (top, width) == (142, 1242)
 
 
 def test_prepare_kitti_root_crops_exactly(realdata, tmp_path):
     src = realdata / "kitti2015"
-    dst = realtables.prepare_kitti_root(src, ["000000"], tmp_path / "prep", multiple=4,
+    dst = real_data.prepare_kitti_root(src, ["000000"], tmp_path / "prep", multiple=4,
                                         min_height=128)  # fmt: skip
     meta = json.loads((dst / ".complete").read_text())
     top, width = meta["boxes"]["000000"]
@@ -127,7 +127,7 @@ def test_prepare_kitti_root_crops_exactly(realdata, tmp_path):
     # the training pipeline's integer-factor crop now works at input_scale 0.25
     ds = create_dataset("kitti2015", dst, "all", input_scale=0.25)
     assert ds.frames == ["000000"] and ds[0].scale == 4.0
-    assert realtables.prepare_kitti_root(src, ["000000"], dst) == dst  # reused when complete
+    assert real_data.prepare_kitti_root(src, ["000000"], dst) == dst  # reused when complete
 
 
 def test_jump_edges_bridge_the_gaps_of_sparse_gt():
@@ -136,19 +136,19 @@ def test_jump_edges_bridge_the_gaps_of_sparse_gt():
     disp[:, :4], valid[:, :4] = 2.0, True  # background, then a 2-px gap without GT
     disp[:, 6:], valid[:, 6:] = 9.0, True  # foreground
     assert not boundary_mask(disp, threshold=1.0, valid=valid).any()  # 4-neighbours: nothing
-    edges = realtables.jump_edges(disp, valid, threshold=1.0, window=7)
+    edges = real_data.jump_edges(disp, valid, threshold=1.0, window=7)
     cols = edges.any(0).nonzero().flatten().tolist()
     assert cols == [3, 6]  # within 3 px (half the window) of the other side, both sides
-    wide = realtables.jump_edges(disp, valid, threshold=1.0, window=9)
+    wide = real_data.jump_edges(disp, valid, threshold=1.0, window=9)
     assert wide.any(0).nonzero().flatten().tolist() == [2, 3, 6, 7]
     assert not (edges & ~valid).any()
-    assert not realtables.jump_edges(disp, valid, window=3).any()
+    assert not real_data.jump_edges(disp, valid, window=3).any()
     with pytest.raises(ValueError, match="odd"):
-        realtables.jump_edges(disp, valid, window=4)
+        real_data.jump_edges(disp, valid, window=4)
 
 
 def test_sparse_jump_edges_transform_keeps_instance_edges(realdata):
-    t = realtables.SparseJumpEdges()
+    t = real_data.SparseJumpEdges()
     ds = create_dataset("kitti2015", realdata / "kitti2015", "val", frames=["000046"],
                         input_scale=0.25, transform=t)  # fmt: skip
     s = ds[0]
@@ -159,11 +159,11 @@ def test_sparse_jump_edges_transform_keeps_instance_edges(realdata):
 
 
 def test_kitti_edge_source(realdata, tmp_path):
-    assert "disparity jumps" in realtables.kitti_edge_source(realdata / "kitti2015", ["000046"])
+    assert "disparity jumps" in real_data.kitti_edge_source(realdata / "kitti2015", ["000046"])
     (tmp_path / "training" / "instance").mkdir(parents=True)
     (tmp_path / "training" / "instance" / "000046_10.png").write_bytes(b"")
-    assert realtables.kitti_edge_source(tmp_path, ["000046"]).startswith("instance boundaries")
-    assert "1 of 2" in realtables.kitti_edge_source(tmp_path, ["000046", "000000"])
+    assert real_data.kitti_edge_source(tmp_path, ["000046"]).startswith("instance boundaries")
+    assert "1 of 2" in real_data.kitti_edge_source(tmp_path, ["000046", "000000"])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -172,10 +172,10 @@ def test_kitti_edge_source(realdata, tmp_path):
 
 def test_middlebury_setup(realdata):
     root = realdata / "middlebury2014"
-    assert realtables.middlebury_setup(root, "tiny") == ("trainingQ", 0.25)
-    assert realtables.middlebury_setup(root, "cpu") == ("trainingQ", 0.25)
+    assert real_data.middlebury_setup(root, "tiny") == ("trainingQ", 0.25)
+    assert real_data.middlebury_setup(root, "cpu") == ("trainingQ", 0.25)
     # paper prefers F at x0.25 (Q-size input); only Q ships in the samples: Q at x1
-    assert realtables.middlebury_setup(root, "paper") == ("trainingQ", 1.0)
+    assert real_data.middlebury_setup(root, "paper") == ("trainingQ", 1.0)
 
 
 def _check_rows(plan, table):
@@ -204,7 +204,7 @@ def test_table5_plan_on_the_samples(realdata, tmp_path, monkeypatch):
     assert [r.preset for r in plan.rows] == [f"{p}-kitti-ft" for p in parents]
     kw = plan.rows[0].dataset_kw
     assert kw["frames"] == ["000046"] and kw["input_scale"] == 0.25
-    assert isinstance(kw["transform"], realtables.SparseJumpEdges)
+    assert isinstance(kw["transform"], real_data.SparseJumpEdges)
     assert plan.overrides["data.train_split"] == "all"
     prepared = plan.overrides["data.root"]
     assert prepared.startswith(str(tmp_path / "data"))
@@ -218,7 +218,7 @@ def test_table5_plan_on_the_samples(realdata, tmp_path, monkeypatch):
 
 
 def test_paper_table6():
-    t6 = realtables.paper_table6()
+    t6 = kitti_submission.paper_table6()
     assert t6.shape == (6, 6) and list(t6.columns)[:3] == ["D1_all_bg", "D1_all_fg", "D1_all_all"]
     assert t6.loc[("psm", "+Ours"), "D1_all_all"] == 2.08
 
@@ -227,8 +227,8 @@ def test_write_kitti_submission_layout_and_units(realdata, tmp_path):
     run = fake_run(tmp_path, "psm-bimodal-dda10-kitti-ft")
     root = realdata / "kitti2015"
     with pytest.raises(FileNotFoundError, match="testing"):
-        realtables.write_kitti_submission(run, root, tmp_path / "sub")
-    df = realtables.write_kitti_submission(run, root, tmp_path / "sub", part="training",
+        kitti_submission.write_kitti_submission(run, root, tmp_path / "sub")
+    df = kitti_submission.write_kitti_submission(run, root, tmp_path / "sub", part="training",
                                            frames=["000046"])  # fmt: skip
     assert list(df["frame"]) == ["000046"]
     png = tmp_path / "sub" / "disp_0" / "000046_10.png"
@@ -236,7 +236,7 @@ def test_write_kitti_submission_layout_and_units(realdata, tmp_path):
     assert pred.shape == (375, 1242)
     # full-resolution px: max_disp (64 input px) x the 4.006 input factor, clipped to uint16/256
     assert 0 <= pred.max() <= 65535 / 256 and ok.all()
-    d1 = realtables.submission_d1(tmp_path / "sub", root)
+    d1 = kitti_submission.submission_d1(tmp_path / "sub", root)
     assert list(d1["frame"]) == ["000046"] and 0 <= d1["D1_all"].iloc[0] <= 100
 
 
@@ -244,7 +244,7 @@ def test_submission_d1_is_zero_for_the_gt(realdata, tmp_path):
     root = realdata / "kitti2015"
     gt, valid = read_disparity(root / "training" / "disp_occ_0" / "000046_10.png")
     write_kitti_png(tmp_path / "disp_0" / "000046_10.png", gt, valid)
-    d1 = realtables.submission_d1(tmp_path, root)
+    d1 = kitti_submission.submission_d1(tmp_path, root)
     assert d1["D1_all"].iloc[0] == 0 and d1["EPE"].iloc[0] < 1 / 256
 
 
@@ -305,3 +305,17 @@ def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
     runs_m = realtables.plan_runs(plan5m, profile="tiny", runs_dir=moved)
     assert {v: r.dir.name for v, r in runs_m.items()} == {v: r.dir.name for v, r in runs.items()}
     assert all(moved in r.dir.parents for r in runs_m.values())
+
+
+def test_realtables_re_exports_the_data_and_submission_helpers():
+    assert realtables.resolve_data_root is real_data.resolve_data_root
+    assert realtables.SparseJumpEdges is real_data.SparseJumpEdges
+    assert realtables.write_kitti_submission is kitti_submission.write_kitti_submission
+    assert realtables.SUBMISSION_FOLDERS == {
+        "original": "psm_original", "+CE+SM": "psm_ce_sm", "+Ours": "psm_smd"
+    }  # fmt: skip
+    assert set(realtables.__all__) == {
+        "KITTI_SPLIT_LABEL", "MIDDLEBURY_SPLIT_LABEL", "RealPlan", "TABLE5_PRESETS",
+        "TABLE7_PRESETS", "evaluate_real_row", "plan_runs", "provenance_real", "reproduce_real",
+        "table5_plan", "table7_plan",
+    }  # fmt: skip
