@@ -222,3 +222,18 @@ def test_experiments_resolve_takes_the_profile_from_resolve_profile(monkeypatch)
     monkeypatch.setenv("SMDNETS_PROFILE", "huge")
     with pytest.raises(ValueError, match=r"unknown profile 'huge' \(from \$SMDNETS_PROFILE\)"):
         experiments.resolve("psm-bimodal-dda10")
+
+
+def test_preset_tables_live_in_presets_and_config_re_exports_them():
+    from smdnets.engine import config, presets
+
+    assert config.PRESETS is presets.PRESETS and config.PROFILES is presets.PROFILES
+    assert config.KITTI_FT is presets.KITTI_FT and config.list_presets is presets.list_presets
+    assert presets._OUTPUTS == config.OUTPUTS  # the table's copy of the outputs agrees
+    assert presets.list_presets()[:3] == ["unet-disparity-random", "unet-unimodal-random",
+                                          "unet-bimodal-random"]  # fmt: skip
+    assert len(presets.PRESETS) == 31 and sorted(presets.PROFILES) == ["cpu", "paper", "tiny"]
+    assert presets.smd_row("psm", "bimodal", "dda20")["sampling.rho"] == 20
+    ft = get_preset("psm-bimodal-dda10-kitti-ft", "tiny")
+    assert ft.optim.init_from == "psm-bimodal-dda10" and ft.data.dataset == "kitti2015"
+    assert ft.optim.steps == 10 and ft.data.input_scale == 0.25  # KITTI_FT["tiny"]

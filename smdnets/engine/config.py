@@ -2,16 +2,17 @@
 
 An :class:`ExperimentConfig` fully describes one training run and its evaluation. It is built
 from a preset (a paper row, e.g. ``psm-bimodal-dda10`` = Table 2's DDA rho=10 row) in a profile
-(``tiny``, ``cpu`` or ``paper``, see :data:`PROFILES`)::
+(``tiny``, ``cpu`` or ``paper``, see :data:`smdnets.engine.presets.PROFILES`)::
 
     cfg = get_preset("psm-bimodal-dda10", profile="cpu")
     cfg = override(cfg, {"sampling.rho": 20})            # or parse_set(["sampling.rho=20"])
     run_name = f"{cfg.preset}-{cfg.profile}-{config_hash(cfg)}"
 
-Presets follow the EDM2 style: a flat table (:data:`PRESETS`) of the few keys in which a row
-differs from the profile's defaults (:data:`PROFILES`). Profiles set the scale
-(model widths, crops, points, steps); presets set what a paper row varies (backbone, output,
-sampling, GT resolution, baseline method, fine-tuning).
+Presets follow the EDM2 style: a flat table (:data:`smdnets.engine.presets.PRESETS`, re-exported
+here with ``PROFILES``, ``KITTI_FT`` and ``list_presets``) of the few keys in which a row
+differs from the profile's defaults (:data:`smdnets.engine.presets.PROFILES`). Profiles set the
+scale (model widths, crops, points, steps); presets set what a paper row varies (backbone,
+output, sampling, GT resolution, baseline method, fine-tuning).
 Every dataclass is frozen and validates itself; unknown keys raise a ValueError listing the valid
 ones (closest matches first).
 """
@@ -27,10 +28,17 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
+# the preset tables, re-exported (``from smdnets.engine.config import PRESETS`` keeps working)
+from smdnets.engine.presets import KITTI_FT as KITTI_FT
+from smdnets.engine.presets import PAPER_STEPS_PER_EPOCH as PAPER_STEPS_PER_EPOCH
+from smdnets.engine.presets import PRESETS as PRESETS
+from smdnets.engine.presets import PROFILES as PROFILES
+from smdnets.engine.presets import list_presets as list_presets
+
 # fmt: off
 __all__ = ["DataConfig", "EvalConfig", "ExperimentConfig", "ModelConfig", "OptimConfig",
-           "SamplingConfig", "config_hash", "from_dict", "get_preset", "list_presets", "override",
-           "parse_set", "resolve_milestones", "to_dict", "KITTI_FT", "PRESETS", "PROFILES"]
+           "SamplingConfig", "config_hash", "from_dict", "get_preset", "override",
+           "parse_set", "resolve_milestones", "resolve_profile", "to_dict"]
 # fmt: on
 
 MODES = ("binocular", "monocular", "active")
@@ -394,108 +402,7 @@ def config_hash(config: ExperimentConfig, *, scope: str = "all", length: int = 1
 
 
 # ---------------------------------------------------------------------------------------------
-# Profiles and presets
-
-#: Paper recipe (Sec. 4 of the paper): UnrealStereo4K has 7720 training pairs; at batch 4 an epoch
-#: is ceil(7720 / 4) = 1930 steps, so 200 epochs = 386,000 steps and the lr drops (x0.1) at epochs
-#: 150 and 175 = fractions 0.75 and 0.875 (steps 289,500 and 337,750).
-PAPER_STEPS_PER_EPOCH = 1930
-
-# fmt: off
-PROFILES: dict[str, dict[str, Any]] = {
-    # Seconds on 2 CPU cores: CI, nbval; the numbers are noise. max_disp 64 (not less): HSM
-    # needs a multiple of 64.
-    "tiny": {
-        "model.width": "tiny", "model.max_disp": 64, "model.head_hidden": (64, 32),
-        "data.dataset": "synthetic", "data.crop": (32, 64), "sampling.n_points": 256,
-        "optim.batch_size": 2, "optim.steps": 20, "optim.log_every": 1, "optim.ckpt_every": 10,
-        "eval.max_images": 4, "eval.chunk": 16384,
-    },
-    # The book build (sized by a CPU feasibility probe): measured fwd+bwd+Adam of the tiny widths on
-    # one core ~0.3 s/step (PSM), ~0.13 (HSM), ~0.11 (U-Net): 1000 steps keep ~20 runs near an hour
-    # on 2 cores (in that probe the head effect showed after ~500 steps). lr 1e-3, not the paper's
-    # 1e-4: with 1e-4, 1000 steps left the tiny PSMNet undertrained and every head equal
-    # (psm-bimodal-dda10 SEE3 1.74 vs the L1 head 1.79, seed 0); with 1e-3 1.28 vs 1.81.
-    "cpu": {
-        "model.width": "tiny", "model.max_disp": 64, "model.head_hidden": (256, 128, 64),
-        "data.dataset": "synthetic", "data.crop": (64, 128), "sampling.n_points": 2048,
-        "optim.lr": 1e-3, "optim.batch_size": 4, "optim.steps": 1000, "optim.log_every": 10,
-        "optim.ckpt_every": 250,
-    },
-    # The published recipe on a GPU: 2048x1536 GT crops = 512x384 input (x4), N = 50,000.
-    "paper": {
-        "model.width": "full", "model.max_disp": 256, "model.head_hidden": (1024, 512, 256, 128),
-        "data.dataset": "unrealstereo4k", "data.crop": (384, 512), "data.input_scale": 0.25,
-        "sampling.n_points": 50_000,
-        "optim.batch_size": 4, "optim.steps": 200 * PAPER_STEPS_PER_EPOCH,
-        "optim.milestones": (0.75, 0.875), "optim.num_workers": 8, "optim.log_every": 100,
-        "optim.ckpt_every": 5000,
-    },
-}
-
-#: KITTI 2015 fine-tuning per profile (160 training pairs, sparse GT at input resolution, no
-#: right GT so no left-right swap, random sampling as in Sec. 4.4). The paper's supplement holds
-#: the exact schedule; ours is ASSUMED: 300 epochs of 40 steps, lr x0.1 after 200 epochs,
-#: PSMNet's 256x512 crops, 8192 points (a KITTI crop has ~20k valid GT pixels). tiny/cpu read
-#: KITTI at input_scale 0.25 (94x310 input, GT x4, disparities < max_disp 64); data.root must
-#: point to a KITTI 2015 copy (the default store holds none).
-KITTI_FT: dict[str, dict[str, Any]] = {
-    "tiny": {"data.crop": (32, 64), "data.input_scale": 0.25, "sampling.n_points": 64,
-             "optim.steps": 10},
-    "cpu": {"data.crop": (64, 128), "data.input_scale": 0.25, "sampling.n_points": 512,
-            "optim.steps": 300, "optim.milestones": (200,)},
-    "paper": {"data.crop": (256, 512), "data.input_scale": 1.0, "sampling.n_points": 8192,
-              "optim.steps": 300 * 40,
-              "optim.milestones": (200 * 40,), "optim.num_workers": 4, "optim.ckpt_every": 1000},
-}
-
-_MODE: dict[str, dict[str, Any]] = {
-    "binocular": {},
-    "monocular": {"model.mode": "monocular", "data.variant": "monocular", "data.flip": False},
-    # Active: grey image + fixed reference pattern; flips or colour jitter would break the pattern.
-    "active": {"model.mode": "active", "data.variant": "active", "data.flip": False,
-               "data.vflip": False, "data.augment": False},
-}
-
-
-def _smd(backbone: str, output: str, sampling: str, mode: str = "binocular", **extra: Any):
-    method, rho = ("dda", int(sampling[3:])) if sampling.startswith("dda") else ("random", 10)
-    return {"model.backbone": backbone, "model.output": output, "sampling.method": method,
-            "sampling.rho": rho, **_MODE[mode], **extra}
-
-
-def _baseline(backbone: str, method: str, postprocess: str = "none"):
-    return {"model.backbone": backbone, "model.method": method, "model.output": "disparity",
-            "eval.postprocess": postprocess}
-
-
-#: Preset table: name -> the keys in which the paper row differs from the profile defaults.
-#: BF / SM rows differ from ``*-original`` only in ``eval`` (same ``config_hash(scope="train")``).
-PRESETS: dict[str, dict[str, Any]] = {
-    # Table 1 (random sampling): output representation x backbone / task.
-    **{f"unet-{o}-random": _smd("unet", o, "random") for o in OUTPUTS},
-    **{f"psm-{o}-random": _smd("psm", o, "random") for o in OUTPUTS},
-    **{f"unet-mono-{o}-random": _smd("unet", o, "random", "monocular") for o in OUTPUTS},
-    **{f"hsm-active-{o}-random": _smd("hsm", o, "random", "active") for o in OUTPUTS},
-    # Table 2: DDA with rho = 0, 10, 20 (psm-bimodal-random is the "Random" row).
-    **{f"psm-bimodal-dda{r}": _smd("psm", "bimodal", f"dda{r}") for r in (0, 10, 20)},
-    # Table 3: supervision with the GT at input resolution (vs psm-bimodal-dda10 at 4x).
-    "psm-bimodal-dda10-lowres-gt": _smd("psm", "bimodal", "dda10", **{"data.gt_resolution": "low"}),
-    # Table 4: the backbones' own outputs, + BF / SM post-processing, CE + SM, and ours.
-    **{f"{b}-original{p}": _baseline(b, "original", p[1:] or "none")
-       for b in ("psm", "hsm") for p in ("", "-bf", "-sm")},
-    "psm-ce-sm": _baseline("psm", "ce", "sm"),
-    "hsm-ce-sm": _baseline("hsm", "ce", "sm"),
-    "hsm-bimodal-dda10": _smd("hsm", "bimodal", "dda10"),
-}
-# Tables 5-6 (+ the supplement's HSM rows): fine-tuned on KITTI 2015 from the UnrealStereo4K run.
-for _parent in ("psm-original", "psm-ce-sm", "psm-bimodal-dda10",
-                "hsm-original", "hsm-ce-sm", "hsm-bimodal-dda10"):
-    PRESETS[f"{_parent}-kitti-ft"] = {
-        **PRESETS[_parent], "data.dataset": "kitti2015", "data.flip": False,
-        "data.test_split": "val", "sampling.method": "random", "optim.init_from": _parent,
-    }
-# fmt: on
+# Presets (the tables are in smdnets.engine.presets)
 
 
 def _lookup(name: str, table: dict[str, Any], what: str) -> Any:
@@ -507,18 +414,17 @@ def _lookup(name: str, table: dict[str, Any], what: str) -> Any:
 
 
 def get_preset(name: str, profile: str = "cpu") -> ExperimentConfig:
-    """The config of preset ``name`` (a paper row, see :func:`list_presets`) in ``profile``."""
+    """The config of preset ``name`` in ``profile``.
+
+    ``name`` is a paper row (:func:`smdnets.engine.presets.list_presets`); ``profile`` one of
+    :data:`smdnets.engine.presets.PROFILES`.
+    """
     changes = {"preset": name, "profile": profile, **_lookup(profile, PROFILES, "profile")}
     preset = _lookup(name, PRESETS, "preset")
     changes.update(preset)
     if changes.get("data.dataset") == "kitti2015":
         changes.update(KITTI_FT[profile])
     return override(ExperimentConfig(), changes)
-
-
-def list_presets() -> list[str]:
-    """Names of all presets (paper rows), in table order."""
-    return list(PRESETS)
 
 
 def resolve_profile(profile: str | None = None) -> str:

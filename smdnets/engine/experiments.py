@@ -286,7 +286,7 @@ def run(
     and evaluates, all ranks train together (:func:`smdnets.engine.train.fit`).
 
     Args:
-        preset_or_config: a preset name (:func:`smdnets.engine.config.list_presets`) or a config.
+        preset_or_config: a preset name (:func:`smdnets.engine.presets.list_presets`) or a config.
         profile: ``tiny`` | ``cpu`` | ``paper`` (default ``$SMDNETS_PROFILE`` or ``cpu``).
         overrides: dotted keys to change, e.g. ``{"sampling.rho": 20}``.
         runs_dir: the run store (default ``$SMDNETS_RUNS`` or ``./runs``).

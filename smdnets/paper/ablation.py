@@ -105,7 +105,7 @@ def ablation_config(
 ):
     """The config of one SMD-head variant and the paper row closest to it.
 
-    The config is built exactly as the presets are (:data:`smdnets.engine.config.PRESETS`), so a
+    The config is built exactly as the presets are (:data:`smdnets.engine.presets.PRESETS`), so a
     variant that is a paper row shares its run with the tables (same training hash).
 
     Args:
@@ -124,6 +124,7 @@ def ablation_config(
     """
     from smdnets.backbones import list_backbones
     from smdnets.engine import config as C
+    from smdnets.engine.presets import smd_row
 
     profile = C.resolve_profile(profile)
     for name, value, valid in (
@@ -138,7 +139,7 @@ def ablation_config(
     if isinstance(rho, bool) or not isinstance(rho, int | np.integer) or rho < 0:
         raise ValueError(f"rho must be an int >= 0 (px), got {rho!r}")
     rho = int(rho)
-    changes = C._smd(backbone, output, f"dda{rho}" if sampling == "dda" else "random", task)
+    changes = smd_row(backbone, output, f"dda{rho}" if sampling == "dda" else "random", task)
     if gt_resolution != "high":
         changes["data.gt_resolution"] = gt_resolution
     name = next((k for k, v in C.PRESETS.items() if v == changes), None)
