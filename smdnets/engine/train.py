@@ -29,12 +29,9 @@ import io
 import json
 import math
 import os
-import random
 import time
-from contextlib import nullcontext
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
@@ -60,6 +57,18 @@ from smdnets.engine.config import (
     resolve_milestones,
     to_dict,
 )
+from smdnets.engine.runtime import DETERMINISTIC_ENV as DETERMINISTIC_ENV  # (re-exported)
+from smdnets.engine.runtime import (
+    autocast_context,
+    fp32_head,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+    setup_distributed,
+    train_device,
+    worker_init,
+)
+from smdnets.engine.runtime import configure_cuda as configure_cuda  # (re-exported)
 from smdnets.files import atomic_write_json, atomic_write_text
 
 __all__ = ["ResumableSampler", "fit"]
@@ -68,58 +77,7 @@ LOG_FIELDS = ("step", "loss", "lr", "grad_norm", "time")
 
 
 # ---------------------------------------------------------------------------------------------
-# Helpers: distributed set-up, RNG state, logs
-
-
-def _setup_distributed() -> tuple[int, int, bool]:
-    """(rank, world_size, initialised here) from torchrun's environment."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return 0, 1, False
-    if dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size(), False
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    if backend == "nccl":
-        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-    dist.init_process_group(backend=backend)
-    return dist.get_rank(), dist.get_world_size(), True
-
-
-def _seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % (1 << 32))  # noqa: NPY002 (the global state is what we pin)
-    torch.manual_seed(seed)
-
-
-def _rng_state() -> dict:
-    """Global RNG states as plain lists (picklable for all_gather_object and weights_only)."""
-    np_state = np.random.get_state()  # noqa: NPY002
-    py_version, py_internal, py_gauss = random.getstate()
-    state = {
-        "torch": torch.get_rng_state().tolist(),
-        "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
-        "python": [py_version, list(py_internal), py_gauss],
-    }
-    if torch.cuda.is_available():
-        state["cuda"] = [s.tolist() for s in torch.cuda.get_rng_state_all()]
-    return state
-
-
-def _set_rng_state(state: dict) -> None:
-    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
-    name, keys, *rest = state["numpy"]
-    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))  # noqa: NPY002
-    version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
-
-
-def _worker_init(worker_id: int) -> None:
-    # Items are seeded by their draw index; this only pins stray global randomness in workers.
-    seed = torch.initial_seed() % (1 << 32)
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002
+# Helpers: logs, init checkpoint, the step module
 
 
 def _truncate_log(path: Path, step: int) -> None:
@@ -136,14 +94,6 @@ def _truncate_log(path: Path, step: int) -> None:
     atomic_write_text(path, text.getvalue(), remove_stale=True)
 
 
-def _autocast(device: torch.device, enabled: bool):
-    """(context, dtype): bf16 autocast on CUDA where supported, else fp16; off on CPU."""
-    if not (enabled and device.type == "cuda"):
-        return nullcontext(), None
-    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return torch.autocast(device_type="cuda", dtype=dtype), dtype
-
-
 def _init_path(init_from: str, init_checkpoint: str | Path | None) -> Path:
     """The checkpoint that ``optim.init_from`` starts from: a file, or the one resolved for it."""
     if init_checkpoint is not None:
@@ -155,18 +105,6 @@ def _init_path(init_from: str, init_checkpoint: str | Path | None) -> Path:
         "is resolved in the run store by smdnets.engine.experiments.run (or smdnets train); "
         "calling fit directly, pass init_checkpoint=<path of its checkpoint.pt>"
     )
-
-
-def _fp32_head(model: nn.Module) -> None:
-    """Run the SMD head outside autocast: in bf16, mu = max_disp * sigmoid would be quantized
-    to ~1 px at max_disp 256 (8-bit mantissa). Instance attribute: the state dict is unchanged."""
-    forward = model.head.forward
-
-    def head_forward(features: torch.Tensor):
-        with torch.autocast(device_type="cuda", enabled=False):
-            return forward(features.float())
-
-    model.head.forward = head_forward
 
 
 class _Step(nn.Module):
@@ -182,35 +120,6 @@ class _Step(nn.Module):
 
 # ---------------------------------------------------------------------------------------------
 # fit
-
-
-#: Set to ``1`` to trade CUDA speed for run-to-run agreement (see :func:`configure_cuda`).
-DETERMINISTIC_ENV = "SMDNETS_DETERMINISTIC"
-
-
-def configure_cuda(*, deterministic: bool = False) -> None:
-    """The documented CUDA settings of a training run (recorded in ``summary.json``).
-
-    Default (fast): cuDNN autotuning on (crops have a fixed size, so the tuned kernels pay
-    off), TF32 as PyTorch defaults it. ``deterministic=True`` (``SMDNETS_DETERMINISTIC=1``):
-    autotuning off, deterministic cuDNN/cuBLAS algorithms (``CUBLAS_WORKSPACE_CONFIG``), TF32
-    off, and :func:`torch.use_deterministic_algorithms` in warn-only mode. Warn-only because
-    the backward passes of ``grid_sample`` (the head's feature queries) and trilinear
-    interpolation (PSMNet's logits) accumulate with atomic adds on CUDA and have no
-    deterministic kernel: even then runs agree to float rounding, not bit for bit; the stated
-    tolerance is checked by ``tests/test_determinism.py::test_cuda_run_to_run`` on a GPU.
-    """
-    if deterministic:
-        # must be set before the first cuBLAS handle is created; harmless if already set
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        torch.backends.cudnn.benchmark = False
-        torch.backends.cudnn.deterministic = True
-        torch.backends.cudnn.allow_tf32 = False
-        torch.backends.cuda.matmul.allow_tf32 = False
-        torch.use_deterministic_algorithms(True, warn_only=True)
-    else:
-        torch.backends.cudnn.benchmark = True
-        torch.backends.cudnn.deterministic = False
 
 
 def fit(
@@ -239,7 +148,7 @@ def fit(
     """
     run_dir = Path(run_dir)
     o = config.optim
-    rank, world, own_pg = _setup_distributed()
+    rank, world, own_pg = setup_distributed()
     try:
         if o.batch_size % world:
             raise ValueError(f"optim.batch_size={o.batch_size} is not divisible by {world} ranks")
@@ -272,7 +181,7 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
     o = config.optim
     is_main = rank == 0
     ckpt_path, log_path = run_dir / "checkpoint.pt", run_dir / "train_log.csv"
-    device = _train_device()
+    device = train_device()
     if is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(run_dir / "config.json", to_dict(config), remove_stale=True)
@@ -286,9 +195,9 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
         _truncate_log(log_path, step)
 
     net = _wrap_for_training(model, objective, world=world, device=device)
-    autocast, amp_dtype = _autocast(device, o.amp)
+    autocast, amp_dtype = autocast_context(device, o.amp)
     if amp_dtype is not None:
-        _fp32_head(model)
+        fp32_head(model)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
     loader = _train_loader(config, start_step=step, rank=rank, world=world, device=device)
@@ -346,19 +255,10 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
     return summary
 
 
-def _train_device() -> torch.device:
-    """This rank's CUDA device (configured by :func:`configure_cuda`), else the CPU."""
-    if torch.cuda.is_available():
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        configure_cuda(deterministic=os.environ.get(DETERMINISTIC_ENV, "") == "1")
-        return device
-    return torch.device("cpu")
-
-
 def _setup_model_and_optim(config: ExperimentConfig, device: torch.device):
     """Seed, then (model on ``device``, objective, trained params, Adam, MultiStepLR)."""
     o = config.optim
-    _seed_everything(o.seed)
+    seed_everything(o.seed)
     model = build_model(config).to(device)
     objective = build_loss(config)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -385,7 +285,7 @@ def _resume_or_init(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         rngs = state["rng"]
-        _set_rng_state(rngs[rank] if rank < len(rngs) else rngs[0])
+        set_rng_state(rngs[rank] if rank < len(rngs) else rngs[0])
         return int(state["step"]), float(state["elapsed"]), list(state["acc"])
     if o.init_from:
         path = _init_path(o.init_from, init_checkpoint)
@@ -415,7 +315,7 @@ def _train_loader(config, *, start_step, rank, world, device) -> DataLoader:
                                start_step=start_step, rank=rank, world_size=world)  # fmt: skip
     return DataLoader(
         dataset, batch_size=o.batch_size // world, sampler=sampler, num_workers=o.num_workers,
-        collate_fn=_collate(), worker_init_fn=_worker_init, pin_memory=device.type == "cuda",
+        collate_fn=_collate(), worker_init_fn=worker_init, pin_memory=device.type == "cuda",
         generator=torch.Generator().manual_seed(o.seed), persistent_workers=o.num_workers > 0,
     )  # fmt: skip
 
@@ -473,9 +373,9 @@ def _maybe_checkpoint(
     now = elapsed + time.perf_counter() - start_time
     rngs = [None] * world
     if world > 1:
-        dist.all_gather_object(rngs, _rng_state())
+        dist.all_gather_object(rngs, rng_state())
     else:
-        rngs = [_rng_state()]
+        rngs = [rng_state()]
     if is_main:
         save_checkpoint(ckpt_path, {
             "model": model.state_dict(), "optimizer": optimizer.state_dict(),

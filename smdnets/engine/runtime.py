@@ -1,0 +1,135 @@
+"""Process and device set-up of a training run: torchrun ranks, global RNG states, the CUDA
+settings, autocast and the fp32 head (used by :mod:`smdnets.engine.train`).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from contextlib import nullcontext
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+__all__ = [
+    "DETERMINISTIC_ENV",
+    "autocast_context",
+    "configure_cuda",
+    "fp32_head",
+    "rng_state",
+    "seed_everything",
+    "set_rng_state",
+    "setup_distributed",
+    "train_device",
+    "worker_init",
+]
+
+#: Set to ``1`` to trade CUDA speed for run-to-run agreement (see :func:`configure_cuda`).
+DETERMINISTIC_ENV = "SMDNETS_DETERMINISTIC"
+
+
+def setup_distributed() -> tuple[int, int, bool]:
+    """(rank, world_size, initialised here) from torchrun's environment."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1, False
+    if dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size(), False
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    if backend == "nccl":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    dist.init_process_group(backend=backend)
+    return dist.get_rank(), dist.get_world_size(), True
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (1 << 32))  # noqa: NPY002 (the global state is what we pin)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict:
+    """Global RNG states as plain lists (picklable for all_gather_object and weights_only)."""
+    np_state = np.random.get_state()  # noqa: NPY002
+    py_version, py_internal, py_gauss = random.getstate()
+    state = {
+        "torch": torch.get_rng_state().tolist(),
+        "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
+        "python": [py_version, list(py_internal), py_gauss],
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = [s.tolist() for s in torch.cuda.get_rng_state_all()]
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
+    name, keys, *rest = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))  # noqa: NPY002
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
+
+
+def worker_init(worker_id: int) -> None:
+    # Items are seeded by their draw index; this only pins stray global randomness in workers.
+    seed = torch.initial_seed() % (1 << 32)
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002
+
+
+def configure_cuda(*, deterministic: bool = False) -> None:
+    """The documented CUDA settings of a training run (recorded in ``summary.json``).
+
+    Default (fast): cuDNN autotuning on (crops have a fixed size, so the tuned kernels pay
+    off), TF32 as PyTorch defaults it. ``deterministic=True`` (``SMDNETS_DETERMINISTIC=1``):
+    autotuning off, deterministic cuDNN/cuBLAS algorithms (``CUBLAS_WORKSPACE_CONFIG``), TF32
+    off, and :func:`torch.use_deterministic_algorithms` in warn-only mode. Warn-only because
+    the backward passes of ``grid_sample`` (the head's feature queries) and trilinear
+    interpolation (PSMNet's logits) accumulate with atomic adds on CUDA and have no
+    deterministic kernel: even then runs agree to float rounding, not bit for bit; the stated
+    tolerance is checked by ``tests/test_determinism.py::test_cuda_run_to_run`` on a GPU.
+    """
+    if deterministic:
+        # must be set before the first cuBLAS handle is created; harmless if already set
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.backends.cudnn.benchmark = False
+        torch.backends.cudnn.deterministic = True
+        torch.backends.cudnn.allow_tf32 = False
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    else:
+        torch.backends.cudnn.benchmark = True
+        torch.backends.cudnn.deterministic = False
+
+
+def train_device() -> torch.device:
+    """This rank's CUDA device (configured by :func:`configure_cuda`), else the CPU."""
+    if torch.cuda.is_available():
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        configure_cuda(deterministic=os.environ.get(DETERMINISTIC_ENV, "") == "1")
+        return device
+    return torch.device("cpu")
+
+
+def autocast_context(device: torch.device, enabled: bool):
+    """(context, dtype): bf16 autocast on CUDA where supported, else fp16; off on CPU."""
+    if not (enabled and device.type == "cuda"):
+        return nullcontext(), None
+    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    return torch.autocast(device_type="cuda", dtype=dtype), dtype
+
+
+def fp32_head(model: nn.Module) -> None:
+    """Run the SMD head outside autocast: in bf16, mu = max_disp * sigmoid would be quantized
+    to ~1 px at max_disp 256 (8-bit mantissa). Instance attribute: the state dict is unchanged."""
+    forward = model.head.forward
+
+    def head_forward(features: torch.Tensor):
+        with torch.autocast(device_type="cuda", enabled=False):
+            return forward(features.float())
+
+    model.head.forward = head_forward
