@@ -146,3 +146,12 @@ def test_plot_toy():
     plt.close(fig)
     with pytest.raises(ValueError, match="expects"):
         plot_toy(bi, l1)
+
+
+def test_toy_re_exports_its_data_module():
+    from smdnets.paper import toy, toy_data
+
+    assert toy.ToyStep is toy_data.ToyStep and toy.make_step is toy_data.make_step
+    x, d, step = toy.make_step(8, seed=1)
+    assert x.shape == (8,) and step.x0 == 0.53
+    assert torch.equal(d, torch.where(x < 0.53, 10.0, 30.0))  # noise-free step: 10 px | 30 px
