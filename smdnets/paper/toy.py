@@ -200,6 +200,16 @@ def fit_toy(
             f"the step's disparities span [{lo:.1f}, {hi:.1f}] px, outside the head's range "
             f"[0, max_disp={max_disp}]; raise max_disp"
         )
+    head = _toy_head(kind, d, bands=bands, hidden=hidden, max_disp=max_disp,
+                     scale_floor=scale_floor, spread_init=spread_init, seed=seed)  # fmt: skip
+    losses = _fit_head(head, kind, x, d, bands=bands, steps=steps, lr=lr)
+    return _toy_result(head, kind, step, x, d, losses, bands=bands, num_eval=num_eval,
+                       settings=settings)  # fmt: skip
+
+
+def _toy_head(kind, d, *, bands, hidden, max_disp, scale_floor, spread_init, seed) -> SMDHead:
+    """The head of :func:`fit_toy`, initialised from ``seed`` without touching the global RNG;
+    bimodal with ``spread_init``: the two means start at the 10th / 90th percentile of ``d``."""
     output = "disparity" if kind == "l1" else "bimodal"
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
@@ -212,6 +222,11 @@ def fit_toy(
         with torch.no_grad():
             # Raw channel order (mu1, mu2, b1, b2, pi); mu = max_disp * sigmoid(raw).
             head.layers[-1].bias[:2] = torch.logit(q / max_disp)
+    return head
+
+
+def _fit_head(head, kind, x, d, *, bands, steps, lr) -> np.ndarray:
+    """Full-batch Adam on the samples ``(x, d)``: L1 or the bimodal NLL; the loss per step."""
     feats = fourier_features(x, bands)[None]  # (1, n, F)
     target = d[None]  # (1, n)
     opt = torch.optim.Adam(head.parameters(), lr=lr)
@@ -223,7 +238,11 @@ def fit_toy(
         loss.backward()
         opt.step()
         losses[i] = loss.item()
+    return losses
 
+
+def _toy_result(head, kind, step, x, d, losses, *, bands, num_eval, settings) -> ToyResult:
+    """The fitted head's curves on the ``num_eval`` pixel centres of the row."""
     grid = (torch.arange(num_eval, dtype=torch.float32) + 0.5) / num_eval
     with torch.no_grad():
         params = head(fourier_features(grid, bands)[None]).map(lambda t: t[0].double())
