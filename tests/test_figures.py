@@ -227,3 +227,24 @@ def test_figures_module_re_exports_every_helper_from_its_figure_module():
     assert figures.load_runs is figure_runs.load_runs
     assert all(hasattr(figures, name) for name in figures.__all__)
     assert len(figures.__all__) == 28
+
+
+def test_memory_rows_in_mib_and_relative_to_scale_one():
+    import pandas as pd
+
+    run, _ = fake_run_config_only("psm-bimodal-dda10")
+    res = {"out_size": [40, 80], "seconds": 0.5, "peak_anon": 3 * 2**20, "base_anon": 2**20,
+           "ru_maxrss": 5 * 2**20, "cuda_peak": None, "finite": True}  # fmt: skip
+    row = fig5_resolution._memory_row("SMD", run, 2.0, res)
+    assert row["out_size"] == "40x80" and row["out_mpx"] == 40 * 80 / 1e6
+    assert (row["peak_anon_mib"], row["delta_anon_mib"], row["ru_maxrss_mib"]) == (3.0, 2.0, 5.0)
+    assert np.isnan(row["cuda_peak_mib"]) and row["preset"] == "psm-bimodal-dda10"
+    df = pd.DataFrame({"method": ["A", "A", "B"], "scale": [1.0, 4.0, 2.0],
+                       "peak_anon_mib": [100.0, 150.0, 80.0]})  # fmt: skip
+    out = fig5_resolution._with_vs_x1(df)
+    assert out["vs_x1"].tolist()[:2] == [1.0, 1.5] and np.isnan(out["vs_x1"].iloc[2])
+
+
+def fake_run_config_only(preset: str):
+    """A Run of ``preset`` (tiny) without a run directory (only its config is read)."""
+    return experiments.Run(dir=None, config=get_preset(preset, "tiny")), None

@@ -314,29 +314,34 @@ def measure_memory(
                     },
                     threads=threads,
                 )
-                ho, wo = res["out_size"]
-                mib = 2.0**20
-                rows.append(
-                    {
-                        "method": label,
-                        "preset": run.config.preset,
-                        "scale": float(s),
-                        "out_size": f"{ho}x{wo}",
-                        "out_mpx": ho * wo / 1e6,
-                        "seconds": res["seconds"],
-                        "peak_anon_mib": res["peak_anon"] / mib,
-                        "delta_anon_mib": (res["peak_anon"] - res["base_anon"]) / mib,
-                        "ru_maxrss_mib": res["ru_maxrss"] / mib,
-                        "cuda_peak_mib": (
-                            res["cuda_peak"] / mib if res["cuda_peak"] is not None else math.nan
-                        ),
-                        "finite": res["finite"],
-                    }
-                )
+                rows.append(_memory_row(label, run, float(s), res))
     finally:
         if folder is None:
             shutil.rmtree(scratch, ignore_errors=True)
-    df = pd.DataFrame(rows)
+    return _with_vs_x1(pd.DataFrame(rows))
+
+
+def _memory_row(label: str, run: experiments.Run, scale: float, res: dict) -> dict:
+    """One row of :func:`measure_memory` from a :func:`child_memory` result (bytes -> MiB)."""
+    ho, wo = res["out_size"]
+    mib = 2.0**20
+    return {
+        "method": label,
+        "preset": run.config.preset,
+        "scale": scale,
+        "out_size": f"{ho}x{wo}",
+        "out_mpx": ho * wo / 1e6,
+        "seconds": res["seconds"],
+        "peak_anon_mib": res["peak_anon"] / mib,
+        "delta_anon_mib": (res["peak_anon"] - res["base_anon"]) / mib,
+        "ru_maxrss_mib": res["ru_maxrss"] / mib,
+        "cuda_peak_mib": res["cuda_peak"] / mib if res["cuda_peak"] is not None else math.nan,
+        "finite": res["finite"],
+    }
+
+
+def _with_vs_x1(df: pd.DataFrame) -> pd.DataFrame:
+    """Add ``vs_x1``: each method's peak relative to its scale-1 peak (NaN without one)."""
     for label in df["method"].unique():
         mine = df["method"] == label
         ref = df.loc[mine & (df["scale"] == 1.0), "peak_anon_mib"]
