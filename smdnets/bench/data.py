@@ -97,16 +97,37 @@ def _ref_entropy(mu1, b1, mu2, b2, pi, step_frac=0.01) -> float:
     return float(trapezoid(f, d))
 
 
+#: (H, W) of the SEE and entropy maps per mode (full, quick, smoke): 4K in a full run.
+_MAP_4K = ((2160, 3840), (1080, 1920), (90, 160))
+
+
 def bench_sampling(ctx):
     """dda_points at 2048x1536, SEE and entropy at 4K, vs per-pixel Python references."""
-    from smdnets.metrics import soft_edge_error
-    from smdnets.mixture import entropy
+    repeats = ctx.pick(5, 3, 1)
+    rng = random.Random(0)  # one stream, drawn by the three benchmarks in this order
+    rows = [_bench_dda(ctx, rng, repeats), _bench_see(ctx, rng, repeats), _bench_entropy(ctx, rng)]
+    sh, sw = ctx.pick(*_MAP_4K)
+    notes = [
+        "vectorized = the package function (median of repeats); ref_s = straightforward Python "
+        "per-pixel loop timed on a random subset and EXTRAPOLATED per pixel (not run in full).",
+        "dda reference: per-pixel band test (any 4-connected GT jump > 1 px inside the rho x "
+        "rho window) + Python random.choice draws; SEE reference: per-pixel edge test on all "
+        "pixels (extrapolated) + per-edge-pixel window minimum over the edge pixels "
+        "(extrapolated); entropy reference: per-pixel numpy trapezoid of -p log p on a grid of "
+        "step min(b)/100 over mu +- 40 b.",
+        "maps: procedural piecewise-planar disparities (rectangles, discs, thin bars); entropy "
+        "on random bimodal parameters with mostly overlapping modes (random_mixture: the "
+        "quadrature is needed for most pixels, the slow case).",
+    ]
+    if ctx.quick:
+        notes.append(f"quick mode: SEE and entropy at {sw}x{sh} (not 3840x2160).")
+    return pd.DataFrame(rows), notes
+
+
+def _bench_dda(ctx, rng: random.Random, repeats: int) -> dict:
+    """The ``dda_points`` row of :func:`bench_sampling`."""
     from smdnets.sampling import boundary_mask, dda_points, dilate
 
-    repeats = ctx.pick(5, 3, 1)
-    rows = []
-    rng = random.Random(0)
-    # --- dda_points
     dh, dw = ctx.pick((1536, 2048), (1536, 2048), (96, 128))
     n = ctx.pick(50_000, 50_000, 1000)
     gt = piecewise_disparity(dh, dw, seed=1)
@@ -132,14 +153,20 @@ def bench_sampling(ctx):
     t_draw = time.perf_counter() - t_draw
     agree = all(bool(band[i, j]) == r for (i, j), r in zip(pix, ref))
     ref_total = t_px * dh * dw + t_draw
-    rows.append({"op": f"dda_points N={n} rho=10", "size": f"{dw}x{dh}", "impl": "vectorized",
-                 "median_s": _med(t_dda), "ref_s": ref_total,
-                 "ref_measured_on": f"{m} px, extrapolated x{dh * dw / m:.0f} (+ Python draw)",
-                 "speedup": ref_total / _med(t_dda), "max_abs_diff": 0.0 if agree else 1.0,
-                 "agree": f"band test equal on {m} px: {agree}; band fraction {frac:.3f} "
-                 "(target 0.5)"})  # fmt: skip
-    # --- SEE_3 on a 4K map
-    sh, sw = ctx.pick((2160, 3840), (1080, 1920), (90, 160))
+    return {"op": f"dda_points N={n} rho=10", "size": f"{dw}x{dh}", "impl": "vectorized",
+            "median_s": _med(t_dda), "ref_s": ref_total,
+            "ref_measured_on": f"{m} px, extrapolated x{dh * dw / m:.0f} (+ Python draw)",
+            "speedup": ref_total / _med(t_dda), "max_abs_diff": 0.0 if agree else 1.0,
+            "agree": f"band test equal on {m} px: {agree}; band fraction {frac:.3f} "
+            "(target 0.5)"}  # fmt: skip
+
+
+def _bench_see(ctx, rng: random.Random, repeats: int) -> dict:
+    """The ``soft_edge_error`` row of :func:`bench_sampling` (SEE_3 on a 4K map)."""
+    from smdnets.metrics import soft_edge_error
+    from smdnets.sampling import boundary_mask
+
+    sh, sw = ctx.pick(*_MAP_4K)
     gt = piecewise_disparity(sh, sw, objects=32, seed=2)
     valid = np.ones_like(gt, dtype=bool)
     valid[: sh // 20, : sw // 20] = False  # an invalid corner
@@ -164,14 +191,19 @@ def bench_sampling(ctx):
     diff = float(np.max(np.abs(np.asarray(ref_vals) - per_edge[sel]))) if m_e else 0.0
     edge_ok = all(bool(edges[i, j]) == e for (i, j), e in zip(pix, ref_edges))
     ref_total = t_edge_px * sh * sw + t_see_px * len(edge_idx)
-    rows.append({"op": "soft_edge_error k=3", "size": f"{sw}x{sh}", "impl": "vectorized",
-                 "median_s": _med(t_see), "ref_s": ref_total,
-                 "ref_measured_on": f"edge test {m_px} px + window {m_e} of {len(edge_idx)} "
-                 "edge px, extrapolated", "speedup": ref_total / _med(t_see),
-                 "max_abs_diff": diff, "agree": f"edge test equal: {edge_ok}; SEE values "
-                 f"max diff {diff:.1e}"})  # fmt: skip
-    # --- entropy on a 4K map
-    eh, ew = ctx.pick((2160, 3840), (1080, 1920), (90, 160))
+    return {"op": "soft_edge_error k=3", "size": f"{sw}x{sh}", "impl": "vectorized",
+            "median_s": _med(t_see), "ref_s": ref_total,
+            "ref_measured_on": f"edge test {m_px} px + window {m_e} of {len(edge_idx)} "
+            "edge px, extrapolated", "speedup": ref_total / _med(t_see),
+            "max_abs_diff": diff, "agree": f"edge test equal: {edge_ok}; SEE values "
+            f"max diff {diff:.1e}"}  # fmt: skip
+
+
+def _bench_entropy(ctx, rng: random.Random) -> dict:
+    """The ``mixture.entropy`` row of :func:`bench_sampling` (bimodal, 4K map)."""
+    from smdnets.mixture import entropy
+
+    eh, ew = ctx.pick(*_MAP_4K)
     params = random_mixture(eh, ew)
     t_ent = interleave({"ent": lambda: entropy(params)}, ctx.pick(3, 1, 1), warmup=0)["ent"]
     h_map = entropy(params) if ctx.smoke else None
@@ -190,26 +222,11 @@ def bench_sampling(ctx):
         ours = h_map.reshape(-1)[flat].numpy()
     diff = float(np.max(np.abs(np.asarray(ref_h) - ours)))
     ref_total = t_ent_px * eh * ew
-    rows.append({"op": "mixture.entropy (bimodal)", "size": f"{ew}x{eh}", "impl": "vectorized",
-                 "median_s": _med(t_ent), "ref_s": ref_total,
-                 "ref_measured_on": f"{m_ent} px, extrapolated x{eh * ew / m_ent:.0f}",
-                 "speedup": ref_total / _med(t_ent), "max_abs_diff": diff,
-                 "agree": f"max |h - h_ref| {diff:.1e} nats on {m_ent} px"})  # fmt: skip
-    notes = [
-        "vectorized = the package function (median of repeats); ref_s = straightforward Python "
-        "per-pixel loop timed on a random subset and EXTRAPOLATED per pixel (not run in full).",
-        "dda reference: per-pixel band test (any 4-connected GT jump > 1 px inside the rho x "
-        "rho window) + Python random.choice draws; SEE reference: per-pixel edge test on all "
-        "pixels (extrapolated) + per-edge-pixel window minimum over the edge pixels "
-        "(extrapolated); entropy reference: per-pixel numpy trapezoid of -p log p on a grid of "
-        "step min(b)/100 over mu +- 40 b.",
-        "maps: procedural piecewise-planar disparities (rectangles, discs, thin bars); entropy "
-        "on random bimodal parameters with mostly overlapping modes (random_mixture: the "
-        "quadrature is needed for most pixels, the slow case).",
-    ]
-    if ctx.quick:
-        notes.append(f"quick mode: SEE and entropy at {sw}x{sh} (not 3840x2160).")
-    return pd.DataFrame(rows), notes
+    return {"op": "mixture.entropy (bimodal)", "size": f"{ew}x{eh}", "impl": "vectorized",
+            "median_s": _med(t_ent), "ref_s": ref_total,
+            "ref_measured_on": f"{m_ent} px, extrapolated x{eh * ew / m_ent:.0f}",
+            "speedup": ref_total / _med(t_ent), "max_abs_diff": diff,
+            "agree": f"max |h - h_ref| {diff:.1e} nats on {m_ent} px"}  # fmt: skip
 
 
 # =============================================================================================
