@@ -159,23 +159,7 @@ def weighted_median(
     ok = torch.isfinite(disp) if valid is None else torch.isfinite(disp) & valid.bool()
     if not bool(ok.any()):
         raise ValueError("disp has no valid pixel: nothing to filter")
-    values = disp[ok]
-    if num_labels is None:
-        labels = torch.unique(values)
-        if labels.numel() > max_labels:
-            raise ValueError(
-                f"disp has {labels.numel()} distinct values (> max_labels={max_labels}); pass "
-                "num_labels (e.g. 4 * disparity range for 1/4 px labels) to quantise"
-            )
-        index = torch.bucketize(disp.clamp(labels[0], labels[-1]).nan_to_num(0), labels)
-    else:
-        if int(num_labels) != num_labels or num_labels < 1:
-            raise ValueError(f"num_labels must be a positive integer, got {num_labels}")
-        lo, hi = values.min(), values.max()
-        labels = torch.linspace(float(lo), float(hi), int(num_labels), device=disp.device)
-        step = (hi - lo) / max(int(num_labels) - 1, 1)
-        scaled = (disp - lo) / step if float(step) > 0 else torch.zeros_like(disp)
-        index = scaled.nan_to_num(0).round().clamp(0, int(num_labels) - 1).long()
+    labels, index = _median_labels(disp, ok, num_labels, max_labels)
     n_labels = labels.numel()
     # label index per pixel; invalid/out-of-image -> trash bin n_labels (dropped afterwards)
     index = torch.where(ok, index, n_labels).to(torch.float32)
@@ -188,25 +172,58 @@ def weighted_median(
     rows = max(1, chunk_elements // (w * (2 * (n_labels + 1) + 4 * guide.shape[0] + 8)))
     for y0 in range(0, h, rows):
         y1 = min(h, y0 + rows)
+        hist = _label_histogram(idx_pad, g_pad, guide[:, y0:y1], y0, r, n_labels,
+                                sigma_space, None if uniform_color else sigma_color)  # fmt: skip
         p = (y1 - y0) * w
-        # hist[l, p] = sum_q w(p, q) [label(q) = l], accumulated one window offset at a time
-        # (shifted views: no (K, P) unfold buffer); row n_labels collects invalid pixels
-        hist = torch.zeros((n_labels + 1) * p, dtype=torch.float32, device=disp.device)
-        pix = torch.arange(p, device=disp.device)
-        g_p = guide[:, y0:y1]
-        for dy in range(-r, r + 1):
-            for dx in range(-r, r + 1):
-                ys, xs = slice(y0 + r + dy, y1 + r + dy), slice(r + dx, r + dx + w)
-                wgt = math.exp(-(dy * dy + dx * dx) / (2.0 * sigma_space**2))
-                if uniform_color:
-                    wq = torch.full((p,), wgt, device=disp.device)
-                else:
-                    color = ((g_pad[:, ys, xs] - g_p) ** 2).sum(0).reshape(-1)
-                    wq = torch.exp(color * (-0.5 / sigma_color**2)).mul_(wgt)
-                hist.index_add_(0, idx_pad[ys, xs].reshape(-1) * p + pix, wq)
         cum = hist.view(n_labels + 1, p)[:n_labels].cumsum(dim=0)  # C_l(p) for every label l
         total = cum[-1]
         med = (cum < 0.5 * total).sum(dim=0).clamp_(max=n_labels - 1)
         res = torch.where(total > 0, labels[med].to(disp.dtype), math.nan)
         out[y0:y1] = res.reshape(y1 - y0, w)
     return out
+
+
+def _median_labels(disp: Tensor, ok: Tensor, num_labels: int | None, max_labels: int):
+    """(labels (L,), label index per pixel (H, W) long) of :func:`weighted_median`: the distinct
+    valid values (exact), or ``num_labels`` evenly spaced ones with rounding."""
+    values = disp[ok]
+    if num_labels is None:
+        labels = torch.unique(values)
+        if labels.numel() > max_labels:
+            raise ValueError(
+                f"disp has {labels.numel()} distinct values (> max_labels={max_labels}); pass "
+                "num_labels (e.g. 4 * disparity range for 1/4 px labels) to quantise"
+            )
+        return labels, torch.bucketize(disp.clamp(labels[0], labels[-1]).nan_to_num(0), labels)
+    if int(num_labels) != num_labels or num_labels < 1:
+        raise ValueError(f"num_labels must be a positive integer, got {num_labels}")
+    lo, hi = values.min(), values.max()
+    labels = torch.linspace(float(lo), float(hi), int(num_labels), device=disp.device)
+    step = (hi - lo) / max(int(num_labels) - 1, 1)
+    scaled = (disp - lo) / step if float(step) > 0 else torch.zeros_like(disp)
+    return labels, scaled.nan_to_num(0).round().clamp(0, int(num_labels) - 1).long()
+
+
+def _label_histogram(idx_pad, g_pad, g_p, y0, r, n_labels, sigma_space, sigma_color) -> Tensor:
+    """``hist[l * P + p] = sum_q w(p, q) [label(q) = l]`` for the rows ``y0 ..`` of ``g_p``.
+
+    Accumulated one window offset at a time (shifted views of the padded label index and guide:
+    no (K, P) unfold buffer); row ``n_labels`` collects invalid pixels. ``sigma_color`` None:
+    no colour weighting.
+    """
+    y1, w = y0 + g_p.shape[1], g_p.shape[2]
+    p = (y1 - y0) * w
+    device = g_p.device
+    hist = torch.zeros((n_labels + 1) * p, dtype=torch.float32, device=device)
+    pix = torch.arange(p, device=device)
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            ys, xs = slice(y0 + r + dy, y1 + r + dy), slice(r + dx, r + dx + w)
+            wgt = math.exp(-(dy * dy + dx * dx) / (2.0 * sigma_space**2))
+            if sigma_color is None:
+                wq = torch.full((p,), wgt, device=device)
+            else:
+                color = ((g_pad[:, ys, xs] - g_p) ** 2).sum(0).reshape(-1)
+                wq = torch.exp(color * (-0.5 / sigma_color**2)).mul_(wgt)
+            hist.index_add_(0, idx_pad[ys, xs].reshape(-1) * p + pix, wq)
+    return hist
