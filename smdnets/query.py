@@ -267,37 +267,51 @@ def predict_dense(
         res, as_params = _as_dict(query_fn(coords))
         if first:  # fix keys and batch, allocate or check the outputs
             first = False
-            if keys is not None:
-                wanted = list(keys)
-            elif outputs is not None:
-                wanted = list(outputs)
-            else:
-                wanted = list(res)
-            missing = [k for k in wanted if k not in res]
-            if missing:
-                raise ValueError(f"query_fn did not return {missing}; it returned {list(res)}")
-            batch = res[wanted[0]].shape[0] if wanted else 1
-            for k in wanted:
-                v = res[k]
-                if outputs is not None and k in outputs:
-                    store[k] = outputs[k]
-                else:
-                    store[k] = torch.empty((batch, *out_size), dtype=v.dtype, device=v.device)
-                flat[k] = _flat_view(store[k], k, batch, out_size)
-        for k, dst in flat.items():
-            v = res[k]
-            if not isinstance(v, Tensor) or tuple(v.shape) != (dst.shape[0], stop - start):
-                raise ValueError(
-                    f"query_fn result {k!r} must be a (B, n) = ({dst.shape[0]}, {stop - start}) "
-                    f"tensor, got {getattr(v, 'shape', type(v))}"
-                )
-            v = v.detach()
-            if isinstance(dst, np.ndarray):
-                if v.dtype in (torch.bfloat16, torch.float16):
-                    v = v.float()
-                dst[:, start:stop] = v.cpu().numpy()
-            else:
-                dst[:, start:stop] = v
+            store, flat = _allocate_outputs(res, keys, outputs, out_size)
+        _write_chunk(flat, res, start, stop)
     if as_params and outputs is None and keys is None:
         return MixtureParams(**store)
     return store
+
+
+def _allocate_outputs(res: dict, keys, outputs, out_size):
+    """(store, flat) of :func:`predict_dense` after its first chunk ``res``: the kept keys, the
+    (B, H_out, W_out) output of each (preallocated or new) and its flat (B, H_out * W_out) view."""
+    if keys is not None:
+        wanted = list(keys)
+    elif outputs is not None:
+        wanted = list(outputs)
+    else:
+        wanted = list(res)
+    missing = [k for k in wanted if k not in res]
+    if missing:
+        raise ValueError(f"query_fn did not return {missing}; it returned {list(res)}")
+    batch = res[wanted[0]].shape[0] if wanted else 1
+    store: dict[str, np.ndarray | Tensor] = {}
+    flat: dict[str, np.ndarray | Tensor] = {}
+    for k in wanted:
+        v = res[k]
+        if outputs is not None and k in outputs:
+            store[k] = outputs[k]
+        else:
+            store[k] = torch.empty((batch, *out_size), dtype=v.dtype, device=v.device)
+        flat[k] = _flat_view(store[k], k, batch, out_size)
+    return store, flat
+
+
+def _write_chunk(flat: dict, res: dict, start: int, stop: int) -> None:
+    """Copy one chunk's (B, n) results into the flat outputs at ``[start, stop)``."""
+    for k, dst in flat.items():
+        v = res[k]
+        if not isinstance(v, Tensor) or tuple(v.shape) != (dst.shape[0], stop - start):
+            raise ValueError(
+                f"query_fn result {k!r} must be a (B, n) = ({dst.shape[0]}, {stop - start}) "
+                f"tensor, got {getattr(v, 'shape', type(v))}"
+            )
+        v = v.detach()
+        if isinstance(dst, np.ndarray):
+            if v.dtype in (torch.bfloat16, torch.float16):
+                v = v.float()
+            dst[:, start:stop] = v.cpu().numpy()
+        else:
+            dst[:, start:stop] = v
