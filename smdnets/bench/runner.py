@@ -45,6 +45,7 @@ from smdnets.engine.measure import (  # noqa: F401
     run_child,
     write_csv,
 )
+from smdnets.files import atomic_write_text
 
 __all__ = [
     "BENCHMARKS",
@@ -238,7 +239,7 @@ def run_benchmarks(
     ctx.out_dir.mkdir(parents=True, exist_ok=True)
     info = machine_info()
     info["mode"] = ctx.mode
-    (ctx.out_dir / "machine.json").write_text(json.dumps(info, indent=1) + "\n")
+    atomic_write_text(ctx.out_dir / "machine.json", json.dumps(info, indent=1) + "\n")
     if verbose:
         print(f"smdnets bench ({ctx.mode}) on {info['cpu']}, {info['torch_threads']} threads, "
               f"load {info['loadavg_1_5_15']}, {info['date']}")  # fmt: skip
@@ -252,7 +253,7 @@ def run_benchmarks(
             results[name] = df
             write_csv(df, ctx.out_dir, name)
             notes = [*notes, f"wall time of this benchmark: {wall:.1f} s ({ctx.mode} mode)"]
-            (ctx.out_dir / f"{name}.txt").write_text("\n".join(notes) + "\n")
+            atomic_write_text(ctx.out_dir / f"{name}.txt", "\n".join(notes) + "\n")
             if verbose:
                 print(f"\n== {name} ==")
                 print(format_table(df, bench_common.DISPLAY.get(name)), flush=True)

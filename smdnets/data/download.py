@@ -25,6 +25,8 @@ from pathlib import Path, PurePosixPath
 
 from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
+from smdnets.files import atomic_write_text
+
 CHUNK = 1 << 20
 
 
@@ -238,7 +240,7 @@ def fetch(
         return dest
     download(url, archive, sha256=sha256, progress=progress)
     files = extract(archive, dest, members=members)
-    marker.write_text(f"{url}\n{len(files)} files\n")
+    atomic_write_text(marker, f"{url}\n{len(files)} files\n")
     if not keep_archive:
         archive.unlink()
     return dest
