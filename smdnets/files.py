@@ -92,8 +92,8 @@ def atomic_write(
         if isinstance(exc, OSError):
             raise OSError(
                 exc.errno,
-                f"writing {path} failed: {exc.strerror or exc} (disk full or no permission in "
-                f"{path.parent}?); the previous version of the file, if any, is unchanged",
+                f"writing {path} failed: {exc.strerror or exc} (disk full or no "
+                "permission?); the previous version of the file, if any, is unchanged",
             ) from exc
         raise
     fsync_dir(path.parent)

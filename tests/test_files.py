@@ -40,7 +40,7 @@ def test_failure_keeps_the_previous_file_and_names_the_folder(tmp_path, monkeypa
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(os, "replace", boom)
-    with pytest.raises(OSError, match=f"writing {tmp_path / 'f.txt'} failed.*in {tmp_path}"):
+    with pytest.raises(OSError, match=r"writing .*f\.txt failed: No space left on device \(disk"):
         files.atomic_write_text(tmp_path / "f.txt", "new")
     monkeypatch.undo()
     assert (tmp_path / "f.txt").read_text() == "old"
