@@ -191,21 +191,18 @@ def test_train_in_another_store_trains_afresh(first, tmp_path):
 
 
 @pytest.mark.slow
-def test_train_of_an_unfinished_run_says_it_resumes(first, tmp_path):
-    from smdnets.config import config_hash
-    from smdnets.experiments import resolve
+def test_train_of_an_unfinished_run_says_it_resumes(first, tmp_path, monkeypatch):
+    from smdnets.engine.config import config_hash
+    from smdnets.engine.experiments import resolve
+    from smdnets.engine.train import fit
 
     _, _, data = first
     store = tmp_path / "runs"
     config = resolve(PRESET, "tiny", {"optim.steps": STEPS})
     run_dir = store / f"{PRESET}-tiny-{config_hash(config, scope='train')}"
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1",
-           "SMDNETS_DATA": str(data)}  # fmt: skip
-    partial = subprocess.run([sys.executable, "-m", "smdnets.train", "--preset", PRESET,
-                              "--profile", "tiny", "--run-dir", str(run_dir), "--max-steps", "1",
-                              "--no-progress", "--set", f"optim.steps={STEPS}"],
-                             env=env, capture_output=True, text=True, timeout=600)  # fmt: skip
-    assert partial.returncode == 0, partial.stderr[-3000:]
+    monkeypatch.setenv("SMDNETS_DATA", str(data))
+    partial = fit(config, run_dir, progress=False, max_steps=1)  # an interrupted run
+    assert partial["step"] == 1 and not partial["finished"]
     proc = train(store, data, "--set", f"optim.steps={STEPS}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.splitlines()[:3] == [
