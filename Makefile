@@ -22,7 +22,9 @@ $(STAMP): pyproject.toml $(CONSTRAINTS)
 
 # Execute every notebook with papermill in $(PROFILE), then build the HTML with -W.
 # DATA_ROOT (paper profile): the folder holding unrealstereo4k-paper/, kitti2015-paper/, ...
-BOOK_ENV := SMDNETS_PROFILE=$(PROFILE) SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(if $(DATA_ROOT),$(DATA_ROOT),$(CURDIR)/data)
+# SEEDS=0,1,2,3,4,5: train every table row with these seeds (default: the profile's, 3 in cpu).
+SEEDS ?=
+BOOK_ENV := SMDNETS_PROFILE=$(PROFILE) SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(if $(DATA_ROOT),$(DATA_ROOT),$(CURDIR)/data) $(if $(SEEDS),SMDNETS_SEEDS=$(SEEDS),)
 
 notebooks: $(STAMP)
 	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build --profile $(PROFILE) --execute-only

@@ -21,7 +21,7 @@ def test_fig5_claim_from_csv(tmp_path):
          "peak_anon_mib": [100.0, 104.0, 110.0, 100.0, 900.0]}
     ).to_csv(flat, index=False)  # fmt: skip
     claim = status.fig5_claim(flat)
-    assert claim.held is True and "x16 / x1 = 1.100" in claim.evidence
+    assert claim.held is True and "110.00 vs 100.00, +10.0 %" in claim.evidence
     grows = tmp_path / "grows.csv"
     pd.DataFrame({"scale": [1, 2], "peak_mib": [100.0, 300.0]}).to_csv(grows, index=False)
     assert status.fig5_claim(grows).held is False

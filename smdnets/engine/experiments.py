@@ -164,6 +164,36 @@ class Run:
         load_model_state(model, state["model"])
         return model.to(device).eval()
 
+    def evaluation_key(
+        self,
+        split: str | None = None,
+        postprocess: str | None = None,
+        resolution: str = "gt",
+        dataset: str | None = None,
+        dataset_kw: dict | None = None,
+    ) -> str:
+        """The key of one evaluation in ``metrics.json`` / ``per_image.csv`` (same arguments as
+        :meth:`evaluate`)."""
+        cfg = self.config
+        if dataset is None:
+            split = split or cfg.eval.split or cfg.data.test_split
+        postprocess = postprocess or cfg.eval.postprocess
+        source = split
+        if dataset is not None:
+            # options such as input_scale change the numbers: they are part of the cache key
+            options = json.dumps(dataset_kw or {}, sort_keys=True, default=str)
+            source = f"{dataset}:{split}:{hashlib.sha256(options.encode()).hexdigest()[:8]}"
+        return eval_key(source, postprocess, resolution)
+
+    def per_image_rows(self, key: str) -> pd.DataFrame:
+        """The per-image rows of evaluation ``key``, sorted by pair name (pairs line up across
+        runs evaluated on the same test set)."""
+        rows = self.per_image
+        if not len(rows):
+            return rows
+        rows = rows[rows["eval"] == key]
+        return rows.sort_values("name", kind="stable").reset_index(drop=True)
+
     def evaluate(
         self,
         *,
@@ -197,12 +227,7 @@ class Run:
         if dataset is None:
             split = split or cfg.eval.split or cfg.data.test_split
         postprocess = postprocess or cfg.eval.postprocess
-        source = split
-        if dataset is not None:
-            # options such as input_scale change the numbers: they are part of the cache key
-            options = json.dumps(dataset_kw or {}, sort_keys=True, default=str)
-            source = f"{dataset}:{split}:{hashlib.sha256(options.encode()).hexdigest()[:8]}"
-        key = eval_key(source, postprocess, resolution)
+        key = self.evaluation_key(split, postprocess, resolution, dataset, dataset_kw)
         if not force and key in self.metrics:
             return self.metrics[key]
         with locked(self.dir):

@@ -55,7 +55,7 @@ import pandas as pd
 
 from smdnets.engine import experiments
 from smdnets.paper.report import TABLES
-from smdnets.paper.tables import METRICS, PROFILE_NOTES, Row, seed_records
+from smdnets.paper.tables import METRICS, PER_IMAGE, PROFILE_NOTES, Row, seed_records
 
 __all__ = [
     "KITTI_SPLIT_LABEL",
@@ -552,20 +552,19 @@ def evaluate_real_row(
     sigs = json.loads(path.read_text()) if path.is_file() else {}
     sig = _signature(row, run)
     force = sigs.get(key) != sig
-    metrics = run.evaluate(
+    where = dict(
         split=row.eval_split,
         postprocess=row.postprocess,
         resolution=row.resolution,
         dataset=row.dataset,
         dataset_kw=row.dataset_kw,
-        force=force,
-        progress=progress,
     )
+    metrics = run.evaluate(**where, force=force, progress=progress)
     if force:
         sigs = json.loads(path.read_text()) if path.is_file() else {}
         sigs[key] = sig
         atomic_write_json(path, sigs)
-    return metrics
+    return {**metrics, PER_IMAGE: run.per_image_rows(run.evaluation_key(**where))}
 
 
 def _store(plan: RealPlan, runs_dir):

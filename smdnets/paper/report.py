@@ -9,10 +9,14 @@ reproduced ones, where the answer is reported as it comes out, never hidden."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from importlib import resources
 
+import numpy as np
 import pandas as pd
+
+from smdnets.paper.verdicts import HELD, NOT_HELD, Check, combine, compare
 
 KEYS = ["table", "split", "task", "backbone", "variant"]
 
@@ -125,21 +129,44 @@ def side_by_side(
 
 @dataclass(frozen=True)
 class Claim:
-    """One claim of the paper and whether the given numbers support it."""
+    """One claim of the paper, its checks and the verdict of :mod:`smdnets.paper.verdicts`."""
 
     id: str
     text: str
-    held: bool | None  # None: the numbers needed are missing
-    evidence: str
+    checks: tuple[Check, ...]
+    note: str = ""
+
+    @property
+    def verdict(self) -> str:
+        """``held`` | ``not held`` | ``inconclusive`` | ``missing`` (rule step 5)."""
+        return combine(list(self.checks))
+
+    @property
+    def held(self) -> bool | None:
+        """True (held), False (not held), None (inconclusive or missing)."""
+        return {HELD: True, NOT_HELD: False}.get(self.verdict)
+
+    @property
+    def evidence(self) -> str:
+        """Every check with its effect and interval: ``SEE3 ...: -12.0 % [-20, -4] -> held``."""
+        text = "; ".join(c.describe() for c in self.checks) or "missing: no rows"
+        return f"{text} ({self.note})" if self.note else text
 
 
-def _value(df: pd.DataFrame, metric: str, **where: str) -> float | None:
+def _value(df: pd.DataFrame, metric: str, **where: str):
+    """The values of one row and metric: its ``(n_seeds, n_images)`` samples when the frame
+    carries them (reproduced numbers), else the number (the paper's); None when missing."""
     sel = df[df["metric"] == metric]
     for column, value in where.items():
         sel = sel[sel[column] == value]
     if len(sel) == 0:
         return None
-    return float(sel["value"].mean())
+    if "samples" in sel.columns:
+        samples = sel["samples"].iloc[0]
+        if isinstance(samples, np.ndarray) and samples.size:
+            return samples
+    value = float(sel["value"].mean())
+    return None if math.isnan(value) else value
 
 
 def _groups(df: pd.DataFrame, columns: list[str]) -> list[dict]:
@@ -148,18 +175,17 @@ def _groups(df: pd.DataFrame, columns: list[str]) -> list[dict]:
     ]
 
 
-def _claim(id: str, text: str, checks: list[tuple[bool | None, str]]) -> Claim:
-    if not checks or any(ok is None for ok, _ in checks):
-        missing = [msg for ok, msg in checks if ok is None] or ["no rows"]
-        return Claim(id, text, None, "missing: " + "; ".join(missing))
-    held = all(ok for ok, _ in checks)
-    return Claim(id, text, held, "; ".join(msg for _, msg in checks))
+def _claim(id: str, text: str, checks: list[Check], note: str = "") -> Claim:
+    return Claim(id, text, tuple(checks), note)
 
 
-def _less(a: float | None, b: float | None, label: str) -> tuple[bool | None, str]:
-    if a is None or b is None:
-        return None, label
-    return a < b, f"{label}: {a:.2f} {'<' if a < b else '>='} {b:.2f}"
+def missing_claim(id: str, text: str, reason: str) -> Claim:
+    """A claim that could not be checked, with the reason (e.g. the data is absent)."""
+    return Claim(id, text, (compare(None, None, reason),))
+
+
+def _less(a, b, label: str) -> Check:
+    return compare(a, b, label, kind="less")
 
 
 BIMODAL, UNIMODAL, L1 = "dim5 bimodal", "dim2 unimodal", "dim1 disparity (L1)"
@@ -186,11 +212,9 @@ def claims_table1(df: pd.DataFrame, *, epe_tolerance: float = 0.15) -> list[Clai
         )
         uni.append(_less(e_l1, e_uni, f"{tag} EPE L1 vs unimodal"))
         e_bim = _value(df, "EPE_avg", variant=BIMODAL, **g)
-        if e_bim is None or e_l1 is None:
-            par.append((None, f"{tag} EPE bimodal vs L1"))
-        else:
-            ok = e_bim <= e_l1 * (1 + epe_tolerance)
-            par.append((ok, f"{tag} EPE bimodal {e_bim:.2f} vs L1 {e_l1:.2f}"))
+        par.append(
+            compare(e_bim, e_l1, f"{tag} EPE bimodal vs L1", kind="par", tolerance=epe_tolerance)
+        )
     return [
         _claim("table1.see", "The bimodal head has the lowest SEE3 and SEE5 everywhere.", see),
         _claim("table1.unimodal_epe", "The unimodal head has a higher EPE than L1.", uni),
@@ -326,27 +350,43 @@ def claim_constant_memory(peaks: dict[float, float], *, tolerance: float = 0.15)
     Args:
         peaks: output scale factor -> peak memory (any unit), measured in one run.
     """
+    text = "Memory does not grow with output resolution."
     if 1 not in peaks or len(peaks) < 2:
-        return Claim(
-            "fig5.memory", "Memory does not grow with output resolution.", None, "missing scale 1"
-        )
+        return _claim("fig5.memory", text, [compare(None, None, "peak memory vs x1")])
     largest = max(peaks)
-    ratio = peaks[largest] / peaks[1]
-    return Claim(
-        "fig5.memory",
-        "Memory does not grow with output resolution.",
-        ratio <= 1 + tolerance,
-        f"peak at x{largest:g} / x1 = {ratio:.3f} (tolerance {1 + tolerance:.2f})",
+    check = compare(
+        peaks[largest], peaks[1], f"peak at x{largest:g} vs x1", kind="par", tolerance=tolerance
     )
+    return _claim("fig5.memory", text, [check], note="one measurement per scale, no interval")
 
 
 def claims_frame(claims: list[Claim]) -> pd.DataFrame:
-    """Claims as a table: id, claim, held ('held' / 'not held' / 'missing'), evidence."""
-    label = {True: "held", False: "not held", None: "missing"}
+    """Claims as a table: id, claim, held (the verdict: 'held' / 'not held' / 'inconclusive' /
+    'missing'), evidence (every check with its effect and 90 % interval)."""
+    return pd.DataFrame(
+        [{"id": c.id, "claim": c.text, "held": c.verdict, "evidence": c.evidence} for c in claims]
+    )
+
+
+def checks_frame(claims: list[Claim]) -> pd.DataFrame:
+    """One row per check: id, check, verdict, effect, lo, hi (relative), seeds, images,
+    tolerance, seeds needed (inconclusive checks)."""
     return pd.DataFrame(
         [
-            {"id": c.id, "claim": c.text, "held": label[c.held], "evidence": c.evidence}
+            {
+                "id": c.id,
+                "check": k.label,
+                "verdict": k.verdict,
+                "effect": k.effect,
+                "lo": k.lo,
+                "hi": k.hi,
+                "seeds": k.n_seeds,
+                "images": k.n_images,
+                "tolerance": k.tolerance if k.kind == "par" else np.nan,
+                "seeds needed": k.seeds_needed,
+            }
             for c in claims
+            for k in c.checks
         ]
     )
 

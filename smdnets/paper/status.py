@@ -57,7 +57,7 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
             ``peak_bytes``); with a ``method`` column only the SMD rows count (``SMD`` / ``smd``).
         profile, runs_dir: where the Fig. 5 notebook of that profile wrote its table.
     """
-    from smdnets.paper.report import Claim, claim_constant_memory
+    from smdnets.paper.report import claim_constant_memory, missing_claim
 
     text = "Memory does not grow with output resolution."
     paths = (
@@ -65,7 +65,7 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
     )
     found = next((p for p in paths if p.is_file()), None)
     if found is None:
-        return Claim("fig5.memory", text, None, "not measured in this build")
+        return missing_claim("fig5.memory", text, "not measured in this build")
     df = pd.read_csv(found)
     if "method" in df:
         df = df[df["method"].astype(str).str.lower() == "smd"]
@@ -75,13 +75,13 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
 
         df = df[df["chunk"] == DEFAULT_CHUNK]
         if df.empty:
-            return Claim(
-                "fig5.memory", text, None,
+            return missing_claim(
+                "fig5.memory", text,
                 f"{found.name}: no SMD rows at the default chunk {DEFAULT_CHUNK}",
             )  # fmt: skip
     column = next((c for c in ("peak_anon_mib", "peak_mib", "peak_bytes") if c in df), None)
     if column is None or "scale" not in df or df[column].isna().all():
-        return Claim("fig5.memory", text, None, f"{found.name}: no scale / peak-memory columns")
+        return missing_claim("fig5.memory", text, f"{found.name}: no scale / peak-memory columns")
     df = df.dropna(subset=[column])
     peaks = {float(k): float(v) for k, v in df.groupby("scale")[column].median().items()}
     claim = claim_constant_memory(peaks)
@@ -89,19 +89,19 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
 
     repo = source_root()
     rel = found.relative_to(repo) if repo is not None and found.is_relative_to(repo) else found
-    return Claim(claim.id, claim.text, claim.held, f"{claim.evidence} (from {rel})")
+    return replace(claim, note=f"{claim.note}; from {rel}")
 
 
 def _real_claims(profile: str, seeds, runs_dir, data_root=None) -> list:
     """Tables 5 and 7 through :mod:`smdnets.paper.realtables` (when this build has it)."""
     import importlib.util
 
-    from smdnets.paper.report import Claim, claims_real
+    from smdnets.paper.report import claims_real, missing_claim
 
     text = "Ours improves SEE over the original backbone on real data."
     if importlib.util.find_spec("smdnets.paper.realtables") is None:
         return [
-            Claim(f"{t}.see", text, None, "missing: smdnets.paper.realtables is not in this build")
+            missing_claim(f"{t}.see", text, "smdnets.paper.realtables is not in this build")
             for t in ("table5", "table7")
         ]
     from smdnets.paper import realtables
@@ -112,28 +112,27 @@ def _real_claims(profile: str, seeds, runs_dir, data_root=None) -> list:
             plan = plan_of(profile=profile, data_root=data_root, runs_dir=runs_dir, seed=seeds[0])
             frame = realtables.reproduce_real(plan, profile=profile, seeds=seeds, runs_dir=runs_dir)
         except (FileNotFoundError, ValueError) as err:  # real data absent or unusable
-            out.append(Claim(f"{table}.see", text, None, f"missing: {err}"))
+            out.append(missing_claim(f"{table}.see", text, str(err)))
             continue
         found = claims_real(frame, table)
         n = int(frame["n_images"].min()) if "n_images" in frame and len(frame) else 0
         source = plan.data.get("source", "")
-        out += [replace(c, evidence=f"{c.evidence} ({n} pairs; {source})") for c in found]
+        out += [replace(c, note=f"{n} pairs; {source}") for c in found]
     return out
 
 
-def status(
-    *, profile: str, seeds=None, runs_dir=None, data_root=None, fig5_csv=None
-) -> pd.DataFrame:
-    """Every claim of :data:`CLAIMS` for ``profile``: held / not held / missing, with numbers.
+def status_claims(*, profile: str, seeds=None, runs_dir=None, data_root=None, fig5_csv=None):
+    """Every claim of :data:`CLAIMS` checked on the reproduced numbers of ``profile``.
 
     Tables 1-4 are reproduced through :func:`smdnets.paper.tables.reproduce` (cached runs; trains
-    what is missing), Tables 5 and 7 through :mod:`smdnets.paper.realtables` on ``data_root`` (None:
-    its default, the real samples beside the repository), Fig. 5 from :func:`fig5_claim`.
+    what is missing), Tables 5 and 7 through :mod:`smdnets.paper.realtables` on ``data_root``
+    (None: its default, the real samples shipped in the repository), Fig. 5 from
+    :func:`fig5_claim`.
 
     Returns:
-        DataFrame with columns claim # (:data:`CLAIMS`), source, id, claim, held, evidence.
+        (claims, sources): :class:`smdnets.paper.report.Claim` objects and their paper source.
     """
-    from smdnets.paper.report import claims_for, claims_frame
+    from smdnets.paper.report import claims_for
 
     seeds = resolve_seeds(seeds, profile)
     claims, sources = [], []
@@ -146,10 +145,62 @@ def status(
     sources += [c.id.split(".")[0].replace("table", "Table ") for c in real]
     claims.append(fig5_claim(fig5_csv, profile=profile, runs_dir=runs_dir))
     sources.append("Fig. 5")
+    return claims, sources
+
+
+def status(
+    *, profile: str, seeds=None, runs_dir=None, data_root=None, fig5_csv=None
+) -> pd.DataFrame:
+    """Every claim of :data:`CLAIMS` for ``profile``: its verdict (held / not held /
+    inconclusive / missing) and evidence (see :func:`status_claims`).
+
+    Returns:
+        DataFrame with columns claim # (:data:`CLAIMS`), source, id, claim, held, evidence.
+    """
+    claims, sources = status_claims(
+        profile=profile, seeds=seeds, runs_dir=runs_dir, data_root=data_root, fig5_csv=fig5_csv
+    )
+    return claims_table(claims, sources)
+
+
+def claims_table(claims, sources) -> pd.DataFrame:
+    """The frame of :func:`status` from :func:`status_claims`' output."""
+    from smdnets.paper.report import claims_frame
+
     frame = claims_frame(claims)
-    frame.insert(0, "source", sources)
+    frame.insert(0, "source", list(sources))
     frame.insert(0, "claim #", [CLAIM_NUMBER.get(c.id, 0) for c in claims])
     return frame
+
+
+def paper_effects() -> dict[tuple[str, str], float]:
+    """{(check id, check label): the paper's relative effect} from its own printed numbers."""
+    from smdnets.paper.report import TABLES, claims_for, load_reported
+
+    paper = load_reported()
+    out = {}
+    for table in (*TABLE_ROWS, "table5", "table7"):
+        for claim in claims_for(table, paper[paper["table"] == TABLES[table]]):
+            out.update({(claim.id, c.label): c.effect for c in claim.checks})
+    return out
+
+
+def checks_table(claims) -> pd.DataFrame:
+    """One row per check: claim #, id, check, verdict, the paper's effect, the reproduced effect
+    and its 90 % interval (relative, %), seeds, images, tolerance and the seeds an inconclusive
+    check would need at the observed spread."""
+    from smdnets.paper.report import checks_frame
+
+    frame = checks_frame(claims)
+    paper = paper_effects()
+    frame.insert(0, "claim #", [CLAIM_NUMBER.get(i, 0) for i in frame["id"]])
+    frame.insert(
+        4, "paper %", [100 * paper.get((i, c), float("nan")) for i, c in zip(frame.id, frame.check)]
+    )
+    for column in ("effect", "lo", "hi", "tolerance"):
+        frame[column] = 100 * frame[column]
+    return frame.rename(columns={"effect": "reproduced %", "lo": "lo %", "hi": "hi %",
+                                 "tolerance": "tolerance %"})  # fmt: skip
 
 
 #: The seven claims of the paper checked by :func:`status`, by number.
@@ -195,34 +246,40 @@ def claim_checks() -> pd.DataFrame:
 
 
 def status_by_claim(frame: pd.DataFrame) -> pd.DataFrame:
-    """One line per claim of :data:`CLAIMS`: its checks held / not held / missing, and a verdict.
-
-    The verdict is ``held`` when every check held, ``not held`` when any check failed,
-    ``missing`` when none could be evaluated, else ``partly missing``.
+    """One line per claim of :data:`CLAIMS`: how many of its checks held / were not held / were
+    inconclusive / missing, and the claim's verdict (rule step 5 of
+    :mod:`smdnets.paper.verdicts`; ``partly missing`` when some checks could not be evaluated).
     """
+    kinds = ("held", "not held", "inconclusive", "missing")
     records = []
     for number, text in CLAIMS.items():
         held = frame.loc[frame["claim #"] == number, "held"]
-        counts = {k: int((held == k).sum()) for k in ("held", "not held", "missing")}
+        counts = {k: int((held == k).sum()) for k in kinds}
         if counts["not held"]:
             verdict = "not held"
         elif len(held) == 0 or counts["missing"] == len(held):
             verdict = "missing"
         elif counts["missing"]:
             verdict = "partly missing"
+        elif counts["inconclusive"]:
+            verdict = "inconclusive"
         else:
             verdict = "held"
         records.append({"claim #": number, "claim": text, **counts, "verdict": verdict})
     return pd.DataFrame(records).set_index("claim #")
 
 
-def status_summary(frame: pd.DataFrame, *, profile: str) -> str:
-    """Markdown: how many claims held, did not hold, or could not be checked, and what the
-    profile's numbers stand for."""
+def status_summary(frame: pd.DataFrame, *, profile: str, seeds=None) -> str:
+    """Markdown: how many checks held, did not hold, were inconclusive or could not be checked,
+    with the seeds and what the profile's numbers stand for."""
     counts = frame["held"].value_counts()
-    held, not_held, missing = (int(counts.get(k, 0)) for k in ("held", "not held", "missing"))
+    held, not_held, unsure, missing = (
+        int(counts.get(k, 0)) for k in ("held", "not held", "inconclusive", "missing")
+    )
+    seeds = resolve_seeds(seeds, profile)
     return (
-        f"**Profile** `{profile}`: {held} of {len(frame)} checks held, {not_held} did not hold, "
-        f"{missing} could not be checked (numbers missing in this build).\n\n"
+        f"**Profile** `{profile}`, seeds {list(seeds)}: {held} of {len(frame)} checks held, "
+        f"{not_held} did not hold, {unsure} were inconclusive (the 90 % interval straddles the "
+        f"paper's side), {missing} could not be checked (numbers missing in this build).\n\n"
         f"{PROFILE_NOTES[profile]}"
     )

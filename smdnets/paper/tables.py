@@ -13,6 +13,7 @@ status of every claim is :mod:`smdnets.paper.status`.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -108,19 +109,45 @@ def presets(table: str) -> list[str]:
 def evaluate_row(
     row: Row, *, profile: str, seed: int = 0, runs_dir=None, overrides=None, progress=False
 ) -> dict:
-    """Train (if needed) and evaluate the run of one row for one seed: aggregated metrics."""
+    """Train (if needed) and evaluate the run of one row for one seed: aggregated metrics.
+
+    The returned dict also holds ``PER_IMAGE``: the evaluation's per-image rows (sorted by pair
+    name), from which :func:`seed_records` builds the paired samples of the verdicts.
+    """
     changes = {"optim.seed": seed, **(overrides or {})}
     run = experiments.run(
         row.preset, profile, overrides=changes, runs_dir=runs_dir, evaluate=False, progress=progress
     )
-    return run.evaluate(
+    where = dict(
         split=row.eval_split,
         postprocess=row.postprocess,
         resolution=row.resolution,
         dataset=row.dataset,
         dataset_kw=row.dataset_kw or None,
-        progress=progress,
     )
+    summary = run.evaluate(**where, progress=progress)
+    return {**summary, PER_IMAGE: run.per_image_rows(run.evaluation_key(**where))}
+
+
+#: Key of the per-image rows in the dicts of :func:`evaluate_row` (not a metric).
+PER_IMAGE = "_per_image"
+
+
+def per_seed_samples(per_seed: list[dict], metric: str) -> np.ndarray | None:
+    """``(n_seeds, n_images)`` values of ``metric``, paired by pair name; None if unavailable.
+
+    Only the pairs evaluated in every seed count (the same test set gives the same pairs).
+    """
+    frames = [m.get(PER_IMAGE) for m in per_seed]
+    if any(f is None or not len(f) or metric not in f for f in frames):
+        return None
+    names = set(frames[0]["name"])
+    for f in frames[1:]:
+        names &= set(f["name"])
+    if not names:
+        return None
+    order = sorted(names)
+    return np.stack([f.set_index("name").loc[order, metric].to_numpy(dtype=float) for f in frames])
 
 
 def reproduce(
@@ -166,7 +193,9 @@ def reproduce(
 
 
 def seed_records(table_id: str, row: Row, per_seed: list[dict], *, metrics, profile: str):
-    """Long-format records of one row: the mean and std over seeds of each metric.
+    """Long-format records of one row: the mean and std over seeds of each metric, and the
+    per-seed, per-image ``samples`` (``(n_seeds, n_images)``, None without per-image rows) that
+    the verdicts of :mod:`smdnets.paper.verdicts` use.
 
     Args:
         table_id: the paper table's id in ``reported.csv``.
@@ -178,6 +207,7 @@ def seed_records(table_id: str, row: Row, per_seed: list[dict], *, metrics, prof
     records = []
     for metric in metrics:
         values = np.array([m.get(metric, np.nan) for m in per_seed], dtype=float)
+        samples = per_seed_samples(per_seed, metric)
         records.append(
             {
                 "table": table_id,
@@ -192,17 +222,32 @@ def seed_records(table_id: str, row: Row, per_seed: list[dict], *, metrics, prof
                 "n_images": min(int(m.get("n_images", 0)) for m in per_seed),
                 "preset": row.preset,
                 "profile": profile,
+                "samples": samples,
             }
         )
     return records
 
 
-#: Training seeds per profile: as many as the profile's budget allows (spread shown when > 1).
-DEFAULT_SEEDS = {"tiny": (0,), "cpu": (0,), "paper": (0,)}
+#: Training seeds per profile, fixed before looking at results: the cpu profile trains every
+#: row with 3 seeds so that each verdict has a seed interval (``make book SEEDS=0,1,2,3,4,5``
+#: or ``$SMDNETS_SEEDS`` runs more); tiny (CI) and paper (GPU budget) train one.
+DEFAULT_SEEDS = {"tiny": (0,), "cpu": (0, 1, 2), "paper": (0,)}
 
 
 def default_seeds(profile: str) -> tuple[int, ...]:
-    """The seeds a profile trains every row with (fixed before looking at results)."""
+    """The seeds a profile trains every row with: ``$SMDNETS_SEEDS`` (e.g. ``0,1,2,3,4,5``, what
+    ``make book SEEDS=...`` sets), else :data:`DEFAULT_SEEDS` (fixed before looking at results)."""
+    env = os.environ.get("SMDNETS_SEEDS", "").strip()
+    if env:
+        try:
+            seeds = tuple(int(s) for s in env.replace(" ", "").split(",") if s)
+        except ValueError:
+            raise ValueError(
+                f"SMDNETS_SEEDS={env!r} is not a comma-separated list of integers, e.g. 0,1,2"
+            ) from None
+        if not seeds:
+            raise ValueError("SMDNETS_SEEDS is empty: give seeds like 0,1,2 or unset it")
+        return seeds
     return DEFAULT_SEEDS[profile]
 
 
