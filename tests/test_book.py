@@ -109,7 +109,7 @@ def test_book_cites_nothing_outside_the_repository(tiny_book):
 
 
 @pytest.mark.slow
-def test_status_page_lists_the_seven_claims(tiny_book):
+def test_status_page_lists_the_ten_claims(tiny_book):
     from smdnets.paper.status import CLAIMS
 
     text = (tiny_book / "book" / "notebooks" / "reproduction_status.html").read_text()

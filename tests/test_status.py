@@ -32,11 +32,12 @@ def test_fig5_claim_from_csv(tmp_path):
     found = status.fig5_claim(profile="tiny", runs_dir=tmp_path)
     assert found.held is True and "fig5_memory_tiny.csv" in found.evidence
     absent = status.fig5_claim(tmp_path / "nope.csv")
-    assert absent.held is None and absent.evidence == "not measured in this build"
+    assert absent.verdict == "missing" and absent.evidence == "missing: not measured in this build"
 
 
 def test_status_summary_counts():
-    frame = pd.DataFrame({"held": ["held", "not held", "missing", "held"]})
-    text = status.status_summary(frame, profile="cpu")
-    assert "2 of 4 checks held, 1 did not hold, 1 could not be checked" in text
+    frame = pd.DataFrame({"held": ["held", "not held", "missing", "held", "inconclusive"]})
+    text = status.status_summary(frame, profile="cpu", seeds=(0, 1, 2))
+    assert "seeds [0, 1, 2]: 2 of 5 checks held, 1 did not hold, 1 were inconclusive" in text
+    assert "1 could not be checked" in text
     assert tables.PROFILE_NOTES["cpu"] in text

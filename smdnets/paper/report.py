@@ -2,9 +2,9 @@
 
 Every number printed in the paper's tables is shipped in ``smdnets/resources/reported.csv`` (444
 rows: table, split, task, backbone, variant, metric, value, note). Reproduced results use the same
-long format, so a table is a join on (table, split, task, backbone, variant, metric). The seven
-claims of the paper (:data:`smdnets.paper.status.CLAIMS`) are predicates over such a frame: each can
-be evaluated on the paper's own numbers (they all hold there; the tests check that) and on the
+long format, so a table is a join on (table, split, task, backbone, variant, metric). The claims of
+the tables (:data:`smdnets.paper.status.CLAIMS`) are predicates over such a frame: each can be
+evaluated on the paper's own numbers (they all hold there; the tests check that) and on the
 reproduced ones, where the answer is reported as it comes out, never hidden."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Reproduction status: the seven claims of the paper (:data:`CLAIMS`) for one profile.
+"""Reproduction status: the ten claims of the paper (:data:`CLAIMS`) for one profile.
 
 Tables 1-4 come from :func:`smdnets.paper.tables.reproduce`, Tables 5 and 7 from
 :mod:`smdnets.paper.realtables`, Fig. 5 from a measured peak-memory table (:func:`fig5_claim`).
@@ -29,6 +29,9 @@ CLAIM_NUMBER = {
     "table5.see": 6,
     "table7.see": 6,
     "fig5.memory": 7,
+    "fig1.flying": 8,
+    "fig2.bleeding": 9,
+    "fig3.uncertainty": 10,
 }
 
 #: Fallback Fig. 5 measurements when the Fig. 5 notebook has not written its table: the
@@ -121,13 +124,16 @@ def _real_claims(profile: str, seeds, runs_dir, data_root=None) -> list:
     return out
 
 
-def status_claims(*, profile: str, seeds=None, runs_dir=None, data_root=None, fig5_csv=None):
+def status_claims(
+    *, profile: str, seeds=None, runs_dir=None, data_root=None, fig5_csv=None, figures=True
+):
     """Every claim of :data:`CLAIMS` checked on the reproduced numbers of ``profile``.
 
     Tables 1-4 are reproduced through :func:`smdnets.paper.tables.reproduce` (cached runs; trains
     what is missing), Tables 5 and 7 through :mod:`smdnets.paper.realtables` on ``data_root``
     (None: its default, the real samples shipped in the repository), Fig. 5 from
-    :func:`fig5_claim`.
+    :func:`fig5_claim`, Figs. 1-3 from :mod:`smdnets.paper.figure_claims` (``figures=False``
+    leaves them out).
 
     Returns:
         (claims, sources): :class:`smdnets.paper.report.Claim` objects and their paper source.
@@ -145,6 +151,12 @@ def status_claims(*, profile: str, seeds=None, runs_dir=None, data_root=None, fi
     sources += [c.id.split(".")[0].replace("table", "Table ") for c in real]
     claims.append(fig5_claim(fig5_csv, profile=profile, runs_dir=runs_dir))
     sources.append("Fig. 5")
+    if figures:
+        from smdnets.paper.figure_claims import figure_claims
+
+        found = figure_claims(profile=profile, seeds=seeds, runs_dir=runs_dir)
+        claims += found
+        sources += [f"Fig. {c.id[3]}" for c in found]
     return claims, sources
 
 
@@ -203,7 +215,7 @@ def checks_table(claims) -> pd.DataFrame:
                                  "tolerance": "tolerance %"})  # fmt: skip
 
 
-#: The seven claims of the paper checked by :func:`status`, by number.
+#: The ten claims of the paper checked by :func:`status`, by number.
 CLAIMS = {
     1: "Table 1: the bimodal head has the lowest SEE (k = 3 and 5) for every backbone and task.",
     2: "Table 1: the unimodal head pays in EPE; the bimodal head's EPE is on par with L1.",
@@ -213,6 +225,10 @@ CLAIMS = {
     "improve SEE a little and cost EPE.",
     6: "Tables 5 and 7: on real data Ours improves SEE over the original backbone.",
     7: "Figure 5: memory does not grow with output resolution.",
+    8: "Figures 1 and 7: SMD has fewer flying pixels at object boundaries than the original "
+    "backbone (binocular and active).",
+    9: "Figure 2: at a depth step the mixture bleeds over a shorter interval than L1 regression.",
+    10: "Figure 3: entropy and mode separation are higher on depth boundaries than elsewhere.",
 }
 
 
@@ -242,6 +258,26 @@ def claim_checks() -> pd.DataFrame:
     records.append({"claim #": 7, "claim": CLAIMS[7], "check id": memory.id, "check": memory.text,
                     "on the paper's numbers": "peak memory at x16 / x1 <= 1.15 (Fig. 5 plots "
                     "memory, it prints no number)"})  # fmt: skip
+    from smdnets.paper.figure_claims import FIG_CLAIM_TEXT
+
+    in_words = {
+        "fig1.flying": "flying pixels of SMD < original on the boundary band, per test pair "
+        "and seed, binocular (PSM) and active (HSM)",
+        "fig2.bleeding": "bleeding width of the bimodal head < L1 on the 1D step toy, per seed",
+        "fig3.uncertainty": "entropy and |mu1 - mu2| elsewhere < on the boundary band, per test "
+        "pair and seed",
+    }
+    for cid, words in in_words.items():
+        number = CLAIM_NUMBER[cid]
+        records.append(
+            {
+                "claim #": number,
+                "claim": CLAIMS[number],
+                "check id": cid,
+                "check": FIG_CLAIM_TEXT[cid],
+                "on the paper's numbers": f"{words} (the figure prints no number)",
+            }
+        )
     return pd.DataFrame(records).sort_values("claim #", kind="stable").reset_index(drop=True)
 
 

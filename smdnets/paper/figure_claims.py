@@ -1,0 +1,133 @@
+"""The claims of Figs. 1-3, checked by the rule of the tables (:mod:`smdnets.paper.verdicts`).
+
+The figure notebooks show one test pair of one run; a verdict needs replicates, so each check
+here collects per-seed, per-pair values over the first ``n_pairs`` test pairs of the runs of
+every seed (the toy of Fig. 2 has no test pairs: one value per seed):
+
+- Fig. 1 / 7 (:func:`fig1_claim`): SMD has fewer flying pixels than the original backbone,
+  binocular (PSMNet) and active (HSMNet), counted on the GT boundary band
+  (:func:`smdnets.pointcloud.flying_pixels` through :func:`smdnets.paper.figures.cloud_comparison`).
+- Fig. 2 (:func:`fig2_claim`): on the 1D step toy (:mod:`smdnets.paper.toy`) the mixture
+  bleeds over a shorter interval than L1 regression.
+- Fig. 3 (:func:`fig3_claim`): the entropy and the separation of the two modes are higher on
+  the GT boundary band than elsewhere (:func:`smdnets.paper.figures.map_statistics`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from smdnets.paper import figures, toy
+from smdnets.paper.report import Claim, missing_claim
+from smdnets.paper.verdicts import compare
+
+__all__ = ["FIG_CLAIM_TEXT", "fig1_claim", "fig2_claim", "fig3_claim", "figure_claims"]
+
+FIG_CLAIM_TEXT = {
+    "fig1.flying": "SMD has fewer flying pixels at object boundaries than the original backbone.",
+    "fig2.bleeding": "The mixture bleeds over a shorter interval than L1 regression at a step.",
+    "fig3.uncertainty": "Entropy and mode separation are higher on depth boundaries than "
+    "elsewhere.",
+}
+
+
+def _pairs(run, n_pairs: int) -> list:
+    """The first ``n_pairs`` test pairs of a run (fewer if its test split is smaller)."""
+    from smdnets.engine.builders import build_dataset
+
+    data = build_dataset(run.config, None)
+    return [data[i] for i in range(min(n_pairs, len(data)))]
+
+
+def fig3_samples(*, profile: str, seeds, runs_dir=None, n_pairs: int = 8, band: int = 3) -> dict:
+    """{statistic: (band, elsewhere)} arrays ``(n_seeds, n_pairs)`` of the Fig. 3 run."""
+    out = {"entropy [nats]": ([], []), "|mu1 - mu2| [px]": ([], [])}
+    for seed in seeds:
+        run = figures.load_runs(
+            {"SMD": figures.FIG3_PRESET}, profile=profile, seed=seed, runs_dir=runs_dir
+        )["SMD"]
+        model = run.load_model()
+        rows = {k: ([], []) for k in out}
+        for sample in _pairs(run, n_pairs):
+            stats = figures.map_statistics(
+                figures.output_maps(model, sample, chunk=run.config.eval.chunk), sample, band=band
+            )
+            for k in out:
+                rows[k][0].append(stats.loc["boundary band", k])
+                rows[k][1].append(stats.loc["elsewhere", k])
+        for k in out:
+            out[k][0].append(rows[k][0])
+            out[k][1].append(rows[k][1])
+    return {k: (np.array(b, dtype=float), np.array(e, dtype=float)) for k, (b, e) in out.items()}
+
+
+def fig3_claim(samples: dict) -> Claim:
+    """Fig. 3: elsewhere < boundary band for the entropy and for ``|mu1 - mu2|``."""
+    checks = [
+        compare(elsewhere, band, f"{name} elsewhere vs boundary band")
+        for name, (band, elsewhere) in samples.items()
+    ]
+    return Claim("fig3.uncertainty", FIG_CLAIM_TEXT["fig3.uncertainty"], tuple(checks))
+
+
+def fig1_samples(
+    *, profile: str, seeds, runs_dir=None, n_pairs: int = 4, rel_tol=0.05, band: int = 3
+) -> dict:
+    """{task: (smd, original)} flying-pixel counts ``(n_seeds, n_pairs)`` (Figs. 1 and 7)."""
+    out = {}
+    for task, presets in figures.CLOUD_PRESETS.items():
+        smd, orig = [], []
+        for seed in seeds:
+            runs = figures.load_runs(presets, profile=profile, seed=seed, runs_dir=runs_dir)
+            models = {label: r.load_model() for label, r in runs.items()}
+            counts = {"SMD": [], "original": []}
+            for sample in _pairs(runs["SMD"], n_pairs):
+                table, _ = figures.cloud_comparison(
+                    models, runs, sample, rel_tol=rel_tol, band=band
+                )
+                table = table.set_index("method")
+                for label in counts:
+                    counts[label].append(float(table.loc[label, "flying"]))
+            smd.append(counts["SMD"])
+            orig.append(counts["original"])
+        out[task] = (np.array(smd, dtype=float), np.array(orig, dtype=float))
+    return out
+
+
+def fig1_claim(samples: dict) -> Claim:
+    """Figs. 1 / 7: flying pixels of SMD < those of the original backbone, per task."""
+    checks = [compare(smd, orig, f"{task} flying pixels SMD vs original")
+              for task, (smd, orig) in samples.items()]  # fmt: skip
+    return Claim("fig1.flying", FIG_CLAIM_TEXT["fig1.flying"], tuple(checks))
+
+
+def fig2_samples(*, profile: str, seeds, tol: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(bimodal, L1) bleeding widths of the toy, ``(n_seeds, 1)``, with the profile's settings."""
+    settings = dict(toy.TOY_PROFILES[profile])
+    bimodal = [[toy.fit_toy("bimodal", seed=s, **settings).bleeding_width(tol)] for s in seeds]
+    l1 = [[toy.fit_toy("l1", seed=s, **settings).bleeding_width(tol)] for s in seeds]
+    return np.array(bimodal, dtype=float), np.array(l1, dtype=float)
+
+
+def fig2_claim(samples: tuple[np.ndarray, np.ndarray]) -> Claim:
+    """Fig. 2: bleeding width of the mixture < that of L1 regression (over seeds)."""
+    bimodal, l1 = samples
+    check = compare(bimodal, l1, "toy bleeding width bimodal vs L1")
+    return Claim("fig2.bleeding", FIG_CLAIM_TEXT["fig2.bleeding"], (check,))
+
+
+def figure_claims(*, profile: str, seeds, runs_dir=None) -> list[Claim]:
+    """The Figs. 1-3 claims for the status page (missing, with the reason, where a run fails)."""
+    out = []
+    for cid, build in (
+        ("fig1.flying", lambda: fig1_claim(fig1_samples(profile=profile, seeds=seeds,
+                                                         runs_dir=runs_dir))),
+        ("fig2.bleeding", lambda: fig2_claim(fig2_samples(profile=profile, seeds=seeds))),
+        ("fig3.uncertainty", lambda: fig3_claim(fig3_samples(profile=profile, seeds=seeds,
+                                                              runs_dir=runs_dir))),
+    ):  # fmt: skip
+        try:
+            out.append(build())
+        except (FileNotFoundError, ValueError, KeyError) as err:
+            out.append(missing_claim(cid, FIG_CLAIM_TEXT[cid], f"{type(err).__name__}: {err}"))
+    return out
