@@ -174,16 +174,20 @@ class Run:
     ) -> str:
         """The key of one evaluation in ``metrics.json`` / ``per_image.csv`` (same arguments as
         :meth:`evaluate`)."""
-        cfg = self.config
-        if dataset is None:
-            split = split or cfg.eval.split or cfg.data.test_split
-        postprocess = postprocess or cfg.eval.postprocess
+        split, postprocess = self._eval_defaults(split, postprocess, dataset)
         source = split
         if dataset is not None:
             # options such as input_scale change the numbers: they are part of the cache key
             options = json.dumps(dataset_kw or {}, sort_keys=True, default=str)
             source = f"{dataset}:{split}:{hashlib.sha256(options.encode()).hexdigest()[:8]}"
         return eval_key(source, postprocess, resolution)
+
+    def _eval_defaults(self, split, postprocess, dataset) -> tuple[str | None, str]:
+        """(split, postprocess) with the config's defaults filled in."""
+        cfg = self.config
+        if dataset is None:
+            split = split or cfg.eval.split or cfg.data.test_split
+        return split, postprocess or cfg.eval.postprocess
 
     def per_image_rows(self, key: str) -> pd.DataFrame:
         """The per-image rows of evaluation ``key``, sorted by pair name (pairs line up across
@@ -224,9 +228,7 @@ class Run:
         from smdnets.metrics import aggregate
 
         cfg = self.config
-        if dataset is None:
-            split = split or cfg.eval.split or cfg.data.test_split
-        postprocess = postprocess or cfg.eval.postprocess
+        split, postprocess = self._eval_defaults(split, postprocess, dataset)
         key = self.evaluation_key(split, postprocess, resolution, dataset, dataset_kw)
         if not force and key in self.metrics:
             return self.metrics[key]
