@@ -14,6 +14,8 @@ Invalid GT (``valid`` False, NaN or +-inf) is never sampled.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -30,11 +32,29 @@ def _as_tensor(x, name: str) -> Tensor:
     raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(x).__name__}")
 
 
+#: dtypes whose CPU maps are processed through numpy views (see :func:`_cpu_view`)
+_NUMPY_DTYPES = (torch.float32, torch.float64, torch.bool, torch.uint8)
+
+
+def _cpu_view(t: Tensor) -> np.ndarray | None:
+    """Zero-copy numpy view of a CPU tensor that autograd does not track, else None.
+
+    Why: at one thread, numpy's comparison / ``isfinite`` / masked-reduction loops run 3-9x
+    faster than torch's CPU kernels on the bool-producing ops these maps need (measured by
+    ``smdnets bench --only kernels``), and OpenCV's morphology works on numpy arrays. CUDA
+    tensors, other dtypes and tensors that require grad take the torch path.
+    """
+    if t.device.type != "cpu" or t.dtype not in _NUMPY_DTYPES:
+        return None
+    if t.requires_grad and torch.is_grad_enabled():
+        return None
+    return t.detach().numpy()
+
+
 def _valid_map(disp: Tensor, valid, name: str = "disp") -> Tensor:
     """Validity = finite GT AND the optional ``valid`` mask (same shape, bool)."""
     if not disp.is_floating_point():
         disp = disp.float()
-    ok = torch.isfinite(disp)
     if valid is not None:
         valid = _as_tensor(valid, "valid").to(device=disp.device)
         if valid.shape != disp.shape:
@@ -42,8 +62,16 @@ def _valid_map(disp: Tensor, valid, name: str = "disp") -> Tensor:
                 f"valid must have the same shape as {name}, got {tuple(valid.shape)} "
                 f"and {tuple(disp.shape)}"
             )
-        ok = ok & valid.bool()
-    return ok
+        valid = valid.bool()
+    a = _cpu_view(disp)
+    v = None if valid is None else _cpu_view(valid)
+    if a is not None and (valid is None or v is not None):
+        ok = np.isfinite(a)
+        if v is not None:
+            ok &= v
+        return torch.from_numpy(ok)
+    ok = torch.isfinite(disp)
+    return ok if valid is None else ok & valid
 
 
 def _check_2d(disp, name: str = "disp") -> Tensor:
@@ -72,15 +100,100 @@ def boundary_mask(disp, threshold: float = 1.0, valid=None) -> Tensor:
     disp = _as_tensor(disp, "disp")
     if disp.dim() < 2:
         raise ValueError(f"disp must be (..., H, W), got shape {tuple(disp.shape)}")
-    ok = _valid_map(disp, valid)
     d = disp if disp.is_floating_point() else disp.float()
-    mask = torch.zeros_like(ok)
-    jump_x = ((d[..., :, 1:] - d[..., :, :-1]).abs() > threshold) & ok[..., :, 1:] & ok[..., :, :-1]
-    jump_y = ((d[..., 1:, :] - d[..., :-1, :]).abs() > threshold) & ok[..., 1:, :] & ok[..., :-1, :]
-    mask[..., :, 1:] |= jump_x
-    mask[..., :, :-1] |= jump_x
-    mask[..., 1:, :] |= jump_y
-    mask[..., :-1, :] |= jump_y
+    if valid is not None:
+        valid = _as_tensor(valid, "valid").to(device=d.device)
+        if valid.shape != d.shape:
+            raise ValueError(
+                f"valid must have the same shape as disp, got {tuple(valid.shape)} "
+                f"and {tuple(d.shape)}"
+            )
+        valid = valid.bool()
+    a = _cpu_view(d)
+    v = None if valid is None else _cpu_view(valid)
+    if a is not None and (valid is None or v is not None):
+        return torch.from_numpy(_jumps(a, threshold, v, np))
+    return _jumps(d, threshold, valid, torch)
+
+
+def _jumps(d, threshold: float, valid, xp, *, finite: bool = False):
+    """Both-sides mask of 4-connected jumps > threshold; ``xp`` is numpy or torch.
+
+    Non-finite GT needs no separate ``isfinite`` pass (the slowest op here): a pair with an
+    inf has ``|diff|`` inf (or NaN for inf - inf) and a NaN gives NaN, so ``thr < |diff| < inf``
+    holds exactly for finite jumps. Only finite values whose difference overflows the dtype
+    (|d| > 1.7e38 in float32) are not counted, unlike a finiteness test. ``finite=True``
+    (the caller knows every value is finite) skips the ``< inf`` test.
+    """
+    if xp is np and d.ndim == 2:
+        return _jumps_np2d(d, threshold, valid, finite)
+    mask = xp.zeros(d.shape, dtype=bool if xp is np else torch.bool)
+    if xp is not np:
+        mask = mask.to(d.device)
+    for axis in (-1, -2):
+        n = d.shape[axis]
+        if n < 2:
+            continue
+        hi = (Ellipsis, slice(1, None)) if axis == -1 else (Ellipsis, slice(1, None), slice(None))
+        lo = (Ellipsis, slice(None, -1)) if axis == -1 else (Ellipsis, slice(None, -1), slice(None))
+        if xp is np:
+            with np.errstate(invalid="ignore", over="ignore"):
+                diff = np.subtract(d[hi], d[lo])
+                np.abs(diff, out=diff)
+                jump = diff > threshold
+                if not finite:
+                    jump &= diff < np.inf
+        else:
+            diff = (d[hi] - d[lo]).abs_()
+            jump = diff > threshold
+            if not finite:
+                jump &= diff < math.inf
+        if valid is not None:
+            jump &= valid[hi]
+            jump &= valid[lo]
+        mask[hi] |= jump
+        mask[lo] |= jump
+    return mask
+
+
+_JUMP_ROWS = 32  # rows per block: temporaries of 32 x W stay in cache (measured 30 % faster)
+
+
+def _jumps_np2d(d: np.ndarray, threshold: float, valid, finite: bool) -> np.ndarray:
+    """:func:`_jumps` for one numpy (H, W) map, in row blocks with reused buffers."""
+    h, w = d.shape
+    mask = np.zeros((h, w), bool)
+    buf = np.empty((_JUMP_ROWS, w), d.dtype)
+    jb = np.empty((_JUMP_ROWS, w), bool)
+    tb = np.empty((_JUMP_ROWS, w), bool)
+
+    def mark(a, b, m, out_a, out_b):  # pairs (a, b) of m rows: mark both sides of each jump
+        diff = np.subtract(a, b, out=buf[:m, : a.shape[1]])
+        np.abs(diff, out=diff)
+        jump = np.greater(diff, threshold, out=jb[:m, : a.shape[1]])
+        if not finite:
+            jump &= np.less(diff, np.inf, out=tb[:m, : a.shape[1]])
+        if valid is not None:
+            jump &= out_a[1]
+            jump &= out_b[1]
+        out_a[0][...] |= jump
+        out_b[0][...] |= jump
+
+    with np.errstate(invalid="ignore", over="ignore"):
+        for r0 in range(0, h, _JUMP_ROWS):
+            r1 = min(h, r0 + _JUMP_ROWS)
+            m = r1 - r0
+            if w > 1:  # horizontal pairs (j, j + 1) of rows r0..r1
+                va = None if valid is None else valid[r0:r1, 1:]
+                vb = None if valid is None else valid[r0:r1, :-1]
+                mark(d[r0:r1, 1:], d[r0:r1, :-1], m,
+                     (mask[r0:r1, 1:], va), (mask[r0:r1, :-1], vb))  # fmt: skip
+            m2 = min(r1, h - 1) - r0  # vertical pairs (r, r + 1), r in [r0, r1), r + 1 < h
+            if m2 > 0:
+                va = None if valid is None else valid[r0 + 1 : r0 + 1 + m2]
+                vb = None if valid is None else valid[r0 : r0 + m2]
+                mark(d[r0 + 1 : r0 + 1 + m2], d[r0 : r0 + m2], m2,
+                     (mask[r0 + 1 : r0 + 1 + m2], va), (mask[r0 : r0 + m2], vb))  # fmt: skip
     return mask
 
 
@@ -105,6 +218,23 @@ def dilate(mask, rho: int) -> Tensor:
     rho = int(rho)
     if rho <= 1:
         return mask.clone()
+    m = _cpu_view(mask)
+    if m is not None and mask.dim() >= 2 and mask.numel() > 0:
+        # OpenCV's box dilation: one SIMD pass per axis, 3-5x the log-doubling below on CPU;
+        # its default anchor (rho // 2) is the documented convention; zero-padded border.
+        import cv2
+
+        kernel = np.ones((rho, rho), np.uint8)
+        flat = np.ascontiguousarray(m).view(np.uint8).reshape(-1, *m.shape[-2:])
+        out = np.empty_like(flat)
+        for i in range(flat.shape[0]):
+            cv2.dilate(flat[i], kernel, dst=out[i], borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        return torch.from_numpy(out.view(bool).reshape(m.shape))
+    return _dilate_torch(mask, rho)
+
+
+def _dilate_torch(mask: Tensor, rho: int) -> Tensor:
+    """:func:`dilate` in torch ops (CUDA, or CPU where OpenCV does not apply); rho >= 2."""
     lo = rho // 2
     return _window_or(_window_or(mask, rho, lo, dim=-1), rho, lo, dim=-2)
 
@@ -142,8 +272,16 @@ def _window_or(x: Tensor, rho: int, lo: int, dim: int) -> Tensor:
     return cur.narrow(dim, 0, n).contiguous()
 
 
-def _draw(region: Tensor, n: int, generator, replacement: bool) -> Tensor:
-    """Draw ``n`` flat pixel indices uniformly from the True pixels of ``region`` (H, W)."""
+def _draw(region: Tensor, n: int, generator, replacement: bool, count: int | None = None) -> Tensor:
+    """Draw ``n`` flat pixel indices uniformly from the True pixels of ``region`` (H, W).
+
+    With replacement and a known ``count`` of True pixels covering >= 1/8 of the map, the draw
+    is by rejection (uniform pixels of the whole map, kept where ``region`` is True): exactly
+    uniform and independent like the index list below, without the ``nonzero`` pass that
+    materialises every region pixel (the slowest step of DDA for the dense off-band region).
+    """
+    if replacement and count is not None and 8 * count >= region.numel() and count > 0:
+        return _draw_rejection(region, n, generator, count)
     flat = region.reshape(-1).nonzero().squeeze(1)
     count = flat.numel()
     gen_device = generator.device if generator is not None else region.device
@@ -157,6 +295,23 @@ def _draw(region: Tensor, n: int, generator, replacement: bool) -> Tensor:
             )
         pick = torch.randperm(count, generator=generator, device=gen_device)[:n]
     return flat[pick.to(region.device)]
+
+
+def _draw_rejection(region: Tensor, n: int, generator, count: int) -> Tensor:
+    """``n`` uniform draws (with replacement) from the True pixels of ``region`` by rejection."""
+    flat = region.reshape(-1)
+    total = flat.numel()
+    gen_device = generator.device if generator is not None else region.device
+    picks, got = [], 0
+    while got < n:
+        # 10 % + 64 extra candidates: one round almost always suffices (acceptance count/total)
+        k = int((n - got) * total / count * 1.1) + 64
+        cand = torch.randint(total, (k,), generator=generator, device=gen_device)
+        cand = cand.to(region.device)
+        cand = cand[flat[cand]]
+        picks.append(cand)
+        got += cand.numel()
+    return torch.cat(picks)[:n]
 
 
 def _points_from_pixels(disp: Tensor, flat: Tensor, generator) -> tuple[Tensor, Tensor]:
@@ -238,21 +393,33 @@ def dda_points(
     if int(rho) != rho or rho < 0:
         raise ValueError(f"rho must be a non-negative integer (kernel size in px), got {rho}")
     ok = _valid_map(disp, valid)
-    if not bool(ok.any()):
+    c_ok = int(torch.count_nonzero(ok))
+    if c_ok == 0:
         raise ValueError("disp has no valid pixel (all masked, NaN or inf): nothing to sample")
-    band = dilate(boundary_mask(disp, threshold, ok), rho) & ok
+    a = _cpu_view(disp if disp.is_floating_point() else disp.float())
+    if a is not None:
+        # ok already excludes non-finite GT, so no inf test; no validity ands if all is valid
+        v = None if c_ok == ok.numel() else ok.numpy()
+        edges = torch.from_numpy(_jumps(a, threshold, v, np, finite=True))
+    else:
+        edges = boundary_mask(disp, threshold, ok)
+    band = dilate(edges, rho)
+    band &= ok
     rest = ok & ~band
+    # counts decide the split and the draw method (one cheap pass each, no index lists)
+    c_band = int(torch.count_nonzero(band))
+    c_rest = c_ok - c_band  # band is a subset of ok
     n = int(n)
     n_band = n // 2
-    if not bool(band.any()):
+    if c_band == 0:
         n_band = 0
-    elif not bool(rest.any()):
+    elif c_rest == 0:
         n_band = n
     parts = []
     if n_band > 0:
-        parts.append(_draw(band, n_band, generator, replacement))
+        parts.append(_draw(band, n_band, generator, replacement, c_band))
     if n - n_band > 0:
-        parts.append(_draw(rest, n - n_band, generator, replacement))
+        parts.append(_draw(rest, n - n_band, generator, replacement, c_rest))
     return _points_from_pixels(disp, torch.cat(parts), generator)
 
 

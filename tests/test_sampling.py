@@ -203,3 +203,74 @@ def test_cuda_path():
     assert coords.device.type == "cuda" and torch.equal(lookup_nearest(d, coords), values)
     coords, _ = random_points(d, 100, generator=torch.Generator().manual_seed(0))  # CPU gen
     assert coords.device.type == "cuda"
+
+
+# ---------------------------------------------------------------- fast paths vs references
+
+
+def _random_gt(shape, seed):
+    """Piecewise-constant GT with NaN, +-inf and a random valid mask (invalid pixels)."""
+    rng = np.random.default_rng(seed)
+    d = (rng.integers(0, 5, shape) * 1.5).astype(np.float32)
+    d[rng.random(shape) < 0.05] = np.nan
+    d[rng.random(shape) < 0.02] = np.inf
+    d[rng.random(shape) < 0.02] = -np.inf
+    return d, rng.random(shape) > 0.1
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 7), (7, 1), (33, 47), (2, 19, 23)])
+def test_boundary_mask_matches_previous_and_torch_path(shape):
+    from smdnets import bench_reference as ref
+    from smdnets.sampling import _jumps
+
+    d, valid = _random_gt(shape, sum(shape))
+    for v in (None, valid):
+        vt = None if v is None else torch.from_numpy(v)
+        want = ref.boundary_mask(torch.from_numpy(d), 1.0, vt)  # previous implementation
+        got = boundary_mask(d, 1.0, v)
+        assert torch.equal(got, want)
+        # the torch code path (CUDA / autograd inputs) gives the same mask
+        tor = _jumps(torch.from_numpy(d), 1.0, vt, torch)
+        assert torch.equal(tor, want)
+    # float64 and an integer map
+    assert torch.equal(boundary_mask(d.astype(np.float64)), ref.boundary_mask(torch.from_numpy(d)))
+    di = np.nan_to_num(d, nan=0, posinf=0, neginf=0).astype(np.int64)
+    assert torch.equal(boundary_mask(di), ref.boundary_mask(torch.from_numpy(di)))
+
+
+@pytest.mark.parametrize("rho", [2, 3, 4, 10, 11])
+def test_dilate_torch_path_matches_opencv(rho):
+    from smdnets.sampling import _dilate_torch
+
+    m = np.random.default_rng(rho).random((2, 29, 41)) < 0.03
+    k = np.ones((rho, rho), np.uint8)
+    for b in range(2):
+        want = cv2.dilate(m[b].astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        assert np.array_equal(_dilate_torch(torch.from_numpy(m), rho)[b].numpy(), want > 0)
+        assert np.array_equal(dilate(torch.from_numpy(m), rho)[b].numpy(), want > 0)  # batch
+
+
+def test_dda_matches_previous_statistics_with_invalid_pixels():
+    from smdnets import bench_reference as ref
+
+    d, valid = _random_gt((60, 80), 5)
+    d = np.where(np.isfinite(d), np.repeat(np.arange(80.0)[None] // 20 * 3, 60, 0), d)
+    d = d.astype(np.float32)
+    band = (ref.dilate(ref.boundary_mask(torch.from_numpy(d), 1.0, torch.from_numpy(valid)), 10)
+            & torch.from_numpy(valid & np.isfinite(d)))  # fmt: skip
+    ok = torch.from_numpy(valid & np.isfinite(d))
+    coords, values = dda_points(d, 4001, valid=valid, generator=torch.Generator().manual_seed(0))
+    col, row = coords[:, 0].long(), coords[:, 1].long()
+    assert ok[row, col].all() and torch.isfinite(values).all()
+    assert band[row, col][:2000].all() and not band[row, col][2000:].any()
+    # the off-band half (drawn by rejection) covers its region uniformly, like the previous
+    # nonzero-based draw: per-pixel counts are Poisson around 2001 / #region
+    rest = (ok & ~band).reshape(-1)
+    counts = torch.bincount(row[2000:] * 80 + col[2000:], minlength=4800).float()
+    assert counts[~rest].sum() == 0
+    mean = 2001 / int(rest.sum())
+    assert abs(counts[rest].mean().item() - mean) < 1e-6
+    big = dda_points(d, 200_000, valid=valid, generator=torch.Generator().manual_seed(1))[0]
+    cb = torch.bincount(big[100_000:, 1].long() * 80 + big[100_000:, 0].long(), minlength=4800)
+    cb = cb.float()[rest]
+    assert cb.std().item() / cb.mean().item() < 1.5 / cb.mean().sqrt().item()
