@@ -24,11 +24,23 @@ import torch
 from torch import Tensor
 
 from smdnets.sampling import _as_tensor as _tensor  # one numpy/tensor conversion
-from smdnets.sampling import boundary_mask
+from smdnets.sampling import _cpu_view, _jumps
 
 __all__ = ["epe", "bad", "soft_edge_error", "d1_kitti", "paper_metrics", "aggregate"]
 
 _REDUCTIONS = ("mean", "none", "sum")
+
+# Implementation notes (why the code looks the way it does):
+# - no boolean gathers: ``x[valid]`` costs 10x a masked reduction over the same map (torch's
+#   CPU boolean indexing: 0.14 s for 8.3 Mpx), so means are ``sum(err with invalid := 0) /
+#   count(valid)`` and rates are ``count(err > D & valid) / count(valid)``; only
+#   ``reduction="none"`` gathers, because it returns the valid pixels themselves;
+# - CPU tensors that autograd does not track go through zero-copy numpy views
+#   (``sampling._cpu_view``): numpy's isfinite/compare/count loops are 3-9x faster than
+#   torch's at one thread. CUDA tensors and a ``pred`` that requires grad stay in torch, so
+#   ``epe`` / ``soft_edge_error`` keep their gradients there;
+# - the float32 sum over the zero-filled error map is pairwise (numpy) or cascaded (torch),
+#   as accurate as the previous mean over the gathered values (same result to ~1 ulp).
 
 
 def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
@@ -47,7 +59,8 @@ def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
         dtype = torch.float32
     pred = pred.to(device=gt.device, dtype=dtype)
     gt = gt.to(dtype=dtype)
-    valid = torch.isfinite(gt)
+    g = _cpu_view(gt)
+    valid = torch.isfinite(gt) if g is None else torch.from_numpy(np.isfinite(g))
     if valid_mask is not None:
         valid_mask = _tensor(valid_mask, "valid_mask").to(gt.device)
         if valid_mask.shape != gt.shape:
@@ -55,7 +68,7 @@ def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
                 f"valid_mask must have the shape of gt {tuple(gt.shape)}, got "
                 f"{tuple(valid_mask.shape)}"
             )
-        valid = valid & valid_mask.bool()
+        valid &= valid_mask.bool()
     return pred, gt, valid
 
 
@@ -74,50 +87,207 @@ def _check_reduction(reduction: str) -> None:
         raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
 
 
+def _abs_error(pred: Tensor, gt: Tensor) -> Tensor:
+    """Full-map ``|pred - gt|`` (a fresh tensor the caller may modify in place)."""
+    p, g = _cpu_view(pred), _cpu_view(gt)
+    if p is None or g is None:
+        return (pred - gt).abs()
+    with np.errstate(invalid="ignore", over="ignore"):  # inf - inf at invalid pixels
+        out = np.subtract(p, g)
+        np.abs(out, out=out)
+    return torch.from_numpy(out)
+
+
+def _count(mask: Tensor) -> int:
+    """Number of True pixels (exact integer)."""
+    m = _cpu_view(mask)
+    return int(np.count_nonzero(m)) if m is not None else int(torch.count_nonzero(mask))
+
+
+def _zero_invalid(err: Tensor, valid: Tensor) -> Tensor:
+    """``err`` with invalid pixels set to 0 (in place where ``err`` is a fresh numpy map)."""
+    e, v = _cpu_view(err), _cpu_view(valid)
+    if e is None or v is None:
+        return torch.where(valid, err, torch.zeros((), dtype=err.dtype, device=err.device))
+    np.copyto(e, 0, where=~v)
+    return err
+
+
+def _count_above(x: Tensor, threshold: float, valid: Tensor | None = None) -> int:
+    """Number of pixels with ``x > threshold`` (and ``valid``); NaN is never above."""
+    a = _cpu_view(x)
+    v = None if valid is None else _cpu_view(valid)
+    if a is None or (valid is not None and v is None):
+        above = x > threshold
+        return int(torch.count_nonzero(above if valid is None else above & valid))
+    with np.errstate(invalid="ignore"):
+        above = np.greater(a, threshold)
+    if v is not None:
+        above &= v
+    return int(np.count_nonzero(above))
+
+
+def _mean(total: Tensor, n: int) -> Tensor:
+    """``total / n`` in total's dtype; NaN when ``n`` is 0 (the documented empty rule)."""
+    if n == 0:
+        return torch.full((), float("nan"), dtype=total.dtype, device=total.device)
+    return total / n
+
+
+def _percent(count: int, n: int, like: Tensor) -> Tensor:
+    """``100 * count / n`` as a 0-dim tensor of ``like``'s dtype/device (NaN if ``n`` is 0).
+
+    Rounded like the previous ``bool.to(dtype).mean() * 100``: the quotient of two exactly
+    representable counts, correctly rounded to the dtype, times 100 in the dtype.
+    """
+    q = float("nan") if n == 0 else count / n
+    return torch.tensor(q, dtype=like.dtype, device=like.device) * 100.0
+
+
 def epe(pred, gt, valid_mask=None, reduction: str = "mean") -> Tensor:
     """End-point error: mean ``|pred - gt|`` over valid pixels (paper, "EPE Avg").
+
+    ``EPE = (1 / |V|) sum_{p in V} |pred(p) - gt(p)|`` with V the valid pixels, computed as a
+    masked reduction over the full map (no gather of the valid pixels).
 
     Args:
         pred, gt: (H, W) or (B, H, W) disparities, same units (px).
         valid_mask: optional bool mask of the same shape (NaN/inf GT is invalid anyway).
         reduction: "mean" (NaN if no valid pixel), "sum", or "none" (1D errors of the valid
             pixels in row-major, batch-major order).
+
+    Returns:
+        0-dim tensor (px) for "mean"/"sum", 1D tensor for "none"; differentiable w.r.t.
+        ``pred`` when it requires grad (torch path).
     """
     _check_reduction(reduction)
     pred, gt, valid = _prepare(pred, gt, valid_mask)
-    return _reduce((pred[valid] - gt[valid]).abs(), reduction)
+    err = _abs_error(pred, gt)
+    if reduction == "none":
+        return err[valid]
+    total = _zero_invalid(err, valid).sum()
+    return total if reduction == "sum" else _mean(total, _count(valid))
 
 
 def bad(pred, gt, threshold: float, valid_mask=None, reduction: str = "mean") -> Tensor:
     """Bad-pixel rate: percent of valid pixels with ``|pred - gt| > threshold`` (EPE sigma).
+
+    ``bad_D = 100 |{p in V : |pred(p) - gt(p)| > D}| / |V|`` (paper: EPE sigma(D)), by
+    counting over the full map (no gather). A NaN prediction is never "bad".
 
     Args:
         pred, gt: (H, W) or (B, H, W) disparities (px); threshold in the same units.
         valid_mask: optional bool mask.
         reduction: "mean" -> percent in [0, 100] (NaN if no valid pixel); "sum" -> count of bad
             pixels; "none" -> 1D bool per valid pixel.
+
+    Returns:
+        0-dim tensor (percent, or int64 count for "sum"), or 1D bool for "none".
     """
     _check_reduction(reduction)
     pred, gt, valid = _prepare(pred, gt, valid_mask)
-    is_bad = (pred[valid] - gt[valid]).abs() > threshold
+    err = _abs_error(pred, gt)
     if reduction == "none":
-        return is_bad
+        return err[valid] > threshold
+    count = _count_above(err, threshold, valid)
     if reduction == "sum":
-        return is_bad.sum()
-    return _reduce(is_bad.to(gt.dtype), "mean") * 100.0
+        return torch.tensor(count, device=gt.device)
+    return _percent(count, _count(valid), gt)
 
 
 def d1_kitti(pred, gt, valid_mask=None) -> Tensor:
     """KITTI 2015 D1: percent of valid pixels with error > 3 px AND > 5 % of the GT disparity.
+
+    ``D1 = 100 |{p in V : e(p) > 3 and e(p) > 0.05 |gt(p)|}| / |V|``, ``e = |pred - gt|``.
 
     Args:
         pred, gt: (H, W) or (B, H, W) disparities in px of the evaluated image.
         valid_mask: optional bool mask (KITTI: GT != 0).
     """
     pred, gt, valid = _prepare(pred, gt, valid_mask)
-    err = (pred[valid] - gt[valid]).abs()
-    outlier = (err > 3.0) & (err > 0.05 * gt[valid].abs())
-    return _reduce(outlier.to(gt.dtype), "mean") * 100.0
+    return _d1(_abs_error(pred, gt), gt, valid)
+
+
+def _d1(err: Tensor, gt: Tensor, valid: Tensor) -> Tensor:
+    e, g, v = _cpu_view(err), _cpu_view(gt), _cpu_view(valid)
+    if e is None or g is None or v is None:
+        out = (err > 3.0) & (err > 0.05 * gt.abs()) & valid
+        return _percent(int(torch.count_nonzero(out)), _count(valid), gt)
+    with np.errstate(invalid="ignore", over="ignore"):
+        rel = np.abs(g) * g.dtype.type(0.05)  # 0.05 in the map's dtype, as torch computed it
+        out = np.greater(e, rel)
+        out &= e > 3.0
+    out &= v
+    return _percent(int(np.count_nonzero(out)), int(np.count_nonzero(v)), gt)
+
+
+def _edge_mask(gt: Tensor, valid: Tensor, edges, threshold: float) -> Tensor:
+    """Edge pixels: given ``edges`` (checked) or GT jumps > threshold between valid pixels."""
+    if edges is None:
+        g, v = _cpu_view(gt), _cpu_view(valid)
+        if g is not None and v is not None:
+            return torch.from_numpy(_jumps(g, threshold, v, np))
+        return _jumps(gt, threshold, valid, torch)
+    edges = _tensor(edges, "edges").to(gt.device)
+    if edges.shape != gt.shape:
+        raise ValueError(
+            f"edges must have the shape of gt {tuple(gt.shape)}, got {tuple(edges.shape)}"
+        )
+    return edges.bool()
+
+
+def _see_minima(pred, gt, valid, sel, ks, require_valid_center=True) -> dict[int, Tensor]:
+    """Per-edge-pixel SEE_k for every k in ``ks`` in ONE sweep of window offsets.
+
+    Offsets are visited ring by ring (Chebyshev radius 0, 1, 2 ...), so the 5x5 minimum
+    reuses the 3x3 one: ``min_{5x5} = min(min_{3x3}, min over the 16 ring pixels)``. Only the
+    E selected pixels are touched (E << H W), reading the neighbours of each directly from
+    ``gt`` and ``valid`` with a bounds test, so no padded copy of the map is made.
+
+    Returns:
+        k -> 1D errors (row-major, batch-major order of ``sel``); with
+        ``require_valid_center=False`` the pixels with no valid GT in their k x k window are
+        dropped (per k).
+    """
+    h, w = gt.shape[-2:]
+    rmax = max(ks) // 2
+    sv, gv, vv, pv = (_cpu_view(t) for t in (sel, gt, valid, pred))
+    use_np = all(x is not None for x in (sv, gv, vv, pv))
+    xp = np if use_np else torch
+    if use_np:
+        idx = np.flatnonzero(sv)
+        g_flat, v_flat = gv.reshape(-1), vv.reshape(-1)
+        p_val = pv.reshape(-1)[idx]
+        inf = np.asarray(np.inf, dtype=g_flat.dtype)
+    else:
+        idx = sel.reshape(-1).nonzero().squeeze(1)
+        g_flat, v_flat = gt.reshape(-1), valid.reshape(-1)
+        p_val = pred.reshape(-1)[idx]
+        inf = torch.tensor(math.inf, dtype=gt.dtype, device=gt.device)
+    row, col = (idx // w) % h, idx % w
+    last = g_flat.shape[0] - 1
+    err = xp.full_like(p_val, math.inf)
+    seen = xp.zeros_like(p_val, dtype=bool if use_np else torch.bool)
+    out: dict[int, Tensor] = {}
+    row_ok = {dy: (row + dy >= 0) & (row + dy < h) for dy in range(-rmax, rmax + 1)}
+    col_ok = {dx: (col + dx >= 0) & (col + dx < w) for dx in range(-rmax, rmax + 1)}
+    for r in range(rmax + 1):
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                if max(abs(dy), abs(dx)) != r:
+                    continue  # inner offsets were done for the smaller window
+                q = idx + (dy * w + dx)
+                q = q.clip(0, last) if use_np else q.clamp(0, last)  # bounds tested below
+                ok = row_ok[dy] & col_ok[dx] & v_flat[q]
+                q_val = xp.where(ok, g_flat[q], inf)
+                with np.errstate(invalid="ignore"):
+                    err = xp.minimum(err, abs(q_val - p_val))  # minimum propagates NaN preds
+                if not require_valid_center:
+                    seen = seen | ok
+        if 2 * r + 1 in ks:
+            e = err if require_valid_center else err[seen]
+            out[2 * r + 1] = torch.from_numpy(np.ascontiguousarray(e)) if use_np else e
+    return out
 
 
 def soft_edge_error(
@@ -149,48 +319,18 @@ def soft_edge_error(
         require_valid_center: evaluate only edge pixels whose own GT is valid (default). If
             False, any edge pixel with at least one valid GT pixel in its window counts.
 
-    Memory: only the E edge pixels are gathered, once per window offset (k^2 passes over E
-    values plus one +inf-padded copy of gt), so a 3840x2160 map needs no row chunking.
+    Memory and cost: one pass over the map for the edge mask, then k^2 gathers of the E edge
+    pixels only (no padded copy), so a 3840x2160 map needs no row chunking.
     """
     _check_reduction(reduction)
     if int(k) != k or k < 1 or k % 2 == 0:
         raise ValueError(f"k must be an odd positive window size (3 or 5 in the paper), got {k}")
     k = int(k)
     pred, gt, valid = _prepare(pred, gt, valid_mask)
-    if edges is None:
-        edges = boundary_mask(gt, threshold, valid)
-    else:
-        edges = _tensor(edges, "edges").to(gt.device)
-        if edges.shape != gt.shape:
-            raise ValueError(
-                f"edges must have the shape of gt {tuple(gt.shape)}, got {tuple(edges.shape)}"
-            )
-        edges = edges.bool()
+    sel = _edge_mask(gt, valid, edges, threshold)
     if require_valid_center:
-        edges = edges & valid
-    batched = gt.dim() == 3
-    gt3 = gt if batched else gt.unsqueeze(0)
-    b, h, w = gt3.shape
-    r = k // 2
-    hp, wp = h + 2 * r, w + 2 * r
-    # invalid or out-of-image window pixels are +inf so they never win the min
-    padded = torch.full((b, hp, wp), math.inf, dtype=gt.dtype, device=gt.device)
-    valid3 = valid if batched else valid.unsqueeze(0)
-    padded[:, r : r + h, r : r + w] = torch.where(valid3, gt3, math.inf)
-    padded = padded.reshape(-1)
-    idx = (edges if batched else edges.unsqueeze(0)).nonzero()
-    p_val = (pred if batched else pred.unsqueeze(0))[idx[:, 0], idx[:, 1], idx[:, 2]]
-    base = idx[:, 0] * (hp * wp) + (idx[:, 1] + r) * wp + (idx[:, 2] + r)
-    err = torch.full_like(p_val, math.inf)
-    seen = torch.zeros_like(p_val, dtype=torch.bool)
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            q_val = padded[base + (dy * wp + dx)]
-            err = torch.minimum(err, (q_val - p_val).abs())  # minimum propagates NaN preds
-            if not require_valid_center:
-                seen |= torch.isfinite(q_val)
-    if not require_valid_center:
-        err = err[seen]  # edge pixels without any valid GT in their window are not scored
+        sel = sel & valid
+    err = _see_minima(pred, gt, valid, sel, (k,), require_valid_center)[k]
     return _reduce(err, reduction)
 
 
@@ -200,6 +340,9 @@ def paper_metrics(pred, gt, valid_mask=None, edges=None, *, threshold: float = 1
     sigma(D) is the percent of edge pixels (SEE) or valid pixels (EPE) with error > D px. Also
     returns ``n_valid`` and ``n_edges``; SEE values are NaN when the image has no edge pixel and
     all values are NaN when it has no valid pixel (documented rule, see module docstring).
+
+    Work is shared: the absolute error map, the validity and edge masks are computed once per
+    image, and the 5x5 SEE minima extend the 3x3 ones (one sweep of window offsets).
 
     Args:
         pred, gt: (H, W) disparities (px); (B, H, W) returns a list of B rows.
@@ -221,21 +364,25 @@ def paper_metrics(pred, gt, valid_mask=None, edges=None, *, threshold: float = 1
             for i in range(gt.shape[0])
         ]
     row: dict[str, float] = {}
-    if edges is None:  # computed once for both window sizes
-        edges = boundary_mask(gt, threshold, valid)
+    sel = _edge_mask(gt, valid, edges, threshold) & valid
+    see = _see_minima(pred, gt, valid, sel, (3, 5))
     for k in (3, 5):
-        see = soft_edge_error(pred, gt, k, valid, edges, threshold, reduction="none")
-        row[f"SEE{k}_avg"] = _reduce(see, "mean").item()
+        row[f"SEE{k}_avg"] = _reduce(see[k], "mean").item()
+        n_e = int(see[k].numel())
         for s in (1, 2):
-            row[f"SEE{k}_s{s}"] = (_reduce((see > s).to(gt.dtype), "mean") * 100.0).item()
-        row["n_edges"] = int(see.numel())
-    err = epe(pred, gt, valid, reduction="none")
-    row["EPE_avg"] = _reduce(err, "mean").item()
-    for s in (1, 2, 3):
-        row[f"EPE_s{s}"] = (_reduce((err > s).to(gt.dtype), "mean") * 100.0).item()
+            row[f"SEE{k}_s{s}"] = _percent(_count_above(see[k], s), n_e, gt).item()
+        row["n_edges"] = n_e
+    err = _abs_error(pred, gt)
+    n_valid = _count(valid)
     if d1:
-        row["D1"] = d1_kitti(pred, gt, valid).item()
-    row["n_valid"] = int(err.numel())
+        d1_value = _d1(err, gt, valid).item()  # before the invalid pixels of err are zeroed
+    err = _zero_invalid(err, valid)
+    row["EPE_avg"] = _mean(err.sum(), n_valid).item()
+    for s in (1, 2, 3):  # invalid pixels hold 0 now, never > s
+        row[f"EPE_s{s}"] = _percent(_count_above(err, s), n_valid, gt).item()
+    if d1:
+        row["D1"] = d1_value
+    row["n_valid"] = n_valid
     return row
 
 

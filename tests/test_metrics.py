@@ -145,3 +145,108 @@ def test_empty_rules_and_errors():
 def test_cuda_matches_cpu():
     row = paper_metrics(PRED.cuda(), GT.cuda())
     assert row == pytest.approx(paper_metrics(PRED, GT))
+
+
+# ------------------------------------------- masked reductions vs simple gather references
+
+
+def _random_case(shape, seed, dtype=np.float32):
+    """Random GT with NaN/inf GT, a random valid mask and a few NaN predictions."""
+    rng = np.random.default_rng(seed)
+    gt = (rng.integers(0, 6, shape) * 2.0 + rng.random(shape) * 0.5).astype(dtype)
+    pred = (gt + rng.normal(0, 2.0, shape)).astype(dtype)
+    gt[rng.random(shape) < 0.05] = np.nan
+    gt[rng.random(shape) < 0.02] = np.inf
+    pred[rng.random(shape) < 0.01] = np.nan  # at valid pixels these propagate (model bug)
+    valid = rng.random(shape) > 0.15
+    return pred, gt, valid
+
+
+def _ref_valid(gt, valid):
+    return np.isfinite(gt) & valid
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (5, 7), (40, 53), (3, 17, 21)])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_epe_bad_d1_match_gather_reference(shape, dtype):
+    pred, gt, valid = _random_case(shape, sum(shape), dtype)
+    pred = np.where(np.isnan(pred), gt, pred)  # no NaN pred here: finite means to compare
+    v = _ref_valid(gt, valid)
+    err = np.abs(pred[v].astype(np.float64) - gt[v])
+    n = v.sum()
+    got = epe(pred, gt, valid).item()
+    if n == 0:
+        assert math.isnan(got)
+    else:
+        assert got == pytest.approx(err.mean(), rel=1e-6, abs=1e-7)
+    assert epe(pred, gt, valid, reduction="sum").item() == pytest.approx(err.sum(), rel=1e-6)
+    none = epe(pred, gt, valid, reduction="none")
+    np.testing.assert_allclose(none.numpy(), np.abs(pred[v] - gt[v]), rtol=0, atol=0)
+    for t in (0.5, 1.0, 2.0, 3.0):
+        assert bad(pred, gt, t, valid, reduction="sum").item() == int((err > t).sum())
+        want = 100.0 * (err > t).sum() / n if n else math.nan
+        assert bad(pred, gt, t, valid).item() == pytest.approx(want, rel=1e-6, nan_ok=True)
+        assert torch.equal(bad(pred, gt, t, valid, reduction="none"), torch.from_numpy(err > t))
+    out = (err > 3) & (err > 0.05 * np.abs(gt[v]))
+    want = 100.0 * out.sum() / n if n else math.nan
+    assert d1_kitti(pred, gt, valid).item() == pytest.approx(want, rel=1e-6, nan_ok=True)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_all_metrics_equal_previous_implementation(seed):
+    """The rewrite returns the previous values (bench_reference keeps the previous code)."""
+    from smdnets import bench_reference as ref
+
+    pred, gt, valid = _random_case((37, 61), seed)
+    p, g, v = (torch.from_numpy(a) for a in (pred, gt, valid))
+    for red in ("mean", "sum", "none"):
+        a, b = epe(p, g, v, reduction=red), ref.epe(p, g, v, reduction=red)
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=0, equal_nan=True)
+        for t in (1.0, 2.0):
+            assert torch.equal(bad(p, g, t, v, reduction=red), ref.bad(p, g, t, v, reduction=red))
+        for k in (1, 3, 5):
+            for center in (True, False):
+                kw = dict(reduction=red, require_valid_center=center)
+                a = soft_edge_error(p, g, k, v, **kw)
+                b = ref.soft_edge_error(p, g, k, v, **kw)
+                torch.testing.assert_close(a, b, rtol=1e-6, atol=0, equal_nan=True)
+    assert torch.equal(d1_kitti(p, g, v), ref.d1_kitti(p, g, v))
+    edges = torch.from_numpy(np.random.default_rng(seed).random(gt.shape) > 0.7)
+    for e in (None, edges):
+        new, old = paper_metrics(p, g, v, e, d1=True), ref.paper_metrics(p, g, v, e, d1=True)
+        assert list(new) == list(old)
+        assert new == pytest.approx(old, rel=1e-6, nan_ok=True)
+    # batch rows, and the torch code path (pred requiring grad) gives the same numbers
+    gb, pb, vb = (torch.stack([x, x.flip(0)]) for x in (g, p, v))
+    rows, old = paper_metrics(pb, gb, vb), ref.paper_metrics(pb, gb, vb)
+    assert [r == pytest.approx(o, rel=1e-6, nan_ok=True) for r, o in zip(rows, old)] == [1, 1]
+    pg = p.clone().requires_grad_()
+    for k in (3, 5):
+        torch.testing.assert_close(soft_edge_error(pg, g, k, v, reduction="none").detach(),
+                                   soft_edge_error(p, g, k, v, reduction="none"),
+                                   equal_nan=True)  # fmt: skip
+    torch.testing.assert_close(epe(pg, g, v).detach(), epe(p, g, v), rtol=1e-6, atol=0,
+                               equal_nan=True)  # fmt: skip
+
+
+def test_nan_prediction_rules_hand_computed():
+    gt = torch.tensor([[1.0, 2.0, float("nan"), 4.0]])
+    pred = torch.tensor([[1.5, float("nan"), 7.0, 9.0]])
+    # valid: cols 0, 1, 3; the NaN prediction at col 1 propagates to the mean ...
+    assert math.isnan(epe(pred, gt).item())
+    # ... but is never "bad" (|NaN| > t is False): bad pixels {col 3 (error 5)} of 3 valid
+    assert bad(pred, gt, 1.0).item() == pytest.approx(100 / 3)
+    assert bad(pred, gt, 1.0, reduction="sum").item() == 1
+    # the invalid col 2 has a finite error (5) that must not count
+    ok = torch.tensor([[True, False, True, True]])
+    assert epe(pred, gt, ok).item() == pytest.approx((0.5 + 5.0) / 2)
+    assert epe(pred, gt, ok, reduction="sum").item() == pytest.approx(5.5)
+
+
+def test_epe_and_see_stay_differentiable():
+    pred = PRED.clone().requires_grad_()
+    epe(pred, GT).backward()
+    assert pred.grad is not None and pred.grad.abs().sum() > 0
+    pred.grad = None
+    soft_edge_error(pred, GT).backward()
+    assert pred.grad is not None and pred.grad.abs().sum() > 0
