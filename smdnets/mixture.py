@@ -172,6 +172,13 @@ def mode(params: MixtureParams, rule: str = "density") -> Tensor:
     return torch.where(pick1, params.mu1, params.mu2)
 
 
+def _sorted_rows(bp: Tensor) -> Tensor:
+    """Rows of ``bp`` sorted ascending (numpy's row sort is ~2x torch's at one thread)."""
+    if bp.device.type == "cpu" and not bp.requires_grad:
+        return torch.from_numpy(np.sort(bp.numpy(), axis=1))
+    return bp.sort(dim=1).values
+
+
 def _segment_integrals(b1, b2, delta, lw1, lw2, num: int, direct: bool) -> Tensor:
     """Gauss-Legendre over the segments between sorted breakpoints; returns (n,) integrals.
 
@@ -182,7 +189,7 @@ def _segment_integrals(b1, b2, delta, lw1, lw2, num: int, direct: bool) -> Tenso
     cuts = torch.tensor(_CUTS, dtype=b1.dtype, device=b1.device)
     cuts = torch.cat([-cuts.flip(0)[:-1], cuts])  # symmetric, 0 once
     bp = torch.cat([cuts * b1[:, None], delta[:, None] + cuts * b2[:, None]], dim=1)
-    bp = bp.sort(dim=1).values
+    bp = _sorted_rows(bp)
     half = (bp[:, 1:] - bp[:, :-1]).mul_(0.5)  # (n, S) half-lengths
     mid = (bp[:, 1:] + bp[:, :-1]).mul_(0.5)
     ib1, ib2 = b1.reciprocal()[:, None], b2.reciprocal()[:, None]
@@ -191,34 +198,50 @@ def _segment_integrals(b1, b2, delta, lw1, lw2, num: int, direct: bool) -> Tenso
     s1 = -(mid.sign() * half * ib1)
     a2 = (lw2 - torch.log(2.0 * b2))[:, None] - off2.abs() * ib2
     s2 = -(off2.sign() * half * ib2)
-    # In-place ops save time and memory but break autograd: use them only without a graph.
-    inplace = not (torch.is_grad_enabled() and any(t.requires_grad for t in (a1, s1, a2, s2)))
-    acc = torch.zeros_like(a1)
     xg, wg = np.polynomial.legendre.leggauss(num)
-    for xi, wi in zip(xg.tolist(), wg.tolist()):
-        # Clamp at -80: no denormals/underflow (slow, and 0 * log 0); e^-80 terms are negligible.
+    nodes = list(zip(xg.tolist(), wg.tolist()))
+    if not (torch.is_grad_enabled() and any(t.requires_grad for t in (a1, s1, a2, s2))):
+        return _node_sum_nograd(a1, s1, a2, s2, half, nodes, direct)
+    acc = torch.zeros_like(a1)
+    for xi, wi in nodes:  # autograd-friendly (out-of-place) version of _node_sum_nograd
         la1 = torch.add(a1, s1, alpha=xi).clamp_min(-80.0)
         la2 = torch.add(a2, s2, alpha=xi).clamp_min(-80.0)
         q1, q2 = la1.exp(), la2.exp()
         p = q1 + q2
-        if inplace:
-            f = p.log().mul_(p)
-            if not direct:  # p H(rho) = p log p - q1 log q1 - q2 log q2
-                f.sub_(q1.mul_(la1)).sub_(q2.mul_(la2))
-        else:
-            f = p * p.log()
-            if not direct:
-                f = f - q1 * la1 - q2 * la2
-        w = -wi if direct else wi
-        acc = acc.add_(f, alpha=w) if inplace else acc + w * f
+        f = p * p.log()
+        if not direct:
+            f = f - q1 * la1 - q2 * la2
+        acc = acc + (-wi if direct else wi) * f
     return (acc * half).sum(1)
+
+
+def _node_sum_nograd(a1, s1, a2, s2, half, nodes, direct: bool) -> Tensor:
+    """Node loop without a graph: six preallocated (n, S) buffers, every op ``out=``/in place.
+
+    Why: the loop is ~40 elementwise ops per chunk over (chunk, 17) values; writing into
+    reused buffers avoids one fresh allocation (and its cache misses) per op.
+    """
+    la1, la2, q1, q2, p, f = (torch.empty_like(a1) for _ in range(6))
+    acc = torch.zeros_like(a1)
+    for xi, wi in nodes:
+        # Clamp at -80: no denormals/underflow (slow, and 0 * log 0); e^-80 terms are negligible.
+        torch.add(a1, s1, alpha=xi, out=la1).clamp_min_(-80.0)
+        torch.add(a2, s2, alpha=xi, out=la2).clamp_min_(-80.0)
+        torch.exp(la1, out=q1)
+        torch.exp(la2, out=q2)
+        torch.add(q1, q2, out=p)
+        torch.log(p, out=f).mul_(p)
+        if not direct:  # p H(rho) = p log p - q1 log q1 - q2 log q2
+            f.sub_(q1.mul_(la1)).sub_(q2.mul_(la2))
+        acc.add_(f, alpha=-wi if direct else wi)
+    return acc.mul_(half).sum(1)
 
 
 def entropy(
     params: MixtureParams,
     *,
     num: int = 3,
-    chunk: int = 16384,
+    chunk: int = 8192,
     method: str = "auto",
 ) -> Tensor:
     """Differential entropy ``h = -int p(d) log p(d) dd`` of the output distribution (Eq. 7).
@@ -241,8 +264,10 @@ def entropy(
     (b from 1e-4 to 300, modes 0-30 scales apart, pi in [1e-3, 1 - 1e-3]): max error 7e-5 nats
     in float32 and float64 (``num=4``: 3e-6; ``num=2``: 2e-3). Cost: 51 nodes of ~10 elementwise
     ops per overlapping element, ``chunk`` elements at a time (peak extra memory about
-    ``chunk * 17 * 12`` values). A 3840x2160 float32 map with EVERY pixel overlapping takes
-    11-16 s with one thread on a loaded 2-core machine (pixels with separated modes are free).
+    ``chunk * 17 * 12`` values). Without a graph the node loop runs in preallocated buffers:
+    a 960x540 float32 map of :func:`smdnets.bench_common.random_mixture` (87 % of pixels
+    need the quadrature) takes about 0.23 s with one thread (``smdnets bench --only kernels``;
+    pixels with separated modes are free).
     On an oversubscribed machine prefer ``torch.set_num_threads(1)``: intra-op threads thrash.
 
     Args:
