@@ -1,7 +1,8 @@
 """Benchmark runner of ``smdnets bench``: timing and memory helpers, tables, CSV files.
 
-The benchmarks themselves live in :mod:`smdnets.bench_model`, :mod:`smdnets.bench_predict` and
-:mod:`smdnets.bench_data` (one function per benchmark, see :data:`BENCHMARKS`; shared helpers in
+The benchmarks themselves live in :mod:`smdnets.bench_model`, :mod:`smdnets.bench_predict`,
+:mod:`smdnets.bench_data` and :mod:`smdnets.bench_kernels` (one function per benchmark, see
+:data:`BENCHMARKS`; shared helpers in
 :mod:`smdnets.bench_common`). Every benchmark returns a table that is printed and written to
 ``<out_dir>/<name>.csv``; notes (what was measured, how) go to ``<out_dir>/<name>.txt`` and
 the machine description to ``<out_dir>/machine.json``.
@@ -61,6 +62,7 @@ BENCHMARKS = {
     "sampling": "smdnets.bench_data:bench_sampling",
     "data": "smdnets.bench_data:bench_data",
     "e2e": "smdnets.bench_model:bench_e2e",
+    "kernels": "smdnets.bench_kernels:bench_kernels",
 }
 
 _RESULT_TAG = "SMDNETS_BENCH_RESULT "

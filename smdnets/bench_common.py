@@ -32,6 +32,8 @@ DISPLAY = {
     "data": ["what", "format", "profile", "median_s", "pairs_per_s", "step_s", "data_over_step"],
     "e2e": ["backbone", "profile", "via", "it_per_s", "s_per_it", "infer_ms_x1", "infer_ms_x4",
             "infer_ms_original"],
+    "kernels": ["name", "variant", "size", "seconds", "ratio_vs_official", "ratio_vs_previous",
+                "target", "target_met", "max_abs_diff_vs_previous", "check"],
 }  # fmt: skip
 
 _PAPER_HIDDEN = (1024, 512, 256, 128)

@@ -31,7 +31,7 @@ def test_head_benchmark_writes_csv_with_expected_columns(tmp_path):
 def test_unknown_benchmark_name_lists_valid_ones(tmp_path):
     with pytest.raises(ValueError, match="valid names"):
         run_benchmarks(quick=True, only=["nope"], out_dir=tmp_path)
-    assert set(BENCHMARKS) == {"head", "predict", "train_gt", "sampling", "data", "e2e"}
+    assert set(BENCHMARKS) == {"head", "predict", "train_gt", "sampling", "data", "e2e", "kernels"}
 
 
 def test_timing_helpers_count_calls():
@@ -55,3 +55,19 @@ def test_conv_reference_matches_head():
     x = torch.randn(2, 11, 7)
     ref = ConvCatReference(head)(x.transpose(1, 2)).transpose(1, 2)
     torch.testing.assert_close(ref, head.raw(x), atol=1e-6, rtol=1e-6)
+
+
+def test_kernels_benchmark_rows_columns_and_agreement(tmp_path):
+    run_benchmarks(quick=True, only=["kernels"], out_dir=tmp_path, smoke=True, verbose=False)
+    df = pd.read_csv(tmp_path / "kernels.csv")
+    expected = {"name", "variant", "seconds", "ratio_vs_official", "ratio_vs_previous", "target",
+                "target_met", "max_abs_diff_vs_previous", "check"}  # fmt: skip
+    assert expected <= set(df.columns)
+    assert len(df) == 15  # 5 kernels x (official, previous, new)
+    assert set(df["variant"]) == {"official", "previous", "new"}
+    new = df[df["variant"] == "new"]
+    assert new["target"].notna().all() and (df["seconds"] > 0).all()
+    # values, not timings: the rewrite agrees with the previous code, the entropy stays accurate
+    assert (new["max_abs_diff_vs_previous"].fillna(0) < 1e-4).all()
+    ent = df[df["name"].str.startswith("entropy")].set_index("variant")["max_err_vs_fine_nats"]
+    assert ent["new"] <= 1e-4 and ent["official"] > ent["new"]
