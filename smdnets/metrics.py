@@ -43,8 +43,8 @@ _REDUCTIONS = ("mean", "none", "sum")
 #   as accurate as the previous mean over the gathered values (same result to ~1 ulp).
 
 
-def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
-    """Common checks: same shape, (H, W) or (B, H, W), float dtype; returns (pred, gt, valid)."""
+def _prepare_inputs(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Checks (same shape, (H, W) or (B, H, W)) and float dtype; returns (pred, gt, mask)."""
     pred, gt = _tensor(pred, "pred"), _tensor(gt, "gt")
     if pred.shape != gt.shape:
         raise ValueError(
@@ -59,8 +59,6 @@ def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
         dtype = torch.float32
     pred = pred.to(device=gt.device, dtype=dtype)
     gt = gt.to(dtype=dtype)
-    g = _cpu_view(gt)
-    valid = torch.isfinite(gt) if g is None else torch.from_numpy(np.isfinite(g))
     if valid_mask is not None:
         valid_mask = _tensor(valid_mask, "valid_mask").to(gt.device)
         if valid_mask.shape != gt.shape:
@@ -68,8 +66,62 @@ def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
                 f"valid_mask must have the shape of gt {tuple(gt.shape)}, got "
                 f"{tuple(valid_mask.shape)}"
             )
-        valid &= valid_mask.bool()
+        valid_mask = valid_mask.bool()
+    return pred, gt, valid_mask
+
+
+def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_prepare_inputs`, then validity = finite GT & ``valid_mask``: (pred, gt, valid)."""
+    pred, gt, valid_mask = _prepare_inputs(pred, gt, valid_mask)
+    g = _cpu_view(gt)
+    valid = torch.isfinite(gt) if g is None else torch.from_numpy(np.isfinite(g))
+    if valid_mask is not None:
+        valid &= valid_mask
     return pred, gt, valid
+
+
+_BLOCK = 1 << 16  # pixels per block of the fused CPU pass: its temporaries stay in cache
+
+
+def _fused_stats(pred: Tensor, gt: Tensor, valid_mask, thresholds=(), want_sum: bool = True):
+    """One blocked pass on CPU: ``(n_valid, sum |pred - gt| over valid, [count > t])``.
+
+    Why: op-by-op, a 8.3 Mpx map streams through memory ~8 times (isfinite, subtract, abs,
+    compare, and, count ...); in blocks of 2^16 pixels the temporaries stay in cache and
+    pred, gt (and the mask) are read once. Block sums are accumulated in float64, so the mean
+    is the float32 rounding of a sum at least as accurate as the previous float32 one.
+
+    Returns:
+        None when the fast path does not apply (non-CPU, autograd, other dtype).
+    """
+    p, g = _cpu_view(pred), _cpu_view(gt)
+    v = None if valid_mask is None else _cpu_view(valid_mask)
+    if p is None or g is None or (valid_mask is not None and v is None):
+        return None
+    pf, gf = p.reshape(-1), g.reshape(-1)
+    vf = None if v is None else v.reshape(-1)
+    n = pf.size
+    m = max(1, min(_BLOCK, n))
+    err, ok, tmp = np.empty(m, pf.dtype), np.empty(m, bool), np.empty(m, bool)
+    n_valid, total, counts = 0, 0.0, [0] * len(thresholds)
+    with np.errstate(invalid="ignore", over="ignore"):
+        for s in range(0, n, m):
+            k = min(n, s + m) - s
+            e, o, t = err[:k], ok[:k], tmp[:k]
+            np.isfinite(gf[s : s + k], out=o)
+            if vf is not None:
+                o &= vf[s : s + k]
+            np.subtract(pf[s : s + k], gf[s : s + k], out=e)
+            np.abs(e, out=e)
+            n_valid += int(np.count_nonzero(o))
+            if want_sum:
+                np.copyto(e, 0, where=np.logical_not(o, out=t))
+                total += float(e.sum(dtype=np.float64))
+            for i, thr in enumerate(thresholds):  # NaN errors are never above
+                np.greater(e, thr, out=t)
+                t &= o
+                counts[i] += int(np.count_nonzero(t))
+    return n_valid, total, counts
 
 
 def _reduce(values: Tensor, reduction: str) -> Tensor:
@@ -161,6 +213,14 @@ def epe(pred, gt, valid_mask=None, reduction: str = "mean") -> Tensor:
         ``pred`` when it requires grad (torch path).
     """
     _check_reduction(reduction)
+    if reduction != "none":
+        pred, gt, mask = _prepare_inputs(pred, gt, valid_mask)
+        stats = _fused_stats(pred, gt, mask)
+        if stats is not None:
+            n_valid, total, _ = stats
+            if reduction == "sum":
+                return torch.tensor(total, dtype=gt.dtype)
+            return torch.tensor(total / n_valid if n_valid else math.nan, dtype=gt.dtype)
     pred, gt, valid = _prepare(pred, gt, valid_mask)
     err = _abs_error(pred, gt)
     if reduction == "none":
@@ -185,6 +245,14 @@ def bad(pred, gt, threshold: float, valid_mask=None, reduction: str = "mean") ->
         0-dim tensor (percent, or int64 count for "sum"), or 1D bool for "none".
     """
     _check_reduction(reduction)
+    if reduction != "none":
+        pred, gt, mask = _prepare_inputs(pred, gt, valid_mask)
+        stats = _fused_stats(pred, gt, mask, (threshold,), want_sum=False)
+        if stats is not None:
+            n_valid, _, (count,) = stats
+            if reduction == "sum":
+                return torch.tensor(count)
+            return _percent(count, n_valid, gt)
     pred, gt, valid = _prepare(pred, gt, valid_mask)
     err = _abs_error(pred, gt)
     if reduction == "none":
