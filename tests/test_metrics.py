@@ -250,3 +250,30 @@ def test_epe_and_see_stay_differentiable():
     pred.grad = None
     soft_edge_error(pred, GT).backward()
     assert pred.grad is not None and pred.grad.abs().sum() > 0
+
+
+def test_fused_blocks_boundaries_views_and_empty(monkeypatch):
+    import smdnets.metrics as metrics
+
+    pred, gt, valid = _random_case((2, 23, 31), 7)
+    v = _ref_valid(gt, valid)
+    err = np.abs(pred[v].astype(np.float64) - gt[v])
+    for block in (1, 7, 64, 1 << 16):  # blocks that split rows, images and the NaN pixels
+        monkeypatch.setattr(metrics, "_BLOCK", block)
+        assert math.isnan(epe(pred, gt, valid).item())  # NaN predictions propagate
+        ok = ~np.isnan(pred)
+        e2 = np.abs(pred[v & ok].astype(np.float64) - gt[v & ok])
+        assert epe(pred, gt, valid & ok).item() == pytest.approx(e2.mean(), rel=1e-6)
+        assert epe(pred, gt, valid & ok, reduction="sum").item() == pytest.approx(e2.sum(), 1e-6)
+        for t in (0.5, 2.0):
+            assert bad(pred, gt, t, valid, reduction="sum").item() == int((err > t).sum())
+            assert bad(pred, gt, t, valid).item() == pytest.approx(100 * (err > t).mean(), 1e-6)
+    # non-contiguous views (transposed) give the same numbers as contiguous copies
+    pt, gtt, vt = (torch.from_numpy(a[0]).t() for a in (pred, gt, valid & ~np.isnan(pred)))
+    assert epe(pt, gtt, vt).item() == epe(pt.contiguous(), gtt.contiguous(), vt.contiguous()).item()
+    assert bad(pt, gtt, 1.0, vt).item() == bad(pt.contiguous(), gtt.contiguous(), 1.0, vt).item()
+    empty = torch.zeros(0, 4)
+    assert math.isnan(epe(empty, empty).item()) and epe(empty, empty, reduction="sum") == 0
+    assert (
+        math.isnan(bad(empty, empty, 1.0).item()) and bad(empty, empty, 1.0, reduction="sum") == 0
+    )

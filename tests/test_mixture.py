@@ -247,3 +247,26 @@ def test_entropy_gradient_and_errors():
         entropy(p, num=0)
     with pytest.raises(ValueError, match="valid methods"):
         entropy(p, method="simpson")
+
+
+def test_entropy_equals_previous_implementation_both_paths():
+    """The buffer-reusing no-graph loop and the numpy row sort leave the values unchanged."""
+    from smdnets import bench_reference as ref
+
+    g = torch.Generator().manual_seed(3)
+    n = 5000
+    b1 = torch.exp(torch.empty(n).uniform_(-5, 4, generator=g))
+    b2 = torch.exp(torch.empty(n).uniform_(-5, 4, generator=g))
+    mu1 = torch.rand(n, generator=g) * 200
+    mu2 = mu1 + torch.randn(n, generator=g) * 3 * torch.maximum(b1, b2)
+    pi = torch.rand(n, generator=g) * 0.998 + 0.001
+    for dtype in DTYPES:
+        p = MixtureParams(*(t.to(dtype) for t in (mu1, b1, mu2, b2, pi)))
+        with torch.no_grad():
+            new, old = entropy(p, chunk=999), ref.entropy(p, chunk=999)
+        torch.testing.assert_close(new, old, rtol=0, atol=1e-6 if dtype == torch.float32 else 1e-12)
+    leaves = [t[:50].double().requires_grad_() for t in (mu1, b1, mu2, b2, pi)]
+    h = entropy(MixtureParams(*leaves))  # graph path
+    torch.testing.assert_close(h.detach(), ref.entropy(MixtureParams(*leaves)).detach())
+    h.sum().backward()
+    assert all(t.grad is not None and torch.isfinite(t.grad).all() for t in leaves)
