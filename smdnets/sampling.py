@@ -275,12 +275,12 @@ def _window_or(x: Tensor, rho: int, lo: int, dim: int) -> Tensor:
 def _draw(region: Tensor, n: int, generator, replacement: bool, count: int | None = None) -> Tensor:
     """Draw ``n`` flat pixel indices uniformly from the True pixels of ``region`` (H, W).
 
-    With replacement and a known ``count`` of True pixels covering >= 1/8 of the map, the draw
+    With replacement and a known ``count`` of True pixels covering >= 1/32 of the map, the draw
     is by rejection (uniform pixels of the whole map, kept where ``region`` is True): exactly
     uniform and independent like the index list below, without the ``nonzero`` pass that
     materialises every region pixel (the slowest step of DDA for the dense off-band region).
     """
-    if replacement and count is not None and 8 * count >= region.numel() and count > 0:
+    if replacement and count is not None and 32 * count >= region.numel() and count > 0:
         return _draw_rejection(region, n, generator, count)
     flat = region.reshape(-1).nonzero().squeeze(1)
     count = flat.numel()
@@ -300,6 +300,7 @@ def _draw(region: Tensor, n: int, generator, replacement: bool, count: int | Non
 def _draw_rejection(region: Tensor, n: int, generator, count: int) -> Tensor:
     """``n`` uniform draws (with replacement) from the True pixels of ``region`` by rejection."""
     flat = region.reshape(-1)
+    flat_np = _cpu_view(flat)
     total = flat.numel()
     gen_device = generator.device if generator is not None else region.device
     picks, got = [], 0
@@ -308,7 +309,11 @@ def _draw_rejection(region: Tensor, n: int, generator, count: int) -> Tensor:
         k = int((n - got) * total / count * 1.1) + 64
         cand = torch.randint(total, (k,), generator=generator, device=gen_device)
         cand = cand.to(region.device)
-        cand = cand[flat[cand]]
+        if flat_np is not None:  # numpy's fancy indexing is ~3x torch's for these sizes
+            c = cand.numpy()
+            cand = torch.from_numpy(c[flat_np[c]])
+        else:
+            cand = cand[flat[cand]]
         picks.append(cand)
         got += cand.numel()
     return torch.cat(picks)[:n]
@@ -393,7 +398,7 @@ def dda_points(
     if int(rho) != rho or rho < 0:
         raise ValueError(f"rho must be a non-negative integer (kernel size in px), got {rho}")
     ok = _valid_map(disp, valid)
-    c_ok = int(torch.count_nonzero(ok))
+    c_ok = _count(ok)
     if c_ok == 0:
         raise ValueError("disp has no valid pixel (all masked, NaN or inf): nothing to sample")
     a = _cpu_view(disp if disp.is_floating_point() else disp.float())
@@ -407,7 +412,7 @@ def dda_points(
     band &= ok
     rest = ok & ~band
     # counts decide the split and the draw method (one cheap pass each, no index lists)
-    c_band = int(torch.count_nonzero(band))
+    c_band = _count(band)
     c_rest = c_ok - c_band  # band is a subset of ok
     n = int(n)
     n_band = n // 2
@@ -458,6 +463,12 @@ def lookup_nearest(disp, coords) -> Tensor:
             f"for disp {tuple(disp.shape)}"
         )
     return disp.reshape(disp.shape[0], -1).gather(1, row * w + col)
+
+
+def _count(mask: Tensor) -> int:
+    """Number of True entries (numpy's count on CPU: ~4x torch's at one thread)."""
+    m = _cpu_view(mask)
+    return int(np.count_nonzero(m)) if m is not None else int(torch.count_nonzero(mask))
 
 
 def _check_n(n) -> None:
