@@ -96,6 +96,11 @@ def boundary_mask(disp, threshold: float = 1.0, valid=None) -> Tensor:
 
     Returns:
         bool tensor (..., H, W), True on both sides of each jump.
+
+    Non-finite values need no separate test (see :func:`_jumps`); the one difference to a
+    finiteness test is that two finite values whose difference overflows the dtype (beyond
+    1.7e38 in float32) are not a jump. CPU maps are processed in cache-sized row blocks of
+    numpy views (no copy).
     """
     disp = _as_tensor(disp, "disp")
     if disp.dim() < 2:
@@ -204,6 +209,9 @@ def dilate(mask, rho: int) -> Tensor:
     boundary). For odd ``rho`` the kernel is centred; for even ``rho`` it follows OpenCV's
     default anchor ``rho // 2``: output pixel ``i`` is the max over input ``i - rho//2`` to
     ``i + rho - 1 - rho//2`` (e.g. offsets -5..4 for rho = 10), in both axes.
+
+    On CPU this is ``cv2.dilate`` (zero border; it uses OpenCV's own thread pool, see
+    ``cv2.setNumThreads``), elsewhere a log-doubling of shifted ORs with the same result.
 
     Args:
         mask: (..., H, W) bool mask.
@@ -378,6 +386,9 @@ def dda_points(
     that band and ``n - n // 2`` from the remaining valid pixels, each a pixel chosen uniformly
     (with replacement) plus a uniform sub-pixel offset. When one region is empty (no boundary,
     or the band covers every valid pixel) all ``n`` points come from the other region.
+    A region covering >= 1/32 of the map is drawn by rejection (uniform map pixels kept inside
+    the region), which is exactly uniform too but consumes the generator differently from the
+    index-list draw of earlier versions: a seed reproduces this version's points, not theirs.
 
     Args:
         disp: (H, W) GT disparity (tensor or numpy), units of ``threshold`` (paper: 1 px).
