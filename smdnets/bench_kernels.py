@@ -194,15 +194,24 @@ def _bench_entropy(ctx, repeats):
     fields = [t.numpy() for t in (params.mu1, params.b1, params.mu2, params.b2, params.pi)]
     norm = [f / _MAXDISP for f in fields[:4]] + [fields[4]]
 
-    def official():  # normalised units as the official network outputs them; + log(maxdisp)
-        return ref.official_entropy(*norm) + math.log(_MAXDISP)
-
+    # The official pass over the whole map takes ~30 s: it is split into row blocks that are
+    # interleaved with full previous/new runs (block i, previous, new, block i+1, ...), so
+    # load bursts hit all three alike; the official time is the SUM of its blocks (one full
+    # map, nothing extrapolated), the others are medians over the rounds.
+    blocks = np.array_split(np.arange(h), max(1, min(h, repeats)))
+    h_off = np.empty((h, w), np.float64)
+    times = {"official": [0.0], "previous": [], "new": []}
     with torch.no_grad():
-        times = interleave({"previous": lambda: ref.entropy(params),
-                            "new": lambda: entropy(params)}, repeats)  # fmt: skip
-        start = time.perf_counter()
-        h_off = official()  # ~20 s at 960x540: timed once, right after the others
-        times = {"official": [time.perf_counter() - start], **times}
+        ref.entropy(params), entropy(params)  # warm-up
+        for rows in blocks:
+            sl = slice(int(rows[0]), int(rows[-1]) + 1)
+            start = time.perf_counter()  # normalised units as the official network outputs
+            h_off[sl] = ref.official_entropy(*(f[sl] for f in norm)) + math.log(_MAXDISP)
+            times["official"][0] += time.perf_counter() - start
+            for name, fn in (("previous", ref.entropy), ("new", entropy)):
+                start = time.perf_counter()
+                fn(params)
+                times[name].append(time.perf_counter() - start)
         h_new, h_prev = entropy(params).numpy(), ref.entropy(params).numpy()
     m = ctx.pick(200, 40, 5)
     pick = np.random.default_rng(5).choice(h * w, m, replace=False)
@@ -212,6 +221,7 @@ def _bench_entropy(ctx, repeats):
            for k, v in (("official", h_off), ("previous", h_prev), ("new", h_new))}  # fmt: skip
     checks = {k: {"max_err_vs_fine_nats": e, "check": f"max error {e:.1e} nats on {m} px"}
               for k, e in err.items()}  # fmt: skip
+    checks["official"]["check"] += f" (time: sum of {len(blocks)} interleaved row blocks)"
     checks["new"]["max_abs_diff_vs_previous"] = float(np.abs(h_new - h_prev).max())
     checks["new"]["check"] += " (target <= 1e-4)"
     rows = _rows("entropy (bimodal)", f"{w}x{h}", times, "ratio >= 60", checks)
@@ -233,7 +243,7 @@ def bench_kernels(ctx):
         rows = []
         for part in (_bench_epe_bad, _bench_paper_metrics, _bench_see, _bench_dda):
             rows += part(ctx, repeats)
-        rows += _bench_entropy(ctx, ctx.pick(3, 2, 1))
+        rows += _bench_entropy(ctx, ctx.pick(8, 4, 1))
     finally:
         cv2.setNumThreads(cv_threads)
     load1 = os.getloadavg()
@@ -248,8 +258,10 @@ def bench_kernels(ctx):
         "official EPE/bad includes building its validity mask from the GT range (as its "
         "validation loop does before eval_disp); new/previous compute validity inside each "
         "call (isfinite(GT) & valid_mask).",
-        "entropy: official timed once right after the interleaved previous/new runs; errors vs "
-        "a float64 trapezoid with >= 400 nodes per scale on sampled pixels.",
+        "entropy: the official pass is split into row blocks interleaved with full previous/new "
+        "runs; official seconds = sum of its blocks (the whole map once), previous/new = "
+        "medians over the rounds; errors vs a float64 trapezoid with >= 400 nodes per scale on "
+        "sampled pixels.",
     ]
     if ctx.quick:
         notes.append("quick mode: metrics at 1920x1080, entropy at 240x135 (not the full sizes).")

@@ -277,3 +277,44 @@ def test_fused_blocks_boundaries_views_and_empty(monkeypatch):
     assert (
         math.isnan(bad(empty, empty, 1.0).item()) and bad(empty, empty, 1.0, reduction="sum") == 0
     )
+
+
+def test_torch_code_path_matches_numpy_path(monkeypatch):
+    """CUDA tensors take the torch code path: run it on CPU by disabling the numpy views."""
+    import smdnets.metrics as metrics
+    import smdnets.sampling as sampling
+
+    pred, gt, valid = _random_case((29, 43), 11)
+    p, g, v = (torch.from_numpy(a) for a in (pred, gt, valid))
+    edges = torch.from_numpy(np.random.default_rng(2).random(gt.shape) > 0.8)
+    fast = {
+        "row": paper_metrics(p, g, v, d1=True),
+        "row_e": paper_metrics(p, g, v, edges),
+        "epe": [epe(p, g, v, reduction=r) for r in ("mean", "sum", "none")],
+        "bad": [bad(p, g, 1.0, v, reduction=r) for r in ("mean", "sum", "none")],
+        "d1": d1_kitti(p, g, v),
+        "see": [
+            soft_edge_error(p, g, k, v, reduction="none", require_valid_center=c)
+            for k in (3, 5)
+            for c in (True, False)
+        ],  # fmt: skip
+        "mask": boundary_mask(g, 1.0, v),
+        "dda": sampling.dda_points(g, 500, valid=v, generator=torch.Generator().manual_seed(0)),
+    }
+    monkeypatch.setattr(sampling, "_cpu_view", lambda t: None)
+    monkeypatch.setattr(metrics, "_cpu_view", lambda t: None)
+    assert paper_metrics(p, g, v, d1=True) == pytest.approx(fast["row"], rel=1e-6, nan_ok=True)
+    assert paper_metrics(p, g, v, edges) == pytest.approx(fast["row_e"], rel=1e-6, nan_ok=True)
+    for a, b in zip([epe(p, g, v, reduction=r) for r in ("mean", "sum", "none")], fast["epe"]):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=0, equal_nan=True)
+    for a, b in zip([bad(p, g, 1.0, v, reduction=r) for r in ("mean", "sum", "none")], fast["bad"]):
+        assert torch.equal(a.cpu(), b)
+    assert torch.equal(d1_kitti(p, g, v), fast["d1"])
+    see = [soft_edge_error(p, g, k, v, reduction="none", require_valid_center=c)
+           for k in (3, 5) for c in (True, False)]  # fmt: skip
+    for a, b in zip(see, fast["see"]):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)
+    assert torch.equal(boundary_mask(g, 1.0, v), fast["mask"])
+    c, val = sampling.dda_points(g, 500, valid=v, generator=torch.Generator().manual_seed(0))
+    ok = v & torch.isfinite(g)
+    assert ok[c[:, 1].long(), c[:, 0].long()].all() and torch.isfinite(val).all()
