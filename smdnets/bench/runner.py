@@ -1,8 +1,9 @@
 """Benchmark runner of ``smdnets bench``: timing and memory helpers, tables, CSV files.
 
-The benchmarks themselves live in :mod:`smdnets.bench.model`, :mod:`smdnets.bench.predict` and
-:mod:`smdnets.bench.data` (one function per benchmark, see :data:`BENCHMARKS`; shared helpers in
-:mod:`smdnets.bench.common`). Every benchmark returns a table that is printed and written to
+The benchmarks themselves live in :mod:`smdnets.bench.model`, :mod:`smdnets.bench.predict`,
+:mod:`smdnets.bench.data`, :mod:`smdnets.bench.kernels` and :mod:`smdnets.bench.backbones` (one
+function per benchmark, see :data:`BENCHMARKS`; shared helpers in :mod:`smdnets.bench.common`).
+Every benchmark returns a table that is printed and written to
 ``<out_dir>/<name>.csv``; notes (what was measured, how) go to ``<out_dir>/<name>.txt`` and
 the machine description to ``<out_dir>/machine.json``.
 
@@ -68,6 +69,7 @@ BENCHMARKS = {
     "data": "smdnets.bench.data:bench_data",
     "e2e": "smdnets.bench.model:bench_e2e",
     "backbones": "smdnets.bench.backbones:bench_backbones",
+    "kernels": "smdnets.bench.kernels:bench_kernels",
 }
 
 
