@@ -163,6 +163,40 @@ class Run:
         model, _ = load_model_from_checkpoint(self.checkpoint, device, config=self.config)
         return model
 
+    def evaluation_key(
+        self,
+        split: str | None = None,
+        postprocess: str | None = None,
+        resolution: str = "gt",
+        dataset: str | None = None,
+        dataset_kw: dict | None = None,
+    ) -> str:
+        """The key of one evaluation in ``metrics.json`` / ``per_image.csv`` (same arguments as
+        :meth:`evaluate`)."""
+        split, postprocess = self._eval_defaults(split, postprocess, dataset)
+        source = split
+        if dataset is not None:
+            # options such as input_scale change the numbers: they are part of the cache key
+            options = json.dumps(dataset_kw or {}, sort_keys=True, default=str)
+            source = f"{dataset}:{split}:{hashlib.sha256(options.encode()).hexdigest()[:8]}"
+        return eval_key(source, postprocess, resolution)
+
+    def _eval_defaults(self, split, postprocess, dataset) -> tuple[str | None, str]:
+        """(split, postprocess) with the config's defaults filled in."""
+        cfg = self.config
+        if dataset is None:
+            split = split or cfg.eval.split or cfg.data.test_split
+        return split, postprocess or cfg.eval.postprocess
+
+    def per_image_rows(self, key: str) -> pd.DataFrame:
+        """The per-image rows of evaluation ``key``, sorted by pair name (pairs line up across
+        runs evaluated on the same test set)."""
+        rows = self.per_image
+        if not len(rows):
+            return rows
+        rows = rows[rows["eval"] == key]
+        return rows.sort_values("name", kind="stable").reset_index(drop=True)
+
     def evaluate(
         self,
         *,
@@ -193,15 +227,8 @@ class Run:
         from smdnets.metrics import aggregate
 
         cfg = self.config
-        if dataset is None:
-            split = split or cfg.eval.split or cfg.data.test_split
-        postprocess = postprocess or cfg.eval.postprocess
-        source = split
-        if dataset is not None:
-            # options such as input_scale change the numbers: they are part of the cache key
-            options = json.dumps(dataset_kw or {}, sort_keys=True, default=str)
-            source = f"{dataset}:{split}:{hashlib.sha256(options.encode()).hexdigest()[:8]}"
-        key = eval_key(source, postprocess, resolution)
+        split, postprocess = self._eval_defaults(split, postprocess, dataset)
+        key = self.evaluation_key(split, postprocess, resolution, dataset, dataset_kw)
         if not force and key in self.metrics:
             return self.metrics[key]
         with locked(self.dir):
