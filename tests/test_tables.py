@@ -107,3 +107,22 @@ def test_fig6_maps_and_figure(tmp_path):
     assert q.runs["original"] == q.runs["+BF"] == q.runs["+SM"]  # post-processing, one run
     fig = qualitative.plot_fig6(q)
     assert len(fig.axes) >= 4 * 6
+
+
+def test_table2_rhos_are_set_in_one_place(monkeypatch):
+    """Changing Table 2's rho values is one edit: presets, rows and claim checks follow."""
+    from smdnets.engine import presets
+    from smdnets.paper import report
+    from smdnets.paper import tables as tables_mod
+
+    assert [r.variant for r in tables_mod.rows("table2")][1:] == [
+        f"dda rho={r}" for r in presets.TABLE2_RHOS
+    ]
+    assert all(f"psm-bimodal-dda{r}" in presets.PRESETS for r in presets.TABLE2_RHOS)
+    # with another set of rhos the checks follow (here: rho 5 added, its row absent -> missing)
+    claims = report.claims_table2(report.paper_rows("table2"), rhos=(0, 5, 10, 20))
+    labels = [c.label for c in claims[1].checks]
+    assert "SEE3_avg rho10 vs dda rho=5" in labels and len(labels) == 2 * 4
+    assert claims[1].verdict == "missing" and claims[0].verdict == "held"
+    monkeypatch.setattr(presets, "TABLE2_RHOS", (0, 10))
+    assert len(report.claims_table2(report.paper_rows("table2"))[1].checks) == 2 * 2

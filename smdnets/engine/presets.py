@@ -100,6 +100,11 @@ def baseline_row(backbone: str, method: str, postprocess: str = "none"):
             "eval.postprocess": postprocess}
 
 
+#: Table 2's DDA band widths (px), the one place they are set: its presets
+#: (``psm-bimodal-dda<rho>``), its rows (:data:`smdnets.paper.tables.TABLE_ROWS`) and the checks
+#: of its claims (:func:`smdnets.paper.report.claims_table2`) all follow from it.
+TABLE2_RHOS = (0, 10, 20)
+
 #: Preset table: name -> the keys in which the paper row differs from the profile defaults.
 #: BF / SM rows differ from ``*-original`` only in ``eval`` (same ``config_hash(scope="train")``).
 PRESETS: dict[str, dict[str, Any]] = {
@@ -108,8 +113,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     **{f"psm-{o}-random": smd_row("psm", o, "random") for o in _OUTPUTS},
     **{f"unet-mono-{o}-random": smd_row("unet", o, "random", "monocular") for o in _OUTPUTS},
     **{f"hsm-active-{o}-random": smd_row("hsm", o, "random", "active") for o in _OUTPUTS},
-    # Table 2: DDA with rho = 0, 10, 20 (psm-bimodal-random is the "Random" row).
-    **{f"psm-bimodal-dda{r}": smd_row("psm", "bimodal", f"dda{r}") for r in (0, 10, 20)},
+    # Table 2: DDA with each rho of TABLE2_RHOS (psm-bimodal-random is the "Random" row).
+    **{f"psm-bimodal-dda{r}": smd_row("psm", "bimodal", f"dda{r}") for r in TABLE2_RHOS},
     # Table 3: supervision with the GT at input resolution (vs psm-bimodal-dda10 at 4x).
     "psm-bimodal-dda10-lowres-gt": smd_row("psm", "bimodal", "dda10",
                                            **{"data.gt_resolution": "low"}),

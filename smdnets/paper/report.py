@@ -222,38 +222,56 @@ def claims_table1(df: pd.DataFrame, *, epe_tolerance: float = 0.15) -> list[Clai
     ]
 
 
-def claims_table2(df: pd.DataFrame) -> list[Claim]:
-    """Table 2: DDA beats random on SEE; rho = 10 is best; rho = 0 has a higher EPE than 10."""
+def claims_table2(df: pd.DataFrame, *, rhos=None, best_rho: int = 10) -> list[Claim]:
+    """Table 2: DDA beats random on SEE; rho = 10 is best; rho = 0 has a higher EPE than 10.
+
+    Args:
+        df: long frame with the ``random`` and ``dda rho=<r>`` rows.
+        rhos: the DDA rows' band widths; default :data:`smdnets.engine.presets.TABLE2_RHOS`,
+            the one place they are set (presets, rows and these checks follow from it).
+        best_rho: the paper's best setting.
+    """
+    from smdnets.engine.presets import TABLE2_RHOS
+
     df = df[df["table"] == TABLES["table2"]] if "table" in df else df
-    v = {name: name for name in ("random", "dda rho=0", "dda rho=10", "dda rho=20")}
+    rhos = sorted(TABLE2_RHOS if rhos is None else rhos)
+    best, lowest = f"dda rho={best_rho}", f"dda rho={min(rhos)}"
+    others = ["random", *(f"dda rho={r}" for r in rhos if r != best_rho)]
     beats = [
         _less(
-            _value(df, "SEE3_avg", variant=v["dda rho=10"]),
+            _value(df, "SEE3_avg", variant=best),
             _value(df, "SEE3_avg", variant="random"),
-            "SEE3 DDA10 vs random",
+            f"SEE3 DDA{best_rho} vs random",
         )
     ]
-    best = []
-    for k in ("SEE3_avg", "SEE5_avg"):
-        for other in ("random", "dda rho=0", "dda rho=20"):
-            best.append(
-                _less(
-                    _value(df, k, variant="dda rho=10"),
-                    _value(df, k, variant=other),
-                    f"{k} rho10 vs {other}",
-                )
-            )
+    lowest_see = [
+        _less(
+            _value(df, k, variant=best),
+            _value(df, k, variant=other),
+            f"{k} rho{best_rho} vs {other}",
+        )
+        for k in ("SEE3_avg", "SEE5_avg")
+        for other in others
+    ]
     rho0 = [
         _less(
-            _value(df, "EPE_avg", variant="dda rho=10"),
-            _value(df, "EPE_avg", variant="dda rho=0"),
-            "EPE rho10 vs rho0",
+            _value(df, "EPE_avg", variant=best),
+            _value(df, "EPE_avg", variant=lowest),
+            f"EPE rho{best_rho} vs rho{lowest.split('=')[1]}",
         )
     ]
     return [
         _claim("table2.dda", "DDA sampling beats random sampling on SEE.", beats),
-        _claim("table2.rho10", "rho = 10 gives the lowest SEE of all sampling settings.", best),
-        _claim("table2.rho0_epe", "rho = 0 has a higher EPE than rho = 10.", rho0),
+        _claim(
+            "table2.rho10",
+            f"rho = {best_rho} gives the lowest SEE of all sampling settings.",
+            lowest_see,
+        ),
+        _claim(
+            "table2.rho0_epe",
+            f"rho = {lowest.split('=')[1]} has a higher EPE than rho = {best_rho}.",
+            rho0,
+        ),
     ]
 
 

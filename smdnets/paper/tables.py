@@ -21,6 +21,7 @@ import pandas as pd
 
 from smdnets.engine import experiments
 from smdnets.engine.config import config_hash
+from smdnets.engine.presets import TABLE2_RHOS
 from smdnets.paper.report import TABLES
 
 METRICS = ["SEE3_avg", "SEE3_s1", "SEE3_s2", "SEE5_avg", "SEE5_s1", "SEE5_s2", "EPE_avg", "EPE_s3"]
@@ -59,7 +60,7 @@ TABLE_ROWS: dict[str, list[Row]] = {
     ],
     "table2": [
         Row(_IN, "binocular", "psm", "random", "psm-bimodal-random"),
-        *[Row(_IN, "binocular", "psm", f"dda rho={r}", f"psm-bimodal-dda{r}") for r in (0, 10, 20)],
+        *[Row(_IN, "binocular", "psm", f"dda rho={r}", f"psm-bimodal-dda{r}") for r in TABLE2_RHOS],
     ],
     "table3": [
         Row(_IN, "binocular", "psm", f"eval {ev} / train {tr}", preset, resolution=res)
