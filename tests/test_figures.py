@@ -1,6 +1,6 @@
 """Figure helpers: Fig. 3 maps (smdnets.paper.fig3_maps), Fig. 5 scales / zooms / memory
 (fig5_resolution), Figs. 1 and 7 point clouds (fig1_point_clouds), the shared runs
-(figure_runs) and the compatibility module smdnets.paper.figures. Untrained tiny models stand
+(figure_runs). Untrained tiny models stand
 in for trained runs (a checkpoint of their initial weights is written into a temporary run
 directory), so nothing here trains."""
 
@@ -216,17 +216,6 @@ def test_map_statistics_regions(smd):
     assert stats["pixels"].sum() == 64 * 128
     assert ((stats["estimate = mu1"] >= 0) & (stats["estimate = mu1"] <= 1)).all()
     assert np.isfinite(stats.to_numpy(dtype=float)).all()
-
-
-def test_figures_module_re_exports_every_helper_from_its_figure_module():
-    from smdnets.paper import figures
-
-    assert figures.output_maps is fig3_maps.output_maps
-    assert figures.measure_memory is fig5_resolution.measure_memory
-    assert figures.cloud_comparison is fig1_point_clouds.cloud_comparison
-    assert figures.load_runs is figure_runs.load_runs
-    assert all(hasattr(figures, name) for name in figures.__all__)
-    assert len(figures.__all__) == 28
 
 
 def test_memory_rows_in_mib_and_relative_to_scale_one():

@@ -132,3 +132,12 @@ def test_a_planted_violation_is_caught(tmp_path, monkeypatch):
     assert "smdnets.engine.train" in imports_of(fake / "mixture.py")
     with pytest.raises(AssertionError, match="mixture -> smdnets.engine"):
         test_layer_imports_only_what_it_may("core")
+
+
+def test_every_module_is_in_the_api_reference():
+    """book/api.md documents every module of every layer (a new module must be added there)."""
+    text = (PACKAGE.parent / "book" / "api.md").read_text()
+    skip = {"smdnets", "smdnets.resources"}
+    modules = [m for m in sorted(graph()) if m not in skip and not m.endswith("__main__")]
+    missing = [m for m in modules if f"automodule:: {m}\n" not in text]
+    assert not missing, f"add to book/api.md: {missing}"

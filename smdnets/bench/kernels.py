@@ -28,6 +28,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from smdnets.bench import official as off
 from smdnets.bench import reference as ref
 from smdnets.bench.common import _med, piecewise_disparity, random_mixture
 from smdnets.bench.runner import interleave
@@ -85,7 +86,7 @@ def _bench_epe_bad(ctx, repeats):
 
     def official():  # validation(): mask from the GT range, then eval_disp
         mask = np.logical_and(gt0 > 0, gt0 < 1e4)
-        return ref.official_eval_disp(pred, gt0, mask)
+        return off.official_eval_disp(pred, gt0, mask)
 
     def previous():
         return [ref.epe(p, g, v)] + [ref.bad(p, g, t, v) for t in (1.0, 2.0, 3.0)]
@@ -114,8 +115,8 @@ def _bench_paper_metrics(ctx, repeats):
 
     def official():  # one image of validation(): eval_disp + eval_edges for SEE3 and SEE5
         mask = np.logical_and(gt0 > 0, gt0 < 1e4)
-        out = ref.official_eval_disp(pred, gt0, mask)
-        return out, [ref.official_soft_edge_error(pred, gt0, mask, k) for k in (3, 5)]
+        out = off.official_eval_disp(pred, gt0, mask)
+        return out, [off.official_soft_edge_error(pred, gt0, mask, k) for k in (3, 5)]
 
     times = interleave({"official": official,
                         "previous": lambda: ref.paper_metrics(p, g, v),
@@ -138,7 +139,7 @@ def _bench_see(ctx, repeats):
     g, p, v = (torch.from_numpy(a) for a in (gt, pred, valid))
 
     def official():
-        return ref.official_soft_edge_error(pred, gt0, np.logical_and(gt0 > 0, gt0 < 1e4), 3)
+        return off.official_soft_edge_error(pred, gt0, np.logical_and(gt0 > 0, gt0 < 1e4), 3)
 
     times = interleave({"official": official,
                         "previous": lambda: ref.soft_edge_error(p, g, 3, v),
@@ -163,7 +164,7 @@ def _bench_dda(ctx, repeats):
     g = torch.from_numpy(gt)
     gen = torch.Generator().manual_seed(0)
     rng = np.random.default_rng(0)
-    times = interleave({"official": lambda: ref.official_dda(gt, n, 10, rng=rng),
+    times = interleave({"official": lambda: off.official_dda(gt, n, 10, rng=rng),
                         "previous": lambda: ref.dda_points(g, n, rho=10, generator=gen),
                         "new": lambda: dda_points(g, n, rho=10, generator=gen)},
                        repeats)  # fmt: skip
@@ -174,8 +175,8 @@ def _bench_dda(ctx, repeats):
 
     fn = frac(dda_points(g, n, rho=10, generator=gen)[0])
     fp = frac(ref.dda_points(g, n, rho=10, generator=gen)[0])
-    pts = ref.official_dda(gt, n, 10, rng=rng)
-    obands = ref.official_boundaries(gt, 1.0, 10)
+    pts = off.official_dda(gt, n, 10, rng=rng)
+    obands = off.official_boundaries(gt, 1.0, 10)
     fo = float(obands[np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1),
                       np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)].mean())  # fmt: skip
     checks = {"new": {"max_abs_diff_vs_previous": abs(fn - fp),
@@ -206,7 +207,7 @@ def _bench_entropy(ctx, repeats):
         for rows in blocks:
             sl = slice(int(rows[0]), int(rows[-1]) + 1)
             start = time.perf_counter()  # normalised units as the official network outputs
-            h_off[sl] = ref.official_entropy(*(f[sl] for f in norm)) + math.log(_MAXDISP)
+            h_off[sl] = off.official_entropy(*(f[sl] for f in norm)) + math.log(_MAXDISP)
             times["official"][0] += time.perf_counter() - start
             for name, fn in (("previous", ref.entropy), ("new", entropy)):
                 start = time.perf_counter()
@@ -216,7 +217,7 @@ def _bench_entropy(ctx, repeats):
     m = ctx.pick(200, 40, 5)
     pick = np.random.default_rng(5).choice(h * w, m, replace=False)
     flat = [f.reshape(-1)[pick].astype(np.float64) for f in fields]
-    fine = np.array([ref.fine_entropy(*(float(f[i]) for f in flat)) for i in range(m)])
+    fine = np.array([off.fine_entropy(*(float(f[i]) for f in flat)) for i in range(m)])
     err = {k: float(np.abs(v.reshape(-1)[pick] - fine).max())
            for k, v in (("official", h_off), ("previous", h_prev), ("new", h_new))}  # fmt: skip
     checks = {k: {"max_err_vs_fine_nats": e, "check": f"max error {e:.1e} nats on {m} px"}

@@ -4,20 +4,22 @@ The figure notebooks show one test pair of one run; a verdict needs replicates, 
 here collects per-seed, per-pair values over the first ``n_pairs`` test pairs of the runs of
 every seed (the toy of Fig. 2 has no test pairs: one value per seed):
 
-- Fig. 1 / 7 (:func:`fig1_claim`): SMD has fewer flying pixels than the original backbone,
-  binocular (PSMNet) and active (HSMNet), counted on the GT boundary band
-  (:func:`smdnets.pointcloud.flying_pixels` through :func:`smdnets.paper.figures.cloud_comparison`).
+- Fig. 1 / 7 (:func:`fig1_claim`): SMD has fewer flying pixels than the original backbone, binocular
+  (PSMNet) and active (HSMNet), counted on the GT boundary band
+  (:func:`smdnets.pointcloud.flying_pixels` through
+  :func:`smdnets.paper.fig1_point_clouds.cloud_comparison`).
 - Fig. 2 (:func:`fig2_claim`): on the 1D step toy (:mod:`smdnets.paper.toy`) the mixture
   bleeds over a shorter interval than L1 regression.
 - Fig. 3 (:func:`fig3_claim`): the entropy and the separation of the two modes are higher on
-  the GT boundary band than elsewhere (:func:`smdnets.paper.figures.map_statistics`).
+  the GT boundary band than elsewhere (:func:`smdnets.paper.fig3_maps.map_statistics`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from smdnets.paper import figures, toy
+from smdnets.paper import fig1_point_clouds, fig3_maps, toy
+from smdnets.paper.figure_runs import load_runs
 from smdnets.paper.report import Claim, missing_claim
 from smdnets.paper.verdicts import compare
 
@@ -43,14 +45,14 @@ def fig3_samples(*, profile: str, seeds, runs_dir=None, n_pairs: int = 8, band: 
     """{statistic: (band, elsewhere)} arrays ``(n_seeds, n_pairs)`` of the Fig. 3 run."""
     out = {"entropy [nats]": ([], []), "|mu1 - mu2| [px]": ([], [])}
     for seed in seeds:
-        run = figures.load_runs(
-            {"SMD": figures.FIG3_PRESET}, profile=profile, seed=seed, runs_dir=runs_dir
+        run = load_runs(
+            {"SMD": fig3_maps.FIG3_PRESET}, profile=profile, seed=seed, runs_dir=runs_dir
         )["SMD"]
         model = run.load_model()
         rows = {k: ([], []) for k in out}
         for sample in _pairs(run, n_pairs):
-            stats = figures.map_statistics(
-                figures.output_maps(model, sample, chunk=run.config.eval.chunk), sample, band=band
+            stats = fig3_maps.map_statistics(
+                fig3_maps.output_maps(model, sample, chunk=run.config.eval.chunk), sample, band=band
             )
             for k in out:
                 rows[k][0].append(stats.loc["boundary band", k])
@@ -75,14 +77,14 @@ def fig1_samples(
 ) -> dict:
     """{task: (smd, original)} flying-pixel counts ``(n_seeds, n_pairs)`` (Figs. 1 and 7)."""
     out = {}
-    for task, presets in figures.CLOUD_PRESETS.items():
+    for task, presets in fig1_point_clouds.CLOUD_PRESETS.items():
         smd, orig = [], []
         for seed in seeds:
-            runs = figures.load_runs(presets, profile=profile, seed=seed, runs_dir=runs_dir)
+            runs = load_runs(presets, profile=profile, seed=seed, runs_dir=runs_dir)
             models = {label: r.load_model() for label, r in runs.items()}
             counts = {"SMD": [], "original": []}
             for sample in _pairs(runs["SMD"], n_pairs):
-                table, _ = figures.cloud_comparison(
+                table, _ = fig1_point_clouds.cloud_comparison(
                     models, runs, sample, rel_tol=rel_tol, band=band
                 )
                 table = table.set_index("method")

@@ -42,7 +42,7 @@ FIG5_BENCH_CSV = "bench_results/predict.csv"
 def fig5_csv_candidates(*, profile: str, runs_dir=None) -> list[Path]:
     """Where the Fig. 5 peak-memory table may be, first existing wins: the table that
     ``notebooks/fig5_ultra_resolution.ipynb`` writes (``<runs_dir>/fig5_memory_<profile>.csv``,
-    :func:`smdnets.paper.figures.fig5_memory_path`), then :data:`FIG5_BENCH_CSV`."""
+    :func:`smdnets.paper.fig5_resolution.fig5_memory_path`), then :data:`FIG5_BENCH_CSV`."""
     from smdnets.paper.repository import source_root
 
     out = [experiments.runs_root(runs_dir) / f"fig5_memory_{profile}.csv"]
