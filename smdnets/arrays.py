@@ -1,9 +1,10 @@
-"""Tensor-or-array inputs as numpy: the one conversion the plotting and analysis helpers use."""
+"""Tensor-or-array conversions: inputs as tensors (with checks) and as zero-copy numpy views."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
+from torch import Tensor
 
 __all__ = ["to_numpy"]
 
@@ -18,3 +19,61 @@ def to_numpy(a, dtype=None) -> np.ndarray:
         a = a.detach().cpu()
         a = (a.float() if a.dtype == torch.bfloat16 else a).numpy()
     return np.asarray(a, dtype=dtype)
+
+
+def _as_tensor(x, name: str) -> Tensor:
+    """Convert a numpy array (or tensor) to a tensor without copying where possible."""
+    if isinstance(x, Tensor):
+        return x
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(np.array(x, copy=not x.flags.writeable))
+    raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(x).__name__}")
+
+
+#: dtypes whose CPU maps are processed through numpy views (see :func:`_cpu_view`)
+_NUMPY_DTYPES = (torch.float32, torch.float64, torch.bool, torch.uint8)
+
+
+def _cpu_view(t: Tensor) -> np.ndarray | None:
+    """Zero-copy numpy view of a CPU tensor that autograd does not track, else None.
+
+    Why: at one thread, numpy's comparison / ``isfinite`` / masked-reduction loops run 3-9x
+    faster than torch's CPU kernels on the bool-producing ops these maps need (measured by
+    ``smdnets bench --only kernels``), and OpenCV's morphology works on numpy arrays. CUDA
+    tensors, other dtypes and tensors that require grad take the torch path.
+    """
+    if t.device.type != "cpu" or t.dtype not in _NUMPY_DTYPES:
+        return None
+    if t.requires_grad and torch.is_grad_enabled():
+        return None
+    return t.detach().numpy()
+
+
+def _valid_map(disp: Tensor, valid, name: str = "disp") -> Tensor:
+    """Validity = finite GT AND the optional ``valid`` mask (same shape, bool)."""
+    if not disp.is_floating_point():
+        disp = disp.float()
+    if valid is not None:
+        valid = _as_tensor(valid, "valid").to(device=disp.device)
+        if valid.shape != disp.shape:
+            raise ValueError(
+                f"valid must have the same shape as {name}, got {tuple(valid.shape)} "
+                f"and {tuple(disp.shape)}"
+            )
+        valid = valid.bool()
+    a = _cpu_view(disp)
+    v = None if valid is None else _cpu_view(valid)
+    if a is not None and (valid is None or v is not None):
+        ok = np.isfinite(a)
+        if v is not None:
+            ok &= v
+        return torch.from_numpy(ok)
+    ok = torch.isfinite(disp)
+    return ok if valid is None else ok & valid
+
+
+def _check_2d(disp, name: str = "disp") -> Tensor:
+    disp = _as_tensor(disp, name)
+    if disp.dim() != 2:
+        raise ValueError(f"{name} must be a single (H, W) map, got shape {tuple(disp.shape)}")
+    return disp

@@ -253,13 +253,13 @@ def test_epe_and_see_stay_differentiable():
 
 
 def test_fused_blocks_boundaries_views_and_empty(monkeypatch):
-    import smdnets.metrics as metrics
+    import smdnets.masked as masked
 
     pred, gt, valid = _random_case((2, 23, 31), 7)
     v = _ref_valid(gt, valid)
     err = np.abs(pred[v].astype(np.float64) - gt[v])
     for block in (1, 7, 64, 1 << 16):  # blocks that split rows, images and the NaN pixels
-        monkeypatch.setattr(metrics, "_BLOCK", block)
+        monkeypatch.setattr(masked, "_BLOCK", block)
         assert math.isnan(epe(pred, gt, valid).item())  # NaN predictions propagate
         ok = ~np.isnan(pred)
         e2 = np.abs(pred[v & ok].astype(np.float64) - gt[v & ok])
