@@ -33,7 +33,7 @@ def boundary_mask(disp, threshold: float = 1.0, valid=None) -> Tensor:
     Returns:
         bool tensor (..., H, W), True on both sides of each jump.
 
-    Non-finite values need no separate test (see :func:`_jumps`); the one difference to a
+    Non-finite values need no separate test (see ``_jumps``); the one difference to a
     finiteness test is that two finite values whose difference overflows the dtype (beyond
     1.7e38 in float32) are not a jump. CPU maps are processed in cache-sized row blocks of
     numpy views (no copy).
@@ -101,7 +101,7 @@ _JUMP_ROWS = 32  # rows per block: temporaries of 32 x W stay in cache (measured
 
 
 def _jumps_np2d(d: np.ndarray, threshold: float, valid, finite: bool) -> np.ndarray:
-    """:func:`_jumps` for one numpy (H, W) map, in row blocks with reused buffers."""
+    """``_jumps`` for one numpy (H, W) map, in row blocks with reused buffers."""
     h, w = d.shape
     mask = np.zeros((h, w), bool)
     buf = np.empty((_JUMP_ROWS, w), d.dtype)

@@ -4,7 +4,7 @@ The metrics never gather the valid pixels with a boolean index (10x the cost of 
 reduction on CPU): means are ``sum(err with invalid := 0) / count(valid)`` and rates are
 ``count(err > D & valid) / count(valid)``. CPU tensors that need no gradient go through
 zero-copy numpy views; ``epe``/``bad`` share one fused pass over cache-sized blocks
-(:func:`_fused_stats`). Private to the package: the public API is :mod:`smdnets.metrics`.
+(``_fused_stats``). Private to the package: the public API is :mod:`smdnets.metrics`.
 """
 
 from __future__ import annotations

@@ -120,14 +120,15 @@ class Backbone(nn.Module, abc.ABC):
         in_channels: channels of ONE view (3 for RGB, 1 for the active grey image and pattern).
         mode: "binocular" (left + right), "monocular" (left only) or "active" (grey + pattern).
 
-    Class attributes (what training reads, never the registry name):
-        modes: the input modes the class supports.
-        supervision_weights: weights of the backbone's own disparity outputs in the
-            ``original`` objective, coarse to final (deep supervision), e.g. PSMNet's
-            (0.5, 0.7, 1.0); also the weights of its cost volumes in the ``ce`` objective.
-        original_loss: ``"smooth_l1"`` (PSMNet/HSMNet, :func:`smdnets.losses.psm_multi_loss`) or
-            ``"l1"`` on the final output (the U-Net) for the ``original`` objective.
-        has_cost_volume: whether ``original=True`` returns ``cost_logits`` (needed by ``ce``).
+    Class attributes, what training reads (never the registry name):
+
+    - ``modes``: the input modes the class supports.
+    - ``supervision_weights``: weights of the backbone's own disparity outputs in the
+      ``original`` objective, coarse to final (deep supervision), e.g. PSMNet's (0.5, 0.7, 1.0);
+      also the weights of its cost volumes in the ``ce`` objective.
+    - ``original_loss``: ``"smooth_l1"`` (PSMNet/HSMNet, :func:`smdnets.losses.psm_multi_loss`)
+      or ``"l1"`` on the final output (the U-Net) for the ``original`` objective.
+    - ``has_cost_volume``: whether ``original=True`` returns ``cost_logits`` (needed by ``ce``).
     """
 
     name: str = "backbone"

@@ -235,7 +235,7 @@ def diff_volume(left: Tensor, right: Tensor, num_disp: int) -> Tensor:
         num_disp: number of disparity hypotheses, shifts 0..num_disp-1 in pixels of this grid.
 
     Returns:
-        (B, C, num_disp, h, w); entry [:, :, i, :, x] = |left[..., x] - right[..., x - i]|, zero
+        (B, C, num_disp, h, w); entry ``[:, :, i, :, x] = |left[..., x] - right[..., x - i]|``, zero
         where x - i < 0.
     """
     w = left.shape[-1]
@@ -278,7 +278,7 @@ class _Residual3d(nn.Module):
 class DecoderBlock3d(nn.Module):
     """One scale of HSM's coarse-to-fine 3D decoder (reference ``decoderBlock``).
 
-    Args (constructor):
+    Args:
         nconvs: number of residual 3D blocks.
         cin, channels: input and working channels.
         stride_d: disparity stride of the first block (2 at the finest scale: halves the bins).

@@ -188,7 +188,7 @@ def dda_points(
         threshold: disparity jump defining a boundary.
         valid: optional (H, W) bool mask; NaN/inf in ``disp`` are invalid too.
         generator: optional ``torch.Generator`` for reproducibility.
-        replacement: see :func:`random_points` (applies to each region).
+        replacement: see ``random_points`` (applies to each region).
 
     Returns:
         coords (n, 2) float32 (x, y) in pixels of disp's grid, values (n,) GT (nearest). The
