@@ -39,6 +39,7 @@ def test_unknown_benchmark_name_lists_valid_ones(tmp_path):
         "data",
         "e2e",
         "backbones",
+        "train_profile",
     }
 
 
@@ -63,3 +64,16 @@ def test_conv_reference_matches_head():
     x = torch.randn(2, 11, 7)
     ref = ConvCatReference(head)(x.transpose(1, 2)).transpose(1, 2)
     torch.testing.assert_close(ref, head.raw(x), atol=1e-6, rtol=1e-6)
+
+
+def test_train_profile_benchmark_smoke(tmp_path, monkeypatch):
+    """One SMD preset, this tree only: the component columns add up to the profiled step."""
+    monkeypatch.delenv("SMDNETS_BENCH_BASELINE", raising=False)
+    run_benchmarks(quick=True, only=["train_profile"], out_dir=tmp_path, smoke=True,
+                   threads=1, verbose=False)  # fmt: skip
+    df = pd.read_csv(tmp_path / "train_profile.csv")
+    parts = ["conv_fwd", "conv_bwd", "head_matmul", "batch_norm", "optimizer", "batch", "other"]
+    assert list(df["impl"]) == ["new"] and list(df["preset"]) == ["psm-bimodal-dda10"]
+    assert (df["step_ms"] > 0).all() and (df["conv_bwd"] > 0).all()
+    assert (df["batch"] > 0).all() and (df["head_matmul"] > 0).all()
+    assert abs(df[parts].sum(axis=1) - df["profiled_ms"]).max() < 1e-6

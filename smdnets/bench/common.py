@@ -30,6 +30,9 @@ DISPLAY = {
     "sampling": ["op", "size", "impl", "median_s", "ref_s", "ref_measured_on", "speedup",
                  "max_abs_diff", "agree"],
     "data": ["what", "format", "profile", "median_s", "pairs_per_s", "step_s", "data_over_step"],
+    "train_profile": ["preset", "impl", "step_ms", "steps_per_s", "speedup", "conv_fwd",
+                      "conv_bwd", "head_matmul", "batch_norm", "optimizer", "batch", "other",
+                      "loss_max_abs_diff"],
     "e2e": ["backbone", "profile", "via", "it_per_s", "s_per_it", "infer_ms_x1", "infer_ms_x4",
             "infer_ms_original"],
 }  # fmt: skip

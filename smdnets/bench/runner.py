@@ -68,6 +68,7 @@ BENCHMARKS = {
     "data": "smdnets.bench.data:bench_data",
     "e2e": "smdnets.bench.model:bench_e2e",
     "backbones": "smdnets.bench.backbones:bench_backbones",
+    "train_profile": "smdnets.bench.train_profile:bench_train_profile",
 }
 
 
