@@ -33,6 +33,7 @@ __all__ = [
     "build_dataset",
     "build_loss",
     "build_model",
+    "channels_last",
     "data_root",
     "gt_at_input",
     "item_seed",
@@ -56,7 +57,24 @@ def build_model(config: ExperimentConfig) -> nn.Module:
         scale_floor=m.scale_floor,
         scale_map=m.scale_map,
     )
-    return SMDNet(backbone, head)
+    return channels_last(SMDNet(backbone, head))
+
+
+def channels_last(model: nn.Module) -> nn.Module:
+    """Store the convolution weights channels-last (2D: NHWC, 3D: NDHWC), in place.
+
+    A layout only (values and state-dict keys unchanged; checkpoints load either way): the
+    activations follow the weights' layout, and oneDNN's channels-last kernels are much faster on
+    CPU for the small channel counts of the tiny widths (PSMNet's 3D cost-volume convolutions
+    forward + backward ~1.7x, measured by ``smdnets.bench.train_profile``). Results change by
+    float rounding only (another summation order).
+    """
+    for module in model.modules():
+        if isinstance(module, nn.Conv3d | nn.ConvTranspose3d):
+            module.to(memory_format=torch.channels_last_3d)
+        elif isinstance(module, nn.Conv2d | nn.ConvTranspose2d):
+            module.to(memory_format=torch.channels_last)
+    return model
 
 
 # ---------------------------------------------------------------------------------------------
