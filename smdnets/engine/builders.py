@@ -33,6 +33,7 @@ __all__ = [
     "build_dataset",
     "build_loss",
     "build_model",
+    "build_optimizer",
     "channels_last",
     "data_root",
     "gt_at_input",
@@ -58,6 +59,41 @@ def build_model(config: ExperimentConfig) -> nn.Module:
         scale_map=m.scale_map,
     )
     return channels_last(SMDNet(backbone, head))
+
+
+def build_optimizer(config: ExperimentConfig, params: list) -> torch.optim.Optimizer:
+    """Adam of ``config.optim`` (betas 0.9 / 0.999) over ``params`` (already on their device).
+
+    On CPU the fused kernel (``fused=True``): one pass over every parameter instead of a dozen
+    tensor ops each, ~8x less optimiser time for the tiny widths, the same update up to float
+    rounding. The fused kernel walks a parameter, its gradient and its moments as flat arrays,
+    so they must share one memory layout: autograd gives gradients the parameter's layout, and
+    moments loaded from a checkpoint (e.g. one written before :func:`channels_last`) are
+    re-laid out like their parameter after ``load_state_dict``. Elsewhere PyTorch's default
+    implementation.
+    """
+    o = config.optim
+    params = list(params)
+    fused = bool(params) and all(p.device.type == "cpu" for p in params)
+    optimizer = torch.optim.Adam(params, lr=o.lr, betas=(0.9, 0.999),
+                                 weight_decay=o.weight_decay, fused=fused or None)  # fmt: skip
+    if fused:
+        optimizer.register_load_state_dict_post_hook(_match_state_layout)
+    return optimizer
+
+
+def _match_state_layout(optimizer: torch.optim.Optimizer) -> None:
+    """Give every per-parameter state tensor its parameter's strides (values unchanged)."""
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            state = optimizer.state.get(p, {})
+            for key, value in state.items():
+                if (
+                    torch.is_tensor(value)
+                    and value.shape == p.shape
+                    and value.stride() != p.stride()
+                ):
+                    state[key] = torch.empty_like(p, dtype=value.dtype).copy_(value)
 
 
 def channels_last(model: nn.Module) -> nn.Module:

@@ -46,6 +46,7 @@ from smdnets.engine.builders import (
     build_dataset,
     build_loss,
     build_model,
+    build_optimizer,
     sync_batchnorm,
 )
 from smdnets.engine.checkpoint import (
@@ -279,7 +280,7 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
     model = build_model(config).to(device)
     objective = build_loss(config)
     params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=o.lr, betas=(0.9, 0.999), weight_decay=o.weight_decay)
+    optimizer = build_optimizer(config, params)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(
         optimizer, milestones=resolve_milestones(o), gamma=o.gamma
     )

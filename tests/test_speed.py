@@ -1,0 +1,65 @@
+"""The cpu-profile speed-ups compute what they replaced (to float rounding)."""
+
+import copy
+
+import torch
+
+from smdnets.engine.builders import build_model, build_optimizer, channels_last
+from smdnets.engine.config import get_preset
+
+
+def _config(preset="psm-bimodal-dda10"):
+    return get_preset(preset, "tiny")
+
+
+def test_channels_last_is_a_layout_only():
+    torch.manual_seed(0)
+    model = build_model(_config()).eval()
+    conv3d = next(m for m in model.modules() if isinstance(m, torch.nn.Conv3d))
+    assert conv3d.weight.is_contiguous(memory_format=torch.channels_last_3d)
+    plain = copy.deepcopy(model)
+    for p in plain.parameters():
+        p.data = p.data.contiguous()
+    x = torch.rand(1, 3, 32, 64)
+    with torch.no_grad():
+        a, b = model.backbone(x, x).features, plain.backbone(x, x).features
+    for u, v in zip(a, b):  # another summation order through ~30 conv layers in float32
+        assert (u - v).abs().max() <= 1e-5 * v.abs().max()
+    assert model.state_dict().keys() == channels_last(plain).state_dict().keys()
+
+
+def _steps(model, optimizer, n=3):
+    g = torch.Generator().manual_seed(1)
+    for _ in range(n):
+        for p in model.parameters():
+            # a gradient with the parameter's layout, as autograd makes it
+            p.grad = torch.empty_like(p).copy_(torch.randn(p.shape, generator=g))
+        optimizer.step()
+
+
+def test_fused_adam_matches_the_loop_and_reloads_contiguous_state():
+    config = _config()
+    torch.manual_seed(0)
+    model = build_model(config)
+    ref = copy.deepcopy(model)
+    opt = build_optimizer(config, list(model.parameters()))
+    assert opt.defaults["fused"]
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=config.optim.lr, foreach=False)
+    _steps(model, opt)
+    _steps(ref, ref_opt)
+    for p, q in zip(model.parameters(), ref.parameters()):
+        torch.testing.assert_close(p, q, atol=1e-6, rtol=1e-5)
+    # a checkpoint with contiguous moments (written before channels-last) resumes correctly
+    state = copy.deepcopy(ref_opt.state_dict())
+    for s in state["state"].values():
+        s["exp_avg"], s["exp_avg_sq"] = s["exp_avg"].contiguous(), s["exp_avg_sq"].contiguous()
+    opt.load_state_dict(state)
+    for p in model.parameters():
+        assert opt.state[p]["exp_avg"].stride() == p.stride()
+    with torch.no_grad():
+        for p, q in zip(model.parameters(), ref.parameters()):
+            p.copy_(q)
+    _steps(model, opt)
+    _steps(ref, ref_opt)
+    for p, q in zip(model.parameters(), ref.parameters()):
+        torch.testing.assert_close(p, q, atol=1e-6, rtol=1e-5)
