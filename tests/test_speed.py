@@ -63,3 +63,23 @@ def test_fused_adam_matches_the_loop_and_reloads_contiguous_state():
     _steps(ref, ref_opt)
     for p, q in zip(model.parameters(), ref.parameters()):
         torch.testing.assert_close(p, q, atol=1e-6, rtol=1e-5)
+
+
+def test_training_items_do_not_depend_on_the_skipped_nocc(tmp_path):
+    from smdnets.data import create_dataset
+    from smdnets.data.synthetic import generate_benchmark
+    from smdnets.engine.builders import TrainItems, build_dataset, build_train_transforms
+    from smdnets.engine.config import override
+
+    counts = {"train": 2, "val": 0, "test": 0, "ood": 0}
+    root = generate_benchmark(tmp_path, profile="tiny", counts=counts, workers=1, progress=False)
+    config = override(_config(), {"data.root": str(root)})
+    fast = build_dataset(config, train=True)
+    assert fast.dataset[0].nocc is None
+    full = create_dataset("synthetic", root, "train", profile="tiny")
+    assert full[0].nocc is not None
+    slow = TrainItems(full, transforms=build_train_transforms(config), seed=config.optim.seed)
+    for key in [(0, 0), (1, 1), (0, 5), (1, 6)]:
+        a, b = fast[key], slow[key]
+        for name in ("left", "right", "disp", "valid", "coords", "values"):
+            assert torch.equal(getattr(a, name), getattr(b, name)), name

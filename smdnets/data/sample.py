@@ -86,7 +86,8 @@ class StereoSample:
                 f"{self.name}: valid must be bool with the shape of disp {tuple(self.disp.shape)},"
                 f" got {self.valid.dtype} {tuple(self.valid.shape)}"
             )
-        if not torch.isfinite(self.disp[self.valid]).all():
+        # finite wherever valid (one pass, no gather of the valid pixels)
+        if not bool(torch.isfinite(self.disp).logical_or_(~self.valid).all()):
             raise ValueError(f"{self.name}: disp has NaN/inf at pixels marked valid")
         for key in _OPTIONAL_MAPS:
             value = getattr(self, key)

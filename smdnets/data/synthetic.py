@@ -342,6 +342,8 @@ class SyntheticStereo(UnrealStereo4K):
             reference pattern as the right view.
         ensure: generate the data if ``root`` is missing or incomplete (else it must exist).
         workers: processes for generation. transform: applied to each returned sample.
+        nocc: compute ``nocc`` (False: leave it None; training reads no nocc, and the check
+            costs ~15 % of building a cpu-profile training item).
         **kw: keyword arguments of UnrealStereo4K (e.g. ``right_disparity``).
 
     Samples carry ``nocc`` (left pixels whose surface is visible in the right view: left-right
@@ -349,7 +351,8 @@ class SyntheticStereo(UnrealStereo4K):
     """
 
     def __init__(self, root, split="train", *, profile=None, variant=None, seed=None,
-                 overrides=None, ensure=True, workers=None, transform=None, **kw):  # fmt: skip
+                 overrides=None, ensure=True, workers=None, transform=None, nocc=True,
+                 **kw):  # fmt: skip
         root = Path(root)
         meta = root / "meta.json"
         old = json.loads(meta.read_text()) if meta.is_file() else {}
@@ -370,13 +373,14 @@ class SyntheticStereo(UnrealStereo4K):
         self.variant = variant
         self.meta = json.loads(meta.read_text())
         self.final_transform = transform
+        self.with_nocc = bool(nocc)
         super().__init__(root, split, grey=variant == "active", **kw)
 
     def __getitem__(self, index: int) -> StereoSample:
         sample = super().__getitem__(index)
         if self.variant == "monocular":
             sample.right = None
-        if sample.disp_right is not None:
+        if self.with_nocc and sample.disp_right is not None:
             sample.nocc = left_right_check(sample.disp, sample.disp_right, sample.scale)
             sample.nocc &= sample.valid
         return sample if self.final_transform is None else self.final_transform(sample)

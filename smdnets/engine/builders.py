@@ -132,7 +132,7 @@ def data_root(config: ExperimentConfig) -> Path:
     return Path(os.environ.get("SMDNETS_DATA") or "data") / name
 
 
-def _base_dataset(config: ExperimentConfig, split: str) -> Dataset:
+def _base_dataset(config: ExperimentConfig, split: str, *, train: bool = False) -> Dataset:
     from smdnets.data import create_dataset
 
     d = config.data
@@ -143,6 +143,8 @@ def _base_dataset(config: ExperimentConfig, split: str) -> Dataset:
         # seeds share one benchmark.
         profile = config.profile if config.profile in ("tiny", "cpu", "paper") else "cpu"
         kwargs = {"profile": profile, "variant": d.variant}
+        if train:  # TrainItems drops nocc: do not compute it (a left-right check per item)
+            kwargs["nocc"] = False
     elif d.dataset == "unrealstereo4k":
         kwargs = {"grey": d.variant == "active", "require_right": d.variant != "monocular"}
     if d.input_scale != 1.0:
@@ -236,7 +238,7 @@ def build_dataset(config: ExperimentConfig, split: str | None = None, *, train: 
     """
     d = config.data
     split = split or (d.train_split if train else d.test_split)
-    base = _base_dataset(config, split)
+    base = _base_dataset(config, split, train=train)
     if not train:
         return base
     return TrainItems(base, transforms=build_train_transforms(config), seed=config.optim.seed)
