@@ -128,6 +128,9 @@ class Backbone(nn.Module, abc.ABC):
         original_loss: ``"smooth_l1"`` (PSMNet/HSMNet, :func:`smdnets.losses.psm_multi_loss`) or
             ``"l1"`` on the final output (the U-Net) for the ``original`` objective.
         has_cost_volume: whether ``original=True`` returns ``cost_logits`` (needed by ``ce``).
+        selects_original: whether ``forward`` also accepts ``original="disparity"`` or
+            ``original="cost_logits"``, computing only that output (the other is None); the
+            ``original`` and ``ce`` objectives then ask for the one they read.
     """
 
     name: str = "backbone"
@@ -135,6 +138,7 @@ class Backbone(nn.Module, abc.ABC):
     supervision_weights: tuple[float, ...] = (1.0,)
     original_loss: str = "l1"
     has_cost_volume: bool = False
+    selects_original: bool = False
 
     def __init__(
         self,

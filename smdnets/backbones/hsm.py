@@ -127,6 +127,7 @@ class HSMNet(Backbone):
     supervision_weights = (1 / 85, 4 / 85, 16 / 85, 64 / 85)
     original_loss = "smooth_l1"
     has_cost_volume = True
+    selects_original = True
 
     def __init__(
         self,
@@ -191,14 +192,15 @@ class HSMNet(Backbone):
         return costs, enc
 
     def forward(
-        self, left: Tensor, right: Tensor | None = None, *, original: bool = False
+        self, left: Tensor, right: Tensor | None = None, *, original: bool | str = False
     ) -> BackboneOutput:
         """Run HSMNet.
 
         Args:
             left: (B, in_channels, H, W) in [0, 1]; H and W multiples of 64.
             right: same shape: the right image, or the reference pattern in active mode.
-            original: also compute the reference regression and the 1-px logits.
+            original: also compute the reference regression and the 1-px logits;
+                ``"disparity"`` or ``"cost_logits"``: only that output (the other stays None).
 
         Returns:
             BackboneOutput with
@@ -214,12 +216,20 @@ class HSMNet(Backbone):
         if original:
             size = (left.shape[-2], left.shape[-1])
             used = range(4) if self.training else range(3, 4)
-            out.disparity, out.cost_logits = [], []
+            want_disp, want_logits = original != "cost_logits", original != "disparity"
+            out.disparity = [] if want_disp else None
+            out.cost_logits = [] if want_logits else None
             cleaning = not self.training and self.clean is not None and self.clean >= 0
             for i in used:
-                disp, entropy = regress(costs[i], BIN_WIDTHS[i], size, entropy=cleaning)
-                if entropy is not None:
-                    disp = torch.where(entropy > self.clean, torch.full_like(disp, torch.inf), disp)
-                out.disparity.append(disp)
-                out.cost_logits.append(to_pixel_bins(costs[i], BIN_WIDTHS[i], self.max_disp, size))
+                if want_disp:
+                    disp, entropy = regress(costs[i], BIN_WIDTHS[i], size, entropy=cleaning)
+                    if entropy is not None:
+                        disp = torch.where(
+                            entropy > self.clean, torch.full_like(disp, torch.inf), disp
+                        )
+                    out.disparity.append(disp)
+                if want_logits:
+                    out.cost_logits.append(
+                        to_pixel_bins(costs[i], BIN_WIDTHS[i], self.max_disp, size)
+                    )
         return out

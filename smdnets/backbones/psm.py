@@ -76,6 +76,7 @@ class PSMNet(Backbone):
     supervision_weights = (0.5, 0.7, 1.0)
     original_loss = "smooth_l1"
     has_cost_volume = True
+    selects_original = True
 
     def __init__(
         self,
@@ -156,13 +157,14 @@ class PSMNet(Backbone):
         return [c.squeeze(1) for c in (cost1, cost2, cost3)], feat_l
 
     def forward(
-        self, left: Tensor, right: Tensor | None = None, *, original: bool = False
+        self, left: Tensor, right: Tensor | None = None, *, original: bool | str = False
     ) -> BackboneOutput:
         """Run PSMNet.
 
         Args:
             left, right: (B, in_channels, H, W) in [0, 1], H and W multiples of 16.
-            original: also compute the published regression (costly at full resolution).
+            original: also compute the published regression (costly at full resolution);
+                ``"disparity"`` or ``"cost_logits"``: only that output (the other stays None).
 
         Returns:
             BackboneOutput(features=[cost3 logits (B, D/4, H/4, W/4), left features (B, F, H/4,
@@ -177,6 +179,8 @@ class PSMNet(Backbone):
             size = tuple(left.shape[-2:])
             used = costs if self.training else costs[-1:]
             logits = [upsample_logits(c, self.max_disp, size) for c in used]
-            out.cost_logits = logits
-            out.disparity = [soft_argmin(lg) for lg in logits]
+            if original != "disparity":
+                out.cost_logits = logits
+            if original != "cost_logits":
+                out.disparity = [soft_argmin(lg) for lg in logits]
         return out

@@ -360,6 +360,8 @@ class Objective(nn.Module):
         method: ``smd`` | ``original`` | ``ce``.
         supervision_weights: the backbone class's weights of its outputs, coarse to final.
         original_loss: the backbone class's ``original_loss``.
+        selects_original: the backbone class's ``selects_original``: ask it only for the
+            output the loss reads (``original`` the disparities, ``ce`` the cost logits).
         max_disp: disparity range in input px.
     """
 
@@ -370,9 +372,13 @@ class Objective(nn.Module):
         max_disp: int,
         supervision_weights: tuple[float, ...] = (1.0,),
         original_loss: str = "l1",
+        selects_original: bool = False,
     ) -> None:
         super().__init__()
         self.method = method
+        # what the loss reads of the backbone's own outputs (all of them if it cannot select)
+        wanted = "disparity" if method == "original" else "cost_logits"
+        self.original_request = wanted if selects_original else True
         self.max_disp = max_disp
         self.supervision_weights = tuple(supervision_weights)
         self.original_loss = original_loss
@@ -387,7 +393,8 @@ class Objective(nn.Module):
             return losses.nll(params, batch["values"].float())
         h, w = left.shape[-2:]
         stride = int(getattr(model.backbone, "stride", 1))
-        out = model.backbone(_pad(left, stride), _pad(right, stride), original=True)
+        out = model.backbone(_pad(left, stride), _pad(right, stride),
+                             original=self.original_request)  # fmt: skip
         target, valid = gt_at_input(batch["disp"], batch["valid"], (h, w))
         valid = valid & (target < self.max_disp)
         if self.method == "original":
@@ -427,4 +434,5 @@ def build_loss(config: ExperimentConfig) -> Objective:
         max_disp=m.max_disp,
         supervision_weights=cls.supervision_weights,
         original_loss=cls.original_loss,
+        selects_original=bool(getattr(cls, "selects_original", False)),
     )
