@@ -2,6 +2,7 @@
 
 import copy
 
+import pytest
 import torch
 
 from smdnets.engine.builders import build_model, build_optimizer, channels_last
@@ -83,3 +84,50 @@ def test_training_items_do_not_depend_on_the_skipped_nocc(tmp_path):
         a, b = fast[key], slow[key]
         for name in ("left", "right", "disp", "valid", "coords", "values"):
             assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+@pytest.mark.parametrize("preset", ["psm-original", "psm-ce-sm", "hsm-original", "hsm-ce-sm"])
+def test_objective_asks_only_for_the_output_it_reads(preset):
+    from smdnets.engine.builders import _pad, build_loss
+
+    config = get_preset(preset, "tiny")
+    objective = build_loss(config)
+    assert objective.original_request == ("disparity" if "original" in preset else "cost_logits")
+    torch.manual_seed(0)
+    model = build_model(config).train()
+    g = torch.Generator().manual_seed(0)
+    h, w = config.data.crop
+    batch = {"left": torch.rand(2, 3, h, w, generator=g),
+             "right": torch.rand(2, 3, h, w, generator=g),
+             "disp": 20 * torch.rand(2, 4 * h, 4 * w, generator=g),
+             "valid": torch.rand(2, 4 * h, 4 * w, generator=g) > 0.1}  # fmt: skip
+    state = copy.deepcopy(model.state_dict())
+    loss = objective(model, batch)
+    model.load_state_dict(state)  # the same BatchNorm statistics for the second forward
+    objective.original_request = True  # everything, as before
+    torch.testing.assert_close(objective(model, batch), loss, rtol=0, atol=0)
+    left, right = (_pad(batch[k], model.backbone.stride) for k in ("left", "right"))
+    out = model.backbone(left, right, original="cost_logits")
+    assert out.disparity is None and out.cost_logits
+    out = model.backbone(left, right, original="disparity")
+    assert out.cost_logits is None and out.disparity
+
+
+@pytest.mark.parametrize(
+    ("shape", "max_disp", "size"),
+    [((2, 16, 16, 32), 64, (64, 128)), ((2, 5, 7, 9), 20, (29, 37)), ((1, 4, 3, 3), 16, (12, 12))],
+)
+def test_separable_upsample_equals_trilinear(shape, max_disp, size):
+    import torch.nn.functional as F
+
+    from smdnets.backbones.psm_blocks import upsample_logits
+
+    x = torch.randn(shape, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    ours = upsample_logits(x, max_disp, size)
+    ref = F.interpolate(x[:, None], size=(max_disp, *size), mode="trilinear", align_corners=False)
+    torch.testing.assert_close(ours, ref[:, 0], atol=1e-5, rtol=1e-5)
+    g = torch.randn_like(ours)
+    torch.testing.assert_close(
+        torch.autograd.grad(ours, x, g)[0], torch.autograd.grad(ref[:, 0], x, g)[0],
+        atol=1e-4, rtol=1e-5,
+    )  # fmt: skip

@@ -198,15 +198,44 @@ def classifier(c: int) -> nn.Sequential:
     )
 
 
+def linear_resample_matrix(n_out: int, n_in: int, *, device=None, dtype=None) -> Tensor:
+    """(n_out, n_in) matrix of 1D linear interpolation, ``align_corners=False``.
+
+    Row ``i`` holds the weights of output sample ``i`` at source position
+    ``(i + 0.5) * n_in / n_out - 0.5`` (clamped at 0; the upper neighbour is clamped to the last
+    sample), exactly the weights ``F.interpolate(..., size=n_out, align_corners=False)`` uses.
+    """
+    dst = torch.arange(n_out, dtype=torch.float64)
+    src = ((dst + 0.5) * (n_in / n_out) - 0.5).clamp(min=0.0)
+    lo = src.floor().long().clamp(max=n_in - 1)
+    hi = (lo + 1).clamp(max=n_in - 1)
+    frac = src - lo
+    m = torch.zeros(n_out, n_in, dtype=torch.float64)
+    rows = torch.arange(n_out)
+    m.index_put_((rows, lo), 1.0 - frac, accumulate=True)
+    m.index_put_((rows, hi), frac, accumulate=True)
+    return m.to(device=device, dtype=dtype or torch.get_default_dtype())
+
+
 def upsample_logits(logits: Tensor, max_disp: int, size: tuple[int, int]) -> Tensor:
     """Trilinear upsampling of (B, D/4, h, w) logits to (B, max_disp, H, W) (reference regression).
 
-    align_corners=False: cell centres map by the half-pixel rule in all three axes.
+    align_corners=False: cell centres map by the half-pixel rule in all three axes. Trilinear
+    interpolation is separable: computed as three small matrix products (width, height, then
+    disparity), which equals ``F.interpolate(mode="trilinear")`` to float rounding and is, with
+    its backward, ~10x faster on CPU than PyTorch's trilinear kernels (the backward of those
+    was a third of a cpu-profile ``psm-original`` step).
     """
-    up = F.interpolate(
-        logits.unsqueeze(1), size=(max_disp, *size), mode="trilinear", align_corners=False
-    )
-    return up.squeeze(1)
+    b, d, h, w = logits.shape
+    H, W = (int(v) for v in size)
+    kw = {"device": logits.device, "dtype": logits.dtype}
+    mw = linear_resample_matrix(W, w, **kw)
+    mh = linear_resample_matrix(H, h, **kw)
+    md = linear_resample_matrix(max_disp, d, **kw)
+    x = torch.matmul(logits, mw.t())  # (B, d, h, W)
+    x = torch.matmul(mh, x)  # (B, d, H, W)
+    x = torch.matmul(md, x.reshape(b, d, H * W))  # (B, max_disp, H * W)
+    return x.reshape(b, max_disp, H, W)
 
 
 def soft_argmin(logits: Tensor) -> Tensor:
