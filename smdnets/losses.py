@@ -155,10 +155,20 @@ def cost_volume_target(
         raise ValueError(f"unknown target kind {kind!r}; valid kinds are {list(CE_KINDS)}")
     if not sigma > 0:
         raise ValueError(f"sigma must be > 0 px, got {sigma}")
-    bins = torch.arange(num_bins, dtype=target.dtype, device=target.device).view(1, -1, 1, 1)
-    diff = bins - target.unsqueeze(1)
+    return (
+        _target_rows(target.reshape(-1), num_bins, sigma, kind)
+        .view(*target.shape, num_bins)
+        .movedim(-1, 1)
+    )
+
+
+def _target_rows(target: Tensor, num_bins: int, sigma: float, kind: str) -> Tensor:
+    """(N, D) target distributions of N disparities: the softmax runs along the contiguous
+    last axis (faster on CPU than along dim 1 of a (N, D, 1, 1) volume; the ce loss 1.1x)."""
+    bins = torch.arange(num_bins, dtype=target.dtype, device=target.device)
+    diff = bins - target.unsqueeze(-1)
     logits = -diff.abs() / sigma if kind == "laplacian" else -0.5 * (diff / sigma) ** 2
-    return torch.softmax(logits, dim=1)
+    return torch.softmax(logits, dim=-1)
 
 
 def cost_volume_ce(
@@ -194,8 +204,12 @@ def cost_volume_ce(
     in_range = (target >= 0) & (target <= d - 1)  # NaN compares False: excluded too
     m = _valid(target, in_range if valid is None else valid & in_range, "cost_volume_ce")
     logp = torch.log_softmax(logits.movedim(1, -1)[m], dim=-1)  # (N, D)
-    q = cost_volume_target(target[m].view(-1, 1, 1), d, sigma=sigma, kind=kind)
-    return -(q.view(-1, d) * logp).sum(-1).mean()
+    if kind not in CE_KINDS:
+        raise ValueError(f"unknown target kind {kind!r}; valid kinds are {list(CE_KINDS)}")
+    if not sigma > 0:
+        raise ValueError(f"sigma must be > 0 px, got {sigma}")
+    q = _target_rows(target[m], d, sigma, kind)  # (N, D)
+    return -(q * logp).sum(-1).mean()
 
 
 __all__ = [
