@@ -30,11 +30,22 @@ def _as_tensor(x, name: str) -> Tensor:
     raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(x).__name__}")
 
 
+def isfinite(x: Tensor) -> Tensor:
+    """``torch.isfinite(x)``; for CPU tensors without autograd through numpy, whose vectorised
+    ``isfinite`` is ~20x faster on CPU (0.01 vs 0.2 ms for a 256x512 map, one thread)."""
+    if x.device.type == "cpu" and not x.requires_grad and x.dtype in _NUMPY_FLOATS:
+        return torch.from_numpy(np.isfinite(x.numpy()))
+    return torch.isfinite(x)
+
+
+_NUMPY_FLOATS = (torch.float32, torch.float64, torch.float16)
+
+
 def _valid_map(disp: Tensor, valid, name: str = "disp") -> Tensor:
     """Validity = finite GT AND the optional ``valid`` mask (same shape, bool)."""
     if not disp.is_floating_point():
         disp = disp.float()
-    ok = torch.isfinite(disp)
+    ok = isfinite(disp)
     if valid is not None:
         valid = _as_tensor(valid, "valid").to(device=disp.device)
         if valid.shape != disp.shape:

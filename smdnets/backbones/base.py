@@ -28,8 +28,9 @@ import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import torch
 from torch import Tensor, nn
+
+from smdnets.sampling import isfinite
 
 MODES = ("binocular", "monocular", "active")
 WIDTHS = ("full", "tiny")
@@ -215,7 +216,7 @@ class Backbone(nn.Module, abc.ABC):
                     f"and {right.dtype}/{right.device}"
                 )
         for what, img in (("left", left), ("right", right)):
-            if img is not None and not bool(torch.isfinite(img).all()):
+            if img is not None and not bool(isfinite(img).all()):
                 raise ValueError(f"{what} image contains NaN or inf values; clean the input")
         c = left.shape[1]
         if c != self.in_channels:

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from smdnets.sampling import isfinite
+
 __all__ = [
     "StereoSample",
     "check_pair",
@@ -87,7 +89,7 @@ class StereoSample:
                 f" got {self.valid.dtype} {tuple(self.valid.shape)}"
             )
         # finite wherever valid (one pass, no gather of the valid pixels)
-        if not bool(torch.isfinite(self.disp).logical_or_(~self.valid).all()):
+        if not bool(isfinite(self.disp).logical_or_(~self.valid).all()):
             raise ValueError(f"{self.name}: disp has NaN/inf at pixels marked valid")
         for key in _OPTIONAL_MAPS:
             value = getattr(self, key)
@@ -135,7 +137,7 @@ def check_pair(left: Tensor, right: Tensor | None, *, channels: tuple[int, ...] 
                 f"{label} must have {' or '.join(map(str, channels))} channels, got "
                 f"{img.shape[0]} (shape {tuple(img.shape)})"
             )
-        if not bool(torch.isfinite(img).all()):
+        if not bool(isfinite(img).all()):
             raise ValueError(
                 f"{label} image contains NaN or inf values; images must be finite floats in "
                 "[0, 1] (check the decoder or the normalisation)"
