@@ -56,8 +56,9 @@ QUICK_PRESETS = ("psm-bimodal-dda10", "hsm-bimodal-dda10", "unet-bimodal-random"
 BASELINE_ENV = "SMDNETS_BENCH_BASELINE"
 COMPONENTS = ("conv_fwd", "conv_bwd", "head_matmul", "batch_norm", "optimizer", "batch", "other")
 _REGIONS = {"smd::batch": "batch", "smd::optimizer": "optimizer"}
-_MATMUL = ("aten::addmm", "aten::mm", "aten::linear", "aten::matmul", "addmmbackward",
-           "mmbackward")  # fmt: skip
+# the head's nn.Linear layers: aten::linear (forward) and AddmmBackward0 (backward); other
+# matrix products (e.g. a separable upsampling) count as "other"
+_MATMUL = ("aten::linear", "addmmbackward")
 
 # ---------------------------------------------------------------------------------------------
 # Child side: runs with PYTHONPATH = the tree under test; imports only APIs both trees have.

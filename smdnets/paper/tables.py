@@ -333,8 +333,8 @@ def _prefetch_real(args) -> tuple[str, int, float]:
 #: ``smdnets.bench.train_profile`` (one thread; psm SMD = 1): orders the prefetch queue so that
 #: the long trainings start first. Unknown pairs count 1.
 STEP_COST = {
-    ("psm", "smd"): 1.0, ("psm", "original"): 1.6, ("psm", "ce"): 1.6,
-    ("hsm", "smd"): 0.55, ("hsm", "original"): 0.45, ("hsm", "ce"): 1.3,
+    ("psm", "smd"): 1.0, ("psm", "original"): 0.8, ("psm", "ce"): 0.9,
+    ("hsm", "smd"): 0.4, ("hsm", "original"): 0.25, ("hsm", "ce"): 0.9,
     ("unet", "smd"): 0.4,
 }  # fmt: skip
 
