@@ -88,18 +88,24 @@ class _Stepper:
     """One cpu-profile training run of ``preset`` as the tree's training loop builds it."""
 
     def __init__(self, preset: str, data_root: str, threads: int) -> None:
+        import random
+
+        import numpy as np
         import torch
         from torch.utils.data import DataLoader
 
+        from smdnets.data import collate
         from smdnets.engine import builders
-        from smdnets.engine import train as train_mod
         from smdnets.engine.config import get_preset, override, resolve_milestones
 
         torch.set_num_threads(threads)
         self.torch = torch
         config = override(get_preset(preset, "cpu"), {"data.root": data_root})
         o = config.optim
-        train_mod._seed_everything(o.seed)
+        # the seeding of engine.train (its helpers move between versions: not imported)
+        random.seed(o.seed)
+        np.random.seed(o.seed % (1 << 32))  # noqa: NPY002
+        torch.manual_seed(o.seed)
         self.model = builders.build_model(config)
         self.objective = builders.build_loss(config)
         self.params = [p for p in self.model.parameters() if p.requires_grad]
@@ -114,11 +120,10 @@ class _Stepper:
         dataset = builders.build_dataset(config, train=True)
         sampler = builders.ResumableSampler(len(dataset), batch_size=o.batch_size, seed=o.seed)
         loader = DataLoader(dataset, batch_size=o.batch_size, sampler=sampler, num_workers=0,
-                            collate_fn=train_mod._collate(),
+                            collate_fn=collate,
                             generator=torch.Generator().manual_seed(o.seed))  # fmt: skip
         self.batches = iter(loader)
-        self.net = train_mod._Step(self.model, self.objective)
-        self.net.train()
+        self.model.train()
         self.clip = o.grad_clip or math.inf
 
     def step(self) -> float:
@@ -127,7 +132,7 @@ class _Stepper:
         with rf("smd::batch"):
             batch = next(self.batches)
         with rf("smd::forward"):
-            loss = self.net(batch)
+            loss = self.objective(self.model, batch)  # what engine.train's _Step runs
         with rf("smd::optimizer"):
             self.optimizer.zero_grad(set_to_none=True)
         with rf("smd::backward"):
@@ -197,8 +202,9 @@ class _Child:
     """A step server running this file with ``PYTHONPATH=tree``."""
 
     def __init__(self, tree: Path, threads: int) -> None:
+        # no __pycache__ written into the (baseline) checkout
         env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": str(threads),
-               "MKL_NUM_THREADS": str(threads)}  # fmt: skip
+               "MKL_NUM_THREADS": str(threads), "PYTHONDONTWRITEBYTECODE": "1"}  # fmt: skip
         self.proc = subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "--child"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True, cwd=str(tree),
