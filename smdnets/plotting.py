@@ -8,17 +8,12 @@ All functions take numpy arrays or tensors of shape (H, W).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-
-def _np(a) -> np.ndarray:
-    if hasattr(a, "detach"):
-        a = a.detach().float().cpu().numpy()
-    return np.asarray(a, dtype=np.float64)
+from smdnets.arrays import to_numpy
+from smdnets.files import atomic_write_bytes
 
 
 def colorize(values, *, cmap: str = "magma", vmin=None, vmax=None, invalid=None) -> np.ndarray:
@@ -32,12 +27,12 @@ def colorize(values, *, cmap: str = "magma", vmin=None, vmax=None, invalid=None)
     """
     import matplotlib
 
-    v = _np(values)
+    v = to_numpy(values, np.float64)
     if v.ndim != 2:
         raise ValueError(f"colorize expects an (H, W) map, got shape {v.shape}")
     bad = ~np.isfinite(v)
     if invalid is not None:
-        bad |= _np(invalid).astype(bool)
+        bad |= to_numpy(invalid, np.float64).astype(bool)
     good = v[~bad]
     lo = float(good.min()) if vmin is None and good.size else (vmin or 0.0)
     hi = float(good.max()) if vmax is None and good.size else (vmax if vmax is not None else 1.0)
@@ -51,15 +46,10 @@ def save_png(path, rgb: np.ndarray) -> Path:
     """Write an (H, W, 3) uint8 RGB image as PNG, atomically."""
     import cv2
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".png")
-    os.close(fd)
-    if not cv2.imwrite(tmp, np.ascontiguousarray(rgb[..., ::-1])):
-        os.unlink(tmp)
-        raise OSError(f"could not write {path} (is the directory writable?)")
-    os.replace(tmp, path)
-    return path
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise OSError(f"could not encode {path} as PNG (an (H, W, 3) uint8 array?)")
+    return atomic_write_bytes(path, buf.tobytes())
 
 
 def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges=None, size=3.2):
@@ -80,7 +70,7 @@ def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges
     cmaps, ranges = cmaps or {}, ranges or {}
     n = len(panels)
     nrows = (n + ncols - 1) // ncols
-    first = _np(next(iter(panels.values())))
+    first = to_numpy(next(iter(panels.values())), np.float64)
     aspect = first.shape[0] / first.shape[1]
     fig, axes = plt.subplots(
         nrows, ncols, figsize=(size * ncols, size * aspect * nrows + 0.4 * nrows), squeeze=False
@@ -88,7 +78,7 @@ def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges
     for ax in axes.ravel():
         ax.axis("off")
     for ax, (title, arr) in zip(axes.ravel(), panels.items()):
-        a = _np(arr)
+        a = to_numpy(arr, np.float64)
         if a.ndim == 3:
             ax.imshow(np.clip(a, 0, 1) if a.max() <= 1 else a.astype(np.uint8))
         else:
@@ -104,7 +94,7 @@ def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges
 
 def zoom(arr, center, size: int):
     """Square crop of ``size`` pixels around ``center`` = (x, y), clipped to the image."""
-    a = _np(arr) if not isinstance(arr, np.ndarray) else arr
+    a = to_numpy(arr, np.float64) if not isinstance(arr, np.ndarray) else arr
     h, w = a.shape[:2]
     x0 = int(np.clip(center[0] - size // 2, 0, max(w - size, 0)))
     y0 = int(np.clip(center[1] - size // 2, 0, max(h - size, 0)))

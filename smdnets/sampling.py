@@ -18,143 +18,24 @@ import numpy as np
 import torch
 from torch import Tensor
 
+# boundary masks and their dilation live in smdnets.boundaries; re-exported here, where the
+# sampling that uses them is documented
+from smdnets.arrays import _as_tensor, _check_2d, _cpu_view, _valid_map  # noqa: F401
+from smdnets.boundaries import _dilate_torch, _jumps, boundary_mask, dilate  # noqa: F401
+
 __all__ = ["boundary_mask", "dilate", "random_points", "dda_points", "lookup_nearest"]
 
 
-def _as_tensor(x, name: str) -> Tensor:
-    """Convert a numpy array (or tensor) to a tensor without copying where possible."""
-    if isinstance(x, Tensor):
-        return x
-    if isinstance(x, np.ndarray):
-        return torch.from_numpy(np.array(x, copy=not x.flags.writeable))
-    raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(x).__name__}")
+def _draw(region: Tensor, n: int, generator, replacement: bool, count: int | None = None) -> Tensor:
+    """Draw ``n`` flat pixel indices uniformly from the True pixels of ``region`` (H, W).
 
-
-def isfinite(x: Tensor) -> Tensor:
-    """``torch.isfinite(x)``; for CPU tensors without autograd through numpy, whose vectorised
-    ``isfinite`` is ~20x faster on CPU (0.01 vs 0.2 ms for a 256x512 map, one thread)."""
-    if x.device.type == "cpu" and not x.requires_grad and x.dtype in _NUMPY_FLOATS:
-        return torch.from_numpy(np.isfinite(x.numpy()))
-    return torch.isfinite(x)
-
-
-_NUMPY_FLOATS = (torch.float32, torch.float64, torch.float16)
-
-
-def _valid_map(disp: Tensor, valid, name: str = "disp") -> Tensor:
-    """Validity = finite GT AND the optional ``valid`` mask (same shape, bool)."""
-    if not disp.is_floating_point():
-        disp = disp.float()
-    ok = isfinite(disp)
-    if valid is not None:
-        valid = _as_tensor(valid, "valid").to(device=disp.device)
-        if valid.shape != disp.shape:
-            raise ValueError(
-                f"valid must have the same shape as {name}, got {tuple(valid.shape)} "
-                f"and {tuple(disp.shape)}"
-            )
-        ok = ok & valid.bool()
-    return ok
-
-
-def _check_2d(disp, name: str = "disp") -> Tensor:
-    disp = _as_tensor(disp, name)
-    if disp.dim() != 2:
-        raise ValueError(f"{name} must be a single (H, W) map, got shape {tuple(disp.shape)}")
-    return disp
-
-
-def boundary_mask(disp, threshold: float = 1.0, valid=None) -> Tensor:
-    """Depth-discontinuity mask of a disparity map (paper Sec. 3.4, DDA).
-
-    A pixel is a boundary pixel if one of its 4-connected neighbours differs by more than
-    ``threshold``; both pixels of such a pair are marked. Pairs that involve an invalid pixel
-    (``valid`` False, NaN or inf) never count.
-
-    Args:
-        disp: (..., H, W) disparity, any units (``threshold`` is in the same units; the paper
-            uses 1 pixel of disparity).
-        threshold: jump size above which a neighbour pair is a discontinuity.
-        valid: optional bool mask of the same shape.
-
-    Returns:
-        bool tensor (..., H, W), True on both sides of each jump.
+    With replacement and a known ``count`` of True pixels covering >= 1/32 of the map, the draw
+    is by rejection (uniform pixels of the whole map, kept where ``region`` is True): exactly
+    uniform and independent like the index list below, without the ``nonzero`` pass that
+    materialises every region pixel (the slowest step of DDA for the dense off-band region).
     """
-    disp = _as_tensor(disp, "disp")
-    if disp.dim() < 2:
-        raise ValueError(f"disp must be (..., H, W), got shape {tuple(disp.shape)}")
-    ok = _valid_map(disp, valid)
-    d = disp if disp.is_floating_point() else disp.float()
-    mask = torch.zeros_like(ok)
-    jump_x = ((d[..., :, 1:] - d[..., :, :-1]).abs() > threshold) & ok[..., :, 1:] & ok[..., :, :-1]
-    jump_y = ((d[..., 1:, :] - d[..., :-1, :]).abs() > threshold) & ok[..., 1:, :] & ok[..., :-1, :]
-    mask[..., :, 1:] |= jump_x
-    mask[..., :, :-1] |= jump_x
-    mask[..., 1:, :] |= jump_y
-    mask[..., :-1, :] |= jump_y
-    return mask
-
-
-def dilate(mask, rho: int) -> Tensor:
-    """Binary dilation with a ``rho x rho`` square kernel (separable max filter).
-
-    ``rho`` = 0 or 1 returns the mask unchanged (the paper's "rho = 0": sample exactly on the
-    boundary). For odd ``rho`` the kernel is centred; for even ``rho`` it follows OpenCV's
-    default anchor ``rho // 2``: output pixel ``i`` is the max over input ``i - rho//2`` to
-    ``i + rho - 1 - rho//2`` (e.g. offsets -5..4 for rho = 10), in both axes.
-
-    Args:
-        mask: (..., H, W) bool mask.
-        rho: kernel size in pixels, >= 0.
-
-    Returns:
-        bool tensor of the same shape.
-    """
-    mask = _as_tensor(mask, "mask").bool()
-    if int(rho) != rho or rho < 0:
-        raise ValueError(f"rho must be a non-negative integer (kernel size in px), got {rho}")
-    rho = int(rho)
-    if rho <= 1:
-        return mask.clone()
-    lo = rho // 2
-    return _window_or(_window_or(mask, rho, lo, dim=-1), rho, lo, dim=-2)
-
-
-def _shift_or(x: Tensor, s: int, dim: int) -> Tensor:
-    """``x[i] | x[i + s]`` along ``dim`` (False beyond the end); s may be negative."""
-    out = x.clone()
-    n = x.shape[dim]
-    if abs(s) < n:
-        if s > 0:
-            out.narrow(dim, 0, n - s).logical_or_(x.narrow(dim, s, n - s))
-        else:
-            out.narrow(dim, -s, n + s).logical_or_(x.narrow(dim, 0, n + s))
-    return out
-
-
-def _window_or(x: Tensor, rho: int, lo: int, dim: int) -> Tensor:
-    """1D max filter of a bool map: ``out[i] = any(x[i - lo : i - lo + rho])`` along ``dim``.
-
-    Built by log-doubling of shifted ORs (O(log rho) passes over bool memory), which on CPU is
-    an order of magnitude faster than ``max_pool2d`` on a float copy.
-    """
-    n = x.shape[dim]
-    # prepend lo False entries so that a forward window on the padded map starts at i - lo
-    pad_shape = list(x.shape)
-    pad_shape[dim] = lo
-    cur = torch.cat([x.new_zeros(pad_shape), x], dim=dim) if lo > 0 else x
-    length = 1
-    while 2 * length <= rho:
-        cur = _shift_or(cur, length, dim)
-        length *= 2
-    if length < rho:
-        cur = _shift_or(cur, rho - length, dim)
-    # cur[i] = any(padded[i : i + rho]) = any(x[i - lo : i - lo + rho])
-    return cur.narrow(dim, 0, n).contiguous()
-
-
-def _draw(region: Tensor, n: int, generator, replacement: bool) -> Tensor:
-    """Draw ``n`` flat pixel indices uniformly from the True pixels of ``region`` (H, W)."""
+    if replacement and count is not None and 32 * count >= region.numel() and count > 0:
+        return _draw_rejection(region, n, generator, count)
     flat = region.reshape(-1).nonzero().squeeze(1)
     count = flat.numel()
     gen_device = generator.device if generator is not None else region.device
@@ -168,6 +49,28 @@ def _draw(region: Tensor, n: int, generator, replacement: bool) -> Tensor:
             )
         pick = torch.randperm(count, generator=generator, device=gen_device)[:n]
     return flat[pick.to(region.device)]
+
+
+def _draw_rejection(region: Tensor, n: int, generator, count: int) -> Tensor:
+    """``n`` uniform draws (with replacement) from the True pixels of ``region`` by rejection."""
+    flat = region.reshape(-1)
+    flat_np = _cpu_view(flat)
+    total = flat.numel()
+    gen_device = generator.device if generator is not None else region.device
+    picks, got = [], 0
+    while got < n:
+        # 10 % + 64 extra candidates: one round almost always suffices (acceptance count/total)
+        k = int((n - got) * total / count * 1.1) + 64
+        cand = torch.randint(total, (k,), generator=generator, device=gen_device)
+        cand = cand.to(region.device)
+        if flat_np is not None:  # numpy's fancy indexing is ~3x torch's for these sizes
+            c = cand.numpy()
+            cand = torch.from_numpy(c[flat_np[c]])
+        else:
+            cand = cand[flat[cand]]
+        picks.append(cand)
+        got += cand.numel()
+    return torch.cat(picks)[:n]
 
 
 def _points_from_pixels(disp: Tensor, flat: Tensor, generator) -> tuple[Tensor, Tensor]:
@@ -229,6 +132,9 @@ def dda_points(
     that band and ``n - n // 2`` from the remaining valid pixels, each a pixel chosen uniformly
     (with replacement) plus a uniform sub-pixel offset. When one region is empty (no boundary,
     or the band covers every valid pixel) all ``n`` points come from the other region.
+    A region covering >= 1/32 of the map is drawn by rejection (uniform map pixels kept inside
+    the region), which is exactly uniform too but consumes the generator differently from the
+    index-list draw of earlier versions: a seed reproduces this version's points, not theirs.
 
     Args:
         disp: (H, W) GT disparity (tensor or numpy), units of ``threshold`` (paper: 1 px).
@@ -249,21 +155,33 @@ def dda_points(
     if int(rho) != rho or rho < 0:
         raise ValueError(f"rho must be a non-negative integer (kernel size in px), got {rho}")
     ok = _valid_map(disp, valid)
-    if not bool(ok.any()):
+    c_ok = _count(ok)
+    if c_ok == 0:
         raise ValueError("disp has no valid pixel (all masked, NaN or inf): nothing to sample")
-    band = dilate(boundary_mask(disp, threshold, ok), rho) & ok
+    a = _cpu_view(disp if disp.is_floating_point() else disp.float())
+    if a is not None:
+        # ok already excludes non-finite GT, so no inf test; no validity ands if all is valid
+        v = None if c_ok == ok.numel() else ok.numpy()
+        edges = torch.from_numpy(_jumps(a, threshold, v, np, finite=True))
+    else:
+        edges = boundary_mask(disp, threshold, ok)
+    band = dilate(edges, rho)
+    band &= ok
     rest = ok & ~band
+    # counts decide the split and the draw method (one cheap pass each, no index lists)
+    c_band = _count(band)
+    c_rest = c_ok - c_band  # band is a subset of ok
     n = int(n)
     n_band = n // 2
-    if not bool(band.any()):
+    if c_band == 0:
         n_band = 0
-    elif not bool(rest.any()):
+    elif c_rest == 0:
         n_band = n
     parts = []
     if n_band > 0:
-        parts.append(_draw(band, n_band, generator, replacement))
+        parts.append(_draw(band, n_band, generator, replacement, c_band))
     if n - n_band > 0:
-        parts.append(_draw(rest, n - n_band, generator, replacement))
+        parts.append(_draw(rest, n - n_band, generator, replacement, c_rest))
     return _points_from_pixels(disp, torch.cat(parts), generator)
 
 
@@ -302,6 +220,12 @@ def lookup_nearest(disp, coords) -> Tensor:
             f"for disp {tuple(disp.shape)}"
         )
     return disp.reshape(disp.shape[0], -1).gather(1, row * w + col)
+
+
+def _count(mask: Tensor) -> int:
+    """Number of True entries (numpy's count on CPU: ~4x torch's at one thread)."""
+    m = _cpu_view(mask)
+    return int(np.count_nonzero(m)) if m is not None else int(torch.count_nonzero(mask))
 
 
 def _check_n(n) -> None:

@@ -88,7 +88,8 @@ def test_training_items_do_not_depend_on_the_skipped_nocc(tmp_path):
 
 @pytest.mark.parametrize("preset", ["psm-original", "psm-ce-sm", "hsm-original", "hsm-ce-sm"])
 def test_objective_asks_only_for_the_output_it_reads(preset):
-    from smdnets.engine.builders import _pad, build_loss
+    from smdnets.engine.builders import build_loss
+    from smdnets.model import pad_to_stride
 
     config = get_preset(preset, "tiny")
     objective = build_loss(config)
@@ -106,7 +107,7 @@ def test_objective_asks_only_for_the_output_it_reads(preset):
     model.load_state_dict(state)  # the same BatchNorm statistics for the second forward
     objective.original_request = True  # everything, as before
     torch.testing.assert_close(objective(model, batch), loss, rtol=0, atol=0)
-    left, right = (_pad(batch[k], model.backbone.stride) for k in ("left", "right"))
+    left, right = (pad_to_stride(batch[k], model.backbone.stride) for k in ("left", "right"))
     out = model.backbone(left, right, original="cost_logits")
     assert out.disparity is None and out.cost_logits
     out = model.backbone(left, right, original="disparity")

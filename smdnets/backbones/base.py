@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
-from smdnets.sampling import isfinite
+from smdnets.arrays import isfinite
 
 MODES = ("binocular", "monocular", "active")
 WIDTHS = ("full", "tiny")

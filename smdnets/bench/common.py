@@ -35,6 +35,8 @@ DISPLAY = {
                       "loss_max_abs_diff"],
     "e2e": ["backbone", "profile", "via", "it_per_s", "s_per_it", "infer_ms_x1", "infer_ms_x4",
             "infer_ms_original"],
+    "kernels": ["name", "variant", "size", "seconds", "ratio_vs_official", "ratio_vs_previous",
+                "target", "target_met", "max_abs_diff_vs_previous", "check"],
 }  # fmt: skip
 
 _PAPER_HIDDEN = (1024, 512, 256, 128)

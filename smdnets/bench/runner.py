@@ -1,8 +1,9 @@
 """Benchmark runner of ``smdnets bench``: timing and memory helpers, tables, CSV files.
 
-The benchmarks themselves live in :mod:`smdnets.bench.model`, :mod:`smdnets.bench.predict` and
-:mod:`smdnets.bench.data` (one function per benchmark, see :data:`BENCHMARKS`; shared helpers in
-:mod:`smdnets.bench.common`). Every benchmark returns a table that is printed and written to
+The benchmarks themselves live in :mod:`smdnets.bench.model`, :mod:`smdnets.bench.predict`,
+:mod:`smdnets.bench.data`, :mod:`smdnets.bench.kernels` and :mod:`smdnets.bench.backbones` (one
+function per benchmark, see :data:`BENCHMARKS`; shared helpers in :mod:`smdnets.bench.common`).
+Every benchmark returns a table that is printed and written to
 ``<out_dir>/<name>.csv``; notes (what was measured, how) go to ``<out_dir>/<name>.txt`` and
 the machine description to ``<out_dir>/machine.json``.
 
@@ -45,6 +46,7 @@ from smdnets.engine.measure import (  # noqa: F401
     run_child,
     write_csv,
 )
+from smdnets.files import atomic_write_text
 
 __all__ = [
     "BENCHMARKS",
@@ -68,6 +70,7 @@ BENCHMARKS = {
     "data": "smdnets.bench.data:bench_data",
     "e2e": "smdnets.bench.model:bench_e2e",
     "backbones": "smdnets.bench.backbones:bench_backbones",
+    "kernels": "smdnets.bench.kernels:bench_kernels",
     "train_profile": "smdnets.bench.train_profile:bench_train_profile",
 }
 
@@ -239,7 +242,7 @@ def run_benchmarks(
     ctx.out_dir.mkdir(parents=True, exist_ok=True)
     info = machine_info()
     info["mode"] = ctx.mode
-    (ctx.out_dir / "machine.json").write_text(json.dumps(info, indent=1) + "\n")
+    atomic_write_text(ctx.out_dir / "machine.json", json.dumps(info, indent=1) + "\n")
     if verbose:
         print(f"smdnets bench ({ctx.mode}) on {info['cpu']}, {info['torch_threads']} threads, "
               f"load {info['loadavg_1_5_15']}, {info['date']}")  # fmt: skip
@@ -253,7 +256,7 @@ def run_benchmarks(
             results[name] = df
             write_csv(df, ctx.out_dir, name)
             notes = [*notes, f"wall time of this benchmark: {wall:.1f} s ({ctx.mode} mode)"]
-            (ctx.out_dir / f"{name}.txt").write_text("\n".join(notes) + "\n")
+            atomic_write_text(ctx.out_dir / f"{name}.txt", "\n".join(notes) + "\n")
             if verbose:
                 print(f"\n== {name} ==")
                 print(format_table(df, bench_common.DISPLAY.get(name)), flush=True)

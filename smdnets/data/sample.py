@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from smdnets.sampling import isfinite
+from smdnets.arrays import isfinite
 
 __all__ = [
     "StereoSample",

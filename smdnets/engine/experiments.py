@@ -36,13 +36,14 @@ import pandas as pd
 import torch
 
 from smdnets import __version__
-from smdnets.engine.checkpoint import (
-    atomic_write_bytes,
-    atomic_write_json,
-    load_checkpoint,
-    load_model_state,
+from smdnets.engine.config import (
+    ExperimentConfig,
+    config_hash,
+    get_preset,
+    override,
+    resolve_profile,
 )
-from smdnets.engine.config import ExperimentConfig, config_hash, get_preset, override
+from smdnets.files import atomic_write_json, atomic_write_text
 
 
 def runs_root(runs_dir: str | Path | None = None) -> Path:
@@ -60,7 +61,7 @@ def resolve(preset_or_config, profile: str | None = None, overrides: dict | None
             )
         config = preset_or_config
     else:
-        config = get_preset(preset_or_config, profile or os.environ.get("SMDNETS_PROFILE", "cpu"))
+        config = get_preset(preset_or_config, resolve_profile(profile))
     return override(config, overrides) if overrides else config
 
 
@@ -75,7 +76,7 @@ def run_dir_for(config: ExperimentConfig, runs_dir: str | Path | None = None) ->
 
 
 def _write_csv(path: Path, frame: pd.DataFrame) -> None:
-    atomic_write_bytes(path, frame.to_csv(index=False).encode())
+    atomic_write_text(path, frame.to_csv(index=False), remove_stale=True)
 
 
 def environment() -> dict:
@@ -156,13 +157,11 @@ class Run:
         return pd.read_csv(path) if path.is_file() else pd.DataFrame()
 
     def load_model(self, device: str | torch.device = "cpu"):
-        """The trained model, in eval mode."""
-        from smdnets.engine.builders import build_model
+        """The trained model, in eval mode (built from this run's config)."""
+        from smdnets.engine.predict import load_model_from_checkpoint
 
-        model = build_model(self.config)
-        state = load_checkpoint(self.checkpoint, config=self.config, map_location=device)
-        load_model_state(model, state["model"])
-        return model.to(device).eval()
+        model, _ = load_model_from_checkpoint(self.checkpoint, device, config=self.config)
+        return model
 
     def evaluation_key(
         self,
@@ -174,16 +173,20 @@ class Run:
     ) -> str:
         """The key of one evaluation in ``metrics.json`` / ``per_image.csv`` (same arguments as
         :meth:`evaluate`)."""
-        cfg = self.config
-        if dataset is None:
-            split = split or cfg.eval.split or cfg.data.test_split
-        postprocess = postprocess or cfg.eval.postprocess
+        split, postprocess = self._eval_defaults(split, postprocess, dataset)
         source = split
         if dataset is not None:
             # options such as input_scale change the numbers: they are part of the cache key
             options = json.dumps(dataset_kw or {}, sort_keys=True, default=str)
             source = f"{dataset}:{split}:{hashlib.sha256(options.encode()).hexdigest()[:8]}"
         return eval_key(source, postprocess, resolution)
+
+    def _eval_defaults(self, split, postprocess, dataset) -> tuple[str | None, str]:
+        """(split, postprocess) with the config's defaults filled in."""
+        cfg = self.config
+        if dataset is None:
+            split = split or cfg.eval.split or cfg.data.test_split
+        return split, postprocess or cfg.eval.postprocess
 
     def per_image_rows(self, key: str) -> pd.DataFrame:
         """The per-image rows of evaluation ``key``, sorted by pair name (pairs line up across
@@ -224,9 +227,7 @@ class Run:
         from smdnets.metrics import aggregate
 
         cfg = self.config
-        if dataset is None:
-            split = split or cfg.eval.split or cfg.data.test_split
-        postprocess = postprocess or cfg.eval.postprocess
+        split, postprocess = self._eval_defaults(split, postprocess, dataset)
         key = self.evaluation_key(split, postprocess, resolution, dataset, dataset_kw)
         if not force and key in self.metrics:
             return self.metrics[key]
@@ -253,7 +254,7 @@ class Run:
             timings_path = self.dir / "timings.json"
             timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
             timings[key] = {"seconds_per_image": float(seconds.mean()), "images": len(seconds)}
-            atomic_write_json(timings_path, timings)
+            atomic_write_json(timings_path, timings, remove_stale=True)
             summary = aggregate(rows.drop(columns=["name"]).to_dict("records"))
             metrics = {**self.metrics, key: summary}
             rows.insert(0, "eval", key)
@@ -261,7 +262,7 @@ class Run:
             if len(previous):
                 previous = previous[previous["eval"] != key]
             _write_csv(self.dir / "per_image.csv", pd.concat([previous, rows], ignore_index=True))
-            atomic_write_json(self.dir / "metrics.json", metrics)
+            atomic_write_json(self.dir / "metrics.json", metrics, remove_stale=True)
         return summary
 
 
@@ -312,7 +313,7 @@ def run(
     and evaluates, all ranks train together (:func:`smdnets.engine.train.fit`).
 
     Args:
-        preset_or_config: a preset name (:func:`smdnets.engine.config.list_presets`) or a config.
+        preset_or_config: a preset name (:func:`smdnets.engine.presets.list_presets`) or a config.
         profile: ``tiny`` | ``cpu`` | ``paper`` (default ``$SMDNETS_PROFILE`` or ``cpu``).
         overrides: dotted keys to change, e.g. ``{"sampling.rho": 20}``.
         runs_dir: the run store (default ``$SMDNETS_RUNS`` or ``./runs``).
@@ -334,7 +335,7 @@ def run(
     # The ranks of one torchrun job are one training: only rank 0 takes the run's lock.
     with locked(run_dir) if rank == 0 else nullcontext():
         if rank == 0 and not (run_dir / "env.json").is_file():
-            atomic_write_json(run_dir / "env.json", environment())
+            atomic_write_json(run_dir / "env.json", environment(), remove_stale=True)
         fit(config, run_dir, progress=progress, init_checkpoint=init)
     result = Run(dir=run_dir, config=config)
     if evaluate and rank == 0:

@@ -21,6 +21,8 @@ from pathlib import Path
 import pandas as pd
 import torch
 
+from smdnets.files import atomic_write_text
+
 __all__ = ["PeakRSS", "rss_anon_bytes", "ru_maxrss_bytes", "run_child", "write_csv"]
 
 _RESULT_TAG = "SMDNETS_BENCH_RESULT "
@@ -102,7 +104,7 @@ def run_child(target: str, kwargs: dict, *, threads: int, timeout: float = 1800)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    cmd = [sys.executable, "-m", "smdnets.bench.runner", "--child", target, json.dumps(kwargs)]
+    cmd = [sys.executable, "-m", "smdnets.engine.measure", "--child", target, json.dumps(kwargs)]
     proc = subprocess.run(
         cmd, capture_output=True, text=True, timeout=timeout, env=env, check=False
     )
@@ -127,12 +129,7 @@ def _child_main(target: str, kwargs_json: str) -> int:
 
 def write_csv(df: pd.DataFrame, out_dir: Path, name: str) -> Path:
     """``<out_dir>/<name>.csv`` (full precision), written atomically."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{name}.csv"
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    df.to_csv(tmp, index=False)
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(Path(out_dir) / f"{name}.csv", df.to_csv(index=False))
 
 
 if __name__ == "__main__":

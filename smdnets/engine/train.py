@@ -29,12 +29,9 @@ import io
 import json
 import math
 import os
-import random
 import time
-from contextlib import nullcontext
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
@@ -50,8 +47,6 @@ from smdnets.engine.builders import (
     sync_batchnorm,
 )
 from smdnets.engine.checkpoint import (
-    atomic_write_bytes,
-    atomic_write_json,
     check_config,
     load_checkpoint,
     load_model_state,
@@ -63,6 +58,19 @@ from smdnets.engine.config import (
     resolve_milestones,
     to_dict,
 )
+from smdnets.engine.runtime import DETERMINISTIC_ENV as DETERMINISTIC_ENV  # (re-exported)
+from smdnets.engine.runtime import (
+    autocast_context,
+    fp32_head,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+    setup_distributed,
+    train_device,
+    worker_init,
+)
+from smdnets.engine.runtime import configure_cuda as configure_cuda  # (re-exported)
+from smdnets.files import atomic_write_json, atomic_write_text
 
 __all__ = ["ResumableSampler", "fit"]
 
@@ -70,58 +78,7 @@ LOG_FIELDS = ("step", "loss", "lr", "grad_norm", "time")
 
 
 # ---------------------------------------------------------------------------------------------
-# Helpers: distributed set-up, RNG state, logs
-
-
-def _setup_distributed() -> tuple[int, int, bool]:
-    """(rank, world_size, initialised here) from torchrun's environment."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return 0, 1, False
-    if dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size(), False
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    if backend == "nccl":
-        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-    dist.init_process_group(backend=backend)
-    return dist.get_rank(), dist.get_world_size(), True
-
-
-def _seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % (1 << 32))  # noqa: NPY002 (the global state is what we pin)
-    torch.manual_seed(seed)
-
-
-def _rng_state() -> dict:
-    """Global RNG states as plain lists (picklable for all_gather_object and weights_only)."""
-    np_state = np.random.get_state()  # noqa: NPY002
-    py_version, py_internal, py_gauss = random.getstate()
-    state = {
-        "torch": torch.get_rng_state().tolist(),
-        "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
-        "python": [py_version, list(py_internal), py_gauss],
-    }
-    if torch.cuda.is_available():
-        state["cuda"] = [s.tolist() for s in torch.cuda.get_rng_state_all()]
-    return state
-
-
-def _set_rng_state(state: dict) -> None:
-    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
-    name, keys, *rest = state["numpy"]
-    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))  # noqa: NPY002
-    version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
-
-
-def _worker_init(worker_id: int) -> None:
-    # Items are seeded by their draw index; this only pins stray global randomness in workers.
-    seed = torch.initial_seed() % (1 << 32)
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002
+# Helpers: logs, init checkpoint, the step module
 
 
 def _truncate_log(path: Path, step: int) -> None:
@@ -134,15 +91,8 @@ def _truncate_log(path: Path, step: int) -> None:
     writer = csv.DictWriter(text, fieldnames=LOG_FIELDS, lineterminator="\n")
     writer.writeheader()
     writer.writerows(rows)
-    atomic_write_bytes(path, text.getvalue().encode())  # a kill here must not lose the log
-
-
-def _autocast(device: torch.device, enabled: bool):
-    """(context, dtype): bf16 autocast on CUDA where supported, else fp16; off on CPU."""
-    if not (enabled and device.type == "cuda"):
-        return nullcontext(), None
-    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return torch.autocast(device_type="cuda", dtype=dtype), dtype
+    # a kill here must not lose the log; the run lock serialises writers: stale temps go
+    atomic_write_text(path, text.getvalue(), remove_stale=True)
 
 
 def _init_path(init_from: str, init_checkpoint: str | Path | None) -> Path:
@@ -158,18 +108,6 @@ def _init_path(init_from: str, init_checkpoint: str | Path | None) -> Path:
     )
 
 
-def _fp32_head(model: nn.Module) -> None:
-    """Run the SMD head outside autocast: in bf16, mu = max_disp * sigmoid would be quantized
-    to ~1 px at max_disp 256 (8-bit mantissa). Instance attribute: the state dict is unchanged."""
-    forward = model.head.forward
-
-    def head_forward(features: torch.Tensor):
-        with torch.autocast(device_type="cuda", enabled=False):
-            return forward(features.float())
-
-    model.head.forward = head_forward
-
-
 class _Step(nn.Module):
     """model + objective in one module, so DDP sees the loss computation as its forward."""
 
@@ -183,35 +121,6 @@ class _Step(nn.Module):
 
 # ---------------------------------------------------------------------------------------------
 # fit
-
-
-#: Set to ``1`` to trade CUDA speed for run-to-run agreement (see :func:`configure_cuda`).
-DETERMINISTIC_ENV = "SMDNETS_DETERMINISTIC"
-
-
-def configure_cuda(*, deterministic: bool = False) -> None:
-    """The documented CUDA settings of a training run (recorded in ``summary.json``).
-
-    Default (fast): cuDNN autotuning on (crops have a fixed size, so the tuned kernels pay
-    off), TF32 as PyTorch defaults it. ``deterministic=True`` (``SMDNETS_DETERMINISTIC=1``):
-    autotuning off, deterministic cuDNN/cuBLAS algorithms (``CUBLAS_WORKSPACE_CONFIG``), TF32
-    off, and :func:`torch.use_deterministic_algorithms` in warn-only mode. Warn-only because
-    the backward passes of ``grid_sample`` (the head's feature queries) and trilinear
-    interpolation (PSMNet's logits) accumulate with atomic adds on CUDA and have no
-    deterministic kernel: even then runs agree to float rounding, not bit for bit; the stated
-    tolerance is checked by ``tests/test_determinism.py::test_cuda_run_to_run`` on a GPU.
-    """
-    if deterministic:
-        # must be set before the first cuBLAS handle is created; harmless if already set
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        torch.backends.cudnn.benchmark = False
-        torch.backends.cudnn.deterministic = True
-        torch.backends.cudnn.allow_tf32 = False
-        torch.backends.cuda.matmul.allow_tf32 = False
-        torch.use_deterministic_algorithms(True, warn_only=True)
-    else:
-        torch.backends.cudnn.benchmark = True
-        torch.backends.cudnn.deterministic = False
 
 
 def fit(
@@ -240,7 +149,7 @@ def fit(
     """
     run_dir = Path(run_dir)
     o = config.optim
-    rank, world, own_pg = _setup_distributed()
+    rank, world, own_pg = setup_distributed()
     try:
         if o.batch_size % world:
             raise ValueError(f"optim.batch_size={o.batch_size} is not divisible by {world} ranks")
@@ -264,64 +173,35 @@ def fit(
 
 
 def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, init_checkpoint):
+    """Train ``config`` in ``run_dir`` on this rank (:func:`fit` checked the run directory).
+
+    Set-up (model, optimiser, resume, loader) runs in a fixed order, which is part of the
+    bitwise-resume contract: a resumed run draws the same random numbers as an uninterrupted
+    one. Returns the summary (written to ``summary.json`` by rank 0).
+    """
     o = config.optim
     is_main = rank == 0
     ckpt_path, log_path = run_dir / "checkpoint.pt", run_dir / "train_log.csv"
-    if torch.cuda.is_available():
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-        configure_cuda(deterministic=os.environ.get(DETERMINISTIC_ENV, "") == "1")
-    else:
-        device = torch.device("cpu")
+    device = train_device()
     if is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(run_dir / "config.json", to_dict(config))
+        atomic_write_json(run_dir / "config.json", to_dict(config), remove_stale=True)
 
-    _seed_everything(o.seed)
-    model = build_model(config).to(device)
-    objective = build_loss(config)
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = build_optimizer(config, params)
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(
-        optimizer, milestones=resolve_milestones(o), gamma=o.gamma
-    )
-    step, elapsed, acc = 0, 0.0, [0.0, 0]  # acc: loss sum and count of the logging interval
-    if ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path, map_location=device)
-        check_config(state["config"], config, keys=_train_keys(config), where=str(ckpt_path))
-        load_model_state(model, state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        step, elapsed, acc = int(state["step"]), float(state["elapsed"]), list(state["acc"])
-        rngs = state["rng"]
-        _set_rng_state(rngs[rank] if rank < len(rngs) else rngs[0])
-    elif o.init_from:
-        path = _init_path(o.init_from, init_checkpoint)
-        init = load_checkpoint(path, map_location=device)
-        check_config(init["config"], config, where=f"init_from {o.init_from}")
-        load_model_state(model, init["model"])
+    model, objective, params, optimizer, scheduler = _setup_model_and_optim(config, device)
+    step, elapsed, acc = _resume_or_init(
+        config, ckpt_path, model, optimizer, scheduler,
+        device=device, rank=rank, init_checkpoint=init_checkpoint,
+    )  # fmt: skip
     if is_main:
         _truncate_log(log_path, step)
 
-    net: nn.Module = _Step(model, objective)
-    if world > 1:
-        net = sync_batchnorm(net, device)
-        net = nn.parallel.DistributedDataParallel(
-            net, device_ids=[device.index] if device.type == "cuda" else None,
-            find_unused_parameters=True,  # the head is idle for baselines, aux layers for SMD
-        )  # fmt: skip
-    autocast, amp_dtype = _autocast(device, o.amp)
+    net = _wrap_for_training(model, objective, world=world, device=device)
+    autocast, amp_dtype = autocast_context(device, o.amp)
     if amp_dtype is not None:
-        _fp32_head(model)
+        fp32_head(model)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
-    dataset = build_dataset(config, train=True)
-    sampler = ResumableSampler(len(dataset), batch_size=o.batch_size, seed=o.seed,
-                               start_step=step, rank=rank, world_size=world)  # fmt: skip
-    loader = DataLoader(
-        dataset, batch_size=o.batch_size // world, sampler=sampler, num_workers=o.num_workers,
-        collate_fn=_collate(), worker_init_fn=_worker_init, pin_memory=device.type == "cuda",
-        generator=torch.Generator().manual_seed(o.seed), persistent_workers=o.num_workers > 0,
-    )  # fmt: skip
+    loader = _train_loader(config, start_step=step, rank=rank, world=world, device=device)
     end = o.steps if max_steps is None else min(o.steps, int(max_steps))
     bar = tqdm(total=o.steps, initial=step, disable=not (progress and is_main),
                desc=config.preset or "train", dynamic_ncols=True)  # fmt: skip
@@ -337,56 +217,23 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
             batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
                      for k, v in next(batches).items()}  # fmt: skip
             lr = optimizer.param_groups[0]["lr"]
-            with autocast:
-                loss = net(batch)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(
-                    f"non-finite loss {loss.item()} at step {step + 1}; lower optim.lr, enable "
-                    "optim.grad_clip or check the data (NaN/inf in GT?)"
-                )
-            optimizer.zero_grad(set_to_none=True)
-            (scaler.scale(loss) if scaler else loss).backward()
-            if scaler:
-                scaler.unscale_(optimizer)
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, o.grad_clip or math.inf)
-            if scaler:
-                scaler.step(optimizer)
-                scaler.update()
-            else:
-                optimizer.step()
-            scheduler.step()
+            loss, grad_norm = _train_step(
+                net, batch, optimizer, scheduler, scaler,
+                params=params, autocast=autocast, grad_clip=o.grad_clip, step=step,
+            )  # fmt: skip
             step += 1
             acc[0] += loss.item()
             acc[1] += 1
             bar.update()
             if step % o.log_every == 0 or step == end:
-                mean = torch.tensor([acc[0] / acc[1]], dtype=torch.float64)
-                if world > 1:
-                    dist.all_reduce(mean)
-                    mean /= world
-                if writer:
-                    row = {"step": step, "loss": repr(mean.item()), "lr": repr(lr),
-                           "grad_norm": repr(float(grad_norm)),
-                           "time": f"{elapsed + time.perf_counter() - start_time:.3f}"}  # fmt: skip
-                    writer.writerow(row)
-                    log_file.flush()
-                    bar.set_postfix(loss=f"{mean.item():.4g}")
+                _log_interval(writer, log_file, bar, acc, step=step, lr=lr, grad_norm=grad_norm,
+                              world=world, elapsed=elapsed, start_time=start_time)  # fmt: skip
                 acc = [0.0, 0]
-            if step % o.ckpt_every == 0 or step == end:
-                now = elapsed + time.perf_counter() - start_time
-                rngs = [None] * world
-                if world > 1:
-                    dist.all_gather_object(rngs, _rng_state())
-                else:
-                    rngs = [_rng_state()]
-                if is_main:
-                    save_checkpoint(ckpt_path, {
-                        "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                        "scheduler": scheduler.state_dict(), "step": step, "elapsed": now,
-                        "acc": acc, "config": to_dict(config), "rng": rngs,
-                    })  # fmt: skip
-                if world > 1:
-                    dist.barrier()
+            _maybe_checkpoint(
+                ckpt_path, config, model, optimizer, scheduler,
+                step=step, end=end, acc=acc, world=world, is_main=is_main,
+                elapsed=elapsed, start_time=start_time,
+            )  # fmt: skip
     finally:
         bar.close()
         del batches  # shuts the loader's worker processes down, also on errors
@@ -405,8 +252,139 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
         train_hash=train_hash,
     )
     if is_main:
-        atomic_write_json(run_dir / "summary.json", summary)
+        atomic_write_json(run_dir / "summary.json", summary, remove_stale=True)
     return summary
+
+
+def _setup_model_and_optim(config: ExperimentConfig, device: torch.device):
+    """Seed, then (model on ``device``, objective, trained params, Adam, MultiStepLR)."""
+    o = config.optim
+    seed_everything(o.seed)
+    model = build_model(config).to(device)
+    objective = build_loss(config)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = build_optimizer(config, params)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(
+        optimizer, milestones=resolve_milestones(o), gamma=o.gamma
+    )
+    return model, objective, params, optimizer, scheduler
+
+
+def _resume_or_init(
+    config, ckpt_path, model, optimizer, scheduler, *, device, rank, init_checkpoint
+) -> tuple[int, float, list]:
+    """Load the run's checkpoint (all state and this rank's RNG) or the ``init_from`` weights.
+
+    Returns ``(step, elapsed seconds, [loss sum, count] of the open logging interval)``:
+    zeros for a fresh run.
+    """
+    o = config.optim
+    if ckpt_path.is_file():
+        state = load_checkpoint(ckpt_path, map_location=device)
+        check_config(state["config"], config, keys=_train_keys(config), where=str(ckpt_path))
+        load_model_state(model, state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        rngs = state["rng"]
+        set_rng_state(rngs[rank] if rank < len(rngs) else rngs[0])
+        return int(state["step"]), float(state["elapsed"]), list(state["acc"])
+    if o.init_from:
+        path = _init_path(o.init_from, init_checkpoint)
+        init = load_checkpoint(path, map_location=device)
+        check_config(init["config"], config, where=f"init_from {o.init_from}")
+        load_model_state(model, init["model"])
+    return 0, 0.0, [0.0, 0]
+
+
+def _wrap_for_training(model, objective, *, world: int, device: torch.device) -> nn.Module:
+    """The module a step calls: ``objective(model, batch)``, under DDP when ``world`` > 1."""
+    net: nn.Module = _Step(model, objective)
+    if world > 1:
+        net = sync_batchnorm(net, device)
+        net = nn.parallel.DistributedDataParallel(
+            net, device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=True,  # the head is idle for baselines, aux layers for SMD
+        )  # fmt: skip
+    return net
+
+
+def _train_loader(config, *, start_step, rank, world, device) -> DataLoader:
+    """This rank's share of the training batches, from ``start_step`` on (resumable order)."""
+    o = config.optim
+    dataset = build_dataset(config, train=True)
+    sampler = ResumableSampler(len(dataset), batch_size=o.batch_size, seed=o.seed,
+                               start_step=start_step, rank=rank, world_size=world)  # fmt: skip
+    return DataLoader(
+        dataset, batch_size=o.batch_size // world, sampler=sampler, num_workers=o.num_workers,
+        collate_fn=_collate(), worker_init_fn=worker_init, pin_memory=device.type == "cuda",
+        generator=torch.Generator().manual_seed(o.seed), persistent_workers=o.num_workers > 0,
+    )  # fmt: skip
+
+
+def _train_step(
+    net, batch, optimizer, scheduler, scaler, *, params, autocast, grad_clip, step
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One optimiser and scheduler step on ``batch``; returns (loss, gradient norm).
+
+    Raises FloatingPointError on a non-finite loss (``step`` is the number of steps done).
+    """
+    with autocast:
+        loss = net(batch)
+    if not torch.isfinite(loss):
+        raise FloatingPointError(
+            f"non-finite loss {loss.item()} at step {step + 1}; lower optim.lr, enable "
+            "optim.grad_clip or check the data (NaN/inf in GT?)"
+        )
+    optimizer.zero_grad(set_to_none=True)
+    (scaler.scale(loss) if scaler else loss).backward()
+    if scaler:
+        scaler.unscale_(optimizer)
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip or math.inf)
+    if scaler:
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        optimizer.step()
+    scheduler.step()
+    return loss, grad_norm
+
+
+def _log_interval(writer, log_file, bar, acc, *, step, lr, grad_norm, world, elapsed, start_time):
+    """Log the mean loss of the interval (averaged over ranks) as a row of ``train_log.csv``."""
+    mean = torch.tensor([acc[0] / acc[1]], dtype=torch.float64)
+    if world > 1:
+        dist.all_reduce(mean)
+        mean /= world
+    if writer:
+        row = {"step": step, "loss": repr(mean.item()), "lr": repr(lr),
+               "grad_norm": repr(float(grad_norm)),
+               "time": f"{elapsed + time.perf_counter() - start_time:.3f}"}  # fmt: skip
+        writer.writerow(row)
+        log_file.flush()
+        bar.set_postfix(loss=f"{mean.item():.4g}")
+
+
+def _maybe_checkpoint(
+    ckpt_path, config, model, optimizer, scheduler,
+    *, step, end, acc, world, is_main, elapsed, start_time,
+) -> None:  # fmt: skip
+    """Every ``optim.ckpt_every`` steps and at ``end``: save all state and every rank's RNG."""
+    if not (step % config.optim.ckpt_every == 0 or step == end):
+        return
+    now = elapsed + time.perf_counter() - start_time
+    rngs = [None] * world
+    if world > 1:
+        dist.all_gather_object(rngs, rng_state())
+    else:
+        rngs = [rng_state()]
+    if is_main:
+        save_checkpoint(ckpt_path, {
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(), "step": step, "elapsed": now,
+            "acc": acc, "config": to_dict(config), "rng": rngs,
+        })  # fmt: skip
+    if world > 1:
+        dist.barrier()
 
 
 def _train_keys(config: ExperimentConfig) -> tuple[str, ...]:
