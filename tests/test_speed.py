@@ -132,3 +132,26 @@ def test_separable_upsample_equals_trilinear(shape, max_disp, size):
         torch.autograd.grad(ours, x, g)[0], torch.autograd.grad(ref[:, 0], x, g)[0],
         atol=1e-4, rtol=1e-5,
     )  # fmt: skip
+
+
+def test_channels_last_gradients_are_as_accurate_as_the_default_layout():
+    """Against float64: channels-last convs (with batch norm in the default layout) are as
+    accurate as the default layout (channels-last batch norm alone was 1e4 x worse here)."""
+    config = _config()
+    torch.manual_seed(0)
+    model = build_model(config).train()
+    ref = copy.deepcopy(model).double()
+    for p in ref.parameters():
+        p.data = p.data.contiguous()
+    objective = __import__("smdnets.engine.builders", fromlist=["build_loss"]).build_loss(config)
+    g = torch.Generator().manual_seed(0)
+    h, w = config.data.crop
+    batch = {"left": torch.rand(2, 3, h, w, generator=g),
+             "right": torch.rand(2, 3, h, w, generator=g),
+             "coords": torch.rand(2, 256, 2, generator=g) * torch.tensor([w, h]),
+             "values": 10 * torch.rand(2, 256, generator=g)}  # fmt: skip
+    objective(model, batch).backward()
+    objective(ref, {k: v.double() for k, v in batch.items()}).backward()
+    for (name, p), q in zip(model.named_parameters(), ref.parameters()):
+        err = (p.grad.double() - q.grad).norm() / q.grad.norm().clamp_min(1e-30)
+        assert err < 1e-4, (name, float(err))

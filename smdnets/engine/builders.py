@@ -100,17 +100,27 @@ def channels_last(model: nn.Module) -> nn.Module:
     """Store the convolution weights channels-last (2D: NHWC, 3D: NDHWC), in place.
 
     A layout only (values and state-dict keys unchanged; checkpoints load either way): the
-    activations follow the weights' layout, and oneDNN's channels-last kernels are much faster on
-    CPU for the small channel counts of the tiny widths (PSMNet's 3D cost-volume convolutions
-    forward + backward ~1.7x, measured by ``smdnets.bench.train_profile``). Results change by
-    float rounding only (another summation order).
+    convolutions' outputs follow their weights' layout, and oneDNN's channels-last kernels are
+    much faster on CPU for the small channel counts of the tiny widths (PSMNet's 3D cost-volume
+    convolutions forward + backward ~2x, ``smdnets.bench.train_profile``). BatchNorm layers
+    get their input in the default layout (:func:`_contiguous_input`): PyTorch's channels-last
+    CPU batch norm is ~10x less accurate where a channel's mean is large against its spread
+    (measured: relative gradient errors up to 3e-2 in the tiny PSMNet vs 7e-6 in the default
+    layout, against float64), which would change results beyond float rounding.
     """
     for module in model.modules():
         if isinstance(module, nn.Conv3d | nn.ConvTranspose3d):
             module.to(memory_format=torch.channels_last_3d)
         elif isinstance(module, nn.Conv2d | nn.ConvTranspose2d):
             module.to(memory_format=torch.channels_last)
+        elif isinstance(module, nn.modules.batchnorm._BatchNorm):
+            module.register_forward_pre_hook(_contiguous_input)
     return model
+
+
+def _contiguous_input(module: nn.Module, args: tuple) -> tuple:
+    """Forward pre-hook: the first input in the default (contiguous) layout."""
+    return (args[0].contiguous(), *args[1:])
 
 
 # ---------------------------------------------------------------------------------------------
