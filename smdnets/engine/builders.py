@@ -58,7 +58,9 @@ def build_model(config: ExperimentConfig) -> nn.Module:
         scale_floor=m.scale_floor,
         scale_map=m.scale_map,
     )
-    return channels_last(SMDNet(backbone, head))
+    model = SMDNet(backbone, head)
+    # CPU machines only: the CUDA path (cuDNN, AMP) was not measured with this layout
+    return model if torch.cuda.is_available() else channels_last(model)
 
 
 def build_optimizer(config: ExperimentConfig, params: list) -> torch.optim.Optimizer:
