@@ -40,6 +40,7 @@ def test_unknown_benchmark_name_lists_valid_ones(tmp_path):
         "e2e",
         "backbones",
         "kernels",
+        "train_profile",
     }
 
 
@@ -80,3 +81,16 @@ def test_kernels_benchmark_rows_columns_and_agreement(tmp_path):
     assert (new["max_abs_diff_vs_previous"].fillna(0) < 1e-4).all()
     ent = df[df["name"].str.startswith("entropy")].set_index("variant")["max_err_vs_fine_nats"]
     assert ent["new"] <= 1e-4 and ent["official"] > ent["new"]
+
+
+def test_train_profile_benchmark_smoke(tmp_path, monkeypatch):
+    """One SMD preset, this tree only: the component columns add up to the profiled step."""
+    monkeypatch.delenv("SMDNETS_BENCH_BASELINE", raising=False)
+    run_benchmarks(quick=True, only=["train_profile"], out_dir=tmp_path, smoke=True,
+                   threads=1, verbose=False)  # fmt: skip
+    df = pd.read_csv(tmp_path / "train_profile.csv")
+    parts = ["conv_fwd", "conv_bwd", "head_matmul", "batch_norm", "optimizer", "batch", "other"]
+    assert list(df["impl"]) == ["new"] and list(df["preset"]) == ["psm-bimodal-dda10"]
+    assert (df["step_ms"] > 0).all() and (df["conv_bwd"] > 0).all()
+    assert (df["batch"] > 0).all() and (df["head_matmul"] > 0).all()
+    assert abs(df[parts].sum(axis=1) - df["profiled_ms"]).max() < 1e-6

@@ -28,8 +28,9 @@ import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import torch
 from torch import Tensor, nn
+
+from smdnets.arrays import isfinite
 
 MODES = ("binocular", "monocular", "active")
 WIDTHS = ("full", "tiny")
@@ -129,6 +130,9 @@ class Backbone(nn.Module, abc.ABC):
     - ``original_loss``: ``"smooth_l1"`` (PSMNet/HSMNet, :func:`smdnets.losses.psm_multi_loss`)
       or ``"l1"`` on the final output (the U-Net) for the ``original`` objective.
     - ``has_cost_volume``: whether ``original=True`` returns ``cost_logits`` (needed by ``ce``).
+    - ``selects_original``: whether ``forward`` also accepts ``original="disparity"`` or
+      ``original="cost_logits"``, computing only that output (the other is None); the
+      ``original`` and ``ce`` objectives then ask for the one they read.
     """
 
     name: str = "backbone"
@@ -136,6 +140,7 @@ class Backbone(nn.Module, abc.ABC):
     supervision_weights: tuple[float, ...] = (1.0,)
     original_loss: str = "l1"
     has_cost_volume: bool = False
+    selects_original: bool = False
 
     def __init__(
         self,
@@ -212,7 +217,7 @@ class Backbone(nn.Module, abc.ABC):
                     f"and {right.dtype}/{right.device}"
                 )
         for what, img in (("left", left), ("right", right)):
-            if img is not None and not bool(torch.isfinite(img).all()):
+            if img is not None and not bool(isfinite(img).all()):
                 raise ValueError(f"{what} image contains NaN or inf values; clean the input")
         c = left.shape[1]
         if c != self.in_channels:

@@ -71,6 +71,7 @@ BENCHMARKS = {
     "e2e": "smdnets.bench.model:bench_e2e",
     "backbones": "smdnets.bench.backbones:bench_backbones",
     "kernels": "smdnets.bench.kernels:bench_kernels",
+    "train_profile": "smdnets.bench.train_profile:bench_train_profile",
 }
 
 

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from smdnets.arrays import isfinite
+
 __all__ = [
     "StereoSample",
     "check_pair",
@@ -86,7 +88,8 @@ class StereoSample:
                 f"{self.name}: valid must be bool with the shape of disp {tuple(self.disp.shape)},"
                 f" got {self.valid.dtype} {tuple(self.valid.shape)}"
             )
-        if not torch.isfinite(self.disp[self.valid]).all():
+        # finite wherever valid (one pass, no gather of the valid pixels)
+        if not bool(isfinite(self.disp).logical_or_(~self.valid).all()):
             raise ValueError(f"{self.name}: disp has NaN/inf at pixels marked valid")
         for key in _OPTIONAL_MAPS:
             value = getattr(self, key)
@@ -134,7 +137,7 @@ def check_pair(left: Tensor, right: Tensor | None, *, channels: tuple[int, ...] 
                 f"{label} must have {' or '.join(map(str, channels))} channels, got "
                 f"{img.shape[0]} (shape {tuple(img.shape)})"
             )
-        if not bool(torch.isfinite(img).all()):
+        if not bool(isfinite(img).all()):
             raise ValueError(
                 f"{label} image contains NaN or inf values; images must be finite floats in "
                 "[0, 1] (check the decoder or the normalisation)"

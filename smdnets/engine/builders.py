@@ -33,6 +33,8 @@ __all__ = [
     "build_dataset",
     "build_loss",
     "build_model",
+    "build_optimizer",
+    "channels_last",
     "data_root",
     "gt_at_input",
     "item_seed",
@@ -56,7 +58,71 @@ def build_model(config: ExperimentConfig) -> nn.Module:
         scale_floor=m.scale_floor,
         scale_map=m.scale_map,
     )
-    return SMDNet(backbone, head)
+    model = SMDNet(backbone, head)
+    # CPU machines only: the CUDA path (cuDNN, AMP) was not measured with this layout
+    return model if torch.cuda.is_available() else channels_last(model)
+
+
+def build_optimizer(config: ExperimentConfig, params: list) -> torch.optim.Optimizer:
+    """Adam of ``config.optim`` (betas 0.9 / 0.999) over ``params`` (already on their device).
+
+    On CPU the fused kernel (``fused=True``): one pass over every parameter instead of a dozen
+    tensor ops each, ~8x less optimiser time for the tiny widths, the same update up to float
+    rounding. The fused kernel walks a parameter, its gradient and its moments as flat arrays,
+    so they must share one memory layout: autograd gives gradients the parameter's layout, and
+    moments loaded from a checkpoint (e.g. one written before :func:`channels_last`) are
+    re-laid out like their parameter after ``load_state_dict``. Elsewhere PyTorch's default
+    implementation.
+    """
+    o = config.optim
+    params = list(params)
+    fused = bool(params) and all(p.device.type == "cpu" for p in params)
+    optimizer = torch.optim.Adam(params, lr=o.lr, betas=(0.9, 0.999),
+                                 weight_decay=o.weight_decay, fused=fused or None)  # fmt: skip
+    if fused:
+        optimizer.register_load_state_dict_post_hook(_match_state_layout)
+    return optimizer
+
+
+def _match_state_layout(optimizer: torch.optim.Optimizer) -> None:
+    """Give every per-parameter state tensor its parameter's strides (values unchanged)."""
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            state = optimizer.state.get(p, {})
+            for key, value in state.items():
+                if (
+                    torch.is_tensor(value)
+                    and value.shape == p.shape
+                    and value.stride() != p.stride()
+                ):
+                    state[key] = torch.empty_like(p, dtype=value.dtype).copy_(value)
+
+
+def channels_last(model: nn.Module) -> nn.Module:
+    """Store the convolution weights channels-last (2D: NHWC, 3D: NDHWC), in place.
+
+    A layout only (values and state-dict keys unchanged; checkpoints load either way): the
+    convolutions' outputs follow their weights' layout, and oneDNN's channels-last kernels are
+    much faster on CPU for the small channel counts of the tiny widths (PSMNet's 3D cost-volume
+    convolutions forward + backward ~2x, ``smdnets.bench.train_profile``). BatchNorm layers
+    get their input in the default layout (:func:`_contiguous_input`): PyTorch's channels-last
+    CPU batch norm is ~10x less accurate where a channel's mean is large against its spread
+    (measured: relative gradient errors up to 3e-2 in the tiny PSMNet vs 7e-6 in the default
+    layout, against float64), which would change results beyond float rounding.
+    """
+    for module in model.modules():
+        if isinstance(module, nn.Conv3d | nn.ConvTranspose3d):
+            module.to(memory_format=torch.channels_last_3d)
+        elif isinstance(module, nn.Conv2d | nn.ConvTranspose2d):
+            module.to(memory_format=torch.channels_last)
+        elif isinstance(module, nn.modules.batchnorm._BatchNorm):
+            module.register_forward_pre_hook(_contiguous_input)
+    return model
+
+
+def _contiguous_input(module: nn.Module, args: tuple) -> tuple:
+    """Forward pre-hook: the first input in the default (contiguous) layout."""
+    return (args[0].contiguous(), *args[1:])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -78,7 +144,7 @@ def data_root(config: ExperimentConfig) -> Path:
     return Path(os.environ.get("SMDNETS_DATA") or "data") / name
 
 
-def _base_dataset(config: ExperimentConfig, split: str) -> Dataset:
+def _base_dataset(config: ExperimentConfig, split: str, *, train: bool = False) -> Dataset:
     from smdnets.data import create_dataset
 
     d = config.data
@@ -89,6 +155,8 @@ def _base_dataset(config: ExperimentConfig, split: str) -> Dataset:
         # seeds share one benchmark.
         profile = config.profile if config.profile in ("tiny", "cpu", "paper") else "cpu"
         kwargs = {"profile": profile, "variant": d.variant}
+        if train:  # TrainItems drops nocc: do not compute it (a left-right check per item)
+            kwargs["nocc"] = False
     elif d.dataset == "unrealstereo4k":
         kwargs = {"grey": d.variant == "active", "require_right": d.variant != "monocular"}
     if d.input_scale != 1.0:
@@ -182,7 +250,7 @@ def build_dataset(config: ExperimentConfig, split: str | None = None, *, train: 
     """
     d = config.data
     split = split or (d.train_split if train else d.test_split)
-    base = _base_dataset(config, split)
+    base = _base_dataset(config, split, train=train)
     if not train:
         return base
     return TrainItems(base, transforms=build_train_transforms(config), seed=config.optim.seed)
@@ -296,6 +364,8 @@ class Objective(nn.Module):
         method: ``smd`` | ``original`` | ``ce``.
         supervision_weights: the backbone class's weights of its outputs, coarse to final.
         original_loss: the backbone class's ``original_loss``.
+        selects_original: the backbone class's ``selects_original``: ask it only for the
+            output the loss reads (``original`` the disparities, ``ce`` the cost logits).
         max_disp: disparity range in input px.
     """
 
@@ -306,9 +376,13 @@ class Objective(nn.Module):
         max_disp: int,
         supervision_weights: tuple[float, ...] = (1.0,),
         original_loss: str = "l1",
+        selects_original: bool = False,
     ) -> None:
         super().__init__()
         self.method = method
+        # what the loss reads of the backbone's own outputs (all of them if it cannot select)
+        wanted = "disparity" if method == "original" else "cost_logits"
+        self.original_request = wanted if selects_original else True
         self.max_disp = max_disp
         self.supervision_weights = tuple(supervision_weights)
         self.original_loss = original_loss
@@ -323,9 +397,8 @@ class Objective(nn.Module):
             return losses.nll(params, batch["values"].float())
         h, w = left.shape[-2:]
         stride = int(getattr(model.backbone, "stride", 1))
-        out = model.backbone(
-            pad_to_stride(left, stride), pad_to_stride(right, stride), original=True
-        )
+        out = model.backbone(pad_to_stride(left, stride), pad_to_stride(right, stride),
+                             original=self.original_request)  # fmt: skip
         target, valid = gt_at_input(batch["disp"], batch["valid"], (h, w))
         valid = valid & (target < self.max_disp)
         if self.method == "original":
@@ -365,4 +438,5 @@ def build_loss(config: ExperimentConfig) -> Objective:
         max_disp=m.max_disp,
         supervision_weights=cls.supervision_weights,
         original_loss=cls.original_loss,
+        selects_original=bool(getattr(cls, "selects_original", False)),
     )

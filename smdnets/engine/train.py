@@ -43,6 +43,7 @@ from smdnets.engine.builders import (
     build_dataset,
     build_loss,
     build_model,
+    build_optimizer,
     sync_batchnorm,
 )
 from smdnets.engine.checkpoint import (
@@ -262,7 +263,7 @@ def _setup_model_and_optim(config: ExperimentConfig, device: torch.device):
     model = build_model(config).to(device)
     objective = build_loss(config)
     params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=o.lr, betas=(0.9, 0.999), weight_decay=o.weight_decay)
+    optimizer = build_optimizer(config, params)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(
         optimizer, milestones=resolve_milestones(o), gamma=o.gamma
     )
