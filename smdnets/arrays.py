@@ -30,7 +30,7 @@ def _as_tensor(x, name: str) -> Tensor:
     raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(x).__name__}")
 
 
-#: dtypes whose CPU maps are processed through numpy views (see :func:`_cpu_view`)
+#: dtypes whose CPU maps are processed through numpy views (see ``_cpu_view``)
 _NUMPY_DTYPES = (torch.float32, torch.float64, torch.bool, torch.uint8)
 
 
@@ -50,7 +50,7 @@ def _cpu_view(t: Tensor) -> np.ndarray | None:
 
 
 def isfinite(x: Tensor) -> Tensor:
-    """``torch.isfinite(x)``, through a numpy view where :func:`_cpu_view` allows one (~20x
+    """``torch.isfinite(x)``, through a numpy view where ``_cpu_view`` allows one (~20x
     faster for a 256x512 float32 map on one CPU thread): sample validation, backbone inputs."""
     a = _cpu_view(x)
     return torch.isfinite(x) if a is None else torch.from_numpy(np.isfinite(a))

@@ -3,8 +3,8 @@
 import json
 
 from smdnets.engine import experiments
-from smdnets.paper import realtables, tables
-from smdnets.paper.tables import PrefetchJob, run_jobs
+from smdnets.paper import realtables, schedule, tables
+from smdnets.paper.schedule import PrefetchJob, run_jobs
 
 
 def _job(args):
@@ -33,7 +33,7 @@ def test_prefetch_trains_the_kitti_fine_tunings_after_their_parents(tmp_path, mo
     monkeypatch.setitem(tables.TABLE_ROWS, "table4", parents)
     runs = tmp_path / "runs"
     lines = []
-    done = tables.prefetch(["table4", "table5"], profile="tiny", seeds=(0,), runs_dir=runs,
+    done = schedule.prefetch(["table4", "table5"], profile="tiny", seeds=(0,), runs_dir=runs,
                            workers=2, log=lines.append)  # fmt: skip
     plan = realtables.table5_plan(profile="tiny", runs_dir=runs)
     order = [key for key, _ in done]

@@ -105,7 +105,7 @@ def channels_last(model: nn.Module) -> nn.Module:
     convolutions' outputs follow their weights' layout, and oneDNN's channels-last kernels are
     much faster on CPU for the small channel counts of the tiny widths (PSMNet's 3D cost-volume
     convolutions forward + backward ~2x, ``smdnets.bench.train_profile``). BatchNorm layers
-    get their input in the default layout (:func:`_contiguous_input`): PyTorch's channels-last
+    get their input in the default layout (``_contiguous_input``): PyTorch's channels-last
     CPU batch norm is ~10x less accurate where a channel's mean is large against its spread
     (measured: relative gradient errors up to 3e-2 in the tiny PSMNet vs 7e-6 in the default
     layout, against float64), which would change results beyond float rounding.

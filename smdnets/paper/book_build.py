@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     if not args.html_only:
         if not args.no_prefetch and not args.only:
-            from smdnets.paper.tables import prefetch
+            from smdnets.paper.schedule import prefetch
 
             prefetch(profile=args.profile, workers=args.workers)
         names = args.only or toc_notebooks(root / "book" / "_toc.yml")
