@@ -230,6 +230,7 @@ def cmd_predict(args) -> int:
         focal=args.focal,
         baseline=args.baseline,
         chunk=args.chunk,
+        chunk_bytes=args.chunk_bytes,
         device=args.device,
     )
     for path in written:
@@ -319,7 +320,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--focal", type=float, help="focal length in input px (with --baseline) for a point cloud"
     )
     p.add_argument("--baseline", type=float, help="stereo baseline (unit of the point cloud)")
-    p.add_argument("--chunk", type=int, default=8192, help="query points per head call")
+    chunks = p.add_mutually_exclusive_group()
+    chunks.add_argument(
+        "--chunk", type=int, default=None, help="query points per head call (or --chunk-bytes)"
+    )
+    chunks.add_argument(
+        "--chunk-bytes",
+        type=int,
+        default=None,
+        help="activation memory per head call in bytes (default: smdnets.query."
+        "DEFAULT_CHUNK_BYTES = 64 MiB); the points per call follow from the head's widest layer",
+    )
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.set_defaults(func=cmd_predict)
 

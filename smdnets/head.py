@@ -200,6 +200,28 @@ class SMDHead(nn.Module):
             pi=s[..., 4],
         )
 
+    def bytes_per_point(self, dtype: torch.dtype = torch.float32) -> int:
+        """Activation bytes one query point holds at the head's widest layer (forward only).
+
+        While layer i runs, a point holds its input feature (in_dim), the previous hidden
+        activation, the concatenated layer input (in_features of layer i) and the layer's
+        output before and after the activation (2 x out_features); the largest such sum over the
+        layers, times the dtype's size. :func:`smdnets.query.chunk_points` turns a byte budget
+        into points per chunk with it.
+
+        Args:
+            dtype: the activations' dtype (float32 by default).
+
+        Returns:
+            bytes per point (int).
+        """
+        itemsize = torch.empty((), dtype=dtype).element_size()
+        widest, prev = 0, 0
+        for layer in self.layers:
+            widest = max(widest, self.in_dim + prev + layer.in_features + 2 * layer.out_features)
+            prev = layer.out_features
+        return itemsize * widest
+
     def flops_per_point(self) -> int:
         """Floating-point operations per query point: 2 x multiply-adds of all linear layers."""
         return sum(2 * layer.in_features * layer.out_features for layer in self.layers)

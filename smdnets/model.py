@@ -26,7 +26,7 @@ from torch import Tensor, nn
 
 from smdnets import mixture
 from smdnets.mixture import MixtureParams
-from smdnets.query import DEFAULT_CHUNK, check_coords, predict_dense, sample_features
+from smdnets.query import check_coords, predict_dense, resolve_chunk, sample_features
 
 __all__ = ["SMDNet"]
 
@@ -137,6 +137,28 @@ class SMDNet(nn.Module):
             keys.append("entropy")
         return keys
 
+    def chunk_size(
+        self,
+        chunk: int | None = None,
+        chunk_bytes: int | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> int:
+        """Query points per head call that :meth:`predict` uses.
+
+        Args:
+            chunk: explicit points per call (returned as is, validated); or
+            chunk_bytes: activation budget per call in bytes (default
+                :data:`smdnets.query.DEFAULT_CHUNK_BYTES`).
+            dtype: the activations' dtype (the input's).
+
+        Returns:
+            points per call (int >= 1).
+        """
+        bpp = None
+        if chunk is None and hasattr(self.head, "bytes_per_point"):
+            bpp = int(self.head.bytes_per_point(dtype))
+        return resolve_chunk(chunk, chunk_bytes, bpp)
+
     def predict(
         self,
         left: Tensor,
@@ -144,7 +166,8 @@ class SMDNet(nn.Module):
         *,
         out_size: Sequence[int] | None = None,
         scale: float | None = None,
-        chunk: int = DEFAULT_CHUNK,
+        chunk: int | None = None,
+        chunk_bytes: int | None = None,
         outputs: Mapping[str, np.ndarray | Tensor] | None = None,
         with_entropy: bool = True,
         keys: Sequence[str] | None = None,
@@ -157,7 +180,11 @@ class SMDNet(nn.Module):
             left: (B, C, h, w) reference images in [0, 1]; right: same shape, or None (monocular).
             out_size: (H_out, W_out) output px; or
             scale: output/input factor, may be non-integer: out = (round(h s), round(w s)).
-            chunk: query points per head call (bounds the activation memory).
+            chunk: query points per head call; default: from ``chunk_bytes``.
+            chunk_bytes: activation memory per head call in bytes (default
+                :data:`smdnets.query.DEFAULT_CHUNK_BYTES`); the points per call are
+                ``chunk_bytes // head.bytes_per_point(dtype)`` (:meth:`chunk_size`). Give
+                chunk or chunk_bytes, not both.
             outputs: preallocated (H_out, W_out) (B = 1) or (B, H_out, W_out) arrays, e.g.
                 ``np.memmap``; only their keys are computed unless ``keys`` says otherwise.
             with_entropy: also compute the entropy map (quadrature; the slowest output).
@@ -183,6 +210,7 @@ class SMDNet(nn.Module):
         if unknown:
             raise ValueError(f"outputs {unknown} are not available; this model gives {available}")
         ent_kw = dict(entropy_kw or {})
+        chunk = self.chunk_size(chunk, chunk_bytes, left.dtype)
         was_training = self.training
         self.eval()
         try:

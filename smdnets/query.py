@@ -24,21 +24,52 @@ from torch import Tensor
 from smdnets.mixture import MixtureParams
 
 __all__ = [
+    "DEFAULT_CHUNK",
+    "DEFAULT_CHUNK_BYTES",
     "check_coords",
+    "chunk_points",
     "dense_coords",
     "normalized_to_pixel",
     "pixel_to_normalized",
     "predict_dense",
+    "resolve_chunk",
     "sample_features",
 ]
 
 _FIELDS = ("mu1", "b1", "mu2", "b2", "pi")
 
 
-#: Query points per head call. Small enough that the activations of one chunk stay well below
-#: the backbone's memory, so peak memory is flat from the smallest output size on (measured:
-#: ``smdnets bench --only predict``; 65536 made peak memory grow until the chunks were full).
+#: Query points per call of :func:`predict_dense` when neither ``chunk`` nor a per-point size
+#: for ``chunk_bytes`` is given (a query function of unknown cost).
 DEFAULT_CHUNK = 8192
+
+#: Activation memory per head call, bytes (:meth:`smdnets.SMDNet.predict`,
+#: ``smdnets predict --chunk-bytes``). The points per call follow from the head's widest layer
+#: and dtype (:meth:`smdnets.head.SMDHead.bytes_per_point`, :func:`chunk_points`): 64 MiB is
+#: ~6,100 points of the paper head (1024, 512, 256, 128) in float32 and ~24,000 of the cpu
+#: head (256, 128, 64). A point count alone cannot hold both: 8192 points were 1.2x slower than
+#: 65536 for the small head (per-call overhead), 65536 points of the paper head hold ~700 MiB
+#: of activations (``smdnets bench --only predict --only full_predict``).
+DEFAULT_CHUNK_BYTES = 64 * 2**20
+
+
+def chunk_points(bytes_per_point: int, chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> int:
+    """Points per chunk whose activations fit a memory budget.
+
+    Args:
+        bytes_per_point: activation bytes one query point needs at the widest layer (e.g.
+            :meth:`smdnets.head.SMDHead.bytes_per_point`).
+        chunk_bytes: the budget in bytes.
+
+    Returns:
+        ``max(1, chunk_bytes // bytes_per_point)``, rounded down to a multiple of 256 points
+        when it is above 256 (whole SIMD/GEMM blocks).
+    """
+    for name, v in (("bytes_per_point", bytes_per_point), ("chunk_bytes", chunk_bytes)):
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise ValueError(f"{name} must be a positive int (bytes), got {v!r}")
+    n = chunk_bytes // bytes_per_point
+    return max(1, n - n % 256 if n > 256 else n)
 
 
 def _size2(size: Sequence[int], name: str) -> tuple[int, int]:
@@ -214,12 +245,31 @@ def _flat_view(arr, key: str, batch: int, out_size: tuple[int, int]):
     raise TypeError(f"outputs[{key!r}] must be a numpy array or a tensor, got {type(arr)}")
 
 
+def resolve_chunk(chunk: int | None, chunk_bytes: int | None, bytes_per_point: int | None) -> int:
+    """Points per call from an explicit ``chunk`` or a ``chunk_bytes`` budget (see
+    :func:`predict_dense`); raises ValueError for bad values or both given."""
+    if chunk is not None and chunk_bytes is not None:
+        raise ValueError("give chunk (points per call) or chunk_bytes (bytes per call), not both")
+    if chunk is not None:
+        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0:
+            raise ValueError(f"chunk must be a positive int (points per call), got {chunk!r}")
+        return chunk
+    if bytes_per_point is None:
+        if chunk_bytes is not None:
+            raise ValueError("chunk_bytes needs bytes_per_point (activation bytes per point)")
+        return DEFAULT_CHUNK
+    budget = DEFAULT_CHUNK_BYTES if chunk_bytes is None else chunk_bytes
+    return chunk_points(bytes_per_point, budget)
+
+
 def predict_dense(
     query_fn: Callable[[Tensor], MixtureParams | Mapping[str, Tensor]],
     out_size: Sequence[int],
     image_size: Sequence[int] | None = None,
     *,
-    chunk: int = DEFAULT_CHUNK,
+    chunk: int | None = None,
+    chunk_bytes: int | None = None,
+    bytes_per_point: int | None = None,
     outputs: Mapping[str, np.ndarray | Tensor] | None = None,
     keys: Sequence[str] | None = None,
     device: torch.device | str | None = None,
@@ -236,7 +286,12 @@ def predict_dense(
             of (B, n) tensors.
         out_size: (H_out, W_out) output grid (output px); any size, non-integer factors allowed.
         image_size: (H, W) grid the coords are expressed in (input px); default ``out_size``.
-        chunk: points per query_fn call.
+        chunk: points per query_fn call; default: from ``chunk_bytes`` when
+            ``bytes_per_point`` is given, else :data:`DEFAULT_CHUNK`. Give chunk or
+            chunk_bytes, not both.
+        chunk_bytes: activation budget per call in bytes (needs ``bytes_per_point``); default
+            :data:`DEFAULT_CHUNK_BYTES` when ``bytes_per_point`` is given.
+        bytes_per_point: activation bytes per point of query_fn (:func:`chunk_points`).
         outputs: preallocated arrays to write into, e.g. ``np.memmap``, each (H_out, W_out)
             (B = 1) or (B, H_out, W_out), C-contiguous; numpy arrays or tensors.
         keys: which results to keep; default the keys of ``outputs`` when given (others are
@@ -254,8 +309,7 @@ def predict_dense(
         outputs = out
     out_size = _size2(out_size, "out_size")
     image_size = out_size if image_size is None else _size2(image_size, "image_size")
-    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk <= 0:
-        raise ValueError(f"chunk must be a positive int (points per call), got {chunk!r}")
+    chunk = resolve_chunk(chunk, chunk_bytes, bytes_per_point)
     total = out_size[0] * out_size[1]
     flat: dict[str, np.ndarray | Tensor] = {}
     store: dict[str, np.ndarray | Tensor] = {}

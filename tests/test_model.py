@@ -178,3 +178,17 @@ def test_input_errors():
         model(left[..., :14], right[..., :14], torch.tensor([[[15.0, 3.0]]]))
     with pytest.raises(ValueError, match="feature_dim"):
         SMDNet(ConvBackbone(), SMDHead(7, hidden=(4,)))
+
+
+def test_predict_chunk_bytes_matches_chunk():
+    model = make_model()
+    left, right = pair(1, 20, 28)
+    bpp = model.head.bytes_per_point()
+    assert model.chunk_size() == max(1, (64 * 2**20 // bpp) // 256 * 256)
+    assert model.chunk_size(chunk_bytes=bpp * 100) == 100
+    assert model.chunk_size(chunk=7) == 7
+    a = model.predict(left, right, scale=2, chunk_bytes=bpp * 100, keys=["disparity"])
+    b = model.predict(left, right, scale=2, chunk=100, keys=["disparity"])
+    assert torch.equal(a["disparity"], b["disparity"])
+    with pytest.raises(ValueError, match="not both"):
+        model.predict(left, right, scale=1, chunk=5, chunk_bytes=100)

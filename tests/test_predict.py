@@ -57,3 +57,19 @@ def test_predict_explicit_size_and_conflicts(pair, tmp_path, capsys):
     assert np.load(tmp_path / "o" / "disparity.npy").shape == (50, 70)
     assert main([*args, "--out-size", "0x70", "--out", str(tmp_path / "p")]) == 2
     assert "must be positive" in capsys.readouterr().err
+
+
+def test_predict_chunk_bytes_equals_chunk(pair, tmp_path, capsys):
+    args = ["predict", str(pair / "left.png"), str(pair / "right.png"), "--scale", "2"]
+    model, _ = load_model_from_checkpoint(None)
+    points = model.chunk_size(chunk_bytes=300 * model.head.bytes_per_point())
+    assert points == 256  # rounded down to whole blocks of 256 points
+    assert main([*args, "--out", str(tmp_path / "b"), "--chunk-bytes",
+                 str(300 * model.head.bytes_per_point())]) == 0  # fmt: skip
+    assert main([*args, "--out", str(tmp_path / "c"), "--chunk", "256"]) == 0
+    np.testing.assert_array_equal(
+        np.load(tmp_path / "b" / "disparity.npy"), np.load(tmp_path / "c" / "disparity.npy")
+    )
+    with pytest.raises(SystemExit):  # argparse: the two options exclude each other
+        main([*args, "--out", str(tmp_path / "d"), "--chunk", "5", "--chunk-bytes", "100"])
+    capsys.readouterr()

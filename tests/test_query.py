@@ -177,3 +177,39 @@ def test_predict_dense_errors():
         predict_dense(query, (2, 2), outputs={"a": np.zeros((3, 2), np.float32)})
     with pytest.raises(TypeError, match="MixtureParams or a dict"):
         predict_dense(lambda c: c, (2, 2))
+
+
+def test_chunk_bytes_sets_points_per_call():
+    from smdnets.head import SMDHead
+    from smdnets.query import DEFAULT_CHUNK, DEFAULT_CHUNK_BYTES, chunk_points, resolve_chunk
+
+    paper = SMDHead(96, hidden=(1024, 512, 256, 128))
+    cpu = SMDHead(32, hidden=(256, 128, 64))
+    # widest layer of the paper head: x 96 + previous 1024 + concat 1120 + 2 x 512, float32
+    assert paper.bytes_per_point() == 4 * (96 + 1024 + 1120 + 1024)
+    assert paper.bytes_per_point(torch.float64) == 2 * paper.bytes_per_point()
+    assert chunk_points(paper.bytes_per_point()) == 5120  # 64 MiB / 13056 B, multiple of 256
+    assert chunk_points(cpu.bytes_per_point()) == 19968
+    assert chunk_points(1000, 10) == 1 and chunk_points(10, 1000) == 100
+    assert resolve_chunk(None, None, None) == DEFAULT_CHUNK
+    assert resolve_chunk(77, None, 13056) == 77  # an explicit chunk wins
+    assert resolve_chunk(None, None, 2**20) == DEFAULT_CHUNK_BYTES // 2**20
+    for bad in ((5, 100, 10), (None, 100, None), (0, None, None), (None, 0, 8)):
+        with pytest.raises(ValueError):
+            resolve_chunk(*bad)
+
+
+def test_predict_dense_chunk_bytes_equals_chunk():
+    torch.manual_seed(2)
+    fm = torch.randn(1, 2, 5, 9)
+    query = _features_query(fm, (10, 18))
+    calls = []
+
+    def counted(coords):
+        calls.append(coords.shape[1])
+        return query(coords)
+
+    got = predict_dense(counted, (37, 53), (10, 18), chunk_bytes=4096, bytes_per_point=8)
+    assert calls[0] == 512 and len(calls) == 4  # 4096 B / 8 B per point, 1961 points
+    ref = predict_dense(query, (37, 53), (10, 18), chunk=512)
+    assert torch.equal(got["a"], ref["a"])

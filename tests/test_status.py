@@ -35,6 +35,25 @@ def test_fig5_claim_from_csv(tmp_path):
     assert absent.verdict == "missing" and absent.evidence == "missing: not measured in this build"
 
 
+def test_fig5_claim_reads_the_default_chunk_bytes_rows(tmp_path):
+    from smdnets.query import DEFAULT_CHUNK_BYTES
+
+    bench = tmp_path / "predict.csv"
+    pd.DataFrame(
+        {"method": ["smd"] * 4, "scale": [1, 4, 1, 4], "chunk": [19968, 19968, 65536, 65536],
+         "chunk_bytes": [DEFAULT_CHUNK_BYTES] * 2 + [float("nan")] * 2,
+         "peak_anon_mib": [100.0, 101.0, 100.0, 400.0]}
+    ).to_csv(bench, index=False)  # fmt: skip
+    claim = status.fig5_claim(bench)
+    assert claim.held is True and "101.00 vs 100.00" in claim.evidence
+    pd.DataFrame(
+        {"method": ["smd"], "scale": [1], "chunk": [65536], "chunk_bytes": [float("nan")],
+         "peak_anon_mib": [1.0]}
+    ).to_csv(bench, index=False)  # fmt: skip
+    assert "default chunk" in status.fig5_claim(bench).evidence
+    assert status.FIG5_BENCH_CSV == "book/bench/predict.csv"
+
+
 def test_status_summary_counts():
     frame = pd.DataFrame({"held": ["held", "not held", "missing", "held", "inconclusive"]})
     text = status.status_summary(frame, profile="cpu", seeds=(0, 1, 2))

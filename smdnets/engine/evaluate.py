@@ -25,7 +25,6 @@ import torch.nn.functional as F
 from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
 from smdnets import metrics, postprocess, uncertainty
-from smdnets.query import DEFAULT_CHUNK
 
 METHODS = ("smd", "original")
 POSTPROCESS = ("none", "bf", "sm")
@@ -60,7 +59,8 @@ def predict_sample(
     out_size: tuple[int, int],
     method: str = "smd",
     postprocess_name: str = "none",
-    chunk: int = DEFAULT_CHUNK,
+    chunk: int | None = None,
+    chunk_bytes: int | None = None,
     with_entropy: bool = False,
     bf_kw: dict | None = None,
 ) -> dict[str, torch.Tensor]:
@@ -72,7 +72,9 @@ def predict_sample(
         out_size: output grid (H_out, W_out), output px.
         method: ``smd`` or ``original``.
         postprocess_name: ``none``, ``bf`` or ``sm`` (original method only).
-        chunk: points per head call (smd).
+        chunk: points per head call (smd); default: from ``chunk_bytes``.
+        chunk_bytes: activation bytes per head call (smd; default
+            :data:`smdnets.query.DEFAULT_CHUNK_BYTES`); give chunk or chunk_bytes.
         with_entropy: also return the entropy map (smd, probabilistic heads).
         bf_kw: keyword arguments of :func:`smdnets.postprocess.weighted_median`.
 
@@ -87,7 +89,9 @@ def predict_sample(
         keys = ["disparity"]
         if with_entropy and model.head.output != "disparity":
             keys.append("entropy")
-        maps = model.predict(left, right, out_size=out_size, chunk=chunk, keys=keys)
+        maps = model.predict(
+            left, right, out_size=out_size, chunk=chunk, chunk_bytes=chunk_bytes, keys=keys
+        )
         return {k: torch.as_tensor(v) for k, v in maps.items()}
     disp, logits = model.original_outputs(left, right)
     if postprocess_name == "sm":
@@ -112,7 +116,8 @@ def evaluate(
     postprocess_name: str = "none",
     resolution: str = "gt",
     device: str | torch.device | None = None,
-    chunk: int = DEFAULT_CHUNK,
+    chunk: int | None = None,
+    chunk_bytes: int | None = None,
     max_images: int | None = None,
     save_dir: str | Path | None = None,
     with_uncertainty: bool = False,
@@ -127,7 +132,9 @@ def evaluate(
         method, postprocess_name: see :func:`predict_sample`.
         resolution: ``gt`` (the paper's protocol) or ``input`` (GT sampled at input centres).
         device: where to run (default: the model's device).
-        chunk: points per head call.
+        chunk: points per head call; default: from ``chunk_bytes``.
+        chunk_bytes: activation bytes per head call (default
+            :data:`smdnets.query.DEFAULT_CHUNK_BYTES`).
         max_images: evaluate only the first images.
         save_dir: if given, raw float predictions are written as PFM (``<name>.pfm``, input px)
             and colour maps as PNG.
@@ -164,6 +171,7 @@ def evaluate(
             method=method,
             postprocess_name=postprocess_name,
             chunk=chunk,
+            chunk_bytes=chunk_bytes,
             with_entropy=with_uncertainty,
             bf_kw=bf_kw,
         )

@@ -16,8 +16,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from smdnets.query import DEFAULT_CHUNK
-
 #: The small model shipped with the package (cpu profile, synthetic data): see its JSON sidecar.
 DEFAULT_CHECKPOINT = "psm-bimodal-dda10-cpu.pt"
 PREVIEW_PIXELS = 4_000_000  # colour previews above this size are downsampled
@@ -76,7 +74,8 @@ def predict_files(
     calib=None,
     focal: float | None = None,
     baseline: float | None = None,
-    chunk: int = DEFAULT_CHUNK,
+    chunk: int | None = None,
+    chunk_bytes: int | None = None,
     device: str = "cpu",
 ) -> list[Path]:
     """Predict the disparity of one pair and write it to ``out_dir``.
@@ -93,7 +92,9 @@ def predict_files(
         out_size: explicit (H, W) output size in output px.
         calib: Middlebury / ETH3D ``calib.txt`` (focal, principal point, baseline, doffs).
         focal, baseline: focal length in input px and baseline, instead of ``calib``.
-        chunk: query points per head call.
+        chunk: query points per head call; default: from ``chunk_bytes``.
+        chunk_bytes: activation bytes per head call (default
+            :data:`smdnets.query.DEFAULT_CHUNK_BYTES`); give chunk or chunk_bytes, not both.
         device: ``cpu`` or ``cuda``.
 
     Returns:
@@ -119,6 +120,7 @@ def predict_files(
         None if right_t is None else right_t.to(device),
         out_size=size,
         chunk=chunk,
+        chunk_bytes=chunk_bytes,
         outputs=arrays,
     )
     written = []

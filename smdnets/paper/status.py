@@ -35,8 +35,9 @@ CLAIM_NUMBER = {
 }
 
 #: Fallback Fig. 5 measurements when the Fig. 5 notebook has not written its table: the
-#: ``smdnets bench`` predict table (relative to the source repository, when there is one).
-FIG5_BENCH_CSV = "bench_results/predict.csv"
+#: ``smdnets bench`` predict table committed with the book (``make bench`` refreshes it; relative
+#: to the source repository, when there is one).
+FIG5_BENCH_CSV = "book/bench/predict.csv"
 
 
 def fig5_csv_candidates(*, profile: str, runs_dir=None) -> list[Path]:
@@ -72,16 +73,18 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
     df = pd.read_csv(found)
     if "method" in df:
         df = df[df["method"].astype(str).str.lower() == "smd"]
-    if "chunk" in df:
-        # the claim is about SMDNet.predict as users call it: its default chunk, not a sweep
-        from smdnets.query import DEFAULT_CHUNK
+    # the claim is about SMDNet.predict as users call it: its default chunk, not a sweep
+    from smdnets.query import DEFAULT_CHUNK, DEFAULT_CHUNK_BYTES
 
-        df = df[df["chunk"] == DEFAULT_CHUNK]
-        if df.empty:
-            return missing_claim(
-                "fig5.memory", text,
-                f"{found.name}: no SMD rows at the default chunk {DEFAULT_CHUNK}",
-            )  # fmt: skip
+    default = None
+    if "chunk_bytes" in df:  # bench tables: chunks sized by a byte budget
+        df, default = df[df["chunk_bytes"] == DEFAULT_CHUNK_BYTES], f"{DEFAULT_CHUNK_BYTES} bytes"
+    elif "chunk" in df:  # older tables: a fixed point count
+        df, default = df[df["chunk"] == DEFAULT_CHUNK], f"{DEFAULT_CHUNK} points"
+    if default is not None and df.empty:
+        return missing_claim(
+            "fig5.memory", text, f"{found.name}: no SMD rows at the default chunk {default}"
+        )
     column = next((c for c in ("peak_anon_mib", "peak_mib", "peak_bytes") if c in df), None)
     if column is None or "scale" not in df or df[column].isna().all():
         return missing_claim("fig5.memory", text, f"{found.name}: no scale / peak-memory columns")
