@@ -53,8 +53,11 @@ lint: $(STAMP)
 format: $(STAMP)
 	$(VENV)/bin/ruff format smdnets tests data_scripts
 
+# Refresh the committed benchmark figures of the book's performance page (book/bench: CSV, notes,
+# provenance JSON). BENCH_ARGS= (empty) runs the full sizes; one thread, the machine is shared.
+BENCH_ARGS ?= --quick
 bench: $(STAMP)
-	$(PY) -m smdnets bench --quick
+	OMP_NUM_THREADS=1 $(PY) -m smdnets bench $(BENCH_ARGS) --threads 1 --out book/bench
 
 clean:
 	rm -rf _build book/notebooks

@@ -244,9 +244,13 @@ def cmd_bench(args) -> int:
     Args:
         args: the parsed ``bench`` options.
     """
+    if args.gpu:
+        from smdnets.bench.gpu_check import main as gpu_main
+
+        return gpu_main(quick=args.quick)
     from smdnets.bench.runner import run_benchmarks
 
-    run_benchmarks(quick=args.quick, only=args.only, out_dir=args.out)
+    run_benchmarks(quick=args.quick, only=args.only, out_dir=args.out, threads=args.threads)
     return 0
 
 
@@ -344,7 +348,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="run only this benchmark; repeatable (--only a --only b is --only a b), a name "
         "given twice runs once; an unknown name lists the valid ones",
     )
-    p.add_argument("--out", default="bench_results", help="CSV directory")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="folder of the CSV/TXT/JSON files (default: book/bench in a source checkout, "
+        "the figures of the book's performance page; else bench_results)",
+    )
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: current)")
+    p.add_argument(
+        "--gpu",
+        action="store_true",
+        help="the GPU check instead (smdnets.bench.gpu_check: AMP training it/s, 4K prediction "
+        "time and memory, CUDA run-to-run tolerance; one table, <= 8 min on one H100); without "
+        "CUDA it exits at once with status 3 and a one-line reason",
+    )
     p.set_defaults(func=cmd_bench)
     return parser
 

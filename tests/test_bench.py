@@ -39,6 +39,8 @@ def test_unknown_benchmark_name_lists_valid_ones(tmp_path):
         "data",
         "e2e",
         "backbones",
+        "full_predict",
+        "full_train",
     }
 
 

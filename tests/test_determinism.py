@@ -13,14 +13,14 @@ from pathlib import Path
 import pytest
 import torch
 
+from smdnets.bench.gpu_check import CUDA_LOSS_RTOL, CUDA_WEIGHT_RTOL
 from smdnets.engine import checkpoint as ck
 from smdnets.engine.config import get_preset, override
 from smdnets.engine.train import DETERMINISTIC_ENV, configure_cuda, fit
 
-#: Run-to-run tolerance of two deterministic-mode CUDA trainings (tiny profile, 30 steps):
-#: relative L2 difference of all weights, and of the final logged loss.
-CUDA_WEIGHT_RTOL = 1e-3
-CUDA_LOSS_RTOL = 1e-3
+# Run-to-run tolerance of two deterministic-mode CUDA trainings (tiny profile, 30 steps):
+# CUDA_WEIGHT_RTOL (relative L2 of all weights) and CUDA_LOSS_RTOL (final logged loss), shared
+# with the GPU check (smdnets bench --gpu), which runs the same comparison.
 
 
 @pytest.fixture

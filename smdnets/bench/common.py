@@ -32,6 +32,11 @@ DISPLAY = {
     "data": ["what", "format", "profile", "median_s", "pairs_per_s", "step_s", "data_over_step"],
     "e2e": ["backbone", "profile", "via", "it_per_s", "s_per_it", "infer_ms_x1", "infer_ms_x4",
             "infer_ms_original"],
+    "full_predict": ["impl", "scale", "out_size", "chunk", "median_s", "official_s",
+                     "time_vs_official", "time_vs_previous", "peak_rss_gib", "official_peak_gib",
+                     "peak_vs_x1"],
+    "full_train": ["impl", "input", "gt_size", "points", "median_s", "official_s",
+                   "time_vs_official", "target_s", "peak_rss_gib"],
 }  # fmt: skip
 
 _PAPER_HIDDEN = (1024, 512, 256, 128)

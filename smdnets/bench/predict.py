@@ -38,7 +38,17 @@ def _predict_model(in_size, max_disp, hidden, seed=0):
 
 
 def child_predict(
-    *, in_size, scale, max_disp, hidden, chunk, repeats, folder, method="smd", seed=0
+    *,
+    in_size,
+    scale,
+    max_disp,
+    hidden,
+    chunk,
+    repeats,
+    folder,
+    method="smd",
+    seed=0,
+    chunk_bytes=None,
 ) -> dict:
     """One (method, scale) measurement in a fresh process: times and peak memory.
 
@@ -60,16 +70,19 @@ def child_predict(
         )
         for k in keys
     }
+    # chunk None: sized by chunk_bytes (None = the default budget), as SMDNet.predict does
+    kw = {"chunk": chunk} if chunk is not None else {"chunk_bytes": chunk_bytes}
+    points = model.chunk_size(**kw)
     # warm-up (lazy initialisation, oneDNN primitives of the backbone) on an 8x8 output, so
     # that the timed calls measure steady-state work; the memory baseline is taken after it
-    model.predict(left, right, out_size=(8, 8), chunk=chunk, keys=["disparity"])
+    model.predict(left, right, out_size=(8, 8), keys=["disparity"], **kw)
     base = rss_anon_bytes()
     times = []
     with PeakRSS() as peak:
         for _ in range(repeats):
             start = time.perf_counter()
             if method == "smd":
-                model.predict(left, right, scale=float(scale), chunk=chunk, outputs=mm)
+                model.predict(left, right, scale=float(scale), outputs=mm, **kw)
             else:
                 with torch.inference_mode():
                     cost = model.backbone(left, right).features[0]
@@ -85,7 +98,7 @@ def child_predict(
         p.unlink()
     return {"times": times, "peak_anon": peak.peak, "base_anon": base,
             "ru_maxrss": ru_maxrss_bytes(), "out_size": list(out_size), "finite": finite,
-            "keys": keys}  # fmt: skip
+            "keys": keys, "chunk_points": points}  # fmt: skip
 
 
 def _plot_memory_time(df: pd.DataFrame, path: Path, title: str) -> None:
@@ -95,7 +108,7 @@ def _plot_memory_time(df: pd.DataFrame, path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
-    styles = {"smd": ("C0", "o", "SMD head, chunk 65536, memmap outputs"),
+    styles = {"smd": ("C0", "o", "SMD head, default chunk_bytes, memmap outputs"),
               "smd chunk=": ("C2", "^", "SMD head, chunk {chunk}, memmap outputs"),
               "original": ("C3", "s", "original: cost volume upsampled + soft-argmin")}  # fmt: skip
     for method, (color, marker, label) in styles.items():
@@ -134,36 +147,50 @@ def _plot_memory_time(df: pd.DataFrame, path: Path, title: str) -> None:
 
 
 def _chunk_sweep(ctx, in_size, max_disp, hidden) -> list[dict]:
-    """In-process, interleaved: SMDNet.predict time at x4 for several ``chunk`` sizes."""
+    """In-process, interleaved: SMDNet.predict time at x4 for fixed point counts (``chunk``)
+    and byte budgets (``chunk_bytes``), relative to the default budget."""
+    from smdnets.query import DEFAULT_CHUNK_BYTES
+
     model, left, right = _predict_model(in_size, max_disp, hidden)
-    chunks = ctx.pick((4096, 8192, 16384, 65536), (8192, 16384, 65536), (1024, 65536))
+    mib = 2**20
+    configs = {f"chunk={c}": {"chunk": c} for c in ctx.pick((8192, 65536), (8192, 65536),
+                                                            (1024,))}  # fmt: skip
+    for b in ctx.pick((16, 32, 64, 128, 256), (32, 64, 128), (64,)):
+        configs[f"chunk_bytes={b} MiB"] = {"chunk_bytes": b * mib}
     model.predict(left, right, out_size=(8, 8))
-    fns = {c: (lambda c=c: model.predict(left, right, scale=4.0, chunk=c)) for c in chunks}
+    fns = {k: (lambda kw=kw: model.predict(left, right, scale=4.0, **kw)) for k, kw in
+           configs.items()}  # fmt: skip
     times = interleave(fns, ctx.pick(3, 3, 1))
     ho, wo = 4 * in_size[0], 4 * in_size[1]
-    ref = _med(times[65536])
+    default = f"chunk_bytes={DEFAULT_CHUNK_BYTES // mib} MiB"
+    ref = _med(times[default]) if default in times else math.nan
     rows = []
-    for c, t in times.items():
-        rows.append({"method": f"sweep chunk={c}", "chunk": c, "scale": 4.0,
+    for k, t in times.items():
+        kw = configs[k]
+        rows.append({"method": f"sweep {k}", "chunk": model.chunk_size(**kw),
+                     "chunk_bytes": kw.get("chunk_bytes", math.nan), "scale": 4.0,
                      "out_size": f"{ho}x{wo}", "out_mpx": ho * wo / 1e6, "median_s": _med(t),
                      "min_s": min(t), "repeats": len(t), "s_per_mpx": _med(t) / (ho * wo / 1e6),
-                     "note": f"time / time(chunk 65536) = {_med(t) / ref:.2f}"})  # fmt: skip
+                     "vs_default": _med(t) / ref,
+                     "note": f"time / time({default}) = {_med(t) / ref:.2f}"})  # fmt: skip
     return rows
 
 
 def bench_predict(ctx):
     """Time and peak memory of SMDNet.predict vs output scale, against the original upsampling."""
-    in_size = ctx.pick((540, 960), (64, 128), (32, 64))
-    scales = ctx.pick((1, 2, 2.5, 4, 8, 16), (1, 2, 2.5, 4, 8, 16), (1, 2))
+    from smdnets.query import DEFAULT_CHUNK_BYTES
+
+    # quick: 128x256 = 32,768 points at x1, more than one default chunk of the cpu head (19,968)
+    in_size = ctx.pick((540, 960), (128, 256), (32, 64))
+    scales = ctx.pick((1, 2, 2.5, 4, 8, 16), (1, 2, 2.5, 4, 8), (1, 2))
     max_disp = 64
     hidden = ctx.pick(_CPU_HIDDEN, _CPU_HIDDEN, (32, 16))
-    chunk = 65536
     budget = ctx.pick(8, 3, 0.5) * 2**30  # largest estimated original volume to run (bytes)
     folder = _scratch(ctx, "predict")
-    # second SMD series: a chunk that the x1 output fills exactly (quick mode) or 16384, so
-    # that every scale runs full chunks (the default 65536 is not filled by a small x1 output)
+    # "smd": chunks sized by the default byte budget (what SMDNet.predict does); second series:
+    # a fixed chunk that the x1 output fills (16384 or the x1 size), full chunks at every scale
     small = min(16384, in_size[0] * in_size[1])
-    series = [("smd", chunk), (f"smd chunk={small}", small), ("original", chunk)]
+    series = [("smd", None), (f"smd chunk={small}", small), ("original", None)]
     rows = []
     for method, ck in series:
         # quick mode: the default-chunk series at 3 scales only (each scale = a fresh process)
@@ -172,8 +199,14 @@ def bench_predict(ctx):
         for s in todo:
             ho, wo = round(in_size[0] * s), round(in_size[1] * s)
             px = ho * wo
-            row = {"method": method, "chunk": ck, "scale": float(s), "out_size": f"{ho}x{wo}",
-                   "out_mpx": px / 1e6}  # fmt: skip
+            row = {
+                "method": method,
+                "chunk": ck,
+                "scale": float(s),
+                "out_size": f"{ho}x{wo}",
+                "out_mpx": px / 1e6,
+                "chunk_bytes": DEFAULT_CHUNK_BYTES if method == "smd" else math.nan,
+            }
             est = 3 * max_disp * px * 4  # logits + softmax + product, float32
             if method == "original" and est > budget:
                 row.update(median_s=math.nan, note=f"skipped: est. {est / 2**30:.1f} GiB volume")
@@ -183,7 +216,8 @@ def bench_predict(ctx):
             res = run_child("smdnets.bench.predict:child_predict", {
                 "in_size": list(in_size), "scale": s, "max_disp": max_disp,
                 "hidden": list(hidden), "chunk": ck, "repeats": reps, "folder": str(folder),
-                "method": method.split()[0]}, threads=ctx.threads)  # fmt: skip
+                "method": method.split()[0], "chunk_bytes": None},
+                threads=ctx.threads)  # fmt: skip
             t = _med(res["times"])
             row.update(
                 median_s=t, min_s=min(res["times"]), repeats=len(res["times"]),
@@ -191,6 +225,7 @@ def bench_predict(ctx):
                 base_anon_mib=_mib(res["base_anon"]),
                 delta_anon_mib=_mib(res["peak_anon"] - res["base_anon"]),
                 ru_maxrss_mib=_mib(res["ru_maxrss"]), finite=res["finite"],
+                chunk=res["chunk_points"] if method != "original" else math.nan,
                 outputs="+".join(res["keys"]), note="",
             )  # fmt: skip
             rows.append(row)
@@ -219,7 +254,9 @@ def bench_predict(ctx):
                       f"{ctx.threads} threads ({ctx.mode} mode)")  # fmt: skip
     notes = [
         f"input {in_size[0]}x{in_size[1]}, tiny PSMNet (max_disp {max_disp}) + SMDHead{hidden}, "
-        f"chunk {chunk} points, untrained weights; outputs {smd['outputs'].iloc[0]} written into "
+        f"chunks of the default {DEFAULT_CHUNK_BYTES // 2**20} MiB "
+        f"({smd['chunk'].iloc[0]:.0f} points of this head), untrained weights; outputs "
+        f"{smd['outputs'].iloc[0]} written into "
         "np.lib.format.open_memmap files; one FRESH process per (method, scale).",
         "peak_anon = peak anonymous RSS (heap+tensors, sampled every 2 ms) of the whole process "
         "(python + torch + model + prediction); delta_anon = peak minus the RSS before predict; "
@@ -231,8 +268,8 @@ def bench_predict(ctx):
         "original = PSMNet's own full-resolution output computed at the output size "
         "(trilinear upsampling of the cost logits to (max_disp, H_out, W_out) + soft-argmin); "
         f"skipped where the estimated volume exceeds {budget / 2**30:.0f} GiB.",
-        "rows 'sweep chunk=C': SMDNet.predict at x4 with chunk C, same process, interleaved "
-        "(the default chunk of SMDNet.predict is 65536).",
+        "rows 'sweep ...': SMDNet.predict at x4 with a fixed chunk (points) or a chunk_bytes "
+        "budget, same process, interleaved; vs_default = time / time(default budget).",
         f"plot: {plot}",
     ]
     return df, notes

@@ -3,8 +3,11 @@
 The benchmarks themselves live in :mod:`smdnets.bench.model`, :mod:`smdnets.bench.predict` and
 :mod:`smdnets.bench.data` (one function per benchmark, see :data:`BENCHMARKS`; shared helpers in
 :mod:`smdnets.bench.common`). Every benchmark returns a table that is printed and written to
-``<out_dir>/<name>.csv``; notes (what was measured, how) go to ``<out_dir>/<name>.txt`` and
-the machine description to ``<out_dir>/machine.json``.
+``<out_dir>/<name>.csv``; notes (what was measured, how) go to ``<out_dir>/<name>.txt``, its
+provenance (machine, git commit and dirty flag, mode, command, wall time) to
+``<out_dir>/<name>.json`` and the machine description of the last run to
+``<out_dir>/machine.json``. In a source checkout the default folder is ``book/bench`` (committed:
+the book's performance page renders from it; ``make bench`` refreshes it).
 
 Measurement rules (the machine is shared and noisy):
 
@@ -26,7 +29,9 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shlex
 import statistics
+import subprocess
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -50,6 +55,8 @@ __all__ = [
     "BENCHMARKS",
     "BenchContext",
     "PeakRSS",
+    "default_out_dir",
+    "git_state",
     "interleave",
     "machine_info",
     "rss_anon_bytes",
@@ -68,7 +75,47 @@ BENCHMARKS = {
     "data": "smdnets.bench.data:bench_data",
     "e2e": "smdnets.bench.model:bench_e2e",
     "backbones": "smdnets.bench.backbones:bench_backbones",
+    "full_predict": "smdnets.bench.fullwidth:bench_full_predict",
+    "full_train": "smdnets.bench.fullwidth:bench_full_train",
 }
+
+_ROOT = Path(__file__).resolve().parents[2]
+#: Where the book's performance page reads the benchmark files (relative to the repository).
+BOOK_BENCH_DIR = "book/bench"
+
+
+def default_out_dir() -> Path:
+    """``<repository>/book/bench`` in a source checkout (the committed figures of the book's
+    performance page), else ``bench_results`` in the working directory."""
+    if (_ROOT / "book" / "_toc.yml").is_file() and (_ROOT / "smdnets").is_dir():
+        return _ROOT / BOOK_BENCH_DIR
+    return Path("bench_results")
+
+
+def git_state(root: Path | None = None) -> dict:
+    """``{"commit": sha or None, "dirty": bool or None}`` of the source checkout.
+
+    ``dirty`` ignores untracked files and the benchmark folder itself (a run writes it).
+
+    Args:
+        root: the repository (default: the one holding this package).
+    """
+    root = _ROOT if root is None else Path(root)
+
+    def git(*args) -> str | None:
+        try:
+            proc = subprocess.run(["git", "-C", str(root), *args], capture_output=True,
+                                  text=True, timeout=30, check=False)  # fmt: skip
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return proc.stdout if proc.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    if commit is None:
+        return {"commit": None, "dirty": None}
+    status = git("status", "--porcelain", "--untracked-files=no", "--", ".",
+                 f":(exclude){BOOK_BENCH_DIR}")  # fmt: skip
+    return {"commit": commit.strip(), "dirty": None if status is None else bool(status.strip())}
 
 
 @dataclass
@@ -204,18 +251,19 @@ def format_table(df: pd.DataFrame, columns: Sequence[str] | None = None) -> str:
 def run_benchmarks(
     quick: bool = False,
     only: Sequence[str] | None = None,
-    out_dir: str | os.PathLike = "bench_results",
+    out_dir: str | os.PathLike | None = None,
     *,
     smoke: bool = False,
     threads: int | None = None,
     verbose: bool = True,
 ) -> dict[str, pd.DataFrame]:
-    """Run the benchmarks, print one table each and write ``<out_dir>/<name>.csv``.
+    """Run the benchmarks, print one table each and write ``<out_dir>/<name>.csv/.txt/.json``.
 
     Args:
         quick: reduced sizes and repeats (a few minutes on 2 cores in total).
         only: names of benchmarks to run (default all): see :data:`BENCHMARKS`.
-        out_dir: folder of the CSV/notes files (created).
+        out_dir: folder of the CSV/notes/provenance files (created); default
+            :func:`default_out_dir`.
         smoke: minimal sizes for tests (figures meaningless).
         threads: torch threads (default: the current setting).
         verbose: print the tables.
@@ -233,11 +281,17 @@ def run_benchmarks(
         raise ValueError(f"unknown benchmark(s) {unknown}; valid names are {list(BENCHMARKS)}")
     if threads is not None:
         torch.set_num_threads(int(threads))
-    ctx = BenchContext(quick=quick or smoke, smoke=smoke, out_dir=Path(out_dir),
+    out_dir = default_out_dir() if out_dir is None else Path(out_dir)
+    ctx = BenchContext(quick=quick or smoke, smoke=smoke, out_dir=out_dir,
                        threads=torch.get_num_threads())  # fmt: skip
     ctx.out_dir.mkdir(parents=True, exist_ok=True)
+    command = shlex.join(
+        ["smdnets", "bench", *(["--quick"] if quick or smoke else []),
+         *[a for n in (only or []) for a in ("--only", n)],
+         "--out", str(out_dir), "--threads", str(ctx.threads)]
+    )  # fmt: skip
     info = machine_info()
-    info["mode"] = ctx.mode
+    info.update(mode=ctx.mode, git=git_state(), command=command)
     (ctx.out_dir / "machine.json").write_text(json.dumps(info, indent=1) + "\n")
     if verbose:
         print(f"smdnets bench ({ctx.mode}) on {info['cpu']}, {info['torch_threads']} threads, "
@@ -246,6 +300,7 @@ def run_benchmarks(
     try:
         for name in names:
             start = time.perf_counter()
+            started = machine_info()  # date and load average when this benchmark started
             module, function = BENCHMARKS[name].split(":")
             df, notes = getattr(importlib.import_module(module), function)(ctx)
             wall = time.perf_counter() - start
@@ -253,6 +308,14 @@ def run_benchmarks(
             write_csv(df, ctx.out_dir, name)
             notes = [*notes, f"wall time of this benchmark: {wall:.1f} s ({ctx.mode} mode)"]
             (ctx.out_dir / f"{name}.txt").write_text("\n".join(notes) + "\n")
+            provenance = {
+                "name": name, "mode": ctx.mode, "command": command, "threads": ctx.threads,
+                "wall_s": round(wall, 1), "started": started["date"],
+                "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+                "git": info["git"], "machine": {**started, "loadavg_at_end": machine_info()[
+                    "loadavg_1_5_15"]},
+            }  # fmt: skip
+            (ctx.out_dir / f"{name}.json").write_text(json.dumps(provenance, indent=1) + "\n")
             if verbose:
                 print(f"\n== {name} ==")
                 print(format_table(df, bench_common.DISPLAY.get(name)), flush=True)
@@ -270,7 +333,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="smdnets benchmarks (same as `smdnets bench`)")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--only", nargs="+", action="extend", help="repeatable")
-    parser.add_argument("--out", default="bench_results")
+    parser.add_argument("--out", default=None, help="default: book/bench in a source checkout")
     parser.add_argument("--threads", type=int, default=None)
     a = parser.parse_args(argv)
     run_benchmarks(quick=a.quick, only=a.only, out_dir=a.out, threads=a.threads)

@@ -102,7 +102,7 @@ def run_child(target: str, kwargs: dict, *, threads: int, timeout: float = 1800)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    cmd = [sys.executable, "-m", "smdnets.bench.runner", "--child", target, json.dumps(kwargs)]
+    cmd = [sys.executable, "-m", "smdnets.engine.measure", "--child", target, json.dumps(kwargs)]
     proc = subprocess.run(
         cmd, capture_output=True, text=True, timeout=timeout, env=env, check=False
     )
