@@ -24,6 +24,6 @@ parts:
   - caption: Status, performance, reference
     chapters:
       - file: book/notebooks/reproduction_status
-      - file: book/performance
+      - file: book/notebooks/performance
       - file: book/gpu
       - file: book/api

@@ -1,0 +1,236 @@
+"""The book's performance page, rendered from the files that ``smdnets bench`` writes.
+
+``notebooks/performance.ipynb`` calls these functions; nothing on the page is typed by hand.
+A benchmark ``<name>`` is the set ``<name>.csv`` (its table), ``<name>.txt`` (how it was
+measured) and ``<name>.json`` (provenance: machine, git commit and dirty flag, mode, command,
+wall time); the committed folder is ``book/bench`` (``make bench`` refreshes it). The loader only
+reads files: it runs no benchmark.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+from smdnets.bench.common import DISPLAY
+from smdnets.bench.runner import BENCHMARKS, default_out_dir
+
+__all__ = [
+    "BenchResult",
+    "load",
+    "machine_table",
+    "plot_full_predict",
+    "plot_full_train",
+    "plot_head",
+    "plot_predict",
+    "provenance_table",
+    "shown",
+]
+
+#: Keys every ``<name>.json`` holds (tests/test_bench_page.py checks the committed files).
+PROVENANCE_KEYS = ("name", "mode", "command", "threads", "wall_s", "started", "git", "machine")
+
+
+@dataclass
+class BenchResult:
+    """One benchmark's files.
+
+    Args:
+        name: the benchmark (a key of :data:`smdnets.bench.runner.BENCHMARKS`).
+        table: its CSV (one row per measured configuration; times in s, memory in MiB/GiB).
+        notes: lines of its ``.txt`` (what was measured, how).
+        provenance: its ``.json`` (empty when missing).
+    """
+
+    name: str
+    table: pd.DataFrame
+    notes: list[str] = field(default_factory=list)
+    provenance: dict = field(default_factory=dict)
+
+
+def load(bench_dir: str | os.PathLike | None = None) -> dict[str, BenchResult]:
+    """Every benchmark with a CSV in ``bench_dir``, in :data:`BENCHMARKS` order (then others).
+
+    Args:
+        bench_dir: the folder (default :func:`smdnets.bench.runner.default_out_dir`, i.e.
+            ``book/bench`` in a source checkout).
+
+    Returns:
+        name -> :class:`BenchResult`.
+
+    Raises:
+        FileNotFoundError: the folder holds no benchmark CSV.
+    """
+    folder = default_out_dir() if bench_dir is None else Path(bench_dir)
+    names = sorted(p.stem for p in folder.glob("*.csv"))
+    order = {n: i for i, n in enumerate(BENCHMARKS)}
+    names.sort(key=lambda n: (order.get(n, len(order)), n))
+    if not names:
+        raise FileNotFoundError(
+            f"no benchmark files in {folder}; run 'make bench' (smdnets bench --out {folder})"
+        )
+    out = {}
+    for n in names:
+        txt, js = folder / f"{n}.txt", folder / f"{n}.json"
+        out[n] = BenchResult(
+            name=n,
+            table=pd.read_csv(folder / f"{n}.csv"),
+            notes=txt.read_text().splitlines() if txt.is_file() else [],
+            provenance=json.loads(js.read_text()) if js.is_file() else {},
+        )
+    return out
+
+
+def machine(bench_dir: str | os.PathLike | None = None) -> dict:
+    """``machine.json`` of the folder (the machine of its last run)."""
+    folder = default_out_dir() if bench_dir is None else Path(bench_dir)
+    return json.loads((folder / "machine.json").read_text())
+
+
+def machine_table(results: dict[str, BenchResult]) -> pd.DataFrame:
+    """The distinct machines the benchmarks ran on (CPU, cores, memory, GPU, versions)."""
+    rows = []
+    for r in results.values():
+        m = r.provenance.get("machine", {})
+        rows.append({"CPU": m.get("cpu"), "logical CPUs": m.get("logical_cpus"),
+                     "memory (GiB)": m.get("memory_gib"), "GPU": m.get("cuda") or "none",
+                     "python": m.get("python"), "torch": m.get("torch"),
+                     "platform": m.get("platform")})  # fmt: skip
+    return pd.DataFrame(rows).drop_duplicates().reset_index(drop=True)
+
+
+def provenance_table(results: dict[str, BenchResult]) -> pd.DataFrame:
+    """One row per benchmark: when, on which commit, in which mode, with which command.
+
+    Columns: benchmark, mode, measured (UTC start), commit (12 hex digits), dirty, threads,
+    load (1-min load average at start and end on the machine), wall (s), command.
+    """
+    rows = []
+    for name, r in results.items():
+        p = r.provenance
+        git, m = p.get("git", {}), p.get("machine", {})
+        load = m.get("loadavg_1_5_15", [None])[0], m.get("loadavg_at_end", [None])[0]
+        rows.append({
+            "benchmark": name, "mode": p.get("mode", "unknown"),
+            "measured": p.get("started", "unknown"),
+            "commit": (git.get("commit") or "unknown")[:12],
+            "dirty": git.get("dirty"), "threads": p.get("threads"),
+            "load start/end": f"{load[0]} / {load[1]}", "wall (s)": p.get("wall_s"),
+            "command": p.get("command", "unknown"),
+        })  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def shown(result: BenchResult) -> pd.DataFrame:
+    """The benchmark's table with its displayed columns (``DISPLAY``), fractional numbers
+    rounded to 3 significant digits."""
+    df = result.table
+    cols = [c for c in DISPLAY.get(result.name, df.columns) if c in df.columns]
+    view = df[cols].copy()
+    for c in view.columns:
+        if pd.api.types.is_float_dtype(view[c]):
+            view[c] = view[c].map(_round3)
+    return view
+
+
+def _round3(v):
+    """3 significant digits; whole numbers (counts, sizes) are kept as they are."""
+    if pd.isna(v) or float(v).is_integer():
+        return v
+    return float(f"{v:.3g}")
+
+
+def _axes(ncols: int = 2, width: float = 10.0):
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, ncols, figsize=(width, 3.6))
+    return fig, axes
+
+
+def plot_full_predict(result: BenchResult):
+    """Full-width dense prediction vs scale: time and peak RSS, ours against the official code."""
+    df = result.table
+    fig, (ax1, ax2) = _axes()
+    for impl, sel in df.groupby("impl", sort=False):
+        sel = sel.sort_values("scale")
+        ax1.plot(sel["scale"], sel["median_s"], marker="o", label=impl)
+        ax2.plot(sel["scale"], sel["peak_rss_gib"], marker="o", label=impl)
+    off = df.dropna(subset=["official_s"]).drop_duplicates("scale").sort_values("scale")
+    if len(off):
+        ax1.plot(off["scale"], off["official_s"], marker="s", ls="--", color="k",
+                 label="official code")  # fmt: skip
+        ax1.plot(off["scale"], off["official_s"] / 2, ls=":", color="grey",
+                 label="target: half the official time")  # fmt: skip
+        ax2.plot(off["scale"], off["official_peak_gib"], marker="s", ls="--", color="k",
+                 label="official code")  # fmt: skip
+    ax1.set(xscale="log", yscale="log", xlabel="output scale (x input 256x512)",
+            ylabel="time (s)", title="dense predict time")  # fmt: skip
+    ax2.set(xscale="log", xlabel="output scale", ylabel="peak RSS (GiB)",
+            title="peak resident memory (fresh process)")  # fmt: skip
+    ax2.set_ylim(bottom=0)
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_full_train(result: BenchResult):
+    """One full-width training step: ours, the official code and the 20 s target."""
+    import matplotlib.pyplot as plt
+
+    row = result.table.iloc[0]
+    fig, ax = plt.subplots(figsize=(5, 2.6))
+    labels, values = ["smdnets"], [row["median_s"]]
+    if pd.notna(row.get("official_s")):
+        labels.append("official code")
+        values.append(row["official_s"])
+    ax.barh(labels, values, color=["C0", "k"][: len(values)])
+    ax.axvline(row.get("target_s", 20.0), ls=":", color="grey", label="target")
+    ax.set(xlabel="seconds per step", title=f"training step, input {row['input']}, GT "
+           f"{row['gt_size']}, N = {int(row['points']):,}")  # fmt: skip
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_predict(result: BenchResult):
+    """Tiny-model dense prediction vs output size: peak memory and time per method."""
+    df = result.table
+    df = df[~df["method"].astype(str).str.startswith("sweep")]
+    fig, (ax1, ax2) = _axes()
+    for method, sel in df.groupby("method", sort=False):
+        sel = sel.dropna(subset=["median_s"]).sort_values("out_mpx")
+        if sel.empty:
+            continue
+        ax1.plot(sel["out_mpx"], sel["peak_anon_mib"], marker="o", label=method)
+        ax2.plot(sel["out_mpx"], sel["median_s"], marker="o", label=method)
+    ax1.set(xscale="log", xlabel="output pixels (Mpx)", ylabel="peak anonymous RSS (MiB)",
+            title="peak memory (fresh process)")  # fmt: skip
+    ax1.set_ylim(bottom=0)
+    ax2.set(xscale="log", yscale="log", xlabel="output pixels (Mpx)", ylabel="time (s)",
+            title="time (median)")  # fmt: skip
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_head(result: BenchResult):
+    """SMD head throughput (GFLOP/s) per implementation and pass, with the GEMM rate."""
+    import matplotlib.pyplot as plt
+
+    df = result.table
+    fig, ax = plt.subplots(figsize=(6, 2.8))
+    labels = [f"{i} ({p})" if i != "torch.matmul" else "torch.matmul (largest layer)"
+              for i, p in zip(df["impl"], df["pass"])]  # fmt: skip
+    ax.barh(labels, df["gflops"], color="C0")
+    ax.set(xlabel="GFLOP/s (1 thread)", title="SMD head throughput")
+    ax.invert_yaxis()
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,61 @@
+"""The performance page's loader reads the committed benchmark files, each with its provenance."""
+
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from smdnets.bench import page
+from smdnets.bench.runner import BENCHMARKS, default_out_dir
+
+BENCH = Path(__file__).resolve().parents[1] / "book" / "bench"
+
+
+def test_committed_files_load_with_provenance():
+    assert default_out_dir() == BENCH  # a source checkout writes where the page reads
+    results = page.load()
+    # every benchmark of smdnets bench has its committed table (the page renders them all)
+    assert set(BENCHMARKS) <= set(results), sorted(set(BENCHMARKS) - set(results))
+    for name, r in results.items():
+        assert isinstance(r.table, pd.DataFrame) and len(r.table), name
+        assert r.notes, f"{name}.txt is missing or empty"
+        missing = [k for k in page.PROVENANCE_KEYS if k not in r.provenance]
+        assert not missing, f"{name}.json lacks {missing}"
+        p = r.provenance
+        assert p["name"] == name and p["mode"] in ("quick", "full")
+        assert len(p["git"]["commit"]) == 40 and isinstance(p["git"]["dirty"], bool)
+        assert p["command"].startswith("smdnets bench") and p["wall_s"] > 0
+        assert {"cpu", "logical_cpus", "torch", "date"} <= set(p["machine"])
+    prov = page.provenance_table(results)
+    assert list(prov["benchmark"]) == list(results) and not (prov["commit"] == "unknown").any()
+    assert len(page.machine_table(results)) >= 1
+    assert {"cpu", "mode", "git"} <= set(page.machine())
+
+
+def test_full_width_rows_carry_the_official_figures():
+    results = page.load()
+    pred, train = results["full_predict"].table, results["full_train"].table
+    assert {"official_s", "official_peak_gib", "time_vs_official", "peak_rss_gib"} <= set(pred)
+    assert set(pred.dropna(subset=["official_s"])["scale"]) >= {1.0, 2.0}
+    assert {"official_s", "time_vs_official", "target_s"} <= set(train)
+    assert train["official_s"].iloc[0] == 31.6
+
+
+def test_shown_tables_and_plots_render():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = page.load()
+    for r in results.values():
+        assert len(page.shown(r).columns) > 0
+    for name, plot in (("full_predict", page.plot_full_predict), ("full_train",
+                       page.plot_full_train), ("head", page.plot_head),
+                       ("predict", page.plot_predict)):  # fmt: skip
+        plt.close(plot(results[name]))
+
+
+def test_empty_folder_says_how_to_fill_it(tmp_path):
+    with pytest.raises(FileNotFoundError, match="make bench"):
+        page.load(tmp_path)
