@@ -27,5 +27,5 @@ def test_gpu_check_without_cuda_exits_at_once_with_one_line():
 
 
 def test_gpu_check_documented_in_the_book():
-    doc = (ROOT / "book" / "gpu.md").read_text()
+    doc = " ".join((ROOT / "book" / "gpu.md").read_text().split())
     assert "smdnets bench --gpu" in doc and "has not been run on a GPU" in doc
