@@ -144,7 +144,8 @@ def sample_features(
         check: validate the coords range (a device sync); callers that already did may skip it.
 
     Returns:
-        (B, N, sum C_i) features, maps concatenated in the order given.
+        (B, N, sum C_i) features, maps concatenated in the order given; float32 for float16 /
+        bfloat16 maps (sampled in float32 so that the coords keep sub-pixel precision).
 
     Raises:
         ValueError: coords outside the image (beyond ``eps``) or non-finite, or bad shapes.
@@ -176,6 +177,10 @@ def sample_features(
         grid = grid.expand(b, -1, -1, -1)
     out = []
     for fm in maps:
+        # Half-precision maps (AMP) are sampled in float32: casting the grid to bf16 instead
+        # would move points by up to ~1 px at 512 px width (8-bit mantissa on [-1, 1]).
+        if fm.dtype in (torch.float16, torch.bfloat16):
+            fm = fm.float()
         s = F.grid_sample(
             fm, grid.to(fm.dtype), mode="bilinear", padding_mode="border", align_corners=False
         )  # (B, C, 1, N)

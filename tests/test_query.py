@@ -213,3 +213,20 @@ def test_predict_dense_chunk_bytes_equals_chunk():
     assert calls[0] == 512 and len(calls) == 4  # 4096 B / 8 B per point, 1961 points
     ref = predict_dense(query, (37, 53), (10, 18), chunk=512)
     assert torch.equal(got["a"], ref["a"])
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_half_precision_maps_keep_subpixel_coords(dtype):
+    """AMP features: the coords must not be rounded to the map's dtype (bf16 moved them ~1 px)."""
+    import math
+
+    w, h = 512, 16
+    x = torch.arange(w) + 0.5
+    fm = torch.sin(2 * math.pi * x / 4.0).expand(1, 1, h, w).contiguous()  # period 4 px
+    g = torch.Generator().manual_seed(0)
+    coords = torch.stack([torch.rand(1000, generator=g) * w, torch.rand(1000, generator=g) * h], -1)
+    ref = sample_features(fm, coords[None], (h, w))
+    got = sample_features(fm.to(dtype), coords[None], (h, w))
+    assert got.dtype == torch.float32
+    # only the map's own rounding remains (bf16: 2^-8 relative), not a coordinate error
+    assert float((got - ref).abs().max()) < 1e-2
