@@ -34,7 +34,7 @@ DISPLAY = {
             "infer_ms_original"],
     "full_predict": ["impl", "scale", "out_size", "chunk", "median_s", "official_s",
                      "time_vs_official", "time_vs_previous", "peak_rss_gib", "official_peak_gib",
-                     "peak_vs_x1"],
+                     "peak_vs_x1", "max_abs_diff_px"],
     "full_train": ["impl", "input", "gt_size", "points", "median_s", "official_s",
                    "time_vs_official", "target_s", "peak_rss_gib"],
 }  # fmt: skip

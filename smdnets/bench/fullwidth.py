@@ -27,6 +27,8 @@ OFFICIAL_PREDICT = {1: (10.9, 2.04), 2: (24.8, 2.81), 4: (103.0, 2.91), 8: (470.
 OFFICIAL_TRAIN_S = 31.6
 #: The query chunk of the previous code (a fixed point count), for the "previous" rows.
 PREVIOUS_CHUNK = 8192
+#: Label of the rows with the backbone in CPU bf16 autocast (AMX) and the head in float32.
+AMP_LABEL = "bf16 autocast backbone (bench only), head fp32"
 
 _IN_SIZE = (256, 512)
 _MAX_DISP = 256  # the paper profile (UnrealStereo4K): 64 cost levels + 32 features = 96-d
@@ -43,6 +45,22 @@ def _full_model(max_disp: int, hidden, seed: int = 0, *, width: str = "full"):
     return SMDNet(bb, SMDHead(bb.feature_dim, hidden=tuple(hidden), max_disp=float(max_disp)))
 
 
+def _bf16_backbone(model) -> None:
+    """Run the backbone under CPU bf16 autocast (oneDNN AMX kernels) and the head in float32,
+    the policy of ``smdnets train`` with AMP on CUDA. Instance attributes only (bench rows)."""
+    backbone_forward, head_forward = model.backbone.forward, model.head.forward
+
+    def backbone_bf16(*args, **kw):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return backbone_forward(*args, **kw)
+
+    def head_fp32(features):
+        with torch.autocast("cpu", enabled=False):
+            return head_forward(features.float())
+
+    model.backbone.forward, model.head.forward = backbone_bf16, head_fp32
+
+
 def _pair(in_size, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     left = torch.rand(1, 3, *in_size, generator=g)
@@ -50,7 +68,17 @@ def _pair(in_size, seed: int = 0):
 
 
 def child_full_predict(
-    *, in_size, scale, max_disp, hidden, chunk, chunk_bytes, repeats, folder, width="full"
+    *,
+    in_size,
+    scale,
+    max_disp,
+    hidden,
+    chunk,
+    chunk_bytes,
+    repeats,
+    folder,
+    width="full",
+    amp=False,
 ) -> dict:
     """One dense prediction configuration in a fresh process: times and peak memory.
 
@@ -63,17 +91,26 @@ def child_full_predict(
         chunk: points per head call, or None to size chunks by ``chunk_bytes`` (bytes; None =
             the default budget).
         repeats: timed calls after a warm-up on an 8x8 output; folder: memmap folder.
+        amp: backbone in bf16 autocast, head in float32 (:func:`_bf16_backbone`).
 
     Returns:
         dict: ``times`` (s), ``peak_anon`` / ``base_anon`` / ``ru_maxrss`` (bytes),
-        ``chunk_points`` (points per call used), ``out_size``, ``finite``.
+        ``chunk_points`` (points per call used), ``out_size``, ``finite``, ``max_abs_diff``
+        (amp: max |disparity - float32 disparity| in input px on a 64x128 output).
     """
     model = _full_model(max_disp, hidden, width=width).eval()
+    diff = None
+    if amp:
+        left0, right0 = _pair(in_size)
+        ref = model.predict(left0, right0, out_size=(64, 128), keys=["disparity"])["disparity"]
+        _bf16_backbone(model)
+        got = model.predict(left0, right0, out_size=(64, 128), keys=["disparity"])["disparity"]
+        diff = float((got - ref).abs().max())
     left, right = _pair(in_size)
     out_size = model.output_size(tuple(in_size), None, float(scale))
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tag = f"{scale}_{chunk}_{chunk_bytes}"
+    tag = f"{scale}_{chunk}_{chunk_bytes}_{amp}"
     mm = {
         k: np.lib.format.open_memmap(
             folder / f"full_{tag}_{k}.npy", mode="w+", dtype=np.float32, shape=(1, *out_size)
@@ -98,7 +135,7 @@ def child_full_predict(
         p.unlink()
     return {"times": times, "peak_anon": peak.peak, "base_anon": base,
             "ru_maxrss": ru_maxrss_bytes(), "out_size": list(out_size), "finite": finite,
-            "chunk_points": points}  # fmt: skip
+            "chunk_points": points, "max_abs_diff": diff}  # fmt: skip
 
 
 def bench_full_predict(ctx):
@@ -112,18 +149,21 @@ def bench_full_predict(ctx):
     hidden = ctx.pick(_PAPER_HIDDEN, _PAPER_HIDDEN, (64, 32))
     folder = _scratch(ctx, "full_predict")
     gib = 2**30
-    series = [("SMDNet.predict (chunk_bytes default)", None, DEFAULT_CHUNK_BYTES, scales),
-              (f"previous: chunk={PREVIOUS_CHUNK} points", PREVIOUS_CHUNK, None,
-               previous_scales)]  # fmt: skip
+    series = [
+        ("SMDNet.predict (chunk_bytes default)", None, DEFAULT_CHUNK_BYTES, scales, False),
+        (f"previous: chunk={PREVIOUS_CHUNK} points", PREVIOUS_CHUNK, None, previous_scales, False),
+        (AMP_LABEL, None, DEFAULT_CHUNK_BYTES, ctx.pick((1, 2), (1, 2), ()), True),
+    ]
     rows = []
-    for label, chunk, chunk_bytes, todo in series:
+    for label, chunk, chunk_bytes, todo, amp in series:
         for s in todo:
             ho, wo = in_size[0] * s, in_size[1] * s
             reps = 1 if ho * wo > 2e6 or ctx.quick else 2
             res = run_child("smdnets.bench.fullwidth:child_full_predict", {
                 "in_size": list(in_size), "scale": s, "max_disp": _MAX_DISP,
                 "hidden": list(hidden), "chunk": chunk, "chunk_bytes": chunk_bytes,
-                "repeats": reps, "folder": str(folder)}, threads=ctx.threads)  # fmt: skip
+                "repeats": reps, "folder": str(folder), "amp": amp},
+                threads=ctx.threads)  # fmt: skip
             same = tuple(in_size) == _IN_SIZE and tuple(hidden) == _PAPER_HIDDEN
             off_s, off_gib = OFFICIAL_PREDICT.get(s, (math.nan,) * 2) if same else (math.nan,) * 2
             t = _med(res["times"])
@@ -136,6 +176,7 @@ def bench_full_predict(ctx):
                 "official_s": off_s, "official_peak_gib": off_gib,
                 "time_vs_official": t / off_s,
                 "peak_vs_official": res["ru_maxrss"] / gib / off_gib, "finite": res["finite"],
+                "max_abs_diff_px": res["max_abs_diff"],
             })  # fmt: skip
     df = pd.DataFrame(rows)
     for label, *_ in series:
@@ -173,6 +214,13 @@ def bench_full_predict(ctx):
         f"at every measured scale: {half if len(ratios) else 'n/a (not the official size)'}. "
         "Load average at the start and end: see the .json file.",
     ]
+    notes.append(
+        f"'{AMP_LABEL}' rows: the same model with the backbone under torch.autocast('cpu', "
+        "bfloat16) (oneDNN AMX kernels on this CPU) and the head in float32, the policy of "
+        "smdnets train with AMP on CUDA; not an option of SMDNet.predict, a measured estimate "
+        "of what bf16 would give; max_abs_diff_px = max |disparity - float32 disparity| on a "
+        "64x128 output (random weights: an upper-bound-ish figure, not an accuracy result)."
+    )
     if ctx.quick:
         notes.append("quick mode: scales 1 and 2 only; `smdnets bench --only full_predict` "
                      "measures 1/2/4/8 (x8 takes minutes).")  # fmt: skip
@@ -183,7 +231,9 @@ def bench_full_predict(ctx):
 # one training step
 
 
-def child_full_train(*, in_size, gt_scale, n_points, max_disp, hidden, repeats, width="full"):
+def child_full_train(
+    *, in_size, gt_scale, n_points, max_disp, hidden, repeats, width="full", amp=False
+):
     """Training steps of the full-width model in a fresh process: times and peak memory.
 
     A step is what ``smdnets train`` does per batch of 1: DDA point sampling (rho = 10) on the
@@ -194,6 +244,7 @@ def child_full_train(*, in_size, gt_scale, n_points, max_disp, hidden, repeats, 
             piecewise-planar disparity map with depth discontinuities, input px).
         n_points: N points per step; max_disp, hidden, width: the model (random weights).
         repeats: timed steps after one warm-up step.
+        amp: backbone in CPU bf16 autocast, head in float32 (:func:`_bf16_backbone`).
 
     Returns:
         dict: ``times`` (s), ``peak_anon`` and ``ru_maxrss`` (bytes), ``loss`` (last step).
@@ -202,6 +253,8 @@ def child_full_train(*, in_size, gt_scale, n_points, max_disp, hidden, repeats, 
     from smdnets.sampling import dda_points
 
     model = _full_model(max_disp, hidden, width=width).train()
+    if amp:
+        _bf16_backbone(model)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     left, right = _pair(in_size)
     gh, gw = in_size[0] * gt_scale, in_size[1] * gt_scale
@@ -236,22 +289,27 @@ def bench_full_train(ctx):
     hidden = ctx.pick(_PAPER_HIDDEN, _PAPER_HIDDEN, (64, 32))
     repeats = ctx.pick(3, 1, 1)
     gt_scale = 4
-    res = run_child("smdnets.bench.fullwidth:child_full_train", {
-        "in_size": list(in_size), "gt_scale": gt_scale, "n_points": n_points,
-        "max_disp": _MAX_DISP, "hidden": list(hidden), "repeats": repeats},
-        threads=ctx.threads)  # fmt: skip
-    t = _med(res["times"])
     full = tuple(in_size) == _IN_SIZE and n_points == 50_000 and tuple(hidden) == _PAPER_HIDDEN
     official = OFFICIAL_TRAIN_S if full else math.nan
-    row = {
-        "impl": "SMDNet train step (DDA + forward + NLL + backward + Adam)",
-        "input": f"{in_size[0]}x{in_size[1]}",
-        "gt_size": f"{in_size[0] * gt_scale}x{in_size[1] * gt_scale}", "points": n_points,
-        "batch": 1, "median_s": t, "min_s": min(res["times"]), "repeats": len(res["times"]),
-        "peak_rss_gib": res["ru_maxrss"] / 2**30, "peak_anon_gib": res["peak_anon"] / 2**30,
-        "official_s": official, "time_vs_official": t / official, "target_s": 20.0,
-        "loss": res["loss"],
-    }  # fmt: skip
+    rows = []
+    for impl, amp in (
+        ("SMDNet train step (DDA + forward + NLL + backward + Adam)", False),
+        ("same step, bf16 autocast backbone (bench only), head fp32", True),
+    ):
+        res = run_child("smdnets.bench.fullwidth:child_full_train", {
+            "in_size": list(in_size), "gt_scale": gt_scale, "n_points": n_points,
+            "max_disp": _MAX_DISP, "hidden": list(hidden), "repeats": repeats, "amp": amp},
+            threads=ctx.threads)  # fmt: skip
+        t = _med(res["times"])
+        rows.append({
+            "impl": impl, "input": f"{in_size[0]}x{in_size[1]}",
+            "gt_size": f"{in_size[0] * gt_scale}x{in_size[1] * gt_scale}", "points": n_points,
+            "batch": 1, "median_s": t, "min_s": min(res["times"]), "repeats": len(res["times"]),
+            "peak_rss_gib": res["ru_maxrss"] / 2**30, "peak_anon_gib": res["peak_anon"] / 2**30,
+            "official_s": official, "time_vs_official": t / official, "target_s": 20.0,
+            "loss": res["loss"],
+        })  # fmt: skip
+    row = rows[0]
     notes = [
         f"one training step of full-width PSMNet (max_disp {_MAX_DISP}) + SMDHead{hidden} "
         f"bimodal, random weights, batch 1, input {row['input']}, GT {row['gt_size']} "
@@ -260,5 +318,8 @@ def bench_full_train(ctx):
         f"median of {repeats} step(s) after one warm-up step.",
         f"official code: {OFFICIAL_TRAIN_S} s for the same step (1 thread, 2-core CPU of this "
         "kind); target <= 20 s.",
+        "second row: the backbone under torch.autocast('cpu', bfloat16) (oneDNN AMX), head, "
+        "sampling and loss in float32 (the AMP policy of smdnets train on CUDA; CPU training "
+        "has no AMP option): a measured estimate of what bf16 would give, not a code path.",
     ]
-    return pd.DataFrame([row]), notes
+    return pd.DataFrame(rows), notes
