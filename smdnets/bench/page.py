@@ -180,19 +180,25 @@ def plot_full_predict(result: BenchResult):
 
 
 def plot_full_train(result: BenchResult):
-    """One full-width training step: ours, the official code and the 20 s target."""
+    """Full-width training step per row (float32, bf16 estimate), the official code and the
+    target."""
     import matplotlib.pyplot as plt
 
-    row = result.table.iloc[0]
-    fig, ax = plt.subplots(figsize=(5, 2.6))
-    labels, values = ["smdnets"], [row["median_s"]]
+    df = result.table
+    row = df.iloc[0]
+    labels = [str(i) for i in df["impl"]]
+    values = list(df["median_s"])
+    colors = [f"C{k}" for k in range(len(values))]
     if pd.notna(row.get("official_s")):
         labels.append("official code")
         values.append(row["official_s"])
-    ax.barh(labels, values, color=["C0", "k"][: len(values)])
+        colors.append("k")
+    fig, ax = plt.subplots(figsize=(7, 1.2 + 0.45 * len(values)))
+    ax.barh(labels, values, color=colors)
     ax.axvline(row.get("target_s", 20.0), ls=":", color="grey", label="target")
     ax.set(xlabel="seconds per step", title=f"training step, input {row['input']}, GT "
            f"{row['gt_size']}, N = {int(row['points']):,}")  # fmt: skip
+    ax.invert_yaxis()
     ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
