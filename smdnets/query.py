@@ -43,13 +43,14 @@ _FIELDS = ("mu1", "b1", "mu2", "b2", "pi")
 #: for ``chunk_bytes`` is given (a query function of unknown cost).
 DEFAULT_CHUNK = 8192
 
-#: Activation memory per head call, bytes (:meth:`smdnets.SMDNet.predict`,
+#: Activation memory per head call, bytes (:meth:`smdnets.model.SMDNet.predict`,
 #: ``smdnets predict --chunk-bytes``). The points per call follow from the head's widest layer
 #: and dtype (:meth:`smdnets.head.SMDHead.bytes_per_point`, :func:`chunk_points`): 64 MiB is
-#: ~6,100 points of the paper head (1024, 512, 256, 128) in float32 and ~24,000 of the cpu
-#: head (256, 128, 64). A point count alone cannot hold both: 8192 points were 1.2x slower than
-#: 65536 for the small head (per-call overhead), 65536 points of the paper head hold ~700 MiB
-#: of activations (``smdnets bench --only predict --only full_predict``).
+#: 5,120 points of the paper head (1024, 512, 256, 128) on 96-d features in float32 and 19,968
+#: of the cpu-profile head (256, 128, 64) on the tiny PSMNet's 32-d features. A fixed point
+#: count cannot suit both: 65536 points of the paper head hold ~800 MiB of activations, while
+#: 8192 points of the small head were measured 1.2x slower than 65536 (per-call overhead).
+#: Figures: ``smdnets bench --only predict --only full_predict`` (the book's performance page).
 DEFAULT_CHUNK_BYTES = 64 * 2**20
 
 

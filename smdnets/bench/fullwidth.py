@@ -4,7 +4,7 @@ the published network (full-width PSMNet + the paper's SMD head, random weights)
 The official SMD-Nets code was measured on a 2-core CPU of the kind ``smdnets bench`` runs on,
 one thread (figures in :data:`OFFICIAL_PREDICT` and :data:`OFFICIAL_TRAIN_S`); each row here
 carries the official figure and the ratio to it. Both benchmarks run every configuration in a
-FRESH child process (:func:`smdnets.engine.measure.run_child`), so peak memory is the child's
+FRESH child process (``smdnets.engine.measure.run_child``), so peak memory is the child's
 own. Part of ``smdnets bench`` (runner: :mod:`smdnets.bench.runner`).
 """
 
@@ -91,12 +91,12 @@ def child_full_predict(
         chunk: points per head call, or None to size chunks by ``chunk_bytes`` (bytes; None =
             the default budget).
         repeats: timed calls after a warm-up on an 8x8 output; folder: memmap folder.
-        amp: backbone in bf16 autocast, head in float32 (:func:`_bf16_backbone`).
+        amp: backbone in bf16 autocast, head in float32 (``_bf16_backbone``).
 
     Returns:
         dict: ``times`` (s), ``peak_anon`` / ``base_anon`` / ``ru_maxrss`` (bytes),
         ``chunk_points`` (points per call used), ``out_size``, ``finite``, ``max_abs_diff``
-        (amp: max |disparity - float32 disparity| in input px on a 64x128 output).
+        (amp: the largest abs(disparity - float32 disparity), input px, on a 64x128 output).
     """
     model = _full_model(max_disp, hidden, width=width).eval()
     diff = None
@@ -244,7 +244,7 @@ def child_full_train(
             piecewise-planar disparity map with depth discontinuities, input px).
         n_points: N points per step; max_disp, hidden, width: the model (random weights).
         repeats: timed steps after one warm-up step.
-        amp: backbone in CPU bf16 autocast, head in float32 (:func:`_bf16_backbone`).
+        amp: backbone in CPU bf16 autocast, head in float32 (``_bf16_backbone``).
 
     Returns:
         dict: ``times`` (s), ``peak_anon`` and ``ru_maxrss`` (bytes), ``loss`` (last step).

@@ -53,7 +53,8 @@ class BenchResult:
 
 
 def load(bench_dir: str | os.PathLike | None = None) -> dict[str, BenchResult]:
-    """Every benchmark with a CSV in ``bench_dir``, in :data:`BENCHMARKS` order (then others).
+    """Every benchmark with a CSV in ``bench_dir``, in the order of
+    :data:`smdnets.bench.runner.BENCHMARKS` (then any others by name).
 
     Args:
         bench_dir: the folder (default :func:`smdnets.bench.runner.default_out_dir`, i.e.
