@@ -230,6 +230,7 @@ def cmd_predict(args) -> int:
         focal=args.focal,
         baseline=args.baseline,
         chunk=args.chunk,
+        chunk_bytes=args.chunk_bytes,
         device=args.device,
     )
     for path in written:
@@ -243,9 +244,13 @@ def cmd_bench(args) -> int:
     Args:
         args: the parsed ``bench`` options.
     """
+    if args.gpu:
+        from smdnets.bench.gpu_check import main as gpu_main
+
+        return gpu_main(quick=args.quick)
     from smdnets.bench.runner import run_benchmarks
 
-    run_benchmarks(quick=args.quick, only=args.only, out_dir=args.out)
+    run_benchmarks(quick=args.quick, only=args.only, out_dir=args.out, threads=args.threads)
     return 0
 
 
@@ -319,7 +324,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--focal", type=float, help="focal length in input px (with --baseline) for a point cloud"
     )
     p.add_argument("--baseline", type=float, help="stereo baseline (unit of the point cloud)")
-    p.add_argument("--chunk", type=int, default=8192, help="query points per head call")
+    chunks = p.add_mutually_exclusive_group()
+    chunks.add_argument(
+        "--chunk", type=int, default=None, help="query points per head call (or --chunk-bytes)"
+    )
+    chunks.add_argument(
+        "--chunk-bytes",
+        type=int,
+        default=None,
+        help="activation memory per head call in bytes (default: smdnets.query."
+        "DEFAULT_CHUNK_BYTES = 64 MiB); the points per call follow from the head's widest layer",
+    )
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.set_defaults(func=cmd_predict)
 
@@ -333,7 +348,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="run only this benchmark; repeatable (--only a --only b is --only a b), a name "
         "given twice runs once; an unknown name lists the valid ones",
     )
-    p.add_argument("--out", default="bench_results", help="CSV directory")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="folder of the CSV/TXT/JSON files (default: book/bench in a source checkout, "
+        "the figures of the book's performance page; else bench_results)",
+    )
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: current)")
+    p.add_argument(
+        "--gpu",
+        action="store_true",
+        help="the GPU check instead (smdnets.bench.gpu_check: AMP training it/s, 4K prediction "
+        "time and memory, CUDA run-to-run tolerance; one table, <= 8 min on one H100); without "
+        "CUDA it exits at once with status 3 and a one-line reason",
+    )
     p.set_defaults(func=cmd_bench)
     return parser
 

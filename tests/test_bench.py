@@ -41,6 +41,8 @@ def test_unknown_benchmark_name_lists_valid_ones(tmp_path):
         "backbones",
         "kernels",
         "train_profile",
+        "full_predict",
+        "full_train",
     }
 
 

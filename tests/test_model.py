@@ -190,3 +190,17 @@ def test_pad_to_stride_replicates_bottom_right_edges():
     assert p.shape == (1, 1, 4, 4)
     assert p[0, 0].tolist() == [[0, 1, 2, 2], [3, 4, 5, 5], [3, 4, 5, 5], [3, 4, 5, 5]]
     assert pad_to_stride(x, 1) is x and pad_to_stride(None, 4) is None
+
+
+def test_predict_chunk_bytes_matches_chunk():
+    model = make_model()
+    left, right = pair(1, 20, 28)
+    bpp = model.head.bytes_per_point()
+    assert model.chunk_size() == max(1, (64 * 2**20 // bpp) // 256 * 256)
+    assert model.chunk_size(chunk_bytes=bpp * 100) == 100
+    assert model.chunk_size(chunk=7) == 7
+    a = model.predict(left, right, scale=2, chunk_bytes=bpp * 100, keys=["disparity"])
+    b = model.predict(left, right, scale=2, chunk=100, keys=["disparity"])
+    assert torch.equal(a["disparity"], b["disparity"])
+    with pytest.raises(ValueError, match="not both"):
+        model.predict(left, right, scale=1, chunk=5, chunk_bytes=100)

@@ -37,6 +37,11 @@ DISPLAY = {
             "infer_ms_original"],
     "kernels": ["name", "variant", "size", "seconds", "ratio_vs_official", "ratio_vs_previous",
                 "target", "target_met", "max_abs_diff_vs_previous", "check"],
+    "full_predict": ["impl", "scale", "out_size", "chunk", "median_s", "official_s",
+                     "time_vs_official", "time_vs_previous", "peak_rss_gib", "official_peak_gib",
+                     "peak_vs_x1", "max_abs_diff_px"],
+    "full_train": ["impl", "input", "gt_size", "points", "median_s", "official_s",
+                   "time_vs_official", "target_s", "peak_rss_gib"],
 }  # fmt: skip
 
 _PAPER_HIDDEN = (1024, 512, 256, 128)
