@@ -60,14 +60,7 @@ def _valid_map(disp: Tensor, valid, name: str = "disp") -> Tensor:
     """Validity = finite GT AND the optional ``valid`` mask (same shape, bool)."""
     if not disp.is_floating_point():
         disp = disp.float()
-    if valid is not None:
-        valid = _as_tensor(valid, "valid").to(device=disp.device)
-        if valid.shape != disp.shape:
-            raise ValueError(
-                f"valid must have the same shape as {name}, got {tuple(valid.shape)} "
-                f"and {tuple(disp.shape)}"
-            )
-        valid = valid.bool()
+    valid = _as_mask(valid, disp, name)
     a = _cpu_view(disp)
     v = None if valid is None else _cpu_view(valid)
     if a is not None and (valid is None or v is not None):
@@ -84,3 +77,16 @@ def _check_2d(disp, name: str = "disp") -> Tensor:
     if disp.dim() != 2:
         raise ValueError(f"{name} must be a single (H, W) map, got shape {tuple(disp.shape)}")
     return disp
+
+
+def _as_mask(valid, like: Tensor, name: str = "disp") -> Tensor | None:
+    """``valid`` as a bool tensor on ``like``'s device with its shape (None stays None)."""
+    if valid is None:
+        return None
+    valid = _as_tensor(valid, "valid").to(device=like.device)
+    if valid.shape != like.shape:
+        raise ValueError(
+            f"valid must have the same shape as {name}, got {tuple(valid.shape)} "
+            f"and {tuple(like.shape)}"
+        )
+    return valid.bool()

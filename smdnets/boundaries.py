@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from smdnets.arrays import _as_tensor, _cpu_view
+from smdnets.arrays import _as_mask, _as_tensor, _cpu_view
 
 __all__ = ["boundary_mask", "dilate"]
 
@@ -42,14 +42,7 @@ def boundary_mask(disp, threshold: float = 1.0, valid=None) -> Tensor:
     if disp.dim() < 2:
         raise ValueError(f"disp must be (..., H, W), got shape {tuple(disp.shape)}")
     d = disp if disp.is_floating_point() else disp.float()
-    if valid is not None:
-        valid = _as_tensor(valid, "valid").to(device=d.device)
-        if valid.shape != d.shape:
-            raise ValueError(
-                f"valid must have the same shape as disp, got {tuple(valid.shape)} "
-                f"and {tuple(d.shape)}"
-            )
-        valid = valid.bool()
+    valid = _as_mask(valid, d)
     a = _cpu_view(d)
     v = None if valid is None else _cpu_view(valid)
     if a is not None and (valid is None or v is not None):

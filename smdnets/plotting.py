@@ -99,3 +99,16 @@ def zoom(arr, center, size: int):
     x0 = int(np.clip(center[0] - size // 2, 0, max(w - size, 0)))
     y0 = int(np.clip(center[1] - size // 2, 0, max(h - size, 0)))
     return a[y0 : y0 + size, x0 : x0 + size]
+
+
+def style_memory_time_axes(ax_memory, ax_time, *, memory_title: str, time_title: str) -> None:
+    """The two panels of a memory / time vs output-size plot (Fig. 5, the performance page):
+    log output pixels, memory from 0, log time, grids and small legends."""
+    ax_memory.set(xscale="log", xlabel="output pixels (Mpx)", ylabel="peak memory (MiB)",
+                  title=memory_title)  # fmt: skip
+    ax_memory.set_ylim(bottom=0)
+    ax_time.set(xscale="log", yscale="log", xlabel="output pixels (Mpx)", ylabel="time (s)",
+                title=time_title)  # fmt: skip
+    for ax in (ax_memory, ax_time):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)

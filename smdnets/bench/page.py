@@ -18,6 +18,7 @@ import pandas as pd
 
 from smdnets.bench.common import DISPLAY
 from smdnets.bench.runner import BENCHMARKS, default_out_dir
+from smdnets.plotting import style_memory_time_axes
 
 __all__ = [
     "BenchResult",
@@ -216,14 +217,9 @@ def plot_predict(result: BenchResult):
             continue
         ax1.plot(sel["out_mpx"], sel["peak_anon_mib"], marker="o", label=method)
         ax2.plot(sel["out_mpx"], sel["median_s"], marker="o", label=method)
-    ax1.set(xscale="log", xlabel="output pixels (Mpx)", ylabel="peak anonymous RSS (MiB)",
-            title="peak memory (fresh process)")  # fmt: skip
-    ax1.set_ylim(bottom=0)
-    ax2.set(xscale="log", yscale="log", xlabel="output pixels (Mpx)", ylabel="time (s)",
-            title="time (median)")  # fmt: skip
-    for ax in (ax1, ax2):
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+    style_memory_time_axes(
+        ax1, ax2, memory_title="peak anonymous RSS (fresh process)", time_title="time (median)"
+    )
     fig.tight_layout()
     return fig
 

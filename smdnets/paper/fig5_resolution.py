@@ -28,6 +28,7 @@ from smdnets.engine import experiments
 from smdnets.engine.evaluate import predict_sample, resize_nearest
 from smdnets.engine.measure import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child, write_csv
 from smdnets.paper.figure_runs import batch_of, method_of
+from smdnets.plotting import style_memory_time_axes
 
 __all__ = [
     "FIG5_MEMORY_METHODS",
@@ -376,14 +377,12 @@ def plot_memory(df: pd.DataFrame, *, title: str = ""):
         ax1.plot(sel["out_mpx"], sel["ru_maxrss_mib"], ls=":", color=f"C{i}",
                  label=f"{label}: ru_maxrss (incl. mapped output)")  # fmt: skip
         ax2.plot(sel["out_mpx"], sel["seconds"], marker="o", color=f"C{i}", label=label)
-    ax1.set(xscale="log", xlabel="output pixels (Mpx)", ylabel="peak memory (MiB)",
-            title="peak anonymous RSS (fresh process)")  # fmt: skip
-    ax1.set_ylim(bottom=0)
-    ax2.set(xscale="log", yscale="log", xlabel="output pixels (Mpx)", ylabel="seconds",
-            title="time of one prediction")  # fmt: skip
-    for ax in (ax1, ax2):
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+    style_memory_time_axes(
+        ax1,
+        ax2,
+        memory_title="peak anonymous RSS (fresh process)",
+        time_title="time of one prediction",
+    )
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
