@@ -67,6 +67,21 @@ def _scratch(ctx, name: str) -> Path:
     return path
 
 
+def close_outputs(mm: dict, folder: Path, pattern: str) -> bool:
+    """Flush and drop the memory-mapped outputs of one prediction and delete their files.
+
+    Returns whether the disparity is finite (checked on every 64th row: the files are large).
+    """
+    disp = mm["disparity"]
+    finite = bool(np.isfinite(disp[0, :: max(1, disp.shape[1] // 64)]).all())
+    for k in list(mm):
+        mm[k].flush()
+        del mm[k]
+    for p in folder.glob(pattern):
+        p.unlink()
+    return finite
+
+
 def cleanup(ctx) -> None:
     """Remove the temporary folder of a run."""
     root = getattr(ctx, "_scratch", None)

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from smdnets.bench.common import _PAPER_HIDDEN, _med, _scratch, piecewise_disparity
+from smdnets.bench.common import _PAPER_HIDDEN, _med, _scratch, close_outputs, piecewise_disparity
 from smdnets.bench.runner import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child
 
 #: Official code, dense predict of a 256x512 input, 1 thread: scale -> (seconds, peak RSS GiB).
@@ -127,12 +127,7 @@ def child_full_predict(
             start = time.perf_counter()
             model.predict(left, right, scale=float(scale), outputs=mm, **kw)
             times.append(time.perf_counter() - start)
-    finite = bool(np.isfinite(mm["disparity"][0, :: max(1, out_size[0] // 64)]).all())
-    for k in list(mm):
-        mm[k].flush()
-        del mm[k]
-    for p in folder.glob(f"full_{tag}_*.npy"):
-        p.unlink()
+    finite = close_outputs(mm, folder, f"full_{tag}_*.npy")
     return {"times": times, "peak_anon": peak.peak, "base_anon": base,
             "ru_maxrss": ru_maxrss_bytes(), "out_size": list(out_size), "finite": finite,
             "chunk_points": points, "max_abs_diff": diff}  # fmt: skip

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from smdnets.bench.common import _CPU_HIDDEN, _med, _mib, _scratch
+from smdnets.bench.common import _CPU_HIDDEN, _med, _mib, _scratch, close_outputs
 from smdnets.bench.runner import PeakRSS, interleave, rss_anon_bytes, ru_maxrss_bytes, run_child
 
 # =============================================================================================
@@ -90,12 +90,7 @@ def child_predict(
                     mm["disparity"][...] = disp.numpy()
                     del cost, disp
             times.append(time.perf_counter() - start)
-    finite = bool(np.isfinite(mm["disparity"][0, :: max(1, out_size[0] // 64)]).all())
-    for k in list(mm):
-        mm[k].flush()
-        del mm[k]
-    for p in folder.glob(f"{method}_{scale}_*.npy"):
-        p.unlink()
+    finite = close_outputs(mm, folder, f"{method}_{scale}_*.npy")
     return {"times": times, "peak_anon": peak.peak, "base_anon": base,
             "ru_maxrss": ru_maxrss_bytes(), "out_size": list(out_size), "finite": finite,
             "keys": keys, "chunk_points": points}  # fmt: skip

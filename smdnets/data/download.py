@@ -168,6 +168,17 @@ def _safe_target(dest: Path, name: str) -> Path:
     return dest.joinpath(*p.parts)
 
 
+def _extract_member(target: Path, is_dir: bool, open_member) -> bool:
+    """Write one archive member to ``target`` (a folder is only created); True for a file."""
+    if is_dir:
+        target.mkdir(parents=True, exist_ok=True)
+        return False
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with open_member() as src, open(target, "wb") as dst:
+        shutil.copyfileobj(src, dst, CHUNK)
+    return True
+
+
 def extract(archive: str | os.PathLike, dest: str | os.PathLike, *, members=None) -> list[Path]:
     """Extract a zip or tar(.gz/.bz2/.xz) archive into ``dest`` safely; return the files written.
 
@@ -187,13 +198,8 @@ def extract(archive: str | os.PathLike, dest: str | os.PathLike, *, members=None
             infos = [i for i in zf.infolist() if members is None or members(i.filename)]
             targets = [(_safe_target(dest, i.filename), i) for i in infos]  # check all first
             for target, info in targets:
-                if info.is_dir():
-                    target.mkdir(parents=True, exist_ok=True)
-                    continue
-                target.parent.mkdir(parents=True, exist_ok=True)
-                with zf.open(info) as src, open(target, "wb") as dst:
-                    shutil.copyfileobj(src, dst, CHUNK)
-                written.append(target)
+                if _extract_member(target, info.is_dir(), lambda info=info: zf.open(info)):
+                    written.append(target)
     elif tarfile.is_tarfile(archive):
         with tarfile.open(archive) as tf:
             infos = [i for i in tf.getmembers() if members is None or members(i.name)]
@@ -203,13 +209,8 @@ def extract(archive: str | os.PathLike, dest: str | os.PathLike, *, members=None
                     raise ValueError(f"refusing archive member {info.name!r}: not a regular file")
             for info in infos:
                 target = _safe_target(dest, info.name)
-                if info.isdir():
-                    target.mkdir(parents=True, exist_ok=True)
-                    continue
-                target.parent.mkdir(parents=True, exist_ok=True)
-                with tf.extractfile(info) as src, open(target, "wb") as dst:
-                    shutil.copyfileobj(src, dst, CHUNK)
-                written.append(target)
+                if _extract_member(target, info.isdir(), lambda info=info: tf.extractfile(info)):
+                    written.append(target)
     else:
         raise ValueError(f"{archive}: not a zip or tar archive")
     return written

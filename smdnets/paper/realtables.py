@@ -126,6 +126,15 @@ def _input_scale(preset: str, profile: str) -> float:
     return float(get_preset(preset, profile).data.input_scale)
 
 
+def _psm_rows(label: str, presets: dict, *, eval_split: str, dataset: str, kw: dict) -> list[Row]:
+    """The binocular PSM rows of a real-data table: one per ``{variant: preset}``."""
+    kwargs = dict(eval_split=eval_split, dataset=dataset)
+    return [
+        Row(label, "binocular", "psm", variant, preset, **kwargs, dataset_kw=dict(kw))
+        for variant, preset in presets.items()
+    ]
+
+
 def table5_plan(*, profile: str, data_root=None, runs_dir=None, seed: int = 0) -> RealPlan:
     """Table 5: fine-tune the three PSM variants on KITTI 2015, evaluate on validation frames.
 
@@ -150,19 +159,9 @@ def table5_plan(*, profile: str, data_root=None, runs_dir=None, seed: int = 0) -
     kw = {"root": str(root), "input_scale": scale, "transform": SparseJumpEdges()}
     if not split.shipped:
         kw["frames"] = list(split.val)
-    rows = [
-        Row(
-            KITTI_SPLIT_LABEL,
-            "binocular",
-            "psm",
-            variant,
-            preset,
-            eval_split="val",
-            dataset="kitti2015",
-            dataset_kw=dict(kw),
-        )  # fmt: skip
-        for variant, preset in TABLE5_PRESETS.items()
-    ]
+    rows = _psm_rows(
+        KITTI_SPLIT_LABEL, TABLE5_PRESETS, eval_split="val", dataset="kitti2015", kw=kw
+    )
     data = {
         "source": source,
         "root": str(root),
@@ -204,19 +203,8 @@ def table7_plan(*, profile: str, data_root=None, runs_dir=None, seed: int = 0) -
     split, scale = middlebury_setup(root, profile)
     kw = {"root": str(root), "input_scale": scale}
     scenes = create_dataset("middlebury", split=split, **kw).scenes
-    rows = [
-        Row(
-            MIDDLEBURY_SPLIT_LABEL,
-            "binocular",
-            "psm",
-            variant,
-            preset,
-            eval_split=split,
-            dataset="middlebury",
-            dataset_kw=dict(kw),
-        )  # fmt: skip
-        for variant, preset in TABLE7_PRESETS.items()
-    ]
+    rows = _psm_rows(MIDDLEBURY_SPLIT_LABEL, TABLE7_PRESETS, eval_split=split, dataset="middlebury",
+                     kw=kw)  # fmt: skip
     data = {
         "source": source,
         "root": str(root),
