@@ -156,3 +156,24 @@ def test_reproduced_samples_drive_the_interval():
     dda = report.claims_table2(df)[0]
     (check,) = dda.checks
     assert check.n_seeds == 3 and check.n_images == 20 and check.lo < check.effect < check.hi
+
+
+def test_figure_claims_held_and_contradicted():
+    """Figs. 1-3: the same functions the status page uses, on hand-made samples."""
+    from smdnets.paper import figure_claims as fc
+
+    rng = np.random.default_rng(1)
+    low = 1.0 + 0.01 * rng.standard_normal((3, 8))
+    high = 2.0 + 0.01 * rng.standard_normal((3, 8))
+    stats = {"entropy [nats]": (high, low), "|mu1 - mu2| [px]": (high, low)}  # (band, elsewhere)
+    assert fc.fig3_claim(stats).verdict == "held"
+    swapped = {k: (e, b) for k, (b, e) in stats.items()}
+    assert fc.fig3_claim(swapped).verdict == "not held"
+    assert fc.fig1_claim({"binocular": (low, high), "active": (low, high)}).verdict == "held"
+    assert fc.fig1_claim({"binocular": (high, low), "active": (low, high)}).verdict == "not held"
+    cell = 0.01
+    fine = {"bimodal": np.full((3, 1), cell), "l1": np.full((3, 1), 8 * cell), "cell": cell}
+    assert fc.fig2_claim(fine).verdict == "held"
+    wide = {**fine, "bimodal": np.full((3, 1), 3 * cell)}  # beats L1, but jumps over 3 cells
+    claim = fc.fig2_claim(wide)
+    assert [c.verdict for c in claim.checks] == ["held", "not held"] and claim.verdict == "not held"

@@ -103,19 +103,29 @@ def fig1_claim(samples: dict) -> Claim:
     return Claim("fig1.flying", FIG_CLAIM_TEXT["fig1.flying"], tuple(checks))
 
 
-def fig2_samples(*, profile: str, seeds, tol: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """(bimodal, L1) bleeding widths of the toy, ``(n_seeds, 1)``, with the profile's settings."""
-    settings = dict(toy.TOY_PROFILES[profile])
-    bimodal = [[toy.fit_toy("bimodal", seed=s, **settings).bleeding_width(tol)] for s in seeds]
-    l1 = [[toy.fit_toy("l1", seed=s, **settings).bleeding_width(tol)] for s in seeds]
-    return np.array(bimodal, dtype=float), np.array(l1, dtype=float)
+def fig2_samples(*, profile: str, seeds, tol: float = 1.0, settings: dict | None = None) -> dict:
+    """Bleeding widths of the toy, one per seed: ``bimodal``, ``l1`` ``(n_seeds, 1)`` and
+    ``cell`` (the evaluation grid step). ``settings``: of :func:`smdnets.paper.toy.fit_toy`
+    (default: the profile's :data:`smdnets.paper.toy.TOY_PROFILES`)."""
+    settings = dict(toy.TOY_PROFILES[profile] if settings is None else settings)
+    fits = [(toy.fit_toy("bimodal", seed=s, **settings), toy.fit_toy("l1", seed=s, **settings))
+            for s in seeds]  # fmt: skip
+    return {
+        "bimodal": np.array([[b.bleeding_width(tol)] for b, _ in fits], dtype=float),
+        "l1": np.array([[l1.bleeding_width(tol)] for _, l1 in fits], dtype=float),
+        "cell": float(fits[0][0].grid_step),
+    }
 
 
-def fig2_claim(samples: tuple[np.ndarray, np.ndarray]) -> Claim:
-    """Fig. 2: bleeding width of the mixture < that of L1 regression (over seeds)."""
-    bimodal, l1 = samples
-    check = compare(bimodal, l1, "toy bleeding width bimodal vs L1")
-    return Claim("fig2.bleeding", FIG_CLAIM_TEXT["fig2.bleeding"], (check,))
+def fig2_claim(samples: dict) -> Claim:
+    """Fig. 2: the mixture bleeds less than L1, and its mode jumps within 2 grid cells."""
+    bimodal, l1, cell = samples["bimodal"], samples["l1"], samples["cell"]
+    checks = (
+        compare(bimodal, l1, "toy bleeding width bimodal vs L1"),
+        compare(bimodal, np.full_like(bimodal, 2 * cell), "toy bleeding width bimodal vs 2 grid "
+                "cells", kind="par", tolerance=0.0),
+    )  # fmt: skip
+    return Claim("fig2.bleeding", FIG_CLAIM_TEXT["fig2.bleeding"], checks)
 
 
 def figure_claims(*, profile: str, seeds, runs_dir=None) -> list[Claim]:
