@@ -6,7 +6,7 @@ Writes ``<out>/<split>/Image0|Image1|Disp0|Disp1/<frame>`` (UnrealStereo4K layou
 run resumes. Examples::
 
     python data_scripts/make_synthetic.py --profile tiny --out data/synthetic-tiny
-    python data_scripts/make_synthetic.py --profile cpu --variant active --out data/syn-active
+    python data_scripts/make_synthetic.py --profile cpu --mode active --out data/syn-active
     python data_scripts/make_synthetic.py --profile paper --out /data/syn4k --train 100
 """
 
@@ -17,14 +17,14 @@ import sys
 import time
 from pathlib import Path
 
-from smdnets.data.synthetic import SPLIT_CODES, SYNTHETIC_PROFILES, VARIANTS, generate_benchmark
+from smdnets.data.synthetic import MODES, SPLIT_CODES, SYNTHETIC_PROFILES, generate_benchmark
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, type=Path, help="output folder (dataset root)")
     p.add_argument("--profile", default="cpu", choices=sorted(SYNTHETIC_PROFILES))
-    p.add_argument("--variant", default="binocular", choices=VARIANTS)
+    p.add_argument("--mode", default="binocular", choices=MODES)
     p.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all CPUs)")
     for split in SPLIT_CODES:
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
         root = generate_benchmark(
             args.out,
             args.profile,
-            args.variant,
+            args.mode,
             args.seed,
             workers=args.workers,
             progress=not args.quiet,
@@ -52,7 +52,7 @@ def main(argv=None) -> int:
         return 2
     size = sum(f.stat().st_size for f in root.rglob("*") if f.is_file())
     print(
-        f"{root}: {args.profile}/{args.variant} seed {args.seed}, {size / 2**20:.1f} MiB, "
+        f"{root}: {args.profile}/{args.mode} seed {args.seed}, {size / 2**20:.1f} MiB, "
         f"{time.perf_counter() - start:.1f} s"
     )
     return 0

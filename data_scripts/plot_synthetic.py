@@ -2,7 +2,7 @@
 
 Renders frames of the ``cpu`` profile in memory (no dataset on disk needed): per row the left
 and right INPUT images (64x128) and the left/right GT disparity at 4x (256x512), in input px.
-Rows: two in-domain training frames, an out-of-domain frame, an active-variant frame. ::
+Rows: two in-domain training frames, an out-of-domain frame, an active-mode frame. ::
 
     python data_scripts/plot_synthetic.py [--out book/images/synthetic_pairs.png] [--seed 0]
 """
@@ -34,12 +34,12 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     fig, axes = plt.subplots(len(ROWS), 4, figsize=(13, 1.9 * len(ROWS)), squeeze=False)
-    for r, (variant, split, index, label) in enumerate(ROWS):
-        cfg = resolve_config(args.profile, variant, args.seed)
+    for r, (mode, split, index, label) in enumerate(ROWS):
+        cfg = resolve_config(args.profile, mode, args.seed)
         out = make_frame(cfg, split, index)
         f = cfg["gt_scale"]
         vmax = max(out["disp0"].max(), out["disp1"].max()) / f
-        grey = variant == "active"
+        grey = mode == "active"
         panels = [
             (
                 out["input0"],

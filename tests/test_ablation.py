@@ -27,7 +27,7 @@ def test_ablation_default_is_the_table2_rho10_run():
         ({"gt_resolution": "low"}, "psm-bimodal-dda10-lowres-gt", "table3",
          "eval 3840x2160 / train 960x540", None),
         ({"backbone": "hsm"}, "hsm-bimodal-dda10", "table4", "+Ours", None),
-        ({"backbone": "hsm", "task": "active", "sampling": "random"},
+        ({"backbone": "hsm", "mode": "active", "sampling": "random"},
          "hsm-active-bimodal-random", "table1", "dim5 bimodal", None),
         ({"backbone": "unet", "output": "disparity", "sampling": "random"},
          "unet-disparity-random", "table1", "dim1 disparity (L1)", None),

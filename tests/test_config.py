@@ -46,7 +46,7 @@ def test_every_preset_builds_in_every_profile(name, profile):
     # Backbone constraints: max_disp a multiple of 64 covers PSM (16) and HSM (64).
     assert cfg.model.max_disp % 64 == 0
     if cfg.model.mode != "binocular":
-        assert not cfg.data.flip and cfg.data.variant == cfg.model.mode
+        assert not cfg.data.flip and not hasattr(cfg.data, "variant")
 
 
 def test_paper_rows_present_and_rows_differ_as_named():
@@ -237,3 +237,14 @@ def test_preset_tables_live_in_presets_and_config_re_exports_them():
     ft = get_preset("psm-bimodal-dda10-kitti-ft", "tiny")
     assert ft.optim.init_from == "psm-bimodal-dda10" and ft.data.dataset == "kitti2015"
     assert ft.optim.steps == 10 and ft.data.input_scale == 0.25  # KITTI_FT["tiny"]
+
+
+def test_legacy_data_variant_loads_when_it_equals_the_mode():
+    """Run stores and the shipped weights' json written before the rename still load."""
+    cfg = get_preset("unet-mono-bimodal-random", "tiny")
+    old = to_dict(cfg)
+    old["data"]["variant"] = "monocular"
+    assert from_dict(old) == cfg
+    old["data"]["variant"] = "active"
+    with pytest.raises(ValueError, match=r"data.variant='active' but model.mode='monocular'"):
+        from_dict(old)

@@ -180,7 +180,7 @@ def test_middlebury_setup(realdata):
 
 def _check_rows(plan, table):
     paper = paper_rows(table)
-    keys = ["split", "task", "backbone", "variant"]
+    keys = ["split", "mode", "backbone", "variant"]
     ours = {tuple(getattr(r, k) for k in keys) for r in plan.rows}
     theirs = set(paper[keys].itertuples(index=False, name=None))
     assert ours == theirs

@@ -54,7 +54,7 @@ def test_side_by_side_difference():
         [
             {
                 "split": "in-domain",
-                "task": "binocular",
+                "mode": "binocular",
                 "backbone": "psm",
                 "variant": "random",
                 "metric": "SEE3_avg",
@@ -69,8 +69,8 @@ def test_side_by_side_difference():
 
 
 def test_side_by_side_has_only_the_reproduced_rows_in_their_order():
-    def record(task, backbone, value):
-        return {"split": "in-domain", "task": task, "backbone": backbone,
+    def record(mode, backbone, value):
+        return {"split": "in-domain", "mode": mode, "backbone": backbone,
                 "variant": "dim5 bimodal", "metric": "SEE3_avg", "value": value}  # fmt: skip
 
     rep = pd.DataFrame([record("binocular", "unet", 1.0), record("active", "hsm", 2.0),

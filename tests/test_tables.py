@@ -54,9 +54,9 @@ def test_describe_states_profile_data_seeds_and_noise():
 def test_seed_table_shows_spread():
     df = pd.DataFrame(
         [
-            {"split": "s", "task": "t", "backbone": "b", "variant": "v", "metric": "EPE_avg",
+            {"split": "s", "mode": "t", "backbone": "b", "variant": "v", "metric": "EPE_avg",
              "value": 1.234, "std": 0.5},
-            {"split": "s", "task": "t", "backbone": "b", "variant": "w", "metric": "EPE_avg",
+            {"split": "s", "mode": "t", "backbone": "b", "variant": "w", "metric": "EPE_avg",
              "value": 2.0, "std": np.nan},
         ]
     )  # fmt: skip

@@ -83,7 +83,7 @@ def composite(scene: dict, x: np.ndarray, y: np.ndarray, view: str = "left"):
 
 
 def shade(scene: dict, x, y, view="left", active=None, surface=None):
-    """Colour of the visible surface: RGB (..., 3), or grey (..., 1) for the active variant.
+    """Colour of the visible surface: RGB (..., 3), or grey (..., 1) for the active mode.
 
     ``active`` = (pattern_seed, cell, width): the camera (left) sees albedo x (ambient + dots),
     dots = pattern at projector abscissa x - d, dark where the projector (right position) is
@@ -123,7 +123,7 @@ def render_scene(scene: dict, supersample: int = 2, active=None, max_samples: in
     Args:
         scene: from :func:`smdnets.data.textures.sample_scene`. supersample: samples per GT pixel per axis (images).
         active: None, or (pattern_seed, cell GT px, projector width GT px) for the active
-            variant. max_samples: bound on the samples held at once (memory).
+            mode. max_samples: bound on the samples held at once (memory).
     Returns: dict: ``image0``/``image1`` float32 (H, W, C) in [0, 1] (active: C = 1, image1 = the
         reference pattern), ``disp0``/``disp1`` float32 (H, W) GT px at pixel centres,
         ``layer0``/``layer1`` int16 (H, W) visible layer ids.
@@ -175,13 +175,13 @@ SYNTHETIC_PROFILES: dict[str, dict] = {
 """Sizes (input (h, w); GT = input * gt_scale), frame counts per split, disparity ranges in
 INPUT px, foreground object count range, image samples per GT pixel and axis (the input
 pixel averages ``gt_scale**2 * supersample**2`` samples in any case)."""
-VARIANTS = ("binocular", "monocular", "active")
+MODES = ("binocular", "monocular", "active")
 UNITS = ("Disp0/Disp1 .npy: float32 disparity in GT pixels (divide by gt_scale for input "
          "pixels); images: 8-bit PNG at input resolution")  # fmt: skip
 FORMAT_VERSION = 1
 
 
-def resolve_config(profile="cpu", variant="binocular", seed=0, **overrides) -> dict:
+def resolve_config(profile="cpu", mode="binocular", seed=0, **overrides) -> dict:
     """The full, JSON-serialisable generation config (saved as ``meta.json``).
 
     Overrides replace profile keys (e.g. ``counts={"train": 20, ...}``, ``input_size=(48, 96)``,
@@ -191,8 +191,8 @@ def resolve_config(profile="cpu", variant="binocular", seed=0, **overrides) -> d
         raise ValueError(
             f"unknown synthetic profile {profile!r}; valid: {list(SYNTHETIC_PROFILES)}"
         )
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown synthetic variant {variant!r}; valid: {list(VARIANTS)}")
+    if mode not in MODES:
+        raise ValueError(f"unknown synthetic mode {mode!r}; valid: {list(MODES)}")
     cfg = {**SYNTHETIC_PROFILES[profile], "pattern_cell": 2.0}
     bad = sorted(set(overrides) - set(cfg))
     if bad:
@@ -201,7 +201,7 @@ def resolve_config(profile="cpu", variant="binocular", seed=0, **overrides) -> d
     cfg["counts"] = {k: int(cfg["counts"].get(k, 0)) for k in SPLIT_CODES}
     h, w = cfg["input_size"]
     f = int(cfg["gt_scale"])
-    cfg.update(profile=profile, variant=variant, seed=int(seed), gt_scale=f,
+    cfg.update(profile=profile, mode=mode, seed=int(seed), gt_scale=f,
                gt_size=(h * f, w * f), version=FORMAT_VERSION, units=UNITS)  # fmt: skip
     return json.loads(json.dumps(cfg))  # tuples -> lists, as read back from meta.json
 
@@ -209,7 +209,7 @@ def resolve_config(profile="cpu", variant="binocular", seed=0, **overrides) -> d
 def _active_args(cfg):
     f, W = cfg["gt_scale"], cfg["gt_size"][1]
     seed = int(np.random.default_rng([cfg["seed"], 1000]).integers(1 << 30))
-    return (seed, cfg["pattern_cell"] * f, W) if cfg["variant"] == "active" else None
+    return (seed, cfg["pattern_cell"] * f, W) if cfg["mode"] == "active" else None
 
 
 def make_frame(cfg: dict, split: str, index: int) -> dict:
@@ -272,23 +272,23 @@ def is_complete(root, cfg: dict) -> bool:
 
 
 def generate_benchmark(
-    root, profile="cpu", variant="binocular", seed=0, workers=None, progress=True, **overrides
+    root, profile="cpu", mode="binocular", seed=0, workers=None, progress=True, **overrides
 ) -> Path:
     """Write the synthetic benchmark to ``root`` (layout in the module docstring).
 
     Resumable and idempotent: a complete root (``manifest.json`` matching the config) returns at
     once; otherwise only frames with a missing file are rendered (every file is written
-    atomically). Output is byte-identical for equal (profile, variant, seed, overrides).
+    atomically). Output is byte-identical for equal (profile, mode, seed, overrides).
 
     Args:
-        root: output folder. profile: key of SYNTHETIC_PROFILES. variant: one of VARIANTS.
+        root: output folder. profile: key of SYNTHETIC_PROFILES. mode: one of MODES.
         seed: dataset seed. workers: processes (None = all CPUs, 1 = in-process).
         progress: tqdm bar. overrides: see :func:`resolve_config`.
     Raises:
         ValueError: ``root`` already holds a benchmark generated with another config.
     """
     root = Path(root)
-    cfg = resolve_config(profile, variant, seed, **overrides)
+    cfg = resolve_config(profile, mode, seed, **overrides)
     if is_complete(root, cfg):
         return root
     meta_path = root / "meta.json"
@@ -310,7 +310,7 @@ def generate_benchmark(
     pool = multiprocessing.get_context().Pool(min(workers, len(jobs))) if parallel else None
     with (
         pool or contextlib.nullcontext(),
-        tqdm(total=len(jobs), disable=not progress, desc=f"synthetic {profile}/{variant}") as bar,
+        tqdm(total=len(jobs), disable=not progress, desc=f"synthetic {profile}/{mode}") as bar,
     ):
         for _ in pool.imap_unordered(_job, jobs, chunksize=2) if parallel else map(_job, jobs):
             bar.update()
@@ -330,7 +330,7 @@ class SyntheticStereo(UnrealStereo4K):
 
     Args:
         root: benchmark root. split: train | val | test | ood.
-        profile, variant, seed, overrides: generation config; each None = the value recorded
+        profile, mode, seed, overrides: generation config; each None = the value recorded
             in ``<root>/meta.json`` if present, else ``cpu`` / ``binocular`` / 0 / none.
             ``monocular`` returns ``right=None``; ``active`` reads grey images (C = 1) with the
             reference pattern as the right view.
@@ -344,35 +344,35 @@ class SyntheticStereo(UnrealStereo4K):
     check ``|disp_right(x - disp) - disp| <= 1 GT px``) when the right GT is loaded.
     """
 
-    def __init__(self, root, split="train", *, profile=None, variant=None, seed=None,
+    def __init__(self, root, split="train", *, profile=None, mode=None, seed=None,
                  overrides=None, ensure=True, workers=None, transform=None, nocc=True,
                  **kw):  # fmt: skip
         root = Path(root)
         meta = root / "meta.json"
         old = json.loads(meta.read_text()) if meta.is_file() else {}
         profile = profile or old.get("profile", "cpu")
-        variant = variant or old.get("variant", "binocular")
+        mode = mode or old.get("mode", old.get("variant", "binocular"))  # "variant": older data
         seed = old.get("seed", 0) if seed is None else seed
         if overrides is None:  # reproduce the recorded config exactly
             keys = [*SYNTHETIC_PROFILES[profile], "pattern_cell"]
             overrides = {k: old[k] for k in keys if k in old and old.get("profile") == profile}
         if ensure:
-            generate_benchmark(root, profile, variant, seed, workers, False, **overrides)
+            generate_benchmark(root, profile, mode, seed, workers, False, **overrides)
         elif not meta.is_file():
             raise FileNotFoundError(
                 f"synthetic benchmark not found at {root}; generate it with `python "
                 f"data_scripts/make_synthetic.py --profile {profile} --out {root}` or pass "
                 "ensure=True"
             )
-        self.variant = variant
+        self.mode = mode
         self.meta = json.loads(meta.read_text())
         self.final_transform = transform
         self.with_nocc = bool(nocc)
-        super().__init__(root, split, grey=variant == "active", **kw)
+        super().__init__(root, split, grey=mode == "active", **kw)
 
     def __getitem__(self, index: int) -> StereoSample:
         sample = super().__getitem__(index)
-        if self.variant == "monocular":
+        if self.mode == "monocular":
             sample.right = None
         if self.with_nocc and sample.disp_right is not None:
             sample.nocc = left_right_check(sample.disp, sample.disp_right, sample.scale)

@@ -132,15 +132,15 @@ def _contiguous_input(module: nn.Module, args: tuple) -> tuple:
 def data_root(config: ExperimentConfig) -> Path:
     """``data.root``, else ``$SMDNETS_DATA/<dataset>-<profile>`` (or ``./data/...``).
 
-    Synthetic variants other than binocular get their own folder (``-<variant>``), because a
-    synthetic root holds one variant.
+    Synthetic data for a ``model.mode`` other than binocular get their own folder (``-<mode>``),
+    because a synthetic root holds one mode.
     """
     d = config.data
     if d.root is not None:
         return Path(d.root)
     name = f"{d.dataset}-{config.profile}"
-    if d.dataset == "synthetic" and d.variant != "binocular":
-        name += f"-{d.variant}"
+    if d.dataset == "synthetic" and config.model.mode != "binocular":
+        name += f"-{config.model.mode}"
     return Path(os.environ.get("SMDNETS_DATA") or "data") / name
 
 
@@ -154,11 +154,12 @@ def _base_dataset(config: ExperimentConfig, split: str, *, train: bool = False) 
         # Generated on first use (atomic, resumable); the data seed is fixed so that training
         # seeds share one benchmark.
         profile = config.profile if config.profile in ("tiny", "cpu", "paper") else "cpu"
-        kwargs = {"profile": profile, "variant": d.variant}
+        kwargs = {"profile": profile, "mode": config.model.mode}
         if train:  # TrainItems drops nocc: do not compute it (a left-right check per item)
             kwargs["nocc"] = False
     elif d.dataset == "unrealstereo4k":
-        kwargs = {"grey": d.variant == "active", "require_right": d.variant != "monocular"}
+        mode = config.model.mode
+        kwargs = {"grey": mode == "active", "require_right": mode != "monocular"}
     if d.input_scale != 1.0:
         kwargs["input_scale"] = d.input_scale
     return create_dataset(d.dataset, root, split, **kwargs)

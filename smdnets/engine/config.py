@@ -129,7 +129,8 @@ class DataConfig(_Section):
     """Training/test data. ``crop`` is (h, w) in INPUT px; the GT crop is ``crop * scale``.
 
     ``root`` None = the default store ``$SMDNETS_DATA/<dataset>-<profile>`` (or
-    ``./data/<dataset>-<profile>``; synthetic non-binocular variants add ``-<variant>``).
+    ``./data/<dataset>-<profile>``; synthetic data of a non-binocular ``model.mode`` add
+    ``-<mode>``: the input mode is ``model.mode``, one name for model, data and rows).
     ``input_scale`` resizes the stored images relative to the GT size (0.25: 4K GT -> 960x540
     input; KITTI at 0.25 gives x4 GT in the tiny/cpu profiles). ``gt_resolution="low"``
     nearest-subsamples the GT to the input resolution before point sampling (Table 3).
@@ -139,7 +140,6 @@ class DataConfig(_Section):
 
     dataset: str = "synthetic"
     root: str | None = None
-    variant: str = "binocular"
     train_split: str = "train"
     test_split: str = "test"
     crop: tuple[int, int] = (64, 128)
@@ -149,7 +149,7 @@ class DataConfig(_Section):
     flip: bool = True
     vflip: bool = True
 
-    _choices = {"gt_resolution": GT_RESOLUTIONS, "variant": MODES}
+    _choices = {"gt_resolution": GT_RESOLUTIONS}
     _positive = ("input_scale",)
 
     def __post_init__(self) -> None:
@@ -240,7 +240,7 @@ class ExperimentConfig:
 
     def __post_init__(self) -> None:
         if self.model.mode != "binocular" and self.data.flip:
-            # A left-right swap turns a monocular/active sample into a different task.
+            # A left-right swap turns a monocular/active sample into a different input.
             raise ValueError(
                 f"data.flip (left-right swap) is invalid for model.mode={self.model.mode!r}; "
                 "set data.flip=false"
@@ -334,6 +334,23 @@ def _build_section(cls: type, values: dict[str, Any], where: str) -> Any:
     return cls(**{k: _coerce(v, hints[k], f"{where}.{k}") for k, v in values.items()})
 
 
+def _migrate_legacy(data: dict[str, Any]) -> dict[str, Any]:
+    """Configs written before ``data.variant`` was folded into ``model.mode`` (older run stores,
+    the shipped weights' json) still load: the key is dropped when it equals ``model.mode``."""
+    section = data.get("data")
+    if not (isinstance(section, dict) and "variant" in section):
+        return data
+    section = dict(section)
+    legacy = section.pop("variant")
+    mode = (data.get("model") or {}).get("mode", "binocular")
+    if legacy != mode:
+        raise ValueError(
+            f"config has data.variant={legacy!r} but model.mode={mode!r}: data.variant is now "
+            "model.mode (one name for the input mode); set model.mode and drop data.variant"
+        )
+    return {**data, "data": section}
+
+
 def from_dict(data: dict[str, Any]) -> ExperimentConfig:
     """Inverse of :func:`to_dict`; missing keys take defaults, unknown keys raise ValueError."""
     if not isinstance(data, dict):
@@ -342,6 +359,7 @@ def from_dict(data: dict[str, Any]) -> ExperimentConfig:
     for key in data:
         if key not in valid:
             raise _unknown(key, valid, "top-level config")
+    data = _migrate_legacy(data)
     sections = {k: _build_section(cls, data.get(k, {}), k) for k, cls in _SECTIONS.items()}
     return ExperimentConfig(
         preset=data.get("preset"), profile=data.get("profile", "cpu"), **sections

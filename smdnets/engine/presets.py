@@ -80,15 +80,15 @@ KITTI_FT: dict[str, dict[str, Any]] = {
 
 _MODE: dict[str, dict[str, Any]] = {
     "binocular": {},
-    "monocular": {"model.mode": "monocular", "data.variant": "monocular", "data.flip": False},
+    "monocular": {"model.mode": "monocular", "data.flip": False},
     # Active: grey image + fixed reference pattern; flips or colour jitter would break the pattern.
-    "active": {"model.mode": "active", "data.variant": "active", "data.flip": False,
+    "active": {"model.mode": "active", "data.flip": False,
                "data.vflip": False, "data.augment": False},
 }
 
 
 def smd_row(backbone: str, output: str, sampling: str, mode: str = "binocular", **extra: Any):
-    """The keys of an SMD row: ``sampling`` is ``random`` or ``dda<rho>``; ``mode`` a task."""
+    """The keys of an SMD row: ``sampling`` is ``random`` or ``dda<rho>``, ``mode`` the input."""
     method, rho = ("dda", int(sampling[3:])) if sampling.startswith("dda") else ("random", 10)
     return {"model.backbone": backbone, "model.output": output, "sampling.method": method,
             "sampling.rho": rho, **_MODE[mode], **extra}
@@ -108,7 +108,7 @@ TABLE2_RHOS = (0, 10, 20)
 #: Preset table: name -> the keys in which the paper row differs from the profile defaults.
 #: BF / SM rows differ from ``*-original`` only in ``eval`` (same ``config_hash(scope="train")``).
 PRESETS: dict[str, dict[str, Any]] = {
-    # Table 1 (random sampling): output representation x backbone / task.
+    # Table 1 (random sampling): output representation x backbone / mode.
     **{f"unet-{o}-random": smd_row("unet", o, "random") for o in _OUTPUTS},
     **{f"psm-{o}-random": smd_row("psm", o, "random") for o in _OUTPUTS},
     **{f"unet-mono-{o}-random": smd_row("unet", o, "random", "monocular") for o in _OUTPUTS},

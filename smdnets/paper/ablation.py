@@ -23,7 +23,7 @@ class PaperRow:
 
     table: str
     split: str
-    task: str
+    mode: str
     backbone: str
     variant: str
     preset: str
@@ -34,16 +34,16 @@ class PaperRow:
         from smdnets.paper.report import TABLES as _T
 
         number = self.table.replace("table", "Table ")
-        return f"{number} ({_T[self.table]}), row {self.backbone} {self.task} {self.variant!r}"
+        return f"{number} ({_T[self.table]}), row {self.backbone} {self.mode} {self.variant!r}"
 
 
 #: Mismatch weights when looking for the closest paper row (larger = matters more).
-_WEIGHTS = {"task": 1000, "gt_resolution": 100, "backbone": 10, "output": 10, "sampling": 2}
+_WEIGHTS = {"mode": 1000, "gt_resolution": 100, "backbone": 10, "output": 10, "sampling": 2}
 
 
 def _setting(config) -> dict:
     return {
-        "task": config.model.mode,
+        "mode": config.model.mode,
         "backbone": config.model.backbone,
         "output": config.model.output,
         "sampling": config.sampling.method,
@@ -65,7 +65,7 @@ def closest_row(setting: dict, *, profile: str = "cpu") -> PaperRow:
     """The paper row whose training setting is closest to ``setting`` (see :data:`_WEIGHTS`).
 
     Args:
-        setting: keys task, backbone, output, sampling, rho, gt_resolution.
+        setting: keys mode, backbone, output, sampling, rho, gt_resolution.
         profile: the profile whose presets give the rows' settings.
     """
     from smdnets.engine.config import get_preset
@@ -80,14 +80,14 @@ def closest_row(setting: dict, *, profile: str = "cpu") -> PaperRow:
             best, best_score, best_setting = (table, row), score, theirs
     table, row = best
     diffs = []
-    for key in ("task", "backbone", "output", "gt_resolution", "sampling"):
+    for key in ("mode", "backbone", "output", "gt_resolution", "sampling"):
         if setting[key] != best_setting[key]:
             diffs.append(f"{key} {setting[key]!r} here, {best_setting[key]!r} in the paper row")
     if setting["sampling"] == best_setting["sampling"] == "dda" and (
         setting["rho"] != best_setting["rho"]
     ):
         diffs.append(f"rho {setting['rho']} here, {best_setting['rho']} in the paper row")
-    return PaperRow(table, row.split, row.task, row.backbone, row.variant, row.preset, tuple(diffs))
+    return PaperRow(table, row.split, row.mode, row.backbone, row.variant, row.preset, tuple(diffs))
 
 
 def ablation_config(
@@ -97,7 +97,7 @@ def ablation_config(
     sampling: str = "dda",
     rho: int = 10,
     gt_resolution: str = "high",
-    task: str = "binocular",
+    mode: str = "binocular",
     profile: str | None = None,
     seed: int = 0,
     steps: int | None = None,
@@ -114,7 +114,7 @@ def ablation_config(
         sampling: ``random`` | ``dda`` (Sec. 3.3); ``rho`` is the DDA band width in px (unused
             by random sampling, which the presets store with rho = 10).
         gt_resolution: ``high`` (GT at 4x the input, the paper's) | ``low`` (GT at the input).
-        task: ``binocular`` | ``monocular`` | ``active``.
+        mode: ``binocular`` | ``monocular`` | ``active`` (the input mode, ``model.mode``).
         profile: ``tiny`` | ``cpu`` | ``paper`` (None: ``$SMDNETS_PROFILE`` or cpu).
         seed: training seed; steps: training steps (None: the profile's).
         data_root: dataset root (None: the profile's default store).
@@ -132,20 +132,20 @@ def ablation_config(
         ("output", output, C.OUTPUTS),
         ("sampling", sampling, C.SAMPLING_METHODS),
         ("gt_resolution", gt_resolution, C.GT_RESOLUTIONS),
-        ("task", task, C.MODES),
+        ("mode", mode, C.MODES),
     ):
         if value not in valid:
             raise ValueError(f"{name} must be one of {list(valid)}, got {value!r}")
     if isinstance(rho, bool) or not isinstance(rho, int | np.integer) or rho < 0:
         raise ValueError(f"rho must be an int >= 0 (px), got {rho!r}")
     rho = int(rho)
-    changes = smd_row(backbone, output, f"dda{rho}" if sampling == "dda" else "random", task)
+    changes = smd_row(backbone, output, f"dda{rho}" if sampling == "dda" else "random", mode)
     if gt_resolution != "high":
         changes["data.gt_resolution"] = gt_resolution
     name = next((k for k, v in C.PRESETS.items() if v == changes), None)
     if name is None:
         tag = f"dda{rho}" if sampling == "dda" else "random"
-        name = f"ablation-{backbone}-{task}-{output}-{tag}-{gt_resolution}-gt"
+        name = f"ablation-{backbone}-{mode}-{output}-{tag}-{gt_resolution}-gt"
     extra = {"optim.seed": int(seed)}
     if steps is not None:
         extra["optim.steps"] = int(steps)
@@ -183,7 +183,7 @@ def ablation_results(run, closest: PaperRow) -> pd.DataFrame:
             {
                 "table": table,
                 "split": closest.split,
-                "task": closest.task,
+                "mode": closest.mode,
                 "backbone": closest.backbone,
                 "variant": closest.variant,
                 "metric": m,
@@ -207,7 +207,7 @@ def describe_ablation(config, closest: PaperRow, results: pd.DataFrame | None = 
     sampling = f"DDA rho={s['rho']}" if s["sampling"] == "dda" else "random"
     n = int(results["n_images"].min()) if results is not None and len(results) else "?"
     lines = [
-        f"**Variant** `{config.preset}`: {s['backbone']} backbone, {s['task']} task, "
+        f"**Variant** `{config.preset}`: {s['backbone']} backbone, {s['mode']} mode, "
         f"{s['output']} head, {sampling} sampling, {s['gt_resolution']}-resolution GT, "
         f"{config.optim.steps} steps, seed {config.optim.seed}, profile `{config.profile}`.",
         f"**Data**: `{data_root(config).name}` ({config.data.dataset}), split "

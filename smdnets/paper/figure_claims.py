@@ -75,9 +75,9 @@ def fig3_claim(samples: dict) -> Claim:
 def fig1_samples(
     *, profile: str, seeds, runs_dir=None, n_pairs: int = 4, rel_tol=0.05, band: int = 3
 ) -> dict:
-    """{task: (smd, original)} flying-pixel counts ``(n_seeds, n_pairs)`` (Figs. 1 and 7)."""
+    """{mode: (smd, original)} flying-pixel counts ``(n_seeds, n_pairs)`` (Figs. 1 and 7)."""
     out = {}
-    for task, presets in fig1_point_clouds.CLOUD_PRESETS.items():
+    for mode, presets in fig1_point_clouds.CLOUD_PRESETS.items():
         smd, orig = [], []
         for seed in seeds:
             runs = load_runs(presets, profile=profile, seed=seed, runs_dir=runs_dir)
@@ -92,14 +92,14 @@ def fig1_samples(
                     counts[label].append(float(table.loc[label, "flying"]))
             smd.append(counts["SMD"])
             orig.append(counts["original"])
-        out[task] = (np.array(smd, dtype=float), np.array(orig, dtype=float))
+        out[mode] = (np.array(smd, dtype=float), np.array(orig, dtype=float))
     return out
 
 
 def fig1_claim(samples: dict) -> Claim:
-    """Figs. 1 / 7: flying pixels of SMD < those of the original backbone, per task."""
-    checks = [compare(smd, orig, f"{task} flying pixels SMD vs original")
-              for task, (smd, orig) in samples.items()]  # fmt: skip
+    """Figs. 1 / 7: flying pixels of SMD < those of the original backbone, per mode."""
+    checks = [compare(smd, orig, f"{mode} flying pixels SMD vs original")
+              for mode, (smd, orig) in samples.items()]  # fmt: skip
     return Claim("fig1.flying", FIG_CLAIM_TEXT["fig1.flying"], tuple(checks))
 
 

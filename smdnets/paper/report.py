@@ -1,8 +1,8 @@
 """Reproduced numbers beside the paper's, and the paper's claims checked one by one.
 
 Every number printed in the paper's tables is shipped in ``smdnets/resources/reported.csv`` (444
-rows: table, split, task, backbone, variant, metric, value, note). Reproduced results use the same
-long format, so a table is a join on (table, split, task, backbone, variant, metric). The claims of
+rows: table, split, mode, backbone, variant, metric, value, note). Reproduced results use the same
+long format, so a table is a join on (table, split, mode, backbone, variant, metric). The claims of
 the tables (:data:`smdnets.paper.status.CLAIMS`) are predicates over such a frame: each can be
 evaluated on the paper's own numbers (they all hold there; the tests check that) and on the
 reproduced ones, where the answer is reported as it comes out, never hidden."""
@@ -18,7 +18,7 @@ import pandas as pd
 
 from smdnets.paper.verdicts import HELD, NOT_HELD, Check, combine, compare
 
-KEYS = ["table", "split", "task", "backbone", "variant"]
+KEYS = ["table", "split", "mode", "backbone", "variant"]
 
 #: Tables of the paper by short name (as used in notebooks) -> table id in reported.csv.
 TABLES = {
@@ -94,7 +94,7 @@ def side_by_side(
     """Wide table of reproduced | paper | difference for every row of ``reproduced``.
 
     Args:
-        reproduced: long frame with columns ``split, task, backbone, variant, metric, value``
+        reproduced: long frame with columns ``split, mode, backbone, variant, metric, value``
             (``table`` optional) and optionally ``std`` and ``n`` (seeds); variant names must
             be the paper's (see ``paper_rows(table).variant.unique()``).
         table: the paper table (``"table1"`` or its full id).
@@ -103,7 +103,7 @@ def side_by_side(
             column, e.g. ``psm / dim5 bimodal``), so that a book page fits it.
 
     Returns:
-        DataFrame indexed by (split, task, backbone, variant) (one label with ``compact``) with
+        DataFrame indexed by (split, mode, backbone, variant) (one label with ``compact``) with
         a column MultiIndex (metric, ["reproduced", "paper", "diff"]); ``diff`` = reproduced -
         paper.
     """
@@ -198,8 +198,8 @@ def claims_table1(df: pd.DataFrame, *, epe_tolerance: float = 0.15) -> list[Clai
     """
     df = df[df["table"] == TABLES["table1"]] if "table" in df else df
     see, uni, par = [], [], []
-    for g in _groups(df, ["task", "backbone"]):
-        tag = f"{g['task']}/{g['backbone']}"
+    for g in _groups(df, ["mode", "backbone"]):
+        tag = f"{g['mode']}/{g['backbone']}"
         for k in ("SEE3_avg", "SEE5_avg"):
             bim = _value(df, k, variant=BIMODAL, **g)
             for other in (L1, UNIMODAL):

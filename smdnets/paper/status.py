@@ -220,7 +220,7 @@ def checks_table(claims) -> pd.DataFrame:
 
 #: The ten claims of the paper checked by :func:`status`, by number.
 CLAIMS = {
-    1: "Table 1: the bimodal head has the lowest SEE (k = 3 and 5) for every backbone and task.",
+    1: "Table 1: the bimodal head has the lowest SEE (k = 3 and 5) for every backbone and mode.",
     2: "Table 1: the unimodal head pays in EPE; the bimodal head's EPE is on par with L1.",
     3: "Table 2: DDA beats random sampling on SEE; rho = 10 is best; rho = 0 is worse on EPE.",
     4: "Table 3: high-resolution GT supervision beats low-resolution GT at both eval grids.",

@@ -1,6 +1,6 @@
 """Which runs make which row of the paper's tables, and the reproduced tables themselves.
 
-Each table of the paper is a list of :class:`Row`: the paper's keys (split, task, backbone, variant,
+Each table of the paper is a list of :class:`Row`: the paper's keys (split, mode, backbone, variant,
 exactly as in ``reported.csv``) and how to get the number: a preset (trained once per profile and
 seed through :mod:`smdnets.engine.experiments`) and an evaluation of it (split, post-processing,
 output grid). Rows share runs as the paper's tables do: Table 1's PSM bimodal row is Table 2's
@@ -32,7 +32,7 @@ class Row:
     """One row of a paper table and the run + evaluation that reproduces it."""
 
     split: str
-    task: str
+    mode: str
     backbone: str
     variant: str
     preset: str
@@ -48,8 +48,8 @@ _IN = "in-domain"
 
 TABLE_ROWS: dict[str, list[Row]] = {
     "table1": [
-        Row(_IN, task, backbone, _OUT[out], f"{prefix}-{out}-random")
-        for task, backbone, prefix in (
+        Row(_IN, mode, backbone, _OUT[out], f"{prefix}-{out}-random")
+        for mode, backbone, prefix in (
             ("binocular", "unet", "unet"),
             ("binocular", "psm", "psm"),
             ("monocular", "unet", "unet-mono"),
@@ -170,7 +170,7 @@ def reproduce(
         progress: progress bars.
 
     Returns:
-        DataFrame with columns table, split, task, backbone, variant, metric, value (mean over
+        DataFrame with columns table, split, mode, backbone, variant, metric, value (mean over
         seeds), std (over seeds, NaN for one seed), n (seeds), n_images (test pairs of the
         evaluation, the smallest over seeds), preset, profile.
     """
@@ -212,7 +212,7 @@ def seed_records(table_id: str, row: Row, per_seed: list[dict], *, metrics, prof
             {
                 "table": table_id,
                 "split": row.split,
-                "task": row.task,
+                "mode": row.mode,
                 "backbone": row.backbone,
                 "variant": row.variant,
                 "metric": metric,
@@ -283,10 +283,10 @@ def plot_comparison(results: pd.DataFrame, table: str, *, metric: str = "SEE3_av
     sel = results[results["metric"] == metric].reset_index(drop=True)
     paper = paper_rows(table)
     paper = paper[paper["metric"] == metric]
-    keys = ["split", "task", "backbone", "variant"]
+    keys = ["split", "mode", "backbone", "variant"]
     merged = sel.merge(paper[keys + ["value"]], on=keys, how="left", suffixes=("", "_paper"))
     labels = [
-        " ".join(v for v in (r.split if r.split != _IN else "", r.task, r.backbone, r.variant) if v)
+        " ".join(v for v in (r.split if r.split != _IN else "", r.mode, r.backbone, r.variant) if v)
         for r in merged.itertuples()
     ]
     if ax is None:
@@ -304,7 +304,7 @@ def plot_comparison(results: pd.DataFrame, table: str, *, metric: str = "SEE3_av
 # ---------------------------------------------------------------------------------------------
 # What the notebooks say beside a reproduced table
 
-ROW_KEYS = ["split", "task", "backbone", "variant"]
+ROW_KEYS = ["split", "mode", "backbone", "variant"]
 
 
 def resolve_seeds(seeds, profile: str) -> tuple[int, ...]:
@@ -396,7 +396,7 @@ def problems(results: pd.DataFrame, table: str) -> list[str]:
         sel = results
         for column in ROW_KEYS:
             sel = sel[sel[column] == getattr(row, column)]
-        label = f"{row.split}/{row.backbone}/{row.task}/{row.variant}"
+        label = f"{row.split}/{row.backbone}/{row.mode}/{row.variant}"
         if len(sel) == 0:
             out.append(f"{label}: missing")
             continue
