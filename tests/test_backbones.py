@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -181,14 +180,13 @@ def test_bad_configuration() -> None:
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_tiny_forward_backward_is_fast(name: str) -> None:
-    # The figure is reported by smdnets/bench/backbones.py; this only catches blow-ups.
+def test_tiny_forward_backward_gives_finite_gradients(name: str) -> None:
+    # Speed is measured by `smdnets bench --only backbones`, never asserted here.
     net = _make(name).train()
     left, right = _inputs(net, b=1)
-    _head_like_loss(net(left, right, original=True)).backward()  # warm-up
-    start = time.perf_counter()
     _head_like_loss(net(left, right, original=True)).backward()
-    assert time.perf_counter() - start < 20.0  # generous: the machine is shared
+    grads = [p.grad for p in net.parameters() if p.requires_grad]
+    assert grads and all(g is not None and torch.isfinite(g).all() for g in grads)
 
 
 @pytest.mark.parametrize("name", NAMES)

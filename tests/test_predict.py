@@ -11,17 +11,32 @@ from smdnets.data.io import read_disparity
 from smdnets.engine.predict import load_model_from_checkpoint, shipped_checkpoint
 from smdnets.pointcloud import read_ply
 
+KNOWN_DISPARITY = 3  # px
+
 
 @pytest.fixture(scope="module")
 def pair(tmp_path_factory):
-    """A 48x80 textured pair with a constant 3 px disparity (right = left shifted)."""
+    """A 48x80 textured pair of constant disparity KNOWN_DISPARITY px: left(x) = right(x - d)."""
     rng = np.random.default_rng(0)
-    wide = (rng.uniform(size=(48, 83, 3)) * 255).astype(np.uint8)
+    d = KNOWN_DISPARITY
+    wide = (rng.uniform(size=(48, 80 + d, 3)) * 255).astype(np.uint8)
     wide = cv2.GaussianBlur(wide, (3, 3), 0)
     folder = tmp_path_factory.mktemp("pair")
-    cv2.imwrite(str(folder / "left.png"), wide[:, 3:])
-    cv2.imwrite(str(folder / "right.png"), wide[:, :-3])
+    cv2.imwrite(str(folder / "left.png"), wide[:, :-d])
+    cv2.imwrite(str(folder / "right.png"), wide[:, d:])
     return folder
+
+
+def test_prediction_recovers_the_known_disparity(pair, tmp_path):
+    """The shipped cpu model on a pair of known constant disparity (input px, scale 1)."""
+    out = tmp_path / "known"
+    args = ["predict", str(pair / "left.png"), str(pair / "right.png"), "--scale", "1"]
+    assert main([*args, "--out", str(out)]) == 0
+    disp = np.load(out / "disparity.npy")
+    # away from the borders: the left d columns have no match in the right view
+    inner = disp[4:-4, KNOWN_DISPARITY + 8 : -4]
+    assert abs(float(np.median(inner)) - KNOWN_DISPARITY) < 0.6
+    assert np.mean(np.abs(inner - KNOWN_DISPARITY) < 1.0) > 0.9
 
 
 def test_shipped_checkpoint_has_provenance():
