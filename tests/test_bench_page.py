@@ -59,3 +59,31 @@ def test_shown_tables_and_plots_render():
 def test_empty_folder_says_how_to_fill_it(tmp_path):
     with pytest.raises(FileNotFoundError, match="make bench"):
         page.load(tmp_path)
+
+
+def _result(name, rows):
+    return page.BenchResult(name, pd.DataFrame(rows))
+
+
+def test_full_predict_verdict_by_hand():
+    rows = [
+        {"impl": "new", "scale": s, "official_s": 10.0, "time_vs_official": t, "peak_rss_gib": m}
+        for s, t, m in ((1.0, 0.4, 1.0), (2.0, 0.6, 1.05), (8.0, 0.5, 1.10))
+    ] + [{"impl": "previous", "scale": 1.0, "official_s": 10.0, "time_vs_official": 0.1,
+          "peak_rss_gib": 9.0}]  # fmt: skip
+    text = page.full_predict_verdict(_result("full_predict", rows))
+    assert "(x1, x2, x8): **not met** (worst: x2, 0.60 x the official time)" in text
+    assert "Peak RSS at x8 / x1 = 1.100, target <= 1.15: **met**" in text
+    quick = page.full_predict_verdict(_result("full_predict", rows[:2]))
+    assert "(x1, x2): **not met**" in quick and "x8 not measured in this mode" in quick
+
+
+def test_full_train_verdict_by_hand():
+    row = {"median_s": 18.0, "official_s": 31.6, "time_vs_official": 0.57, "target_s": 20.0}
+    assert page.full_train_verdict(_result("full_train", [row])) == (
+        "18.0 s, 0.57 x the official 31.6 s; target <= 20 s: **met**."
+    )
+    slow = page.full_train_verdict(_result("full_train", [{**row, "median_s": 43.0}]))
+    assert slow.endswith("**not met**.")
+    other = page.full_train_verdict(_result("full_train", [{**row, "official_s": float("nan")}]))
+    assert "no verdict" in other

@@ -30,6 +30,8 @@ __all__ = [
     "plot_predict",
     "provenance_table",
     "shown",
+    "full_predict_verdict",
+    "full_train_verdict",
 ]
 
 #: Keys every ``<name>.json`` holds (tests/test_bench_page.py checks the committed files).
@@ -137,6 +139,57 @@ def shown(result: BenchResult) -> pd.DataFrame:
         if pd.api.types.is_float_dtype(view[c]):
             view[c] = view[c].map(_round3)
     return view
+
+
+def full_predict_verdict(result: BenchResult, *, time_ratio: float = 0.5,
+                         memory_ratio: float = 1.15) -> str:  # fmt: skip
+    """Markdown: the dense-predict targets judged from the table (issue targets: time <= half
+    the official at every measured scale, peak RSS at x8 within 15 % of x1).
+
+    Args:
+        result: the ``full_predict`` benchmark; its first ``impl`` is the package's default.
+        time_ratio: the largest allowed ``time_vs_official``.
+        memory_ratio: the largest allowed peak RSS at x8 over x1.
+    """
+    df = result.table
+    new = df[df["impl"] == df["impl"].iloc[0]].sort_values("scale")
+    ratios = new.dropna(subset=["official_s"])
+    parts = []
+    if len(ratios):
+        worst = ratios.loc[ratios["time_vs_official"].idxmax()]
+        ok = bool((ratios["time_vs_official"] <= time_ratio).all())
+        scales = ", ".join(f"x{s:g}" for s in ratios["scale"])
+        parts.append(
+            f"time <= {time_ratio:g} x the official at every measured scale ({scales}): "
+            f"**{'met' if ok else 'not met'}** (worst: x{worst['scale']:g}, "
+            f"{worst['time_vs_official']:.2f} x the official time)."
+        )
+    top = new.iloc[-1]
+    growth = top["peak_rss_gib"] / new.iloc[0]["peak_rss_gib"]
+    if top["scale"] >= 8:
+        verdict = "met" if growth <= memory_ratio else "not met"
+        parts.append(
+            f"Peak RSS at x8 / x1 = {growth:.3f}, target <= {memory_ratio:g}: **{verdict}**."
+        )
+    else:
+        parts.append(
+            f"Peak RSS at x{top['scale']:g} / x1 = {growth:.3f} (x8 not measured in this mode)."
+        )
+    return " ".join(parts)
+
+
+def full_train_verdict(result: BenchResult) -> str:
+    """Markdown: the training step (first row) against the official time and its target."""
+    row = result.table.iloc[0]
+    if pd.isna(row["official_s"]):
+        return (
+            f"{row['median_s']:.1f} s, not the official size (input, N or head differ): no verdict."
+        )
+    verdict = "met" if row["median_s"] <= row["target_s"] else "not met"
+    return (
+        f"{row['median_s']:.1f} s, {row['time_vs_official']:.2f} x the official "
+        f"{row['official_s']:g} s; target <= {row['target_s']:g} s: **{verdict}**."
+    )
 
 
 def _round3(v):
