@@ -7,7 +7,9 @@ Kept OUT of the package's code paths (the official-approach references are in
   "metrics at memory speed" rewrite (``smdnets.metrics`` epe/bad/d1_kitti/soft_edge_error/
   paper_metrics, ``smdnets.sampling`` boundary_mask/dilate/dda_points, ``smdnets.mixture``
   entropy). They keep their original names (``epe``, ``dda_points``, ``entropy`` ...), so the
-  copied code calls its own copies; the bench checks the new code against them.
+  copied code calls its own copies; the helpers the rewrite left unchanged (``_shift_or``,
+  ``_window_or``, ``_points_from_pixels``, ``_reduce``, ``_check_reduction``) are imported from
+  the current modules instead of copied. The bench checks the new code against them.
 """
 
 from __future__ import annotations
@@ -17,10 +19,12 @@ import math
 import torch
 from torch import Tensor
 
-from smdnets.sampling import _as_tensor, _check_2d, _check_n
+# Helpers the rewrite left unchanged are the current ones, not copies of them.
+from smdnets.boundaries import _window_or
+from smdnets.masked import _check_reduction, _reduce
+from smdnets.sampling import _as_tensor, _check_2d, _check_n, _points_from_pixels
 
 _tensor = _as_tensor
-_REDUCTIONS = ("mean", "none", "sum")
 # entropy constants of the previous implementation (copied: the package may retune them)
 
 # =============================================================================================
@@ -99,39 +103,6 @@ def dilate(mask, rho: int) -> Tensor:
     return _window_or(_window_or(mask, rho, lo, dim=-1), rho, lo, dim=-2)
 
 
-def _shift_or(x: Tensor, s: int, dim: int) -> Tensor:
-    """``x[i] | x[i + s]`` along ``dim`` (False beyond the end); s may be negative."""
-    out = x.clone()
-    n = x.shape[dim]
-    if abs(s) < n:
-        if s > 0:
-            out.narrow(dim, 0, n - s).logical_or_(x.narrow(dim, s, n - s))
-        else:
-            out.narrow(dim, -s, n + s).logical_or_(x.narrow(dim, 0, n + s))
-    return out
-
-
-def _window_or(x: Tensor, rho: int, lo: int, dim: int) -> Tensor:
-    """1D max filter of a bool map: ``out[i] = any(x[i - lo : i - lo + rho])`` along ``dim``.
-
-    Built by log-doubling of shifted ORs (O(log rho) passes over bool memory), which on CPU is
-    an order of magnitude faster than ``max_pool2d`` on a float copy.
-    """
-    n = x.shape[dim]
-    # prepend lo False entries so that a forward window on the padded map starts at i - lo
-    pad_shape = list(x.shape)
-    pad_shape[dim] = lo
-    cur = torch.cat([x.new_zeros(pad_shape), x], dim=dim) if lo > 0 else x
-    length = 1
-    while 2 * length <= rho:
-        cur = _shift_or(cur, length, dim)
-        length *= 2
-    if length < rho:
-        cur = _shift_or(cur, rho - length, dim)
-    # cur[i] = any(padded[i : i + rho]) = any(x[i - lo : i - lo + rho])
-    return cur.narrow(dim, 0, n).contiguous()
-
-
 def _draw(region: Tensor, n: int, generator, replacement: bool) -> Tensor:
     """Draw ``n`` flat pixel indices uniformly from the True pixels of ``region`` (H, W)."""
     flat = region.reshape(-1).nonzero().squeeze(1)
@@ -147,20 +118,6 @@ def _draw(region: Tensor, n: int, generator, replacement: bool) -> Tensor:
             )
         pick = torch.randperm(count, generator=generator, device=gen_device)[:n]
     return flat[pick.to(region.device)]
-
-
-def _points_from_pixels(disp: Tensor, flat: Tensor, generator) -> tuple[Tensor, Tensor]:
-    """Pixel flat indices -> (coords (n, 2) float32 (x, y) = pixel + U[0,1), values (n,))."""
-    w = disp.shape[1]
-    gen_device = generator.device if generator is not None else disp.device
-    offset = torch.rand((flat.numel(), 2), generator=generator, device=gen_device)
-    offset = offset.to(disp.device)
-    pix = torch.stack([flat % w, flat // w], dim=1).to(torch.float32)
-    # in float32, j + u can round up to j + 1 for large j (ulp 2.4e-4 at 4K): clamp below j + 1
-    # so that floor(coords) is always the sampled pixel and nearest lookup returns `values`.
-    upper = torch.nextafter(pix + 1.0, pix)
-    coords = torch.minimum(pix + offset, upper)
-    return coords, disp.reshape(-1)[flat]
 
 
 def dda_points(
@@ -248,21 +205,6 @@ def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
             )
         valid = valid & valid_mask.bool()
     return pred, gt, valid
-
-
-def _reduce(values: Tensor, reduction: str) -> Tensor:
-    if reduction == "none":
-        return values
-    if reduction == "sum":
-        return values.sum()
-    if values.numel() == 0:  # documented rule: mean over an empty set is NaN
-        return torch.tensor(float("nan"), dtype=values.dtype, device=values.device)
-    return values.mean()
-
-
-def _check_reduction(reduction: str) -> None:
-    if reduction not in _REDUCTIONS:
-        raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
 
 
 def epe(pred, gt, valid_mask=None, reduction: str = "mean") -> Tensor:
