@@ -61,14 +61,7 @@ def _valid_map(disp: Tensor, valid, name: str = "disp") -> Tensor:
     if not disp.is_floating_point():
         disp = disp.float()
     valid = _as_mask(valid, disp, name)
-    a = _cpu_view(disp)
-    v = None if valid is None else _cpu_view(valid)
-    if a is not None and (valid is None or v is not None):
-        ok = np.isfinite(a)
-        if v is not None:
-            ok &= v
-        return torch.from_numpy(ok)
-    ok = torch.isfinite(disp)
+    ok = isfinite(disp)
     return ok if valid is None else ok & valid
 
 
