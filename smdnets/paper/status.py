@@ -188,16 +188,22 @@ def claims_table(claims, sources) -> pd.DataFrame:
     return frame
 
 
-def paper_effects() -> dict[tuple[str, str], float]:
-    """{(check id, check label): the paper's relative effect} from its own printed numbers."""
+def paper_claims() -> list:
+    """The claims of Tables 1-5 and 7 checked on the paper's own printed numbers."""
     from smdnets.paper.report import TABLES, claims_for, load_reported
 
     paper = load_reported()
-    out = {}
+    found = []
     for table in (*TABLE_ROWS, "table5", "table7"):
-        for claim in claims_for(table, paper[paper["table"] == TABLES[table]]):
-            out.update({(claim.id, c.label): c.effect for c in claim.checks})
-    return out
+        found += claims_for(table, paper[paper["table"] == TABLES[table]])
+    return found
+
+
+def paper_effects(claims=None) -> dict[tuple[str, str], float]:
+    """{(check id, check label): the paper's relative effect}, from :func:`paper_claims` (or the
+    ``claims`` given, to reuse them)."""
+    claims = paper_claims() if claims is None else claims
+    return {(claim.id, c.label): c.effect for claim in claims for c in claim.checks}
 
 
 def checks_table(claims) -> pd.DataFrame:
@@ -246,12 +252,9 @@ def claim_checks() -> pd.DataFrame:
     Returns:
         DataFrame with columns claim #, claim, check id, check, on the paper's numbers.
     """
-    from smdnets.paper.report import TABLES, claim_constant_memory, claims_for, load_reported
+    from smdnets.paper.report import claim_constant_memory
 
-    paper = load_reported()
-    found = []
-    for table in (*TABLE_ROWS, "table5", "table7"):
-        found += claims_for(table, paper[paper["table"] == TABLES[table]])
+    found = paper_claims()
     memory = claim_constant_memory({1.0: 1.0, 16.0: 1.0})
     records = [
         {"claim #": CLAIM_NUMBER[c.id], "claim": CLAIMS[CLAIM_NUMBER[c.id]], "check id": c.id,
