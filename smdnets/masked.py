@@ -64,8 +64,10 @@ def _fused_stats(pred: Tensor, gt: Tensor, valid_mask, thresholds=(), want_sum: 
 
     Why: op-by-op, a 8.3 Mpx map streams through memory ~8 times (isfinite, subtract, abs,
     compare, and, count ...); in blocks of 2^16 pixels the temporaries stay in cache and
-    pred, gt (and the mask) are read once. Block sums are accumulated in float64, so the mean
-    is the float32 rounding of a sum at least as accurate as the previous float32 one.
+    pred, gt (and the mask) are read once. Once invalid errors are zeroed (needed for the
+    sum), a threshold >= 0 needs no AND with the validity (0 is never above it). Each block is
+    summed pairwise in the map's dtype and the block sums in float64, so the mean is as
+    accurate as a float32 sum over the valid pixels (same value to ~1 ulp).
 
     Returns:
         None when the fast path does not apply (non-CPU, autograd, other dtype).
@@ -79,6 +81,8 @@ def _fused_stats(pred: Tensor, gt: Tensor, valid_mask, thresholds=(), want_sum: 
     n = pf.size
     m = max(1, min(_BLOCK, n))
     err, ok, tmp = np.empty(m, pf.dtype), np.empty(m, bool), np.empty(m, bool)
+    thresholds = [float(t) for t in thresholds]
+    zero = want_sum or len(thresholds) > 1
     n_valid, total, counts = 0, 0.0, [0] * len(thresholds)
     with np.errstate(invalid="ignore", over="ignore"):
         for s in range(0, n, m):
@@ -90,12 +94,14 @@ def _fused_stats(pred: Tensor, gt: Tensor, valid_mask, thresholds=(), want_sum: 
             np.subtract(pf[s : s + k], gf[s : s + k], out=e)
             np.abs(e, out=e)
             n_valid += int(np.count_nonzero(o))
-            if want_sum:
+            if zero:  # copyto(where=) is cheap on the long valid runs of real masks
                 np.copyto(e, 0, where=np.logical_not(o, out=t))
-                total += float(e.sum(dtype=np.float64))
+            if want_sum:
+                total += float(e.sum())
             for i, thr in enumerate(thresholds):  # NaN errors are never above
                 np.greater(e, thr, out=t)
-                t &= o
+                if not zero or thr < 0:
+                    t &= o
                 counts[i] += int(np.count_nonzero(t))
     return n_valid, total, counts
 

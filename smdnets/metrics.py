@@ -47,7 +47,7 @@ from smdnets.masked import (  # noqa: F401  (the masked reductions the metrics s
 from smdnets.sampling import _as_tensor as _tensor  # one numpy/tensor conversion
 from smdnets.sampling import _cpu_view, _jumps
 
-__all__ = ["epe", "bad", "soft_edge_error", "d1_kitti", "paper_metrics", "aggregate"]
+__all__ = ["epe", "bad", "epe_and_bad", "soft_edge_error", "d1_kitti", "paper_metrics", "aggregate"]
 
 
 # Implementation notes (why the code looks the way it does):
@@ -128,6 +128,38 @@ def bad(pred, gt, threshold: float, valid_mask=None, reduction: str = "mean") ->
     if reduction == "sum":
         return torch.tensor(count, device=gt.device)
     return _percent(count, _count(valid), gt)
+
+
+def epe_and_bad(pred, gt, thresholds=(1.0, 2.0, 3.0), valid_mask=None) -> tuple[Tensor, Tensor]:
+    """EPE and the bad-pixel rates at several thresholds in one pass (the paper's EPE columns).
+
+    The same values as ``epe(pred, gt, valid_mask)`` and ``bad(pred, gt, D, valid_mask)`` for
+    each D (paper: EPE Avg, sigma(1), sigma(2), sigma(3)), with the error map streamed once
+    instead of once per call: on a 3840x2160 CPU map this costs about what one ``epe`` does.
+
+    Args:
+        pred, gt: (H, W) or (B, H, W) disparities (px); a batch pools all valid pixels.
+        thresholds: D values (px) of the bad-pixel rates, in the order returned.
+        valid_mask: optional bool mask of the same shape (NaN/inf GT is invalid anyway).
+
+    Returns:
+        ``(epe, bad)``: 0-dim EPE (px; NaN if no valid pixel) and a (len(thresholds),) tensor
+        of percents in [0, 100]. Not differentiable (use :func:`epe` for a loss).
+    """
+    thresholds = tuple(float(t) for t in thresholds)
+    if not thresholds:
+        raise ValueError("thresholds must hold at least one D (px), e.g. (1.0, 2.0, 3.0)")
+    pred, gt, mask = _prepare_inputs(pred, gt, valid_mask)
+    stats = _fused_stats(pred.detach(), gt, mask, thresholds)
+    if stats is not None:
+        n_valid, total, counts = stats
+        mean = torch.tensor(total / n_valid if n_valid else math.nan, dtype=gt.dtype)
+        return mean, torch.stack([_percent(c, n_valid, gt) for c in counts])
+    pred, gt, valid = _prepare(pred.detach(), gt, mask)
+    err = _zero_invalid(_abs_error(pred, gt), valid)
+    n_valid = _count(valid)
+    rates = [_percent(_count_above(err, t, valid), n_valid, gt) for t in thresholds]
+    return _mean(err.sum(), n_valid), torch.stack(rates)
 
 
 def d1_kitti(pred, gt, valid_mask=None) -> Tensor:
@@ -307,17 +339,13 @@ def paper_metrics(pred, gt, valid_mask=None, edges=None, *, threshold: float = 1
         for s in (1, 2):
             row[f"SEE{k}_s{s}"] = _percent(_count_above(see[k], s), n_e, gt).item()
         row["n_edges"] = n_e
-    err = _abs_error(pred, gt)
-    n_valid = _count(valid)
+    mean, rates = epe_and_bad(pred, gt, (1.0, 2.0, 3.0), valid)
+    row["EPE_avg"] = mean.item()
+    for s, rate in zip((1, 2, 3), rates.tolist()):
+        row[f"EPE_s{s}"] = rate
     if d1:
-        d1_value = _d1(err, gt, valid).item()  # before the invalid pixels of err are zeroed
-    err = _zero_invalid(err, valid)
-    row["EPE_avg"] = _mean(err.sum(), n_valid).item()
-    for s in (1, 2, 3):  # invalid pixels hold 0 now, never > s
-        row[f"EPE_s{s}"] = _percent(_count_above(err, s), n_valid, gt).item()
-    if d1:
-        row["D1"] = d1_value
-    row["n_valid"] = n_valid
+        row["D1"] = _d1(_abs_error(pred, gt), gt, valid).item()
+    row["n_valid"] = _count(valid)
     return row
 
 

@@ -75,8 +75,11 @@ def test_kernels_benchmark_rows_columns_and_agreement(tmp_path):
     expected = {"name", "variant", "seconds", "ratio_vs_official", "ratio_vs_previous", "target",
                 "target_met", "max_abs_diff_vs_previous", "check"}  # fmt: skip
     assert expected <= set(df.columns)
-    assert len(df) == 15  # 5 kernels x (official, previous, new)
-    assert set(df["variant"]) == {"official", "previous", "new"}
+    # 5 kernels x (official, previous, new), and epe + bad's four separate calls
+    assert len(df) == 16
+    extra = "new, 4 calls (epe + 3x bad)"
+    assert set(df["variant"]) == {"official", "previous", "new", extra}
+    assert df.loc[df["variant"] == extra, "max_abs_diff_vs_previous"].item() < 1e-4
     new = df[df["variant"] == "new"]
     assert new["target"].notna().all() and (df["seconds"] > 0).all()
     # values, not timings: the rewrite agrees with the previous code, the entropy stays accurate

@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from smdnets.metrics import aggregate, bad, d1_kitti, epe, paper_metrics, soft_edge_error
+from smdnets.metrics import (
+    aggregate,
+    bad,
+    d1_kitti,
+    epe,
+    epe_and_bad,
+    paper_metrics,
+    soft_edge_error,
+)
 from smdnets.sampling import boundary_mask
 
 # GT with a vertical edge between cols 1 and 2 (edge pixels: cols 1 and 2, 6 pixels)
@@ -23,6 +31,19 @@ def test_epe_bad_hand_computed():
     assert bad(PRED, GT, 2.0).item() == pytest.approx(100 * 1 / 12)  # error 3
     assert bad(PRED, GT, 3.0).item() == 0.0  # strict >
     assert bad(PRED, GT, 1.0, reduction="sum").item() == 2
+
+
+def test_epe_and_bad_hand_computed():
+    mean, rates = epe_and_bad(PRED, GT)  # errors 2, 1, 1, 3 over 12 pixels
+    assert mean.item() == pytest.approx(7 / 12)
+    torch.testing.assert_close(rates, torch.tensor([100 * 2 / 12, 100 / 12, 0.0]))
+    ok = torch.ones_like(GT, dtype=torch.bool)
+    ok[2, 2] = False  # drop the 3 px error: 4 px over 11 pixels, nothing above 2 px
+    mean, rates = epe_and_bad(PRED, GT, thresholds=(0.5, 2.0), valid_mask=ok)
+    assert mean.item() == pytest.approx(4 / 11)
+    torch.testing.assert_close(rates, torch.tensor([100 * 3 / 11, 0.0]))
+    with pytest.raises(ValueError, match="thresholds"):
+        epe_and_bad(PRED, GT, thresholds=())
 
 
 def test_see_hand_computed():
@@ -265,6 +286,11 @@ def test_fused_blocks_boundaries_views_and_empty(monkeypatch):
         e2 = np.abs(pred[v & ok].astype(np.float64) - gt[v & ok])
         assert epe(pred, gt, valid & ok).item() == pytest.approx(e2.mean(), rel=1e-6)
         assert epe(pred, gt, valid & ok, reduction="sum").item() == pytest.approx(e2.sum(), 1e-6)
+        mean, rates = epe_and_bad(pred, gt, (-1.0, 0.5, 2.0), valid & ok)
+        assert mean.item() == pytest.approx(e2.mean(), rel=1e-6)
+        want = [100.0, *(100 * (e2 > t).mean() for t in (0.5, 2.0))]  # -1: every valid pixel
+        np.testing.assert_allclose(rates.numpy(), want, rtol=1e-6)
+        assert math.isnan(epe_and_bad(pred, gt, valid_mask=valid)[0].item())
         for t in (0.5, 2.0):
             assert bad(pred, gt, t, valid, reduction="sum").item() == int((err > t).sum())
             assert bad(pred, gt, t, valid).item() == pytest.approx(100 * (err > t).mean(), 1e-6)
@@ -292,6 +318,7 @@ def test_torch_code_path_matches_numpy_path(monkeypatch):
         "row_e": paper_metrics(p, g, v, edges),
         "epe": [epe(p, g, v, reduction=r) for r in ("mean", "sum", "none")],
         "bad": [bad(p, g, 1.0, v, reduction=r) for r in ("mean", "sum", "none")],
+        "epe_and_bad": epe_and_bad(p, g, (0.5, 1.0, 3.0), v),
         "d1": d1_kitti(p, g, v),
         "see": [
             soft_edge_error(p, g, k, v, reduction="none", require_valid_center=c)
@@ -301,14 +328,19 @@ def test_torch_code_path_matches_numpy_path(monkeypatch):
         "mask": boundary_mask(g, 1.0, v),
         "dda": sampling.dda_points(g, 500, valid=v, generator=torch.Generator().manual_seed(0)),
     }
-    monkeypatch.setattr(sampling, "_cpu_view", lambda t: None)
-    monkeypatch.setattr(metrics, "_cpu_view", lambda t: None)
+    import smdnets.masked as masked
+
+    for module in (sampling, metrics, masked):
+        monkeypatch.setattr(module, "_cpu_view", lambda t: None)
+    assert masked._fused_stats(p, g, v) is None  # the torch path is the one under test
     assert paper_metrics(p, g, v, d1=True) == pytest.approx(fast["row"], rel=1e-6, nan_ok=True)
     assert paper_metrics(p, g, v, edges) == pytest.approx(fast["row_e"], rel=1e-6, nan_ok=True)
     for a, b in zip([epe(p, g, v, reduction=r) for r in ("mean", "sum", "none")], fast["epe"]):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=0, equal_nan=True)
     for a, b in zip([bad(p, g, 1.0, v, reduction=r) for r in ("mean", "sum", "none")], fast["bad"]):
         assert torch.equal(a.cpu(), b)
+    for a, b in zip(epe_and_bad(p, g, (0.5, 1.0, 3.0), v), fast["epe_and_bad"]):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=0, equal_nan=True)
     assert torch.equal(d1_kitti(p, g, v), fast["d1"])
     see = [soft_edge_error(p, g, k, v, reduction="none", require_valid_center=c)
            for k in (3, 5) for c in (True, False)]  # fmt: skip

@@ -91,19 +91,28 @@ def _bench_epe_bad(ctx, repeats):
     def previous():
         return [ref.epe(p, g, v)] + [ref.bad(p, g, t, v) for t in (1.0, 2.0, 3.0)]
 
-    def new():
+    def new():  # the package's call for this row: one pass over the maps
+        mean, rates = metrics.epe_and_bad(p, g, (1.0, 2.0, 3.0), v)
+        return [mean, *rates]
+
+    def four_calls():
         return [metrics.epe(p, g, v)] + [metrics.bad(p, g, t, v) for t in (1.0, 2.0, 3.0)]
 
-    times = interleave({"official": official, "previous": previous, "new": new}, repeats)
+    variants = {"official": official, "previous": previous, "new": new,
+                "new, 4 calls (epe + 3x bad)": four_calls}  # fmt: skip
+    times = interleave(variants, repeats)
     vo = np.array(official())
-    vp, vn = (np.array([t.item() for t in f()]) for f in (previous, new))
+    vp, vn, v4 = (np.array([t.item() for t in f()]) for f in (previous, new, four_calls))
     checks = {
         "new": {"max_abs_diff_vs_previous": float(np.abs(vn - vp).max()),
-                "check": f"EPE {vn[0]:.6f} px, bad1/2/3 {vn[1]:.4f}/{vn[2]:.4f}/{vn[3]:.4f} %"},
+                "check": f"EPE {vn[0]:.6f} px, bad1/2/3 {vn[1]:.4f}/{vn[2]:.4f}/{vn[3]:.4f} % "
+                "(metrics.epe_and_bad)"},
+        "new, 4 calls (epe + 3x bad)": {"max_abs_diff_vs_previous": float(np.abs(v4 - vp).max()),
+                                        "check": "epe + 3x bad, each streaming the maps"},
         "official": {"check": f"EPE {vo[0]:.6f} px, bad1/2/3 {vo[1]:.4f}/{vo[2]:.4f}/"
                      f"{vo[3]:.4f} % (max |diff| vs new {np.abs(vo - vn).max():.1e})"},
     }  # fmt: skip
-    return _rows("epe+3x bad", f"{w}x{h}", times, "ratio >= 3", checks)
+    return _rows("epe + bad-1/2/3", f"{w}x{h}", times, "ratio >= 3", checks)
 
 
 def _bench_paper_metrics(ctx, repeats):
