@@ -198,7 +198,8 @@ def test_two_processes_on_one_experiment_train_once_and_share_the_result(store):
     summary = json.loads((a1 / "summary.json").read_text())
     assert summary["finished"] and summary["step"] == STEPS
     metrics, rows = results(a1)
-    assert list(metrics) == ["test/none/gt"]  # one evaluation, not two appended copies
+    # one evaluation, not two appended copies; tiny evaluates the first 4 test images
+    assert list(metrics) == ["test/none/gt/first4"]
     assert len(rows) == store["n_images"] and rows["name"].is_unique
     assert not list(a1.glob(".*.tmp")), "temporary files left behind"
 
@@ -229,6 +230,26 @@ def test_rerun_reuses_the_finished_run(store, data_root):
     assert again.dir == run_dir
     assert {f: (run_dir / f).stat().st_mtime_ns for f in files} == stamps  # nothing rewritten
     assert results(run_dir)[0] == before[0]
+
+
+def test_evaluation_of_another_image_subset_is_not_served_from_the_cache(
+    store, data_root, tmp_path
+):
+    import shutil
+
+    run_dir = shutil.copytree(store["dirs"][0], tmp_path / "runs" / store["dirs"][0].name)
+    first4 = results(run_dir)[0]["test/none/gt/first4"]
+    subset = {**overrides(data_root), "eval.max_images": 2}
+    again = experiments.run(PRESET, "tiny", overrides=subset, runs_dir=run_dir.parent,
+                            progress=False)  # fmt: skip
+    assert again.dir == run_dir  # same weights, no training
+    metrics, rows = results(run_dir)
+    assert set(metrics) == {"test/none/gt/first4", "test/none/gt/first2"}
+    assert metrics["test/none/gt/first4"] == first4
+    assert (rows["eval"] == "test/none/gt/first2").sum() == 2
+    two = rows[rows["eval"] == "test/none/gt/first2"].drop(columns="eval")
+    four = rows[rows["eval"] == "test/none/gt/first4"].drop(columns="eval").head(2)
+    pd.testing.assert_frame_equal(two.reset_index(drop=True), four.reset_index(drop=True))
 
 
 def test_random_sigkills_then_resume_match_an_uninterrupted_run(store, data_root, tmp_path):

@@ -172,14 +172,18 @@ class Run:
         dataset_kw: dict | None = None,
     ) -> str:
         """The key of one evaluation in ``metrics.json`` / ``per_image.csv`` (same arguments as
-        :meth:`evaluate`)."""
+        :meth:`evaluate`), e.g. ``test/none/gt``; ``test/none/gt/first4`` when the config's
+        ``eval.max_images`` is 4."""
         split, postprocess = self._eval_defaults(split, postprocess, dataset)
         source = split
         if dataset is not None:
             # options such as input_scale change the numbers: they are part of the cache key
             options = json.dumps(dataset_kw or {}, sort_keys=True, default=str)
             source = f"{dataset}:{split}:{hashlib.sha256(options.encode()).hexdigest()[:8]}"
-        return eval_key(source, postprocess, resolution)
+        key = eval_key(source, postprocess, resolution)
+        # a subset gives other numbers than the full set (eval.chunk only moves memory use)
+        n = self.config.eval.max_images
+        return key if n is None else f"{key}/first{n}"
 
     def _eval_defaults(self, split, postprocess, dataset) -> tuple[str | None, str]:
         """(split, postprocess) with the config's defaults filled in."""
