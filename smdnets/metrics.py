@@ -15,11 +15,12 @@ empty tensor. :func:`paper_metrics` reports ``n_valid`` and ``n_edges`` beside t
 :func:`aggregate` uses nan-means and counts the images that had no valid pixel / no edge.
 
 Speed and gradients: reductions are masked (no gather of the valid pixels); CPU tensors that
-need no gradient are processed through zero-copy numpy views, ``epe``/``bad``/:func:`epe_and_bad`
-in one fused pass over cache-sized blocks. A ``pred`` that requires grad (and CUDA tensors) takes an equivalent
-torch path, so ``epe`` and ``soft_edge_error`` stay differentiable w.r.t. ``pred``; ``bad``,
-``d1_kitti`` and :func:`paper_metrics` are counts / floats, as before. On the fused path each
-block is summed pairwise and the block sums in float64: values agree with the previous float32 gather-means to
+need no gradient are processed through zero-copy numpy views,
+``epe``/``bad``/:func:`epe_and_bad` in one fused pass over cache-sized blocks. A ``pred`` that
+requires grad (and CUDA tensors) takes an equivalent torch path, so ``epe`` and
+``soft_edge_error`` stay differentiable w.r.t. ``pred``; ``bad``, ``d1_kitti`` and
+:func:`paper_metrics` are counts / floats, as before. On the fused path each block is summed
+pairwise and the block sums in float64: values agree with the previous float32 gather-means to
 about one float32 ulp (3e-8 px for EPE on a 3840x2160 map), counts and SEE values exactly.
 """
 
