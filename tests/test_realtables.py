@@ -305,6 +305,16 @@ def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
     runs_m = realtables.plan_runs(plan5m, profile="tiny", runs_dir=moved)
     assert {v: r.dir.name for v, r in runs_m.items()} == {v: r.dir.name for v, r in runs.items()}
     assert all(moved in r.dir.parents for r in runs_m.values())
+    # the default store (runs_dir None): parents are trained in it, never inside the KITTI
+    # store, where every run is a fine-tuning
+    monkeypatch.setenv("SMDNETS_RUNS", str(tmp_path.parent / f"{tmp_path.name}-default"))
+    plan5d = realtables.table5_plan(profile="tiny", data_root=realdata)
+    plan5d.overrides.update(common)
+    runs_d = realtables.plan_runs(plan5d, profile="tiny")
+    store = next(iter(runs_d.values())).dir.parent
+    inits = [json.loads((d / "config.json").read_text())["optim"]["init_from"]
+             for d in store.iterdir() if (d / "config.json").is_file()]  # fmt: skip
+    assert len(inits) == len(runs_d) and all(inits)
 
 
 def test_realtables_re_exports_the_data_and_submission_helpers():

@@ -300,7 +300,7 @@ def reproduce_real(
                 runs_dir=_store(plan, runs_dir),
                 overrides=plan.overrides,
                 progress=progress,
-                init_runs_dir=runs_dir,
+                init_runs_dir=experiments.runs_root(runs_dir),
             )
             for s in seeds
         ]
@@ -318,7 +318,7 @@ def plan_runs(plan: RealPlan, *, profile: str, seed: int = 0, runs_dir=None) -> 
             runs_dir=_store(plan, runs_dir),
             evaluate=False,
             progress=False,
-            init_runs_dir=runs_dir,
+            init_runs_dir=experiments.runs_root(runs_dir),
         )
         for row in plan.rows
     }

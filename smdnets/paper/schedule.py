@@ -106,7 +106,9 @@ def prefetch_jobs(tables_=None, *, profile: str, seeds=None, runs_dir=None, log=
                     row.preset, profile, {"optim.seed": seed, **plan.overrides}
                 )
                 parent = experiments.resolve(config.optim.init_from, profile, {"optim.seed": seed})
-                args = (row, profile, seed, _store(plan, runs_dir), plan.overrides, runs_dir, 1)
+                # the parent lives in the main store: None would mean the KITTI store itself
+                main = experiments.runs_root(runs_dir)
+                args = (row, profile, seed, _store(plan, runs_dir), plan.overrides, main, 1)
                 jobs.append(PrefetchJob(("table5", row, seed), _prefetch_real, args,
                                         train_cost(config),
                                         owner.get(config_hash(parent, scope="train"))))  # fmt: skip
