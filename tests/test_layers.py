@@ -141,3 +141,26 @@ def test_every_module_is_in_the_api_reference():
     modules = [m for m in sorted(graph()) if m not in skip and not m.endswith("__main__")]
     missing = [m for m in modules if f"automodule:: {m}\n" not in text]
     assert not missing, f"add to book/api.md: {missing}"
+
+
+def _imported_names(path: Path):
+    """(line, module, name) of every ``from smdnets... import name`` in ``path``, lazy ones too."""
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            if node.module.split(".")[0] == "smdnets":
+                for alias in node.names:
+                    yield node.lineno, node.module, alias.name
+
+
+def test_every_imported_name_exists():
+    # A function-level import runs only when its function does: a renamed helper is found here,
+    # not on the first machine that reaches that path (the GPU check had two such names).
+    import importlib
+
+    missing = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for line, module, name in _imported_names(path):
+            mod = importlib.import_module(module)
+            if name != "*" and not hasattr(mod, name) and not _is_module(f"{module}.{name}"):
+                missing.append(f"{path.relative_to(PACKAGE.parent)}:{line}: {module}.{name}")
+    assert not missing, "imports of names that do not exist:\n" + "\n".join(missing)

@@ -65,7 +65,7 @@ def train_rate(steps: int, warmup: int) -> dict:
 
     from smdnets.engine.builders import build_model
     from smdnets.engine.config import get_preset
-    from smdnets.engine.train import _autocast, _fp32_head, configure_cuda
+    from smdnets.engine.runtime import autocast_context, configure_cuda, fp32_head
     from smdnets.mixture import bimodal_log_prob
     from smdnets.sampling import dda_points
 
@@ -75,9 +75,9 @@ def train_rate(steps: int, warmup: int) -> dict:
     torch.manual_seed(0)
     model = build_model(cfg).to(dev).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr)
-    autocast, dtype = _autocast(dev, True)
+    autocast, dtype = autocast_context(dev, True)
     if dtype is not None:
-        _fp32_head(model)
+        fp32_head(model)
     b, (h, w), f = cfg.optim.batch_size, cfg.data.crop, 4
     g = torch.Generator(device=dev).manual_seed(0)
     left = torch.rand(b, 3, h, w, device=dev, generator=g)
