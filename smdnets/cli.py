@@ -232,6 +232,7 @@ def cmd_predict(args) -> int:
         chunk=args.chunk,
         chunk_bytes=args.chunk_bytes,
         device=args.device,
+        precision=args.precision,
     )
     for path in written:
         print(path)
@@ -336,6 +337,14 @@ def build_parser() -> argparse.ArgumentParser:
         "DEFAULT_CHUNK_BYTES = 64 MiB); the points per call follow from the head's widest layer",
     )
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument(
+        "--precision",
+        default="float32",
+        choices=["float32", "bfloat16"],
+        help="bfloat16: backbone and head hidden layers in bfloat16, outputs float32; faster on "
+        "CPUs with AMX / AVX512-BF16 and on CUDA, results differ by bfloat16 rounding "
+        "(smdnets.precision)",
+    )
     p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("bench", parents=[common], help="benchmarks: print tables and write CSV")

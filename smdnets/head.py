@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from smdnets.mixture import MixtureParams
+from smdnets.precision import check_precision
 
 __all__ = ["OUTPUT_DIMS", "SMDHead"]
 
@@ -137,18 +138,30 @@ class SMDHead(nn.Module):
             bound = 1.0 / fan_in if i == 0 else math.sqrt(6.0 / fan_in) / self.w0
             layer.weight.uniform_(-bound, bound)
 
-    def _act(self, x: Tensor) -> Tensor:
+    def _act(self, x: Tensor, inplace: bool) -> Tensor:
+        # In place (no new buffer) only where autograd does not need the pre-activation.
         if self.activation == "sine":
-            return torch.sin(x if self.w0 == 1.0 else self.w0 * x)
+            if self.w0 != 1.0:
+                x = x.mul_(self.w0) if inplace else self.w0 * x
+            return x.sin_() if inplace else torch.sin(x)
         if self.activation == "relu":
-            return torch.relu(x)
-        return nn.functional.leaky_relu(x)
+            return x.relu_() if inplace else torch.relu(x)
+        return nn.functional.leaky_relu(x, inplace=inplace)
 
-    def raw(self, features: Tensor) -> Tensor:
+    def raw(self, features: Tensor, *, precision: str = "float32") -> Tensor:
         """Sigmoid outputs of the MLP before the mapping to disparity units.
+
+        Every layer after the first is ``W @ concat(h, x) + b``, computed as
+        ``(Wx @ x + b) + Wh @ h`` with the column blocks ``Wh``, ``Wx`` of ``W`` (views, no copy):
+        the same function without materialising the concatenation (equal up to float rounding).
 
         Args:
             features: (..., in_dim) point features.
+            precision: ``"float32"`` (default; float64 inputs stay float64) or ``"bfloat16"``:
+                hidden layers in bfloat16 (oneDNN AMX / AVX512-BF16 matmuls on CPUs that have
+                them), the last layer and the sigmoid in float32 so that ``mu`` is not quantized
+                (bfloat16 has an 8-bit mantissa: ~1 px steps at 256 px). Changes the outputs by
+                bfloat16 rounding (see ``smdnets bench --only full_predict``).
 
         Returns:
             (..., out_dim) values in (0, 1), channels in the official order (module docstring).
@@ -160,15 +173,27 @@ class SMDHead(nn.Module):
                 f"features must have shape (B, N, {self.in_dim}) (last dim = in_dim), "
                 f"got {tuple(features.shape)}"
             )
+        low = check_precision(precision) == "bfloat16"
         lead = features.shape[:-1]
-        # Batched matmuls over all points at once: (B*N, D) rows through nn.Linear.
-        x = features.reshape(-1, self.in_dim)
-        y = x
+        x = features.reshape(-1, self.in_dim)  # all points as rows of one matmul
+        if low:
+            x = x.float()
+        inplace = not torch.is_grad_enabled()
+        hid = x.to(torch.bfloat16) if low else x
         last = len(self.layers) - 1
+        y = x
         for i, layer in enumerate(self.layers):
-            y = layer(y if i == 0 else torch.cat([y, x], dim=1))
-            if i != last:
-                y = self._act(y)
+            w, b = layer.weight, layer.bias
+            cast = low and i != last
+            if cast:
+                w, b = w.to(torch.bfloat16), b.to(torch.bfloat16)
+            if i == 0:
+                z = torch.addmm(b, hid, w.t())
+            else:
+                prev = w.shape[1] - self.in_dim
+                z = torch.addmm(b, hid if cast else x, w[:, prev:].t())
+                z = z.addmm_(y if cast or not low else y.float(), w[:, :prev].t())
+            y = z if i == last else self._act(z, inplace)
         return torch.sigmoid(y).reshape(*lead, self.out_dim)
 
     def _scale(self, s: Tensor) -> Tensor:
@@ -176,18 +201,19 @@ class SMDHead(nn.Module):
             return self.scale_floor + (self.max_disp - self.scale_floor) * s
         return self.max_disp * s.clamp(self.scale_floor / self.max_disp, 1.0)
 
-    def forward(self, features: Tensor) -> MixtureParams:
+    def forward(self, features: Tensor, *, precision: str = "float32") -> MixtureParams:
         """Mixture parameters at each point (f_theta of Eq. 3, output of Eq. 4).
 
         Args:
             features: (B, N, in_dim) bilinearly sampled features (any leading shape works).
+            precision: ``"float32"`` or ``"bfloat16"`` hidden layers (see :meth:`raw`).
 
         Returns:
             MixtureParams with (B, N) fields in input px: mu1 (and mu2) in [0, max_disp],
             b1 (and b2) in [scale_floor, max_disp], pi in (0, 1) (weight of mode 1). Fields the
             output kind lacks are None.
         """
-        s = self.raw(features)
+        s = self.raw(features, precision=precision)
         if self.output == "disparity":
             return MixtureParams(mu1=self.max_disp * s[..., 0])
         if self.output == "unimodal":

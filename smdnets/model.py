@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 from smdnets import mixture
 from smdnets.mixture import MixtureParams
+from smdnets.precision import backbone_autocast, check_precision
 from smdnets.query import check_coords, predict_dense, resolve_chunk, sample_features
 
 __all__ = ["SMDNet", "pad_to_stride"]
@@ -177,6 +178,7 @@ class SMDNet(nn.Module):
         keys: Sequence[str] | None = None,
         entropy_kw: Mapping | None = None,
         out: Mapping[str, np.ndarray | Tensor] | None = None,
+        precision: str = "float32",
     ) -> dict[str, Tensor | np.ndarray]:
         """Dense maps at any output resolution (Eq. 6 estimate, Eq. 7 entropy), eval mode.
 
@@ -195,6 +197,10 @@ class SMDNet(nn.Module):
             keys: subset of :meth:`available_outputs` to compute.
             entropy_kw: keyword arguments for :func:`smdnets.mixture.entropy`.
             out: alias of ``outputs``.
+            precision: ``"float32"`` (default) or ``"bfloat16"``: backbone under autocast and
+                the head's hidden layers in bfloat16, outputs in float32
+                (:mod:`smdnets.precision`; faster on CPUs with AMX / AVX512-BF16, results
+                differ by bfloat16 rounding).
 
         Returns:
             dict with disparity (mode of the mixture, Eq. 6; mu1 for the other heads), mu1, b1,
@@ -214,17 +220,24 @@ class SMDNet(nn.Module):
         if unknown:
             raise ValueError(f"outputs {unknown} are not available; this model gives {available}")
         ent_kw = dict(entropy_kw or {})
-        chunk = self.chunk_size(chunk, chunk_bytes, left.dtype)
+        precision = check_precision(precision)
+        head_kw = {} if precision == "float32" else {"precision": precision}
+        act_dtype = torch.bfloat16 if precision == "bfloat16" else left.dtype
+        chunk = self.chunk_size(chunk, chunk_bytes, act_dtype)
         was_training = self.training
         self.eval()
         try:
             with torch.inference_mode():
-                feats, padded = self._features(left, right)
+                with backbone_autocast(left.device, precision):
+                    feats, padded = self._features(left, right)
+                if precision != "float32":
+                    # once here, not per chunk (sample_features samples in float32 anyway)
+                    feats = [f.float() for f in feats]
                 batch = left.shape[0]
 
                 def query(coords: Tensor) -> dict[str, Tensor]:
                     c = coords.expand(batch, -1, -1)
-                    params = self.head(sample_features(feats, c, padded, check=False))
+                    params = self.head(sample_features(feats, c, padded, check=False), **head_kw)
                     res = {}
                     for k in wanted:
                         if k == "disparity":

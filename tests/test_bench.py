@@ -43,6 +43,7 @@ def test_unknown_benchmark_name_lists_valid_ones(tmp_path):
         "train_profile",
         "full_predict",
         "full_train",
+        "precision",
     }
 
 
@@ -99,3 +100,35 @@ def test_train_profile_benchmark_smoke(tmp_path, monkeypatch):
     assert (df["step_ms"] > 0).all() and (df["conv_bwd"] > 0).all()
     assert (df["batch"] > 0).all() and (df["head_matmul"] > 0).all()
     assert abs(df[parts].sum(axis=1) - df["profiled_ms"]).max() < 1e-6
+
+
+def test_precision_benchmark_compares_the_shipped_model(tmp_path):
+    run_benchmarks(quick=True, only=["precision"], out_dir=tmp_path, smoke=True, threads=1,
+                   verbose=False)  # fmt: skip
+    df = pd.read_csv(tmp_path / "precision.csv").set_index("metric")
+    assert {"EPE_avg", "SEE3_avg", "disparity px (per pixel)", "mu1, mu2 px (per pixel)"} <= set(
+        df.index
+    )
+    epe = df.loc["EPE_avg"]
+    assert epe["images"] == 2 and epe["mean_diff"] == pytest.approx(
+        epe["bfloat16"] - epe["float32"]
+    )
+    # a trained model: bfloat16 moves the EPE by far less than 1 % and the modes by < 1 px
+    assert abs(epe["rel_diff_pct"]) < 1.0
+    assert 0 < df.loc["mu1, mu2 px (per pixel)", "max_abs_diff_per_image"] < 1.0
+
+
+@pytest.mark.slow
+def test_full_width_benchmarks_smoke(tmp_path):
+    run_benchmarks(quick=True, only=["full_predict", "full_train"], out_dir=tmp_path, smoke=True,
+                   threads=1, verbose=False)  # fmt: skip
+    pred = pd.read_csv(tmp_path / "full_predict.csv")
+    assert list(pred["impl"]) == ["SMDNet.predict (chunk_bytes default)",
+                                  "SMDNet.predict(precision='bfloat16')"]  # fmt: skip
+    assert pred["finite"].all() and pred["official_s"].isna().all()  # not the official size
+    assert pred["max_abs_diff_px"].isna().tolist() == [True, False]
+    # the bfloat16 rows use chunks of bfloat16 activations: twice the points of float32
+    assert pred["chunk"].iloc[1] >= 2 * pred["chunk"].iloc[0] - 256
+    train = pd.read_csv(tmp_path / "full_train.csv")
+    assert len(train) == 2 and train["loss"].notna().all()
+    assert train["impl"].iloc[1].startswith("same step, optim.cpu_amp=true")

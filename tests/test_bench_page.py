@@ -76,6 +76,11 @@ def test_full_predict_verdict_by_hand():
     assert "Peak RSS at x8 / x1 = 1.100, target <= 1.15: **met**" in text
     quick = page.full_predict_verdict(_result("full_predict", rows[:2]))
     assert "(x1, x2): **not met**" in quick and "x8 not measured in this mode" in quick
+    # another impl's rows, judged on their own: 0.1 <= 0.5 at x1, one scale only
+    other = page.full_predict_verdict(_result("full_predict", rows), impl="previous")
+    assert "(x1): **met**" in other
+    with pytest.raises(ValueError, match="no rows of 'bf16'.*'new', 'previous'"):
+        page.full_predict_verdict(_result("full_predict", rows), impl="bf16")
 
 
 def test_full_train_verdict_by_hand():
@@ -87,3 +92,5 @@ def test_full_train_verdict_by_hand():
     assert slow.endswith("**not met**.")
     other = page.full_train_verdict(_result("full_train", [{**row, "official_s": float("nan")}]))
     assert "no verdict" in other
+    two = _result("full_train", [{**row, "median_s": 43.0}, row])
+    assert page.full_train_verdict(two, row=1).endswith("**met**.")

@@ -248,3 +248,12 @@ def test_legacy_data_variant_loads_when_it_equals_the_mode():
     old["data"]["variant"] = "active"
     with pytest.raises(ValueError, match=r"data.variant='active' but model.mode='monocular'"):
         from_dict(old)
+
+
+def test_keys_added_later_keep_the_stored_run_keys():
+    # Hashes of this preset before optim.cpu_amp existed (the run keys of stored runs).
+    cfg = get_preset("psm-bimodal-dda10", "tiny")
+    assert cfg.optim.cpu_amp is False
+    assert (config_hash(cfg), config_hash(cfg, scope="train")) == ("0d9051b345", "d5db7408fa")
+    # ... and the key is hashed once it changes the weights
+    assert config_hash(override(cfg, {"optim.cpu_amp": True}), scope="train") != "d5db7408fa"

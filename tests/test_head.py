@@ -147,3 +147,64 @@ def test_feature_dim_mismatch():
         head(torch.randn(2, 3, 7))
     with pytest.raises(TypeError, match="floating"):
         head(torch.ones(2, 3, 8, dtype=torch.int64))
+
+
+def test_gradcheck_float64_split_weight_formulation():
+    # raw() adds Wx @ x and Wh @ h into one buffer in place; autograd must see through it.
+    torch.manual_seed(4)
+    head = SMDHead(3, hidden=(5, 4), max_disp=10.0).double()
+    feats = torch.randn(6, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f: head.raw(f), (feats,))
+    w = head.layers[1].weight
+    assert torch.autograd.gradcheck(
+        lambda weight: _raw_with(head, 1, weight, feats.detach()),
+        (w.detach().clone().requires_grad_(),),
+    )
+
+
+def _raw_with(head, index, weight, feats):
+    """head.raw with layer ``index``'s weight replaced by ``weight`` (for gradcheck)."""
+    saved = head.layers[index].weight
+    del head.layers[index].weight
+    head.layers[index].weight = weight
+    try:
+        return head.raw(feats)
+    finally:
+        head.layers[index].weight = saved
+
+
+@pytest.mark.parametrize("activation", ["sine", "relu", "leaky_relu"])
+def test_inference_mode_in_place_path_equals_autograd_path(activation):
+    torch.manual_seed(5)
+    head = SMDHead(7, hidden=(16, 8), activation=activation, w0=2.0)
+    feats = torch.randn(2, 11, 7) * 2
+    with_grad = head.raw(feats)
+    with torch.inference_mode():
+        in_place = head.raw(feats)
+    assert torch.equal(with_grad.detach(), in_place)
+
+
+def test_bfloat16_hidden_layers_close_and_mu_not_quantized():
+    torch.manual_seed(6)
+    head = SMDHead(96, hidden=(64, 32), max_disp=256.0).eval()
+    feats = torch.randn(1, 500, 96)
+    with torch.inference_mode():
+        ref = head(feats)
+        low = head(feats, precision="bf16")
+        assert low.mu1.dtype == torch.float32
+        # bfloat16 rounding of the hidden layers only: within a few tenths of a px at 256 px
+        assert (low.mu1 - ref.mu1).abs().max() < 0.5
+        assert (low.pi - ref.pi).abs().max() < 0.01
+        # A last layer with zero weights leaves mu = 256 sigmoid(bias) computed in float32:
+        # 100.3 px exactly as in float32, where bfloat16 could only give 100.0 or 100.5.
+        head.layers[-1].weight.zero_()
+        head.layers[-1].bias[0] = torch.logit(torch.tensor(100.3 / 256.0))
+        mu = head(feats, precision="bfloat16").mu1
+    assert torch.equal(mu, head(feats).mu1.detach())
+    assert abs(float(mu[0, 0]) - 100.3) < 1e-4
+
+
+def test_precision_errors():
+    head = SMDHead(4, hidden=(8,))
+    with pytest.raises(ValueError, match="unknown precision 'float16'.*bfloat16"):
+        head(torch.randn(3, 4), precision="float16")

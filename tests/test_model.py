@@ -204,3 +204,20 @@ def test_predict_chunk_bytes_matches_chunk():
     assert torch.equal(a["disparity"], b["disparity"])
     with pytest.raises(ValueError, match="not both"):
         model.predict(left, right, scale=1, chunk=5, chunk_bytes=100)
+
+
+def test_predict_bfloat16_close_to_float32_and_float32_outputs():
+    model = make_model()
+    left, right = pair(1, 20, 28)
+    ref = model.predict(left, right, scale=1.5)
+    low = model.predict(left, right, scale=1.5, precision="bf16")
+    assert set(low) == set(ref)
+    for key in ref:
+        assert low[key].dtype == torch.float32 and low[key].shape == ref[key].shape
+    # bfloat16 rounding (8-bit mantissa) of a 16 px range, not another model: the modes move
+    # by a few hundredths of a px, and they do move (the precision was applied)
+    for key in ("mu1", "mu2"):
+        diff = (low[key] - ref[key]).abs()
+        assert 0 < float(diff.max()) < 0.25 and float(diff.mean()) < 0.05
+    with pytest.raises(ValueError, match="unknown precision"):
+        model.predict(left, right, scale=1, precision="half")

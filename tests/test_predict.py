@@ -88,3 +88,18 @@ def test_predict_chunk_bytes_equals_chunk(pair, tmp_path, capsys):
     with pytest.raises(SystemExit):  # argparse: the two options exclude each other
         main([*args, "--out", str(tmp_path / "d"), "--chunk", "5", "--chunk-bytes", "100"])
     capsys.readouterr()
+
+
+def test_predict_bfloat16_recovers_the_known_disparity(pair, tmp_path):
+    """--precision bfloat16: the same files, float32 maps, the known disparity recovered as in
+    float32 (bfloat16 rounding only)."""
+    args = ["predict", str(pair / "left.png"), str(pair / "right.png"), "--scale", "1"]
+    assert main([*args, "--out", str(tmp_path / "f"), "--precision", "bfloat16"]) == 0
+    assert main([*args, "--out", str(tmp_path / "g")]) == 0
+    low, ref = (np.load(tmp_path / d / "disparity.npy") for d in ("f", "g"))
+    assert low.dtype == np.float32 and low.shape == ref.shape
+    inner = low[4:-4, KNOWN_DISPARITY + 8 : -4]
+    assert abs(float(np.median(inner)) - KNOWN_DISPARITY) < 0.6
+    assert np.median(np.abs(low - ref)) < 0.05
+    with pytest.raises(SystemExit):  # argparse: not a precision
+        main([*args, "--out", str(tmp_path / "h"), "--precision", "float16"])

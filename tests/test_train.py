@@ -191,3 +191,26 @@ def test_sigkill_and_resume_reach_the_same_weights(tmp_path, data_root):
                    capture_output=True, timeout=600)  # fmt: skip
     assert_same_weights(weights(ref), weights(run_dir))
     assert losses(ref) == losses(run_dir)
+
+
+def test_cpu_amp_trains_the_backbone_in_bfloat16(tmp_path, data_root, monkeypatch):
+    from smdnets.engine import runtime
+
+    seen = []
+    real = runtime.autocast_context
+
+    def spy(*args, **kw):
+        ctx, dtype = real(*args, **kw)
+        seen.append(dtype)
+        return ctx, dtype
+
+    monkeypatch.setattr(train_mod, "autocast_context", spy)
+    cfg = tiny(data_root, **{"optim.steps": 2, "optim.milestones": (1,)})
+    ref = fit(cfg, tmp_path / "fp32", progress=False)
+    low = fit(override(cfg, {"optim.cpu_amp": True}), tmp_path / "bf16", progress=False)
+    assert seen == [None, torch.bfloat16]
+    assert ref["amp_dtype"] is None and low["amp_dtype"] == "torch.bfloat16"
+    (_, l32), (_, l16) = losses(tmp_path / "fp32")[0], losses(tmp_path / "bf16")[0]
+    # the same first batch and weights: the losses differ by bfloat16 rounding only
+    assert l32 != l16 and abs(l32 - l16) < 0.05 * abs(l32)
+    assert all(torch.isfinite(w).all() for w in weights(tmp_path / "bf16").values())

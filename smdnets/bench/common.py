@@ -42,6 +42,8 @@ DISPLAY = {
                      "peak_vs_x1", "max_abs_diff_px"],
     "full_train": ["impl", "input", "gt_size", "points", "median_s", "official_s",
                    "time_vs_official", "target_s", "peak_rss_gib"],
+    "precision": ["metric", "float32", "bfloat16", "mean_diff", "rel_diff_pct",
+                  "max_abs_diff_per_image", "pixels_over_1px_pct", "images"],
 }  # fmt: skip
 
 _PAPER_HIDDEN = (1024, 512, 256, 128)

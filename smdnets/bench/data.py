@@ -273,12 +273,14 @@ def _write_paper_pairs(root: Path, count: int, size: tuple[int, int]) -> None:
     (root / "splits" / "train.txt").write_text("\n".join(frames) + "\n")
 
 
-def profile_data(ctx, profile: str, train: int = 8) -> Path:
-    """A small synthetic benchmark of ``profile`` (``train`` training pairs), cached per run."""
+def profile_data(ctx, profile: str, train: int = 8, test: int = 2) -> Path:
+    """A small synthetic benchmark of ``profile`` (``train`` / ``test`` pairs), cached per run."""
     from smdnets.data.synthetic import generate_benchmark
 
-    root = _scratch(ctx, f"synthetic-{profile}")
-    counts = {"train": train, "val": 0, "test": 2, "ood": 0}
+    # the counts are part of the benchmark's config: one folder per (profile, counts)
+    suffix = "" if (train, test) == (8, 2) else f"-{train}-{test}"
+    root = _scratch(ctx, f"synthetic-{profile}{suffix}")
+    counts = {"train": train, "val": 0, "test": test, "ood": 0}
     return generate_benchmark(root, profile=profile, counts=counts, workers=1, progress=False)
 
 

@@ -27,8 +27,8 @@ OFFICIAL_PREDICT = {1: (10.9, 2.04), 2: (24.8, 2.81), 4: (103.0, 2.91), 8: (470.
 OFFICIAL_TRAIN_S = 31.6
 #: The query chunk of the previous code (a fixed point count), for the "previous" rows.
 PREVIOUS_CHUNK = 8192
-#: Label of the rows with the backbone in CPU bf16 autocast (AMX) and the head in float32.
-AMP_LABEL = "bf16 autocast backbone (bench only), head fp32"
+#: Label of the dense-predict rows in bfloat16 (backbone autocast, head hidden layers).
+BF16_LABEL = "SMDNet.predict(precision='bfloat16')"
 
 _IN_SIZE = (256, 512)
 _MAX_DISP = 256  # the paper profile (UnrealStereo4K): 64 cost levels + 32 features = 96-d
@@ -43,22 +43,6 @@ def _full_model(max_disp: int, hidden, seed: int = 0, *, width: str = "full"):
     torch.manual_seed(seed)
     bb = create_backbone("psm", width=width, max_disp=max_disp)
     return SMDNet(bb, SMDHead(bb.feature_dim, hidden=tuple(hidden), max_disp=float(max_disp)))
-
-
-def _bf16_backbone(model) -> None:
-    """Run the backbone under CPU bf16 autocast (oneDNN AMX kernels) and the head in float32,
-    the policy of ``smdnets train`` with AMP on CUDA. Instance attributes only (bench rows)."""
-    backbone_forward, head_forward = model.backbone.forward, model.head.forward
-
-    def backbone_bf16(*args, **kw):
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            return backbone_forward(*args, **kw)
-
-    def head_fp32(features):
-        with torch.autocast("cpu", enabled=False):
-            return head_forward(features.float())
-
-    model.backbone.forward, model.head.forward = backbone_bf16, head_fp32
 
 
 def _pair(in_size, seed: int = 0):
@@ -78,7 +62,7 @@ def child_full_predict(
     repeats,
     folder,
     width="full",
-    amp=False,
+    precision="float32",
 ) -> dict:
     """One dense prediction configuration in a fresh process: times and peak memory.
 
@@ -91,26 +75,26 @@ def child_full_predict(
         chunk: points per head call, or None to size chunks by ``chunk_bytes`` (bytes; None =
             the default budget).
         repeats: timed calls after a warm-up on an 8x8 output; folder: memmap folder.
-        amp: backbone in bf16 autocast, head in float32 (``_bf16_backbone``).
+        precision: ``SMDNet.predict``'s ``precision``.
 
     Returns:
         dict: ``times`` (s), ``peak_anon`` / ``base_anon`` / ``ru_maxrss`` (bytes),
         ``chunk_points`` (points per call used), ``out_size``, ``finite``, ``max_abs_diff``
-        (amp: the largest abs(disparity - float32 disparity), input px, on a 64x128 output).
+        (bfloat16: the largest abs(mu1 - float32 mu1), input px, on a 64x128 output; mu1 and
+        not the mode, which jumps between mu1 and mu2 where the two modes weigh the same).
     """
     model = _full_model(max_disp, hidden, width=width).eval()
-    diff = None
-    if amp:
-        left0, right0 = _pair(in_size)
-        ref = model.predict(left0, right0, out_size=(64, 128), keys=["disparity"])["disparity"]
-        _bf16_backbone(model)
-        got = model.predict(left0, right0, out_size=(64, 128), keys=["disparity"])["disparity"]
-        diff = float((got - ref).abs().max())
     left, right = _pair(in_size)
+    diff = None
+    if precision != "float32":
+        small = {"out_size": (64, 128), "keys": ["mu1"]}
+        ref = model.predict(left, right, **small)["mu1"]
+        got = model.predict(left, right, precision=precision, **small)["mu1"]
+        diff = float((got - ref).abs().max())
     out_size = model.output_size(tuple(in_size), None, float(scale))
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tag = f"{scale}_{chunk}_{chunk_bytes}_{amp}"
+    tag = f"{scale}_{chunk}_{chunk_bytes}_{precision}"
     mm = {
         k: np.lib.format.open_memmap(
             folder / f"full_{tag}_{k}.npy", mode="w+", dtype=np.float32, shape=(1, *out_size)
@@ -118,7 +102,9 @@ def child_full_predict(
         for k in ("disparity", "entropy")
     }
     kw = {"chunk": chunk} if chunk is not None else {"chunk_bytes": chunk_bytes}
-    points = model.chunk_size(**kw)
+    act_dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
+    points = model.chunk_size(**kw, dtype=act_dtype)
+    kw["precision"] = precision
     model.predict(left, right, out_size=(8, 8), keys=["disparity"], **kw)  # warm-up
     base = rss_anon_bytes()
     times = []
@@ -145,19 +131,20 @@ def bench_full_predict(ctx):
     folder = _scratch(ctx, "full_predict")
     gib = 2**30
     series = [
-        ("SMDNet.predict (chunk_bytes default)", None, DEFAULT_CHUNK_BYTES, scales, False),
-        (f"previous: chunk={PREVIOUS_CHUNK} points", PREVIOUS_CHUNK, None, previous_scales, False),
-        (AMP_LABEL, None, DEFAULT_CHUNK_BYTES, ctx.pick((1, 2), (1, 2), ()), True),
-    ]
+        ("SMDNet.predict (chunk_bytes default)", None, DEFAULT_CHUNK_BYTES, scales, "float32"),
+        (f"previous: chunk={PREVIOUS_CHUNK} points", PREVIOUS_CHUNK, None, previous_scales,
+         "float32"),
+        (BF16_LABEL, None, DEFAULT_CHUNK_BYTES, scales, "bfloat16"),
+    ]  # fmt: skip
     rows = []
-    for label, chunk, chunk_bytes, todo, amp in series:
+    for label, chunk, chunk_bytes, todo, precision in series:
         for s in todo:
             ho, wo = in_size[0] * s, in_size[1] * s
             reps = 1 if ho * wo > 2e6 or ctx.quick else 2
             res = run_child("smdnets.bench.fullwidth:child_full_predict", {
                 "in_size": list(in_size), "scale": s, "max_disp": _MAX_DISP,
                 "hidden": list(hidden), "chunk": chunk, "chunk_bytes": chunk_bytes,
-                "repeats": reps, "folder": str(folder), "amp": amp},
+                "repeats": reps, "folder": str(folder), "precision": precision},
                 threads=ctx.threads)  # fmt: skip
             same = tuple(in_size) == _IN_SIZE and tuple(hidden) == _PAPER_HIDDEN
             off_s, off_gib = OFFICIAL_PREDICT.get(s, (math.nan,) * 2) if same else (math.nan,) * 2
@@ -188,9 +175,16 @@ def bench_full_predict(ctx):
                 t_new.iloc[0]
             ) / float(t_old.iloc[0])
     top = max(scales)
-    grow = new.loc[new["scale"] == top, "peak_rss_gib"].iloc[0] / new["peak_rss_gib"].iloc[0]
-    ratios = new["time_vs_official"].dropna()
-    half = bool(len(ratios)) and bool((ratios <= 0.5).all())
+    verdicts = []
+    for label, *_ in (series[0], series[2]):
+        mine = df[df["impl"] == label]
+        grow = mine.loc[mine["scale"] == top, "peak_rss_gib"].iloc[0] / mine["peak_rss_gib"].iloc[0]
+        ratios = mine["time_vs_official"].dropna()
+        half = bool((ratios <= 0.5).all()) if len(ratios) else "n/a (not the official size)"
+        verdicts.append(
+            f"{label}: peak at x{top} / x1 = {grow:.3f} (target <= 1.15 at x8); time <= half "
+            f"the official at every measured scale: {half}."
+        )
     notes = [
         f"input {in_size[0]}x{in_size[1]} (random pair), full-width PSMNet (max_disp "
         f"{_MAX_DISP}: 96-d features) + SMDHead{hidden} bimodal, random weights, "
@@ -199,23 +193,21 @@ def bench_full_predict(ctx):
         "peak_rss_gib = ru_maxrss of the child (all resident pages: python, torch, model, "
         "backbone activations, the mapped output pages); peak_anon_gib = sampled anonymous RSS "
         "(heap and tensors only).",
-        "official_s / official_peak_gib: the official code, same model and input, 1 thread, on "
-        "a 2-core CPU of this kind (scales 1/2/4/8: 10.9/24.8/103/470 s, 2.04/2.81/2.91/3.19 "
-        "GiB); time_vs_official = median_s / official_s (target <= 0.5).",
+        "official_s / official_peak_gib: the official code (float32), same model and input, 1 "
+        "thread, on a 2-core CPU of this kind (scales 1/2/4/8: 10.9/24.8/103/470 s, "
+        "2.04/2.81/2.91/3.19 GiB); time_vs_official = median_s / official_s (target <= 0.5).",
         f"previous rows: the previous code's fixed chunk of {PREVIOUS_CHUNK} points (same "
         "model, same process layout); time_vs_previous = default / previous at that scale "
         "(separate processes, run one after the other, so load changes between them count).",
-        f"peak at x{top} / x1 = {grow:.3f} (target <= 1.15 at x8); time <= half the official "
-        f"at every measured scale: {half if len(ratios) else 'n/a (not the official size)'}. "
+        *verdicts,
+        f"{BF16_LABEL} rows: the opt-in bfloat16 path (smdnets.precision: backbone under "
+        "torch.autocast, oneDNN AMX kernels on this CPU; the head's hidden layers in bfloat16, "
+        "its last layer, the sigmoid and the outputs in float32); max_abs_diff_px = max |mu1 - "
+        "float32 mu1| on a 64x128 output with these random weights (an upper-bound-ish figure: "
+        "untrained batch-norm statistics leave the activations unnormalised; for trained "
+        "models see the performance page).",
         "Load average at the start and end: see the .json file.",
     ]
-    notes.append(
-        f"'{AMP_LABEL}' rows: the same model with the backbone under torch.autocast('cpu', "
-        "bfloat16) (oneDNN AMX kernels on this CPU) and the head in float32, the policy of "
-        "smdnets train with AMP on CUDA; not an option of SMDNet.predict, a measured estimate "
-        "of what bf16 would give; max_abs_diff_px = max |disparity - float32 disparity| on a "
-        "64x128 output (random weights: an upper-bound-ish figure, not an accuracy result)."
-    )
     if ctx.quick:
         notes.append("quick mode: scales 1 and 2 only; `smdnets bench --only full_predict` "
                      "measures 1/2/4/8 (x8 takes minutes).")  # fmt: skip
@@ -227,7 +219,7 @@ def bench_full_predict(ctx):
 
 
 def child_full_train(
-    *, in_size, gt_scale, n_points, max_disp, hidden, repeats, width="full", amp=False
+    *, in_size, gt_scale, n_points, max_disp, hidden, repeats, width="full", cpu_amp=False
 ):
     """Training steps of the full-width model in a fresh process: times and peak memory.
 
@@ -239,17 +231,20 @@ def child_full_train(
             piecewise-planar disparity map with depth discontinuities, input px).
         n_points: N points per step; max_disp, hidden, width: the model (random weights).
         repeats: timed steps after one warm-up step.
-        amp: backbone in CPU bf16 autocast, head in float32 (``_bf16_backbone``).
+        cpu_amp: ``optim.cpu_amp`` of ``smdnets train``: the forward under the same autocast
+            context and float32 head (:mod:`smdnets.engine.runtime`) as the training loop.
 
     Returns:
         dict: ``times`` (s), ``peak_anon`` and ``ru_maxrss`` (bytes), ``loss`` (last step).
     """
+    from smdnets.engine.runtime import autocast_context, fp32_head
     from smdnets.mixture import bimodal_log_prob
     from smdnets.sampling import dda_points
 
     model = _full_model(max_disp, hidden, width=width).train()
-    if amp:
-        _bf16_backbone(model)
+    autocast, amp_dtype = autocast_context(torch.device("cpu"), False, cpu_bf16=cpu_amp)
+    if amp_dtype is not None:
+        fp32_head(model, "cpu")
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     left, right = _pair(in_size)
     gh, gw = in_size[0] * gt_scale, in_size[1] * gt_scale
@@ -259,8 +254,9 @@ def child_full_train(
 
     def step() -> float:
         coords, values = dda_points(disp, n_points, rho=10, valid=valid, generator=gen)
-        params = model(left, right, (coords / gt_scale).unsqueeze(0))
-        loss = -bimodal_log_prob(values.unsqueeze(0), params).mean()
+        with autocast:
+            params = model(left, right, (coords / gt_scale).unsqueeze(0))
+            loss = -bimodal_log_prob(values.unsqueeze(0), params).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -287,13 +283,13 @@ def bench_full_train(ctx):
     full = tuple(in_size) == _IN_SIZE and n_points == 50_000 and tuple(hidden) == _PAPER_HIDDEN
     official = OFFICIAL_TRAIN_S if full else math.nan
     rows = []
-    for impl, amp in (
+    for impl, cpu_amp in (
         ("SMDNet train step (DDA + forward + NLL + backward + Adam)", False),
-        ("same step, bf16 autocast backbone (bench only), head fp32", True),
+        ("same step, optim.cpu_amp=true (bf16 autocast backbone, fp32 head)", True),
     ):
         res = run_child("smdnets.bench.fullwidth:child_full_train", {
             "in_size": list(in_size), "gt_scale": gt_scale, "n_points": n_points,
-            "max_disp": _MAX_DISP, "hidden": list(hidden), "repeats": repeats, "amp": amp},
+            "max_disp": _MAX_DISP, "hidden": list(hidden), "repeats": repeats, "cpu_amp": cpu_amp},
             threads=ctx.threads)  # fmt: skip
         t = _med(res["times"])
         rows.append({
@@ -313,8 +309,9 @@ def bench_full_train(ctx):
         f"median of {repeats} step(s) after one warm-up step.",
         f"official code: {OFFICIAL_TRAIN_S} s for the same step (1 thread, 2-core CPU of this "
         "kind); target <= 20 s.",
-        "second row: the backbone under torch.autocast('cpu', bfloat16) (oneDNN AMX), head, "
-        "sampling and loss in float32 (the AMP policy of smdnets train on CUDA; CPU training "
-        "has no AMP option): a measured estimate of what bf16 would give, not a code path.",
+        "second row: the opt-in optim.cpu_amp of smdnets train: the backbone under "
+        "torch.autocast('cpu', bfloat16) (oneDNN AMX), head, sampling and loss in float32, with "
+        "the training loop's own autocast context and float32 head (off by default: it "
+        "changes the trained weights).",
     ]
     return pd.DataFrame(rows), notes

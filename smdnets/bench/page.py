@@ -141,18 +141,22 @@ def shown(result: BenchResult) -> pd.DataFrame:
     return view
 
 
-def full_predict_verdict(result: BenchResult, *, time_ratio: float = 0.5,
-                         memory_ratio: float = 1.15) -> str:  # fmt: skip
+def full_predict_verdict(result: BenchResult, *, impl: str | None = None,
+                         time_ratio: float = 0.5, memory_ratio: float = 1.15) -> str:  # fmt: skip
     """Markdown: the dense-predict targets judged from the table (issue targets: time <= half
     the official at every measured scale, peak RSS at x8 within 15 % of x1).
 
     Args:
         result: the ``full_predict`` benchmark; its first ``impl`` is the package's default.
+        impl: the rows to judge (default: the first ``impl``, the float32 default).
         time_ratio: the largest allowed ``time_vs_official``.
         memory_ratio: the largest allowed peak RSS at x8 over x1.
     """
     df = result.table
-    new = df[df["impl"] == df["impl"].iloc[0]].sort_values("scale")
+    impl = df["impl"].iloc[0] if impl is None else impl
+    if impl not in set(df["impl"]):
+        raise ValueError(f"no rows of {impl!r}; the table has {list(dict.fromkeys(df['impl']))}")
+    new = df[df["impl"] == impl].sort_values("scale")
     ratios = new.dropna(subset=["official_s"])
     parts = []
     if len(ratios):
@@ -178,9 +182,10 @@ def full_predict_verdict(result: BenchResult, *, time_ratio: float = 0.5,
     return " ".join(parts)
 
 
-def full_train_verdict(result: BenchResult) -> str:
-    """Markdown: the training step (first row) against the official time and its target."""
-    row = result.table.iloc[0]
+def full_train_verdict(result: BenchResult, *, row: int = 0) -> str:
+    """Markdown: one training step row (default the first, float32) against the official time
+    and its target."""
+    row = result.table.iloc[row]
     if pd.isna(row["official_s"]):
         return (
             f"{row['median_s']:.1f} s, not the official size (input, N or head differ): no verdict."

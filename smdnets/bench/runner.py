@@ -82,6 +82,7 @@ BENCHMARKS = {
     "train_profile": "smdnets.bench.train_profile:bench_train_profile",
     "full_predict": "smdnets.bench.fullwidth:bench_full_predict",
     "full_train": "smdnets.bench.fullwidth:bench_full_train",
+    "precision": "smdnets.bench.precision:bench_precision",
 }
 
 _ROOT = Path(__file__).resolve().parents[2]

@@ -185,6 +185,11 @@ class OptimConfig(_Section):
     logged). ``batch_size`` is the GLOBAL batch (split across DDP ranks). ``init_from``: a preset
     name (its run in the same profile) or a checkpoint path whose model weights initialise this
     run (KITTI fine-tuning). ``amp``: mixed precision on CUDA (bf16 where supported).
+    ``cpu_amp``: bfloat16 autocast of the backbone on CPU (oneDNN AMX / AVX512-BF16 kernels,
+    about 3x faster per step on such CPUs; the head, sampling and loss stay float32); off by
+    default because it changes the trained weights (bfloat16 rounding), unlike ``amp`` on CUDA
+    it is not the paper's recipe (:func:`smdnets.precision.native_bf16` says whether a CPU has
+    native bfloat16).
     ``num_workers`` does not change results (every item is seeded by its draw index).
     """
 
@@ -198,6 +203,7 @@ class OptimConfig(_Section):
     num_workers: int = 0
     seed: int = 0
     amp: bool = True
+    cpu_amp: bool = False
     log_every: int = 10
     ckpt_every: int = 250
     init_from: str | None = None
@@ -399,6 +405,10 @@ def parse_set(items: list[str] | tuple[str, ...]) -> dict[str, str]:
 #: Fields that do not change what a run computes (excluded from ``config_hash(scope="train")``).
 NON_RESULT_KEYS = ("optim.num_workers", "optim.log_every", "optim.ckpt_every", "data.root")
 
+#: Keys added after runs were stored, with the value that reproduces the older behaviour: at
+#: that value they are left out of :func:`config_hash`, so the existing run keys stay valid.
+HASH_NEUTRAL_DEFAULTS = {"optim.cpu_amp": False}
+
 
 def config_hash(config: ExperimentConfig, *, scope: str = "all", length: int = 10) -> str:
     """Stable short sha256 of the canonical JSON of ``config``.
@@ -406,8 +416,13 @@ def config_hash(config: ExperimentConfig, *, scope: str = "all", length: int = 1
     ``scope="all"`` hashes everything; ``scope="train"`` only what determines the trained
     weights (no eval section, no preset label, none of :data:`NON_RESULT_KEYS`), so runs that
     differ only in evaluation (e.g. ``psm-original`` and ``psm-original-bf``) share weights.
+    Keys of :data:`HASH_NEUTRAL_DEFAULTS` at their neutral value are not hashed.
     """
     data = to_dict(config)
+    for key, neutral in HASH_NEUTRAL_DEFAULTS.items():
+        section, name = key.split(".")
+        if data[section].get(name) == neutral:
+            del data[section][name]
     if scope == "train":
         del data["eval"], data["preset"]
         for key in NON_RESULT_KEYS:

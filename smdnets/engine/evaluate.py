@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
 from smdnets import metrics, postprocess, uncertainty
+from smdnets.precision import check_precision
 
 METHODS = ("smd", "original")
 POSTPROCESS = ("none", "bf", "sm")
@@ -63,6 +64,7 @@ def predict_sample(
     chunk_bytes: int | None = None,
     with_entropy: bool = False,
     bf_kw: dict | None = None,
+    precision: str = "float32",
 ) -> dict[str, torch.Tensor]:
     """Dense prediction of one method for a batch, on an (H_out, W_out) grid.
 
@@ -77,12 +79,15 @@ def predict_sample(
             :data:`smdnets.query.DEFAULT_CHUNK_BYTES`); give chunk or chunk_bytes.
         with_entropy: also return the entropy map (smd, probabilistic heads).
         bf_kw: keyword arguments of :func:`smdnets.postprocess.weighted_median`.
+        precision: ``"float32"`` or ``"bfloat16"`` (smd only; :mod:`smdnets.precision`).
 
     Returns:
         dict with ``disparity`` (B, H_out, W_out) in input px, and ``entropy`` when asked.
     """
     _check("method", method, METHODS)
     _check("postprocess", postprocess_name, POSTPROCESS)
+    if method != "smd" and check_precision(precision) != "float32":
+        raise ValueError(f"precision {precision!r} applies to method='smd' only")
     if method == "smd":
         if postprocess_name != "none":
             raise ValueError("post-processing (bf, sm) applies to method='original' only")
@@ -90,8 +95,9 @@ def predict_sample(
         if with_entropy and model.head.output != "disparity":
             keys.append("entropy")
         maps = model.predict(
-            left, right, out_size=out_size, chunk=chunk, chunk_bytes=chunk_bytes, keys=keys
-        )
+            left, right, out_size=out_size, chunk=chunk, chunk_bytes=chunk_bytes, keys=keys,
+            precision=precision,
+        )  # fmt: skip
         return {k: torch.as_tensor(v) for k, v in maps.items()}
     disp, logits = model.original_outputs(left, right)
     if postprocess_name == "sm":
@@ -123,6 +129,7 @@ def evaluate(
     with_uncertainty: bool = False,
     bf_kw: dict | None = None,
     progress: bool = False,
+    precision: str = "float32",
 ) -> pd.DataFrame:
     """Per-image metrics of ``model`` on ``dataset`` (the paper's columns, one row per image).
 
@@ -141,6 +148,7 @@ def evaluate(
         with_uncertainty: add ``AUSE`` of the entropy against the error (probabilistic heads).
         bf_kw: options of the BF weighted median.
         progress: show a progress bar.
+        precision: ``"float32"`` or ``"bfloat16"`` (see :func:`predict_sample`).
 
     Returns:
         DataFrame with columns name, SEE3_avg, SEE3_s1, SEE3_s2, SEE5_*, EPE_avg, EPE_s1..3,
@@ -174,6 +182,7 @@ def evaluate(
             chunk_bytes=chunk_bytes,
             with_entropy=with_uncertainty,
             bf_kw=bf_kw,
+            precision=precision,
         )
         seconds = time.perf_counter() - start
         pred = out["disparity"][0].float().cpu()

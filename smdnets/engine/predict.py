@@ -87,6 +87,7 @@ def predict_files(
     chunk: int | None = None,
     chunk_bytes: int | None = None,
     device: str = "cpu",
+    precision: str = "float32",
 ) -> list[Path]:
     """Predict the disparity of one pair and write it to ``out_dir``.
 
@@ -106,6 +107,7 @@ def predict_files(
         chunk_bytes: activation bytes per head call (default
             :data:`smdnets.query.DEFAULT_CHUNK_BYTES`); give chunk or chunk_bytes, not both.
         device: ``cpu`` or ``cuda``.
+        precision: ``"float32"`` or ``"bfloat16"`` (:mod:`smdnets.precision`).
 
     Returns:
         The paths written.
@@ -132,6 +134,7 @@ def predict_files(
         chunk=chunk,
         chunk_bytes=chunk_bytes,
         outputs=arrays,
+        precision=precision,
     )
     written = []
     for k, arr in arrays.items():

@@ -115,21 +115,36 @@ def train_device() -> torch.device:
     return torch.device("cpu")
 
 
-def autocast_context(device: torch.device, enabled: bool):
-    """(context, dtype): bf16 autocast on CUDA where supported, else fp16; off on CPU."""
-    if not (enabled and device.type == "cuda"):
-        return nullcontext(), None
-    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return torch.autocast(device_type="cuda", dtype=dtype), dtype
+def autocast_context(device: torch.device, enabled: bool, *, cpu_bf16: bool = False):
+    """(context, dtype) of the training forward.
+
+    Args:
+        device: the training device.
+        enabled: ``optim.amp``: on CUDA, bf16 autocast where supported, else fp16.
+        cpu_bf16: ``optim.cpu_amp``: on CPU, bf16 autocast (off by default).
+
+    Returns:
+        (autocast context or nullcontext, the autocast dtype or None).
+    """
+    if device.type == "cuda" and enabled:
+        dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        return torch.autocast(device_type="cuda", dtype=dtype), dtype
+    if device.type == "cpu" and cpu_bf16:
+        return torch.autocast(device_type="cpu", dtype=torch.bfloat16), torch.bfloat16
+    return nullcontext(), None
 
 
-def fp32_head(model: nn.Module) -> None:
+def fp32_head(model: nn.Module, device_type: str = "cuda") -> None:
     """Run the SMD head outside autocast: in bf16, mu = max_disp * sigmoid would be quantized
-    to ~1 px at max_disp 256 (8-bit mantissa). Instance attribute: the state dict is unchanged."""
+    to ~1 px at max_disp 256 (8-bit mantissa). Instance attribute: the state dict is unchanged.
+
+    Args:
+        model: an SMDNet; device_type: the autocast backend to disable ("cuda" or "cpu").
+    """
     forward = model.head.forward
 
     def head_forward(features: torch.Tensor):
-        with torch.autocast(device_type="cuda", enabled=False):
+        with torch.autocast(device_type=device_type, enabled=False):
             return forward(features.float())
 
     model.head.forward = head_forward

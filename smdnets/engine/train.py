@@ -196,9 +196,9 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
         _truncate_log(log_path, step)
 
     net = _wrap_for_training(model, objective, world=world, device=device)
-    autocast, amp_dtype = autocast_context(device, o.amp)
+    autocast, amp_dtype = autocast_context(device, o.amp, cpu_bf16=o.cpu_amp)
     if amp_dtype is not None:
-        fp32_head(model)
+        fp32_head(model, device.type)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
     loader = _train_loader(config, start_step=step, rank=rank, world=world, device=device)
