@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from smdnets import mixture
+from smdnets.fusion import InferenceCache
 from smdnets.mixture import MixtureParams
 from smdnets.precision import backbone_autocast, check_precision
 from smdnets.query import check_coords, predict_dense, resolve_chunk, sample_features
@@ -59,6 +60,8 @@ class SMDNet(nn.Module):
             )
         self.backbone = backbone
         self.head = head
+        # not a submodule: no state-dict entries, rebuilt on demand (smdnets.fusion)
+        self._inference = InferenceCache()
 
     # -- inputs -------------------------------------------------------------------------------
     def _check_inputs(self, left: Tensor, right: Tensor | None) -> None:
@@ -71,11 +74,20 @@ class SMDNet(nn.Module):
         """:func:`pad_to_stride` with the backbone's stride."""
         return pad_to_stride(x, int(getattr(self.backbone, "stride", 1)))
 
-    def _features(self, left: Tensor, right: Tensor | None) -> tuple[list[Tensor], tuple]:
+    def _features(
+        self, left: Tensor, right: Tensor | None, backbone: nn.Module | None = None
+    ) -> tuple[list[Tensor], tuple]:
         """Backbone features on the padded inputs and the padded (H, W) they cover."""
         left_p, right_p = self._pad(left), self._pad(right)
-        feats = self.backbone(left_p, right_p).features
+        feats = (backbone or self.backbone)(left_p, right_p).features
         return list(feats), tuple(left_p.shape[-2:])
+
+    def inference_backbone(self) -> nn.Module:
+        """The backbone as :meth:`predict` runs it: a cached copy with batch norm folded into
+        the convolutions and channels-last 3D convolutions (:func:`smdnets.fusion.inference_copy`;
+        the same function up to float rounding), rebuilt whenever the weights change."""
+        cache = self.__dict__.setdefault("_inference", InferenceCache())
+        return cache.get(self.backbone)
 
     # -- training path ------------------------------------------------------------------------
     def forward(self, left: Tensor, right: Tensor | None, coords: Tensor) -> MixtureParams:
@@ -182,6 +194,10 @@ class SMDNet(nn.Module):
     ) -> dict[str, Tensor | np.ndarray]:
         """Dense maps at any output resolution (Eq. 6 estimate, Eq. 7 entropy), eval mode.
 
+        The backbone runs once, as :meth:`inference_backbone` (batch norm folded into the
+        convolutions, channels-last 3D convolutions: the eval-mode function up to float
+        rounding); the head is then queried chunk by chunk on the output grid.
+
         Args:
             left: (B, C, h, w) reference images in [0, 1]; right: same shape, or None (monocular).
             out_size: (H_out, W_out) output px; or
@@ -227,9 +243,10 @@ class SMDNet(nn.Module):
         was_training = self.training
         self.eval()
         try:
+            backbone = self.inference_backbone()  # outside inference mode: a reusable copy
             with torch.inference_mode():
                 with backbone_autocast(left.device, precision):
-                    feats, padded = self._features(left, right)
+                    feats, padded = self._features(left, right, backbone)
                 if precision != "float32":
                     # once here, not per chunk (sample_features samples in float32 anyway)
                     feats = [f.float() for f in feats]

@@ -89,9 +89,11 @@ def test_predict_output_sizes(scale, size):
 def test_padding_non_multiple_input_and_single_backbone_call():
     model = make_model()
     left, right = pair(1, 21, 30)  # stride 4: padded to 24 x 32 internally
-    model.backbone.calls = 0
+    fast = model.inference_backbone()  # what predict runs (cached; smdnets.fusion)
+    fast.calls = 0
     pred = model.predict(left, right, out_size=(33, 47), chunk=100, keys=["disparity"])
-    assert model.backbone.calls == 1  # the backbone runs once for all chunks
+    assert fast.calls == 1  # the backbone runs once for all chunks
+    assert model.inference_backbone() is fast
     assert set(pred) == {"disparity"} and pred["disparity"].shape == (1, 33, 47)
     orig = model.predict_original(left, right)
     assert orig.shape == (1, 21, 30)

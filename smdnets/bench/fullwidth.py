@@ -238,10 +238,12 @@ def child_full_train(
         dict: ``times`` (s), ``peak_anon`` and ``ru_maxrss`` (bytes), ``loss`` (last step).
     """
     from smdnets.engine.runtime import autocast_context, fp32_head
+    from smdnets.fusion import channels_last_3d
     from smdnets.mixture import bimodal_log_prob
     from smdnets.sampling import dda_points
 
     model = _full_model(max_disp, hidden, width=width).train()
+    channels_last_3d(model)  # as smdnets train does on CPU
     autocast, amp_dtype = autocast_context(torch.device("cpu"), False, cpu_bf16=cpu_amp)
     if amp_dtype is not None:
         fp32_head(model, "cpu")
@@ -305,7 +307,8 @@ def bench_full_train(ctx):
         f"one training step of full-width PSMNet (max_disp {_MAX_DISP}) + SMDHead{hidden} "
         f"bimodal, random weights, batch 1, input {row['input']}, GT {row['gt_size']} "
         f"(piecewise-planar disparity with discontinuities), N = {n_points:,} DDA points "
-        f"(rho 10); Adam update included; {ctx.threads} thread(s); fresh process, "
+        f"(rho 10); Adam update included; 3D convolution weights in channels_last_3d (as "
+        f"smdnets train does on CPU); {ctx.threads} thread(s); fresh process, "
         f"median of {repeats} step(s) after one warm-up step.",
         f"official code: {OFFICIAL_TRAIN_S} s for the same step (1 thread, 2-core CPU of this "
         "kind); target <= 20 s.",
