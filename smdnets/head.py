@@ -161,7 +161,7 @@ class SMDHead(nn.Module):
                 hidden layers in bfloat16 (oneDNN AMX / AVX512-BF16 matmuls on CPUs that have
                 them), the last layer and the sigmoid in float32 so that ``mu`` is not quantized
                 (bfloat16 has an 8-bit mantissa: ~1 px steps at 256 px). Changes the outputs by
-                bfloat16 rounding (see ``smdnets bench --only full_predict``).
+                bfloat16 rounding (see ``smdnets bench --only precision``).
 
         Returns:
             (..., out_dim) values in (0, 1), channels in the official order (module docstring).
@@ -191,8 +191,10 @@ class SMDHead(nn.Module):
                 z = torch.addmm(b, hid, w.t())
             else:
                 prev = w.shape[1] - self.in_dim
+                # bfloat16: the last layer takes the bf16 hidden state back to float32
+                h = y.float() if low and not cast else y
                 z = torch.addmm(b, hid if cast else x, w[:, prev:].t())
-                z = z.addmm_(y if cast or not low else y.float(), w[:, :prev].t())
+                z = z.addmm_(h, w[:, :prev].t())
             y = z if i == last else self._act(z, inplace)
         return torch.sigmoid(y).reshape(*lead, self.out_dim)
 
@@ -232,8 +234,10 @@ class SMDHead(nn.Module):
         While layer i runs, a point holds its input feature (in_dim), the previous hidden
         activation, the concatenated layer input (in_features of layer i) and the layer's
         output before and after the activation (2 x out_features); the largest such sum over the
-        layers, times the dtype's size. :func:`smdnets.query.chunk_points` turns a byte budget
-        into points per chunk with it.
+        layers, times the dtype's size. An upper bound since :meth:`raw` no longer materialises
+        the concatenation (and activates in place under inference): kept as it is so that the
+        default chunk (and the measured figures of ``smdnets bench``) did not move.
+        :func:`smdnets.query.chunk_points` turns a byte budget into points per chunk with it.
 
         Args:
             dtype: the activations' dtype (float32 by default).

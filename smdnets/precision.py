@@ -6,8 +6,9 @@ kernels on CPUs that have them, tensor cores on CUDA) and the SMD head's hidden 
 bfloat16 (:meth:`smdnets.head.SMDHead.raw`); the head's last layer, the sigmoid, the mixture
 parameters, the entropy and the bilinear feature lookup stay in float32, so that neither the
 disparity (8-bit mantissa: ~1 px steps at 256 px) nor the query coordinates are quantized.
-The outputs differ from float32 by bfloat16 rounding; ``smdnets bench --only full_predict``
-measures both the speed and the largest disparity difference.
+The outputs differ from float32 by bfloat16 rounding: ``smdnets bench --only precision``
+measures what that changes on a trained model (the metrics, the disparity per pixel) and
+``--only full_predict`` / ``--only full_train`` what it saves.
 
 On a CPU without native bfloat16 (no AVX512-BF16 / AMX) the bfloat16 kernels are emulated and
 usually slower than float32: :func:`native_bf16` says which case applies.

@@ -186,7 +186,8 @@ class OptimConfig(_Section):
     name (its run in the same profile) or a checkpoint path whose model weights initialise this
     run (KITTI fine-tuning). ``amp``: mixed precision on CUDA (bf16 where supported).
     ``cpu_amp``: bfloat16 autocast of the backbone on CPU (oneDNN AMX / AVX512-BF16 kernels,
-    about 3x faster per step on such CPUs; the head, sampling and loss stay float32); off by
+    about 2x faster per full-width PSMNet step on such CPUs, ``smdnets bench --only
+    full_train``; the head, sampling and loss stay float32); off by
     default because it changes the trained weights (bfloat16 rounding), unlike ``amp`` on CUDA
     it is not the paper's recipe (:func:`smdnets.precision.native_bf16` says whether a CPU has
     native bfloat16).
