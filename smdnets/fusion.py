@@ -72,7 +72,8 @@ def fold_batchnorm(module: nn.Module) -> int:
 
 def inference_copy(module: nn.Module) -> nn.Module:
     """A deep copy of ``module`` for inference: eval mode, no gradients, batch norm folded
-    (:func:`fold_batchnorm`), 3D convolution weights in ``torch.channels_last_3d``.
+    (:func:`fold_batchnorm`) and, on CPU, 3D convolution weights in ``torch.channels_last_3d``
+    (measured on oneDNN only; CUDA copies keep the default layout).
 
     Args:
         module: any module (left unchanged, in whatever mode it was).
@@ -84,7 +85,8 @@ def inference_copy(module: nn.Module) -> nn.Module:
     with torch.no_grad():
         fast = copy.deepcopy(module).eval()
         fold_batchnorm(fast)
-        channels_last_3d(fast)
+        if all(p.device.type == "cpu" for p in fast.parameters()):
+            channels_last_3d(fast)
     fast.requires_grad_(False)
     return fast
 

@@ -136,3 +136,16 @@ def test_channels_last_3d_keeps_values_and_training_uses_it():
     model, *_ = _setup_model_and_optim(get_preset("psm-bimodal-dda10", "tiny"), torch.device("cpu"))
     weights = [m.weight for m in model.modules() if isinstance(m, nn.Conv3d)]
     assert weights and all(w.is_contiguous(memory_format=torch.channels_last_3d) for w in weights)
+
+
+def test_inference_copy_layout_on_cpu():
+    bb = create_backbone("psm", width="tiny", max_disp=32)
+    fast = inference_copy(bb)
+    w = [m.weight for m in fast.modules() if isinstance(m, nn.Conv3d | nn.ConvTranspose3d)]
+    assert w and all(t.is_contiguous(memory_format=torch.channels_last_3d) for t in w)
+    # the original keeps its layout
+    assert all(
+        m.weight.is_contiguous()
+        for m in bb.modules()
+        if isinstance(m, nn.Conv3d | nn.ConvTranspose3d)
+    )
