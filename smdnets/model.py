@@ -86,8 +86,7 @@ class SMDNet(nn.Module):
         """The backbone as :meth:`predict` runs it: a cached copy with batch norm folded into
         the convolutions and channels-last 3D convolutions (:func:`smdnets.fusion.inference_copy`;
         the same function up to float rounding), rebuilt whenever the weights change."""
-        cache = self.__dict__.setdefault("_inference", InferenceCache())
-        return cache.get(self.backbone)
+        return self._inference.get(self.backbone)
 
     # -- training path ------------------------------------------------------------------------
     def forward(self, left: Tensor, right: Tensor | None, coords: Tensor) -> MixtureParams:
@@ -159,6 +158,8 @@ class SMDNet(nn.Module):
         chunk: int | None = None,
         chunk_bytes: int | None = None,
         dtype: torch.dtype = torch.float32,
+        *,
+        precision: str = "float32",
     ) -> int:
         """Query points per head call that :meth:`predict` uses.
 
@@ -166,11 +167,14 @@ class SMDNet(nn.Module):
             chunk: explicit points per call (returned as is, validated); or
             chunk_bytes: activation budget per call in bytes (default
                 :data:`smdnets.query.DEFAULT_CHUNK_BYTES`).
-            dtype: the activations' dtype (the input's).
+            dtype: the input's dtype (the activations' in float32 precision).
+            precision: :meth:`predict`'s ``precision``; ``"bfloat16"`` activations take 2 bytes.
 
         Returns:
             points per call (int >= 1).
         """
+        if check_precision(precision) == "bfloat16":
+            dtype = torch.bfloat16
         bpp = None
         if chunk is None and hasattr(self.head, "bytes_per_point"):
             bpp = int(self.head.bytes_per_point(dtype))
@@ -238,8 +242,7 @@ class SMDNet(nn.Module):
         ent_kw = dict(entropy_kw or {})
         precision = check_precision(precision)
         head_kw = {} if precision == "float32" else {"precision": precision}
-        act_dtype = torch.bfloat16 if precision == "bfloat16" else left.dtype
-        chunk = self.chunk_size(chunk, chunk_bytes, act_dtype)
+        chunk = self.chunk_size(chunk, chunk_bytes, left.dtype, precision=precision)
         was_training = self.training
         self.eval()
         try:

@@ -200,6 +200,8 @@ def test_predict_chunk_bytes_matches_chunk():
     bpp = model.head.bytes_per_point()
     assert model.chunk_size() == max(1, (64 * 2**20 // bpp) // 256 * 256)
     assert model.chunk_size(chunk_bytes=bpp * 100) == 100
+    # bfloat16 activations take half the bytes: twice the points for the same budget
+    assert model.chunk_size(chunk_bytes=bpp * 100, precision="bf16") == 200
     assert model.chunk_size(chunk=7) == 7
     a = model.predict(left, right, scale=2, chunk_bytes=bpp * 100, keys=["disparity"])
     b = model.predict(left, right, scale=2, chunk=100, keys=["disparity"])

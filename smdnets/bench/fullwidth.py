@@ -102,9 +102,8 @@ def child_full_predict(
         for k in ("disparity", "entropy")
     }
     kw = {"chunk": chunk} if chunk is not None else {"chunk_bytes": chunk_bytes}
-    act_dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
-    points = model.chunk_size(**kw, dtype=act_dtype)
     kw["precision"] = precision
+    points = model.chunk_size(**kw)
     model.predict(left, right, out_size=(8, 8), keys=["disparity"], **kw)  # warm-up
     base = rss_anon_bytes()
     times = []

@@ -280,7 +280,15 @@ def evaluate_real_row(
 
 
 def _store(plan: RealPlan, runs_dir):
+    """The store of the plan's runs (its own, e.g. the KITTI store, else ``runs_dir``)."""
     return plan.store if plan.store is not None else runs_dir
+
+
+def _parent_store(runs_dir) -> Path:
+    """Where the synthetic parent of a fine-tuning row (``optim.init_from``) lives: the main
+    store, resolved here because ``experiments.run(init_runs_dir=None)`` would look in the
+    fine-tuning's own store and train the parent a second time there."""
+    return experiments.runs_root(runs_dir)
 
 
 def reproduce_real(
@@ -291,16 +299,17 @@ def reproduce_real(
     Columns as :func:`smdnets.paper.tables.reproduce`, plus ``n_images`` (evaluated pairs).
     """
     records = []
+    store, parents = _store(plan, runs_dir), _parent_store(runs_dir)
     for row in plan.rows:
         per_seed = [
             evaluate_real_row(
                 row,
                 profile=profile,
                 seed=s,
-                runs_dir=_store(plan, runs_dir),
+                runs_dir=store,
                 overrides=plan.overrides,
                 progress=progress,
-                init_runs_dir=experiments.runs_root(runs_dir),
+                init_runs_dir=parents,
             )
             for s in seeds
         ]
@@ -310,15 +319,16 @@ def reproduce_real(
 
 def plan_runs(plan: RealPlan, *, profile: str, seed: int = 0, runs_dir=None) -> dict:
     """{variant: Run} of a plan (trained if needed), e.g. for the submission writer."""
+    store, parents = _store(plan, runs_dir), _parent_store(runs_dir)
     return {
         row.variant: experiments.run(
             row.preset,
             profile,
             overrides={"optim.seed": seed, **plan.overrides},
-            runs_dir=_store(plan, runs_dir),
+            runs_dir=store,
             evaluate=False,
             progress=False,
-            init_runs_dir=experiments.runs_root(runs_dir),
+            init_runs_dir=parents,
         )
         for row in plan.rows
     }

@@ -93,22 +93,23 @@ def prefetch_jobs(tables_=None, *, profile: str, seeds=None, runs_dir=None, log=
                     owner[h] = key
                     jobs.append(PrefetchJob(key, _prefetch_one, args, train_cost(config)))
     if real:
-        from smdnets.paper.realtables import _store, table5_plan
+        from smdnets.paper.realtables import _parent_store, _store, table5_plan
 
         try:
             plan = table5_plan(profile=profile, runs_dir=runs_dir)
         except (OSError, ValueError) as err:  # no KITTI 2015 copy found
             log(f"[prefetch] table5 fine-tunings skipped: {err}")
             plan = None
-        for row in plan.rows if plan else ():
+        real_rows = plan.rows if plan else ()
+        if real_rows:
+            store, parents = _store(plan, runs_dir), _parent_store(runs_dir)
+        for row in real_rows:
             for seed in seeds:
                 config = experiments.resolve(
                     row.preset, profile, {"optim.seed": seed, **plan.overrides}
                 )
                 parent = experiments.resolve(config.optim.init_from, profile, {"optim.seed": seed})
-                # the parent lives in the main store: None would mean the KITTI store itself
-                main = experiments.runs_root(runs_dir)
-                args = (row, profile, seed, _store(plan, runs_dir), plan.overrides, main, 1)
+                args = (row, profile, seed, store, plan.overrides, parents, 1)
                 jobs.append(PrefetchJob(("table5", row, seed), _prefetch_real, args,
                                         train_cost(config),
                                         owner.get(config_hash(parent, scope="train"))))  # fmt: skip
