@@ -278,8 +278,7 @@ def profile_data(ctx, profile: str, train: int = 8, test: int = 2) -> Path:
     from smdnets.data.synthetic import generate_benchmark
 
     # the counts are part of the benchmark's config: one folder per (profile, counts)
-    suffix = "" if (train, test) == (8, 2) else f"-{train}-{test}"
-    root = _scratch(ctx, f"synthetic-{profile}{suffix}")
+    root = _scratch(ctx, f"synthetic-{profile}-{train}-{test}")
     counts = {"train": train, "val": 0, "test": test, "ood": 0}
     return generate_benchmark(root, profile=profile, counts=counts, workers=1, progress=False)
 
