@@ -24,13 +24,16 @@ $(STAMP): pyproject.toml $(CONSTRAINTS)
 # DATA_ROOT (paper profile): the folder holding unrealstereo4k-paper/, kitti2015-paper/, ...
 # SEEDS=0,1,2,3,4,5: train every table row with these seeds (default: the profile's, 3 in cpu).
 SEEDS ?=
+# WORKERS=N: parallel one-thread trainings (default: the usable cores, os.sched_getaffinity).
+WORKERS ?=
+BOOK_ARGS := --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS),)
 BOOK_ENV := SMDNETS_PROFILE=$(PROFILE) SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(if $(DATA_ROOT),$(DATA_ROOT),$(CURDIR)/data) $(if $(SEEDS),SMDNETS_SEEDS=$(SEEDS),)
 
 notebooks: $(STAMP)
-	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build --profile $(PROFILE) --execute-only
+	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build $(BOOK_ARGS) --execute-only
 
 book: $(STAMP)
-	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build --profile $(PROFILE)
+	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build $(BOOK_ARGS)
 
 # nbval runs every notebook in the tiny profile; the stores are pinned to absolute paths because
 # notebooks execute in notebooks/. One thread per process: the suite runs on 2 shared cores.

@@ -40,16 +40,19 @@ PROFILES: dict[str, dict[str, Any]] = {
         "optim.batch_size": 2, "optim.steps": 20, "optim.log_every": 1, "optim.ckpt_every": 10,
         "eval.max_images": 4, "eval.chunk": 16384,
     },
-    # The book build (sized by a CPU feasibility probe): measured fwd+bwd+Adam of the tiny widths on
-    # one core ~0.3 s/step (PSM), ~0.13 (HSM), ~0.11 (U-Net): 1000 steps keep ~20 runs near an hour
-    # on 2 cores (in that probe the head effect showed after ~500 steps). lr 1e-3, not the paper's
-    # 1e-4: with 1e-4, 1000 steps left the tiny PSMNet undertrained and every head equal
-    # (psm-bimodal-dda10 SEE3 1.74 vs the L1 head 1.79, seed 0); with 1e-3 1.28 vs 1.81.
+    # The book build on CPU. lr 1e-3, not the paper's 1e-4: with 1e-4, 1000 steps left the tiny
+    # PSMNet undertrained and every head equal (psm-bimodal-dda10 SEE3 1.74 vs the L1 head 1.79,
+    # seed 0); with 1e-3 1.28 vs 1.81. Recipe 2 (was 1000 steps, lr x0.1 at 0.75 and 0.875),
+    # changed for convergence before any of its results, from the training logs of recipe 1 only
+    # (issue 21): the regression rows sat on a loss plateau until step ~600 (one seed all run
+    # long) and the SMD rows' loss still fell at the last step. 1500 steps give the plateau
+    # 900 steps at the full lr (was 750); the drops at 0.6 and 0.8 leave the last 20 % at the
+    # final lr, so smdnets.paper.convergence tests whether a run is done, not the lr drop.
     "cpu": {
         "model.width": "tiny", "model.max_disp": 64, "model.head_hidden": (256, 128, 64),
         "data.dataset": "synthetic", "data.crop": (64, 128), "sampling.n_points": 2048,
-        "optim.lr": 1e-3, "optim.batch_size": 4, "optim.steps": 1000, "optim.log_every": 10,
-        "optim.ckpt_every": 250,
+        "optim.lr": 1e-3, "optim.batch_size": 4, "optim.steps": 1500,
+        "optim.milestones": (0.6, 0.8), "optim.log_every": 10, "optim.ckpt_every": 250,
     },
     # The published recipe on a GPU: 2048x1536 GT crops = 512x384 input (x4), N = 50,000.
     "paper": {

@@ -16,6 +16,7 @@ import shutil
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -106,6 +107,55 @@ def build_html(*, root: Path | None = None, builder: str = "html") -> Path:
     return root / "_build" / "html"
 
 
+def default_workers() -> int:
+    """One one-thread training per usable core (``os.sched_getaffinity``), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class BuildRecord:
+    """Wall times of one book build, per phase, saved as ``book_build-<profile>.json`` in the run
+    store (the reference results' provenance reads it)."""
+
+    def __init__(self, *, profile: str, workers: int):
+        self.profile, self.workers = profile, workers
+        self.started = time.time()
+        self.phases: dict[str, float] = {}
+        self.jobs: list[dict] = []
+        self.notebooks: dict[str, float] = {}
+
+    @contextmanager
+    def phase(self, name: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.phases[name] = round(time.perf_counter() - start, 1)
+
+    def wall_s(self) -> float:
+        return time.time() - self.started
+
+    def save(self, runs_dir: Path) -> Path:
+        from smdnets.engine.experiments import environment
+        from smdnets.files import atomic_write_json
+
+        record = {
+            "profile": self.profile, "workers": self.workers,
+            "seeds_env": os.environ.get("SMDNETS_SEEDS") or None,
+            "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.started)),
+            "end": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "wall_s": round(self.wall_s(), 1), "phases_s": self.phases,
+            "notebooks_s": {k: round(v, 1) for k, v in self.notebooks.items()},
+            "jobs": self.jobs, "environment": environment(),
+            "cpu_count": os.cpu_count(),
+        }  # fmt: skip
+        path = runs_dir / f"book_build-{self.profile}.json"
+        atomic_write_json(path, record)
+        return path
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -117,7 +167,12 @@ def main(argv: list[str] | None = None) -> int:
         "--only", nargs="+", action="extend", help="execute only these notebooks (repeatable)"
     )
     parser.add_argument("--workdir", type=Path, help="build a copy of the book in this folder")
-    parser.add_argument("--workers", type=int, default=2, help="parallel trainings (prefetch)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="parallel one-thread trainings (prefetch); default: the usable cores",
+    )
     parser.add_argument("--no-prefetch", action="store_true", help="train inside the notebooks")
     args = parser.parse_args(argv)
     from smdnets.engine.config import resolve_profile
@@ -131,17 +186,23 @@ def main(argv: list[str] | None = None) -> int:
     # a non-interactive MPLBACKEND would override the kernels' inline backend: no figures
     os.environ.pop("MPLBACKEND", None)
     root = copy_sources(args.workdir.resolve()) if args.workdir else repo
-    start = time.perf_counter()
+    workers = args.workers or default_workers()
+    record = BuildRecord(profile=args.profile, workers=workers)
     if not args.html_only:
         if not args.no_prefetch and not args.only:
             from smdnets.paper.schedule import prefetch
 
-            prefetch(profile=args.profile, workers=args.workers)
+            with record.phase("trainings and evaluations"):
+                jobs = prefetch(profile=args.profile, workers=workers)
+            record.jobs = [{"preset": p, "seed": s, "s": round(t, 1)} for _, (p, s, t) in jobs]
         names = args.only or toc_notebooks(root / "book" / "_toc.yml")
-        execute_notebooks(names, profile=args.profile, root=root)
+        with record.phase("notebooks"):
+            record.notebooks = execute_notebooks(names, profile=args.profile, root=root)
     if not args.execute_only:
-        build_html(root=root)
-    print(f"[book] done in {time.perf_counter() - start:.0f} s (profile={args.profile})")
+        with record.phase("html"):
+            build_html(root=root)
+    path = record.save(Path(os.environ["SMDNETS_RUNS"]))
+    print(f"[book] done in {record.wall_s():.0f} s (profile={args.profile}); times in {path}")
     return 0
 
 
