@@ -325,17 +325,17 @@ def run(
         split, resolution: which evaluation (default: the config's test split, GT grid).
         progress: progress bars.
         init_runs_dir: the store in which a preset named by ``optim.init_from`` is found (and
-            trained first if missing, with this run's seed); default ``runs_dir``. The config
-            keeps the preset's name, so a run's key does not depend on where the stores live.
+            trained first if missing, with this run's seed); default: the main store
+            (``$SMDNETS_RUNS`` or ``./runs``), not ``runs_dir``, so a fine-tuning in a store of
+            its own finds its parent where the tables trained it. The config keeps the preset's
+            name, so a run's key does not depend on where the stores live.
     """
     from smdnets.engine.train import fit
 
     config = resolve(preset_or_config, profile, overrides)
     run_dir = run_dir_for(config, runs_dir)
     rank = int(os.environ.get("RANK", "0"))
-    init = init_checkpoint(
-        config, runs_dir=runs_dir if init_runs_dir is None else init_runs_dir, progress=progress
-    )
+    init = init_checkpoint(config, runs_dir=init_runs_dir, progress=progress)
     # The ranks of one torchrun job are one training: only rank 0 takes the run's lock.
     with locked(run_dir) if rank == 0 else nullcontext():
         if rank == 0 and not (run_dir / "env.json").is_file():
