@@ -112,3 +112,127 @@ def style_memory_time_axes(ax_memory, ax_time, *, memory_title: str, time_title:
     for ax in (ax_memory, ax_time):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
+
+
+def seed_dots(ax, labels, per_seed, *, lo=None, hi=None, paper=None, xlabel="", paper_label=""):
+    """One line per row: its seeds as dots, their mean with an interval bar (``lo``, ``hi``;
+    NaN: no bar) and, when given, the paper's value as a diamond on a second (top) axis.
+
+    Args:
+        ax: the matplotlib Axes.
+        labels: row labels (top to bottom).
+        per_seed: per row, a 1D array of the seeds' values.
+        lo, hi: per row, the interval around the mean (None or NaN: none).
+        paper: per row, the paper's value (None or NaN: none).
+        xlabel, paper_label: the bottom and top axis labels.
+    """
+    labels = list(labels)
+    y = np.arange(len(labels))[::-1].astype(float)
+    for yi, values in zip(y, per_seed):
+        values = np.asarray(values, dtype=float)
+        ax.plot(values, np.full(len(values), yi), "o", ms=4, color="C0", alpha=0.6)
+        if len(values):
+            ax.plot([values.mean()], [yi], "|", ms=12, mew=2, color="C0")
+    if lo is not None and hi is not None:
+        for yi, a, b in zip(y, lo, hi):
+            if np.isfinite(a) and np.isfinite(b):
+                ax.hlines(yi, a, b, color="C0", lw=2)
+    ax.set_yticks(y, labels, fontsize=8)
+    ax.set_xlabel(xlabel, fontsize=8, color="C0")
+    ax.grid(axis="x", alpha=0.3)
+    if paper is not None and np.isfinite(np.asarray(paper, dtype=float)).any():
+        top = ax.twiny()
+        top.plot(np.asarray(paper, dtype=float), y, "D", mfc="none", color="C3", ms=6)
+        top.set_xlabel(paper_label, fontsize=8, color="C3")
+        top.tick_params(axis="x", colors="C3", labelsize=7)
+    ax.tick_params(axis="x", labelsize=7)
+    return ax
+
+
+def fill_sparse(arr, size: int = 5) -> np.ndarray:
+    """A sparse map (NaN where there is no value, e.g. KITTI's LiDAR GT) with each empty pixel
+    given the largest value within ``size`` px, for display only (valid pixels keep theirs)."""
+    import cv2
+
+    a = to_numpy(arr, np.float32) if not isinstance(arr, np.ndarray) else arr.astype(np.float32)
+    if size <= 1:
+        return a
+    empty = ~np.isfinite(a)
+    low = np.float32(-1e30)  # cv2.dilate does not keep -inf
+    filled = cv2.dilate(np.where(empty, low, a), np.ones((size, size), np.uint8))
+    return np.where(empty, np.where(filled > low, filled, np.nan), a)
+
+
+def compare_scene(image, gt, disparity: dict, error: dict, *, center, patch: int, vmax_error=None,
+                  sparse: int = 0, title: str = "", size: float = 2.6):  # fmt: skip
+    """A real scene, two methods: left image, GT and each prediction on one colour scale; their
+    |error| maps on one scale; and the zoomed crop (``patch`` px around ``center`` = (x, y)) of
+    each. Three rows of four panels:
+
+    1. left image, GT, prediction of each method (``magma``, the GT's range);
+    2. |error| of each method, full and zoomed (``hot``, ``[0, vmax_error]``, default the 99th
+       percentile of both);
+    3. zoom of the image, the GT and each prediction.
+
+    ``sparse`` > 1: the GT and the error maps are sparse (KITTI) and drawn dilated by that many
+    px (:func:`fill_sparse`) so that the points show; the numbers are not changed.
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    methods = list(disparity)
+    if len(methods) != 2:
+        raise ValueError(f"compare_scene shows two methods, got {methods}")
+    gt = to_numpy(gt, np.float64)
+    finite = gt[np.isfinite(gt)]
+    lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    errs = {m: to_numpy(error[m], np.float64) for m in methods}
+    pooled = np.concatenate([e[np.isfinite(e)] for e in errs.values()])
+    emax = (
+        float(vmax_error)
+        if vmax_error
+        else float(np.percentile(pooled, 99))
+        if pooled.size
+        else 1.0
+    )
+    show_gt = fill_sparse(gt, sparse) if sparse > 1 else gt
+    show_err = {m: fill_sparse(e, sparse) if sparse > 1 else e for m, e in errs.items()}
+    H, W = gt.shape
+    aspect = H / W
+    fig, axes = plt.subplots(3, 4, figsize=(4 * size, 3 * size * aspect + 1.0), squeeze=False,
+                             layout="constrained")  # fmt: skip
+    x0 = int(np.clip(center[0] - patch // 2, 0, max(W - patch, 0)))
+    y0 = int(np.clip(center[1] - patch // 2, 0, max(H - patch, 0)))
+    img = np.clip(to_numpy(image, np.float64), 0, 1)
+    d_kw = {"cmap": "magma", "vmin": lo, "vmax": hi, "interpolation": "nearest"}
+    e_kw = {"cmap": "hot", "vmin": 0.0, "vmax": emax, "interpolation": "nearest"}
+
+    def show(ax, arr, text, box=False, **kw):
+        im = ax.imshow(np.ma.masked_invalid(arr) if arr.ndim == 2 else arr, **kw)
+        ax.set_title(text, fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if box:
+            ax.add_patch(Rectangle((x0 - 0.5, y0 - 0.5), patch, patch, fill=False, ec="c", lw=1))
+        return im
+
+    a, b = methods
+    show(axes[0, 0], img, "left image", box=True)
+    d_im = show(axes[0, 1], show_gt, "ground truth", box=True, **d_kw)
+    show(axes[0, 2], to_numpy(disparity[a], np.float64), f"{a}", box=True, **d_kw)
+    show(axes[0, 3], to_numpy(disparity[b], np.float64), f"{b}", box=True, **d_kw)
+    show(axes[1, 0], show_err[a], f"{a}: |error|", box=True, **e_kw)
+    e_im = show(axes[1, 1], show_err[b], f"{b}: |error|", box=True, **e_kw)
+    show(axes[1, 2], zoom(show_err[a], center, patch), f"{a}: |error|, zoom", **e_kw)
+    show(axes[1, 3], zoom(show_err[b], center, patch), f"{b}: |error|, zoom", **e_kw)
+    show(axes[2, 0], zoom(img, center, patch), "image, zoom")
+    show(axes[2, 1], zoom(show_gt, center, patch), "GT, zoom", **d_kw)
+    show(axes[2, 2], zoom(to_numpy(disparity[a], np.float64), center, patch), f"{a}, zoom", **d_kw)
+    show(axes[2, 3], zoom(to_numpy(disparity[b], np.float64), center, patch), f"{b}, zoom", **d_kw)
+    fig.colorbar(d_im, ax=axes[[0, 2], 3].tolist(), shrink=0.6, label="disparity (px)")
+    fig.colorbar(e_im, ax=axes[1, 3], shrink=0.9, label="|error| (px)")
+    note = f"disparity {lo:.1f}-{hi:.1f} px, error clipped at {emax:.2f} px"
+    if sparse > 1:
+        note += f"; sparse GT and errors drawn dilated by {sparse} px"
+    fig.suptitle(f"{title}: {note}" if title else note, fontsize=9)
+    return fig

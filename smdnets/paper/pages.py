@@ -1,0 +1,180 @@
+"""What a book page shows first: the verdicts of its claims, the seeds behind its rows, and
+tables narrow enough to read at 800 px.
+
+The notebooks compute their numbers with :mod:`smdnets.paper.tables`, :mod:`smdnets.paper.report`
+and :mod:`smdnets.paper.realtables`; this module only presents them (no number is recomputed):
+
+- :func:`claims_summary`, :func:`checks_compact` and :func:`verdict_markdown`: one row per claim,
+  one row per check (no joined-evidence cell), one line of verdicts for the top of a page;
+- :func:`seed_points` and :func:`plot_seeds`: every row's metric per training seed, its mean with
+  the seed interval and the paper's value (Tables 1-4);
+- :func:`split_columns`: a wide table as several tables of at most ``max_columns`` columns.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from smdnets.paper.verdicts import LEVEL, t_quantile
+
+__all__ = [
+    "MAX_COLUMNS",
+    "checks_compact",
+    "claims_summary",
+    "plot_seeds",
+    "row_label",
+    "seed_points",
+    "split_columns",
+    "verdict_markdown",
+]
+
+#: The most columns (index included) a table on a book page has: it fits 800 px.
+MAX_COLUMNS = 10
+
+_KINDS = ("held", "not held", "inconclusive", "missing")
+
+
+def claims_summary(claims) -> pd.DataFrame:
+    """One row per claim: id, claim, verdict and how many of its checks held / were not held /
+    were inconclusive / missing (:class:`smdnets.paper.report.Claim` objects)."""
+    records = []
+    for c in claims:
+        counts = {k: sum(k == check.verdict for check in c.checks) for k in _KINDS}
+        records.append({"id": c.id, "claim": c.text, "verdict": c.verdict, **counts})
+    return pd.DataFrame(records, columns=["id", "claim", "verdict", *_KINDS])
+
+
+def _interval(check) -> str:
+    if not np.isfinite(check.effect):
+        return "-"
+    if check.lo == check.hi or not np.isfinite(check.lo):
+        return f"{100 * check.effect:+.1f}"
+    return f"{100 * check.effect:+.1f} [{100 * check.lo:+.1f}, {100 * check.hi:+.1f}]"
+
+
+def checks_compact(claims) -> pd.DataFrame:
+    """One row per check: claim id, check, verdict, effect [90 % interval] in %, seeds, pairs.
+
+    The effect is the relative difference ``mean(A) / mean(B) - 1`` of
+    :mod:`smdnets.paper.verdicts`; an "on par" check names its tolerance in the check column.
+    """
+    records = []
+    for c in claims:
+        for k in c.checks:
+            label = k.label + (f" (tol. +{100 * k.tolerance:.0f} %)" if k.kind == "par" else "")
+            records.append(
+                {
+                    "id": c.id,
+                    "check": label,
+                    "verdict": k.verdict,
+                    "effect % [90 %]": _interval(k),
+                    "seeds": k.n_seeds,
+                    "pairs": k.n_images,
+                }
+            )
+    return pd.DataFrame(records, columns=["id", "check", "verdict", "effect % [90 %]", "seeds",
+                                          "pairs"])  # fmt: skip
+
+
+def verdict_markdown(claims, *, profile: str | None = None) -> str:
+    """Markdown for the top of a page: each claim with its verdict in bold."""
+    lines = [f"- **{c.verdict}**: {c.text} (`{c.id}`)" for c in claims]
+    head = "**Verdicts of this build**"
+    if profile is not None:
+        head += f" (profile `{profile}`"
+        head += ": noise, a few training steps)" if profile == "tiny" else ")"
+    return head + "\n\n" + "\n".join(lines)
+
+
+def row_label(row) -> str:
+    """A table row as one short label: split (when not in-domain), mode, backbone, variant."""
+    parts = [row.split if row.split != "in-domain" else "", row.mode, row.backbone, row.variant]
+    return " ".join(str(p) for p in parts if p)
+
+
+def seed_points(results: pd.DataFrame, table: str, metric: str, *, level: float = LEVEL):
+    """Every row's ``metric`` per seed, mean, seed interval and the paper's value.
+
+    The per-seed value is the seed's aggregated metric (``seed_values`` of
+    :func:`smdnets.paper.tables.seed_records`, whose mean is the table's value), else the seed's
+    mean over its test pairs (``samples``, what the verdicts compare), else the row's value.
+    The interval is ``mean +- t * std / sqrt(n)`` at ``level`` over the seeds (NaN for one seed).
+
+    Returns:
+        DataFrame with columns label, seeds (array), mean, lo, hi, paper (NaN when the paper
+        has no such row), in the rows' order.
+    """
+    from smdnets.paper.report import paper_rows
+
+    sel = results[results["metric"] == metric].reset_index(drop=True)
+    paper = paper_rows(table)
+    paper = paper[paper["metric"] == metric]
+    keys = ["split", "mode", "backbone", "variant"]
+    merged = sel.merge(
+        paper[keys + ["value"]].rename(columns={"value": "paper"}), on=keys, how="left"
+    )
+    records = []
+    for r in merged.itertuples():
+        samples = getattr(r, "samples", None)
+        if isinstance(getattr(r, "seed_values", None), list | tuple | np.ndarray):
+            seeds = np.asarray(r.seed_values, dtype=float)
+        elif isinstance(samples, np.ndarray) and samples.size:
+            with np.errstate(invalid="ignore"):
+                seeds = np.nanmean(np.atleast_2d(samples), axis=1)
+        else:
+            seeds = np.array([r.value], dtype=float)
+        seeds = seeds[np.isfinite(seeds)]
+        mean = float(seeds.mean()) if seeds.size else np.nan
+        if seeds.size > 1:
+            half = t_quantile(0.5 + level / 2, seeds.size - 1) * seeds.std(ddof=1)
+            half /= np.sqrt(seeds.size)
+            lo, hi = mean - half, mean + half
+        else:
+            lo = hi = np.nan
+        records.append({"label": row_label(r), "seeds": seeds, "mean": mean, "lo": lo, "hi": hi,
+                        "paper": r.paper})  # fmt: skip
+    return pd.DataFrame(records, columns=["label", "seeds", "mean", "lo", "hi", "paper"])
+
+
+def plot_seeds(results: pd.DataFrame, table: str, metrics=("SEE3_avg", "EPE_avg"), *, title=""):
+    """Tables 1-4: one panel per metric, one line per row: the seeds (dots), their mean with
+    the 90 % seed interval (bar) and the paper's value (diamond, on its own top axis: the
+    paper's numbers are on UnrealStereo4K at full size, so only the ordering compares)."""
+    from smdnets.plotting import seed_dots
+
+    frames = [seed_points(results, table, m) for m in metrics]
+    n = len(frames[0]) if frames else 0
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(
+        1, len(metrics), figsize=(4.6 * len(metrics), 0.9 + 0.32 * max(n, 2)), squeeze=False,
+        sharey=True, layout="constrained",
+    )  # fmt: skip
+    for ax, metric, frame in zip(axes[0], metrics, frames):
+        seed_dots(ax, frame["label"], list(frame["seeds"]), lo=frame["lo"], hi=frame["hi"],
+                  paper=frame["paper"], xlabel=f"{metric} (reproduced, px)",
+                  paper_label=f"{metric} (paper)")  # fmt: skip
+    n_seeds = max((len(s) for f in frames for s in f["seeds"]), default=0)
+    note = (
+        f"{n_seeds} seeds, bar = {100 * LEVEL:.0f} % seed interval"
+        if n_seeds > 1
+        else "one seed: no seed interval"
+    )
+    fig.suptitle(f"{title} ({note})" if title else note, fontsize=9)
+    return fig
+
+
+def split_columns(frame: pd.DataFrame, max_columns: int = MAX_COLUMNS) -> list[pd.DataFrame]:
+    """``frame`` as consecutive tables of at most ``max_columns`` columns, index included.
+
+    A column MultiIndex (metric, reproduced / paper / diff) is split at its first level only,
+    so that a metric's columns stay together.
+    """
+    per = max(1, max_columns - 1)
+    if isinstance(frame.columns, pd.MultiIndex):
+        groups = list(dict.fromkeys(frame.columns.get_level_values(0)))
+        width = max(1, len(frame.columns) // max(1, len(groups)))
+        step = max(1, per // width)
+        return [frame[groups[i : i + step]] for i in range(0, len(groups), step)]
+    return [frame.iloc[:, i : i + per] for i in range(0, max(1, frame.shape[1]), per)]

@@ -1,0 +1,186 @@
+"""What the book pages show: verdict summaries, seed figures, narrow tables, real scenes."""
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import pytest  # noqa: E402
+
+from smdnets import plotting  # noqa: E402
+from smdnets.paper import pages  # noqa: E402
+from smdnets.paper.report import Claim, claims_table1  # noqa: E402
+from smdnets.paper.verdicts import compare  # noqa: E402
+
+
+def _claims():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(1.0, 0.05, (3, 8)), rng.normal(1.5, 0.05, (3, 8))
+    return [
+        Claim("t.one", "A is lower than B.", (compare(a, b, "SEE3 A vs B"),)),
+        Claim(
+            "t.two",
+            "A is on par with B.",
+            (compare(a, b, "EPE A vs B", kind="par", tolerance=0.15), compare(b, a, "x")),
+        ),
+    ]
+
+
+def test_claims_summary_counts_every_check():
+    summary = pages.claims_summary(_claims())
+    assert list(summary["verdict"]) == ["held", "not held"]
+    assert summary.loc[1, ["held", "not held", "inconclusive", "missing"]].tolist() == [1, 1, 0, 0]
+
+
+def test_checks_compact_has_one_short_row_per_check():
+    table = pages.checks_compact(_claims())
+    assert len(table) == 3 and table.shape[1] + 1 <= pages.MAX_COLUMNS
+    assert table.map(lambda v: len(str(v))).to_numpy().max() <= 200
+    assert "tol. +15 %" in table.loc[1, "check"]
+    assert (
+        table.loc[0, "effect % [90 %]"].startswith("-") and "[" in table.loc[0, "effect % [90 %]"]
+    )
+
+
+def test_verdict_markdown_lists_each_claim():
+    text = pages.verdict_markdown(_claims(), profile="tiny")
+    assert "**held**: A is lower than B." in text and "**not held**" in text and "noise" in text
+
+
+def _results(seed_values=True):
+    """A Table 1 frame as tables.reproduce returns it, three seeds per row."""
+    from smdnets.paper.tables import rows
+
+    records = []
+    for i, row in enumerate(rows("table1")):
+        for metric in ("SEE3_avg", "EPE_avg"):
+            per_seed = np.array([1.0, 1.2, 1.1]) + i
+            record = {"split": row.split, "mode": row.mode, "backbone": row.backbone,
+                      "variant": row.variant, "metric": metric, "value": per_seed.mean(),
+                      "std": per_seed.std(ddof=1), "n": 3,
+                      "samples": np.repeat(per_seed[:, None], 4, axis=1)}  # fmt: skip
+            if seed_values:
+                record["seed_values"] = per_seed.tolist()
+            records.append(record)
+    return pd.DataFrame(records)
+
+
+@pytest.mark.parametrize("seed_values", [True, False])
+def test_seed_points_mean_interval_and_paper_value(seed_values):
+    points = pages.seed_points(_results(seed_values), "table1", "SEE3_avg")
+    assert len(points) == 12
+    first = points.iloc[0]
+    np.testing.assert_allclose(first["seeds"], [1.0, 1.2, 1.1])
+    assert first["mean"] == pytest.approx(1.1)
+    assert first["lo"] < first["mean"] < first["hi"]
+    # the paper reports every Table 1 row
+    assert np.isfinite(points["paper"]).all()
+    assert first["label"] == "binocular unet dim1 disparity (L1)"
+
+
+def test_seed_points_one_seed_has_no_interval():
+    frame = _results().assign(seed_values=[[1.0]] * 24, samples=None)
+    points = pages.seed_points(frame, "table1", "EPE_avg")
+    assert points["lo"].isna().all() and (points["seeds"].map(len) == 1).all()
+
+
+def test_plot_seeds_draws_dots_bars_and_paper_markers():
+    fig = pages.plot_seeds(_results(), "table1", title="Table 1")
+    axes = fig.axes
+    assert len(axes) == 4  # two panels, each with its paper axis on top
+    dots = [line for line in axes[0].lines if line.get_marker() == "o"]
+    assert len(dots) == 12 and all(len(d.get_xdata()) == 3 for d in dots)
+    assert len(axes[0].collections) == 12  # one seed-interval bar per row
+    paper = [line for ax in axes for line in ax.lines if line.get_marker() == "D"]
+    assert len(paper) == 2 and len(paper[0].get_xdata()) == 12
+    assert "90 % seed interval" in fig._suptitle.get_text()
+    plt.close(fig)
+
+
+def test_split_columns_keeps_a_metric_together_and_fits():
+    from smdnets.paper.report import side_by_side
+
+    wide = side_by_side(_results(), "table1", compact=True)
+    parts = pages.split_columns(wide, max_columns=10)
+    assert all(p.shape[1] + 1 <= 10 for p in parts)
+    assert sum(p.shape[1] for p in parts) == wide.shape[1]
+    for p in parts:
+        metrics = p.columns.get_level_values(0)
+        assert all((metrics == m).sum() == 3 for m in set(metrics))
+    flat = pd.DataFrame(np.zeros((2, 17)))
+    assert [p.shape[1] for p in pages.split_columns(flat, max_columns=9)] == [8, 8, 1]
+
+
+def test_claims_of_a_real_table_frame_summarise():
+    from smdnets.paper.report import load_reported
+
+    paper = load_reported()
+    claims = claims_table1(paper[paper["table"] == "table1_output_representation"])
+    summary = pages.claims_summary(claims)
+    assert (summary["verdict"] == "held").all()
+
+
+def test_fill_sparse_fills_only_empty_pixels():
+    a = np.full((9, 9), np.nan)
+    a[4, 4] = 3.0
+    out = plotting.fill_sparse(a, 3)
+    assert out[4, 4] == 3.0 and out[3, 3] == 3.0 and np.isnan(out[0, 0])
+
+
+def test_compare_scene_panels_share_colour_scales():
+    rng = np.random.default_rng(0)
+    gt = np.tile(np.linspace(2, 20, 40), (24, 1))
+    preds = {"A": gt + rng.normal(0, 1, gt.shape), "B": gt + 0.1}
+    errors = {k: np.abs(v - gt) for k, v in preds.items()}
+    fig = plotting.compare_scene(np.zeros((24, 40, 3)), gt, preds, errors, center=(20, 12),
+                                 patch=10, title="scene")  # fmt: skip
+    images = [ax.images[0] for ax in fig.axes if ax.images]
+    assert len(images) == 12
+    disp = [im.get_clim() for im in images if im.get_cmap().name == "magma"]
+    err = [im.get_clim() for im in images if im.get_cmap().name == "hot"]
+    assert len(disp) == 6 and len(set(disp)) == 1 and disp[0] == (2.0, 20.0)
+    assert len(err) == 4 and len(set(err)) == 1
+    with pytest.raises(ValueError, match="two methods"):
+        plotting.compare_scene(gt, gt, {"A": gt}, {"A": gt}, center=(0, 0), patch=4)
+    plt.close(fig)
+
+
+@pytest.mark.realdata
+def test_scene_maps_on_a_shipped_middlebury_scene():
+    """Table 7's plan on the shipped samples, two untrained tiny models: the maps are on the GT
+    grid, the errors are |pred - gt| on valid pixels, the zoom lies inside the image."""
+    import torch
+
+    from smdnets.engine import experiments
+    from smdnets.engine.builders import build_model
+    from smdnets.paper import real_scenes, realtables
+
+    plan = realtables.table7_plan(profile="tiny")
+    torch.manual_seed(0)
+    runs = {}
+    for variant in real_scenes.SCENE_METHODS:
+        config = experiments.resolve(realtables.TABLE7_PRESETS[variant], "tiny")
+        model = build_model(config).eval()
+        runs[variant] = SimpleNamespace(
+            config=config, dir=Path(variant), load_model=lambda m=model: m
+        )
+    scene = real_scenes.scene_maps(plan, runs, index=0)
+    H, W = scene.gt.shape
+    assert scene.image.shape == (H, W, 3) and not scene.sparse
+    assert list(scene.disparity) == ["original PSMNet", "SMD (+Ours)"]
+    for m, d in scene.disparity.items():
+        assert d.shape == (H, W) and np.isfinite(d).all()
+        valid = np.isfinite(scene.gt)
+        np.testing.assert_allclose(scene.error[m][valid], np.abs(d - scene.gt)[valid], rtol=1e-5)
+        assert np.isnan(scene.error[m][~valid]).all()
+    x, y = scene.center
+    assert 0 <= x < W and 0 <= y < H
+    assert set(scene.metrics.index) == set(scene.disparity)
+    fig = real_scenes.plot_scene(scene)
+    assert "middlebury" in fig._suptitle.get_text()
+    plt.close(fig)
