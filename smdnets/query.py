@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from smdnets.arrays import to_numpy
 from smdnets.mixture import MixtureParams
 
 __all__ = [
@@ -368,10 +369,7 @@ def _write_chunk(flat: dict, res: dict, start: int, stop: int) -> None:
                 f"query_fn result {k!r} must be a (B, n) = ({dst.shape[0]}, {stop - start}) "
                 f"tensor, got {getattr(v, 'shape', type(v))}"
             )
-        v = v.detach()
         if isinstance(dst, np.ndarray):
-            if v.dtype in (torch.bfloat16, torch.float16):
-                v = v.float()
-            dst[:, start:stop] = v.cpu().numpy()
+            dst[:, start:stop] = to_numpy(v)
         else:
-            dst[:, start:stop] = v
+            dst[:, start:stop] = v.detach()

@@ -1,6 +1,7 @@
 """Config schema, presets x profiles, (de)serialization, overrides, hashing, checkpoints."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -9,20 +10,17 @@ import torch
 
 from smdnets.engine import checkpoint as ck
 from smdnets.engine.config import (
-    KITTI_FT,
-    PRESETS,
-    PROFILES,
     ExperimentConfig,
     ModelConfig,
     config_hash,
     from_dict,
     get_preset,
-    list_presets,
     override,
     parse_set,
     resolve_milestones,
     to_dict,
 )
+from smdnets.engine.presets import KITTI_FT, PRESETS, PROFILES, list_presets
 
 PAPER_ROWS = [
     "psm-bimodal-dda10", "psm-bimodal-dda0", "psm-bimodal-dda20", "psm-bimodal-random",
@@ -224,12 +222,31 @@ def test_experiments_resolve_takes_the_profile_from_resolve_profile(monkeypatch)
         experiments.resolve("psm-bimodal-dda10")
 
 
-def test_preset_tables_live_in_presets_and_config_re_exports_them():
-    from smdnets.engine import config, presets
+def test_predict_method_maps_every_training_method_onto_a_prediction_method():
+    from smdnets.engine import evaluate
+    from smdnets.engine.config import METHODS, predict_method
 
-    assert config.PRESETS is presets.PRESETS and config.PROFILES is presets.PROFILES
-    assert config.KITTI_FT is presets.KITTI_FT and config.list_presets is presets.list_presets
-    assert presets._OUTPUTS == config.OUTPUTS  # the table's copy of the outputs agrees
+    base = get_preset("psm-original", "tiny")
+    got = {m: predict_method(override(base, {"model.method": m})) for m in METHODS}
+    assert got == {"smd": "smd", "original": "original", "ce": "original"}
+    assert set(got.values()) == set(evaluate.METHODS)  # evaluate predicts exactly these
+
+
+def test_model_choices_come_from_the_registry_and_the_head():
+    from smdnets.backbones.base import MODES, WIDTHS
+    from smdnets.head import OUTPUT_DIMS
+
+    for key, valid in (("width", WIDTHS), ("mode", MODES), ("output", tuple(OUTPUT_DIMS))):
+        with pytest.raises(
+            ValueError, match=re.escape(f"model.{key} must be one of {list(valid)}")
+        ):
+            ModelConfig(**{key: "nope"})
+    assert [p.split("-")[1] for p in list_presets()[:3]] == list(OUTPUT_DIMS)
+
+
+def test_preset_tables_live_in_presets():
+    from smdnets.engine import presets
+
     assert presets.list_presets()[:3] == ["unet-disparity-random", "unet-unimodal-random",
                                           "unet-bimodal-random"]  # fmt: skip
     assert len(presets.PRESETS) == 31 and sorted(presets.PROFILES) == ["cpu", "paper", "tiny"]

@@ -64,7 +64,7 @@ def psm(tmp_path_factory):
 
 
 def test_presets_are_the_papers_rows():
-    from smdnets.engine.config import PRESETS
+    from smdnets.engine.presets import PRESETS
 
     used = [fig3_maps.FIG3_PRESET, *fig5_resolution.FIG5_PRESETS.values()]
     used += [p for task in fig1_point_clouds.CLOUD_PRESETS.values() for p in task.values()]

@@ -8,9 +8,9 @@ from a preset (a paper row, e.g. ``psm-bimodal-dda10`` = Table 2's DDA rho=10 ro
     cfg = override(cfg, {"sampling.rho": 20})            # or parse_set(["sampling.rho=20"])
     run_name = f"{cfg.preset}-{cfg.profile}-{config_hash(cfg)}"
 
-Presets follow the EDM2 style: a flat table (:data:`smdnets.engine.presets.PRESETS`, re-exported
-here with ``PROFILES``, ``KITTI_FT`` and ``list_presets``) of the few keys in which a row
-differs from the profile's defaults (:data:`smdnets.engine.presets.PROFILES`). Profiles set the
+Presets follow the EDM2 style: a flat table (:data:`smdnets.engine.presets.PRESETS`) of the few
+keys in which a row differs from the profile's defaults (:data:`smdnets.engine.presets.PROFILES`);
+:func:`compose` is the one place a config is built from them. Profiles set the
 scale (model widths, crops, points, steps); presets set what a paper row varies (backbone,
 output, sampling, GT resolution, baseline method, fine-tuning).
 Every dataclass is frozen and validates itself; unknown keys raise a ValueError listing the valid
@@ -28,23 +28,21 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any
 
-# the preset tables, re-exported (``from smdnets.engine.config import PRESETS`` keeps working)
-from smdnets.engine.presets import KITTI_FT as KITTI_FT
-from smdnets.engine.presets import PAPER_STEPS_PER_EPOCH as PAPER_STEPS_PER_EPOCH
-from smdnets.engine.presets import PRESETS as PRESETS
-from smdnets.engine.presets import PROFILES as PROFILES
-from smdnets.engine.presets import list_presets as list_presets
+from smdnets.backbones.base import MODES, WIDTHS
+from smdnets.engine.presets import KITTI_FT, PRESETS, PROFILES
+from smdnets.head import OUTPUT_DIMS
 
 # fmt: off
-__all__ = ["DataConfig", "EvalConfig", "ExperimentConfig", "ModelConfig", "OptimConfig",
-           "SamplingConfig", "config_hash", "from_dict", "get_preset", "override",
-           "parse_set", "resolve_milestones", "resolve_profile", "to_dict"]
+__all__ = ["DataConfig", "EvalConfig", "ExperimentConfig", "GT_RESOLUTIONS", "METHODS",
+           "ModelConfig", "OptimConfig", "POSTPROCESS", "PREDICT_METHOD", "SAMPLING_METHODS",
+           "SamplingConfig", "compose", "config_hash", "from_dict", "get_preset", "override",
+           "parse_set", "predict_method", "resolve_milestones", "resolve_profile", "to_dict"]
 # fmt: on
 
-MODES = ("binocular", "monocular", "active")
-METHODS = ("smd", "original", "ce")
-OUTPUTS = ("disparity", "unimodal", "bimodal")
-WIDTHS = ("tiny", "full")
+#: ``model.method`` -> how its runs predict (:func:`predict_method`): ``ce`` trains the cost
+#: volume with cross-entropy and predicts like ``original``, the backbone's own disparity.
+PREDICT_METHOD = {"smd": "smd", "original": "original", "ce": "original"}
+METHODS = tuple(PREDICT_METHOD)
 GT_RESOLUTIONS = ("high", "low")
 SAMPLING_METHODS = ("random", "dda")
 POSTPROCESS = ("none", "bf", "sm")
@@ -103,7 +101,7 @@ class ModelConfig(_Section):
     scale_floor: float | None = None
     scale_map: str = "smooth"
 
-    _choices = {"width": WIDTHS, "mode": MODES, "method": METHODS, "output": OUTPUTS,
+    _choices = {"width": WIDTHS, "mode": MODES, "method": METHODS, "output": tuple(OUTPUT_DIMS),
                 "scale_map": ("smooth", "clamp")}  # fmt: skip
     _positive, _ints = ("max_disp", "scale_floor"), ("max_disp",)
 
@@ -453,12 +451,29 @@ def get_preset(name: str, profile: str = "cpu") -> ExperimentConfig:
     ``name`` is a paper row (:func:`smdnets.engine.presets.list_presets`); ``profile`` one of
     :data:`smdnets.engine.presets.PROFILES`.
     """
-    changes = {"preset": name, "profile": profile, **_lookup(profile, PROFILES, "profile")}
-    preset = _lookup(name, PRESETS, "preset")
-    changes.update(preset)
+    _lookup(profile, PROFILES, "profile")  # an unknown profile is named before the preset
+    return compose(name, profile, _lookup(name, PRESETS, "preset"))
+
+
+def compose(
+    name: str, profile: str, row: dict[str, Any], extra: dict[str, Any] | None = None
+) -> ExperimentConfig:
+    """The one way a config is composed: ``profile``'s defaults, then the ``row``'s keys (a
+    preset's, :data:`smdnets.engine.presets.PRESETS`), then the profile's KITTI fine-tuning
+    keys (:data:`smdnets.engine.presets.KITTI_FT`) when the row trains on ``kitti2015``, then
+    ``extra`` (seed, steps, data root of one run). ``name`` is stored as ``preset``.
+    """
+    changes = {"preset": name, "profile": profile, **_lookup(profile, PROFILES, "profile"), **row}
     if changes.get("data.dataset") == "kitti2015":
         changes.update(KITTI_FT[profile])
-    return override(ExperimentConfig(), changes)
+    return override(ExperimentConfig(), {**changes, **(extra or {})})
+
+
+def predict_method(config: ExperimentConfig) -> str:
+    """How a run of ``config`` predicts: ``smd`` (the head) or ``original`` (the backbone's
+    own disparity, also for ``ce`` runs); the ``method`` of
+    :func:`smdnets.engine.evaluate.predict_sample`."""
+    return PREDICT_METHOD[config.model.method]
 
 
 def resolve_profile(profile: str | None = None) -> str:

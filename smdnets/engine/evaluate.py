@@ -25,9 +25,12 @@ import torch.nn.functional as F
 from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
 from smdnets import metrics, postprocess, uncertainty
+from smdnets.engine.config import PREDICT_METHOD
 from smdnets.precision import check_precision
 
-METHODS = ("smd", "original")
+#: the prediction methods: what :func:`smdnets.engine.config.predict_method` maps each
+#: ``model.method`` (:data:`smdnets.engine.config.METHODS`) to.
+METHODS = tuple(dict.fromkeys(PREDICT_METHOD.values()))
 POSTPROCESS = ("none", "bf", "sm")
 RESOLUTIONS = ("gt", "input")
 #: Disparity labels of the BF weighted median (Ma et al. filter one label slice each).

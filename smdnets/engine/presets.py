@@ -4,13 +4,15 @@ A preset (a paper row, e.g. ``psm-bimodal-dda10`` = Table 2's DDA rho=10 row) is
 which the row differs from its profile's defaults (:data:`PROFILES`: ``tiny``, ``cpu``,
 ``paper``). Profiles set the scale (model widths, crops, points, steps); presets set what a
 paper row varies (backbone, output, sampling, GT resolution, baseline method, fine-tuning).
-:func:`smdnets.engine.config.get_preset` builds the config of a preset in a profile; the config
-module re-exports these tables. This module is plain data: it imports nothing of the package.
+:func:`smdnets.engine.config.get_preset` builds the config of a preset in a profile. This module
+is plain data; the head outputs come from :data:`smdnets.head.OUTPUT_DIMS`.
 """
 
 from __future__ import annotations
 
 from typing import Any
+
+from smdnets.head import OUTPUT_DIMS
 
 __all__ = [
     "KITTI_FT",
@@ -21,9 +23,6 @@ __all__ = [
     "list_presets",
     "smd_row",
 ]
-
-#: the head outputs, as :data:`smdnets.engine.config.OUTPUTS` (a test checks they agree)
-_OUTPUTS = ("disparity", "unimodal", "bimodal")
 
 #: Paper recipe (Sec. 4 of the paper): UnrealStereo4K has 7720 training pairs; at batch 4 an epoch
 #: is ceil(7720 / 4) = 1930 steps, so 200 epochs = 386,000 steps and the lr drops (x0.1) at epochs
@@ -112,10 +111,10 @@ TABLE2_RHOS = (0, 10, 20)
 #: BF / SM rows differ from ``*-original`` only in ``eval`` (same ``config_hash(scope="train")``).
 PRESETS: dict[str, dict[str, Any]] = {
     # Table 1 (random sampling): output representation x backbone / mode.
-    **{f"unet-{o}-random": smd_row("unet", o, "random") for o in _OUTPUTS},
-    **{f"psm-{o}-random": smd_row("psm", o, "random") for o in _OUTPUTS},
-    **{f"unet-mono-{o}-random": smd_row("unet", o, "random", "monocular") for o in _OUTPUTS},
-    **{f"hsm-active-{o}-random": smd_row("hsm", o, "random", "active") for o in _OUTPUTS},
+    **{f"unet-{o}-random": smd_row("unet", o, "random") for o in OUTPUT_DIMS},
+    **{f"psm-{o}-random": smd_row("psm", o, "random") for o in OUTPUT_DIMS},
+    **{f"unet-mono-{o}-random": smd_row("unet", o, "random", "monocular") for o in OUTPUT_DIMS},
+    **{f"hsm-active-{o}-random": smd_row("hsm", o, "random", "active") for o in OUTPUT_DIMS},
     # Table 2: DDA with each rho of TABLE2_RHOS (psm-bimodal-random is the "Random" row).
     **{f"psm-bimodal-dda{r}": smd_row("psm", "bimodal", f"dda{r}") for r in TABLE2_RHOS},
     # Table 3: supervision with the GT at input resolution (vs psm-bimodal-dda10 at 4x).

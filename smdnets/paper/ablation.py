@@ -105,8 +105,8 @@ def ablation_config(
 ):
     """The config of one SMD-head variant and the paper row closest to it.
 
-    The config is built exactly as the presets are (:data:`smdnets.engine.presets.PRESETS`), so a
-    variant that is a paper row shares its run with the tables (same training hash).
+    The config is built exactly as the presets are (:func:`smdnets.engine.config.compose`), so
+    a variant that is a paper row shares its run with the tables (same training hash).
 
     Args:
         backbone: ``unet`` | ``psm`` | ``hsm``.
@@ -122,17 +122,18 @@ def ablation_config(
     Returns:
         (ExperimentConfig, PaperRow).
     """
-    from smdnets.backbones import list_backbones
+    from smdnets.backbones import MODES, list_backbones
     from smdnets.engine import config as C
-    from smdnets.engine.presets import smd_row
+    from smdnets.engine.presets import PRESETS, smd_row
+    from smdnets.head import OUTPUT_DIMS
 
     profile = C.resolve_profile(profile)
     for name, value, valid in (
         ("backbone", backbone, tuple(list_backbones())),
-        ("output", output, C.OUTPUTS),
+        ("output", output, tuple(OUTPUT_DIMS)),
         ("sampling", sampling, C.SAMPLING_METHODS),
         ("gt_resolution", gt_resolution, C.GT_RESOLUTIONS),
-        ("mode", mode, C.MODES),
+        ("mode", mode, MODES),
     ):
         if value not in valid:
             raise ValueError(f"{name} must be one of {list(valid)}, got {value!r}")
@@ -142,7 +143,7 @@ def ablation_config(
     changes = smd_row(backbone, output, f"dda{rho}" if sampling == "dda" else "random", mode)
     if gt_resolution != "high":
         changes["data.gt_resolution"] = gt_resolution
-    name = next((k for k, v in C.PRESETS.items() if v == changes), None)
+    name = next((k for k, v in PRESETS.items() if v == changes), None)
     if name is None:
         tag = f"dda{rho}" if sampling == "dda" else "random"
         name = f"ablation-{backbone}-{mode}-{output}-{tag}-{gt_resolution}-gt"
@@ -151,8 +152,7 @@ def ablation_config(
         extra["optim.steps"] = int(steps)
     if data_root is not None:
         extra["data.root"] = str(data_root)
-    base = {"preset": name, "profile": profile, **C.PROFILES[profile]}
-    config = C.override(C.ExperimentConfig(), {**base, **changes, **extra})
+    config = C.compose(name, profile, changes, extra)
     closest = closest_row(_setting(config), profile=profile)
     diffs = list(closest.differences)
     if sampling == "random" and rho != 10:
@@ -166,7 +166,8 @@ def ablation_config(
 
 def get_default_steps(profile: str) -> int:
     """Training steps of ``profile`` (every table row trains this long)."""
-    from smdnets.engine.config import PROFILES, OptimConfig
+    from smdnets.engine.config import OptimConfig
+    from smdnets.engine.presets import PROFILES
 
     return int(PROFILES[profile].get("optim.steps", OptimConfig().steps))
 

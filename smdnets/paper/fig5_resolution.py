@@ -24,10 +24,12 @@ import numpy as np
 import pandas as pd
 import torch
 
+from smdnets.arrays import to_numpy
 from smdnets.engine import experiments
+from smdnets.engine.config import predict_method
 from smdnets.engine.evaluate import predict_sample, resize_nearest
 from smdnets.engine.measure import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child, write_csv
-from smdnets.paper.figure_runs import batch_of, method_of
+from smdnets.paper.figure_runs import batch_of, predict_gt
 from smdnets.plotting import style_memory_time_axes
 
 __all__ = [
@@ -91,19 +93,13 @@ def multires_predictions(
             outputs = {"disparity": mm}
         maps = model.predict(left, right, out_size=size, outputs=outputs, keys=["disparity"], **kw)
         arr = maps["disparity"]
-        out[float(s)] = arr[0] if isinstance(arr, np.ndarray) else arr[0].numpy()
+        out[float(s)] = to_numpy(arr[0])
     return out
 
 
 def original_prediction(model, run: experiments.Run, sample) -> np.ndarray:
-    """The backbone's own disparity at the INPUT resolution (input px), with the run's
-    post-processing; nearest upsampling is left to the display (``interpolation="nearest"``)."""
-    method, post = method_of(run)
-    left, right = batch_of(sample)
-    out = predict_sample(
-        model, left, right, out_size=tuple(left.shape[-2:]), method=method, postprocess_name=post
-    )
-    return out["disparity"][0].float().numpy()
+    """:func:`~smdnets.paper.figure_runs.predict_gt` on the input grid (``grid="input"``)."""
+    return predict_gt(model, run, sample, grid="input")
 
 
 def zoom_center(
@@ -230,7 +226,8 @@ def child_memory(
     out_size = model.output_size(tuple(left.shape[-2:]), None, float(scale))
     path = Path(folder) / f"{method}_x{float(scale):g}.npy"
     mm = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=(1, *out_size))
-    mp, post = ("smd", "none") if cfg.model.method == "smd" else ("original", cfg.eval.postprocess)
+    mp = predict_method(cfg)
+    post = cfg.eval.postprocess if mp == "original" else "none"
     if method == "smd" and mp != "smd":
         raise ValueError(f"method 'smd' needs an SMD run, got model.method={cfg.model.method!r}")
     # warm-up on an 8x8 output (lazy initialisation, oneDNN primitives); baseline after it
@@ -245,7 +242,7 @@ def child_memory(
         else:
             disp = predict_sample(model, left, right, out_size=tuple(left.shape[-2:]),
                                   method=mp, postprocess_name=post)["disparity"]  # fmt: skip
-            mm[...] = resize_nearest(disp.float(), tuple(out_size)).cpu().numpy()
+            mm[...] = to_numpy(resize_nearest(disp.float(), tuple(out_size)))
             del disp
     seconds = time.perf_counter() - start
     finite = bool(np.isfinite(mm[0, :: max(1, out_size[0] // 64)]).all())
@@ -299,7 +296,7 @@ def measure_memory(
         for label, run in runs.items():
             from smdnets.engine.config import to_dict
 
-            method = "smd" if run.config.model.method == "smd" else "original"
+            method = predict_method(run.config)
             for s in scales:
                 res = run_child(
                     "smdnets.paper.fig5_resolution:child_memory",

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from smdnets.arrays import to_numpy
 from smdnets.engine import experiments
+from smdnets.engine.config import predict_method
 from smdnets.engine.evaluate import predict_sample
 
 __all__ = [
@@ -54,7 +56,7 @@ def test_pair(run: experiments.Run, index: int = 0, split: str | None = None):
 def method_of(run: experiments.Run) -> tuple[str, str]:
     """(method, postprocess) of :func:`~smdnets.engine.evaluate.predict_sample` for a config."""
     cfg = run.config
-    method = "smd" if cfg.model.method == "smd" else "original"
+    method = predict_method(cfg)
     return method, cfg.eval.postprocess if method == "original" else "none"
 
 
@@ -64,21 +66,25 @@ def batch_of(sample):
     return left, right
 
 
-def predict_gt(model, run: experiments.Run, sample) -> np.ndarray:
-    """A run's prediction of ``sample`` on the GT grid (input px), as the paper evaluates it.
+def predict_gt(model, run: experiments.Run, sample, *, grid: str = "gt") -> np.ndarray:
+    """A run's prediction of ``sample`` (input px) with the run's method and post-processing.
 
-    SMD is queried at the GT pixel centres; the original backbone predicts at the input
-    resolution and is nearest-upsampled (with the run's post-processing, e.g. SM).
+    ``grid="gt"``: on the GT grid, as the paper evaluates it: SMD is queried at the GT pixel
+    centres; the original backbone predicts at the input resolution and is nearest-upsampled
+    (with the run's post-processing, e.g. SM). ``grid="input"``: on the input grid (Fig. 5's
+    original panel, whose nearest upsampling is left to the display).
     """
+    if grid not in ("gt", "input"):
+        raise ValueError(f"grid must be 'gt' or 'input', got {grid!r}")
     method, post = method_of(run)
     left, right = batch_of(sample)
     out = predict_sample(
         model,
         left,
         right,
-        out_size=tuple(sample.disp.shape),
+        out_size=tuple(sample.disp.shape if grid == "gt" else left.shape[-2:]),
         method=method,
         postprocess_name=post,
         chunk=run.config.eval.chunk,
     )
-    return out["disparity"][0].float().numpy()
+    return to_numpy(out["disparity"][0], np.float32)

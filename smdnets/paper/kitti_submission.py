@@ -3,8 +3,7 @@ numbers.
 
 :func:`write_kitti_submission` writes ``disp_0/<frame>_10.png`` (uint16, disparity x 256,
 full-resolution px). The test score can only be computed by the online server; offline
-:func:`submission_d1` checks the files on frames with GT. Re-exported by
-:mod:`smdnets.paper.realtables`.
+:func:`submission_d1` checks the files on frames with GT.
 """
 
 from __future__ import annotations
@@ -14,7 +13,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from smdnets.arrays import to_numpy
 from smdnets.engine import experiments
+from smdnets.engine.config import predict_method
 
 __all__ = ["SUBMISSION_FOLDERS", "paper_table6", "submission_d1", "write_kitti_submission"]
 
@@ -62,7 +63,7 @@ def write_kitti_submission(
         raise FileNotFoundError(f"no *_10.png frames under {folder / 'image_2'}")
     scale = float(run.config.data.input_scale if input_scale is None else input_scale)
     model = run.load_model(device)
-    method = "smd" if run.config.model.method == "smd" else "original"
+    method = predict_method(run.config)
     post = run.config.eval.postprocess if method == "original" else "none"
     out = Path(out_dir) / "disp_0"
     out.mkdir(parents=True, exist_ok=True)
@@ -77,7 +78,7 @@ def write_kitti_submission(
         pred = predict_sample(model, lt, rt, out_size=(H, W), method=method, postprocess_name=post,
                               chunk=run.config.eval.chunk)["disparity"]  # fmt: skip
         # full-resolution px, clipped to what uint16 / 256 stores (KITTI GT stays below 230)
-        disp = np.clip(pred[0].float().cpu().numpy() * (W / size[1]), 0, KITTI_MAX_DISP)
+        disp = np.clip(to_numpy(pred[0], np.float32) * (W / size[1]), 0, KITTI_MAX_DISP)
         write_kitti_png(out / name, disp)
         rows.append({"frame": frame, "path": str(out / name), "height": H, "width": W,
                      "min_disp": float(disp.min()), "max_disp": float(disp.max())})  # fmt: skip

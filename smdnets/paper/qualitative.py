@@ -20,6 +20,7 @@ import torch.nn.functional as F
 
 from smdnets import metrics
 from smdnets.engine import experiments
+from smdnets.engine.config import predict_method
 from smdnets.sampling import boundary_mask
 
 
@@ -131,7 +132,7 @@ def fig6_maps(
             sample.left[None],
             right,
             out_size=tuple(sample.disp.shape[-2:]),
-            method="smd" if config.model.method == "smd" else "original",
+            method=predict_method(config),
             postprocess_name=row.postprocess or config.eval.postprocess,
             chunk=config.eval.chunk,
         )
