@@ -13,8 +13,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from smdnets.sampling import _as_tensor as _tensor
-from smdnets.sampling import _cpu_view
+from smdnets.arrays import _as_tensor as _tensor
+from smdnets.arrays import _cpu_view
 
 _REDUCTIONS = ("mean", "none", "sum")
 

@@ -32,6 +32,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from smdnets.arrays import _as_tensor as _tensor  # one numpy/tensor conversion
+from smdnets.arrays import _cpu_view
+from smdnets.boundaries import _jumps
 from smdnets.masked import (  # noqa: F401  (the masked reductions the metrics share)
     _abs_error,
     _check_reduction,
@@ -45,8 +48,6 @@ from smdnets.masked import (  # noqa: F401  (the masked reductions the metrics s
     _reduce,
     _zero_invalid,
 )
-from smdnets.sampling import _as_tensor as _tensor  # one numpy/tensor conversion
-from smdnets.sampling import _cpu_view, _jumps
 
 __all__ = ["epe", "bad", "epe_and_bad", "soft_edge_error", "d1_kitti", "paper_metrics", "aggregate"]
 
@@ -57,7 +58,7 @@ __all__ = ["epe", "bad", "epe_and_bad", "soft_edge_error", "d1_kitti", "paper_me
 #   count(valid)`` and rates are ``count(err > D & valid) / count(valid)``; only
 #   ``reduction="none"`` gathers, because it returns the valid pixels themselves;
 # - CPU tensors that autograd does not track go through zero-copy numpy views
-#   (``sampling._cpu_view``): numpy's isfinite/compare/count loops are 3-9x faster than
+#   (``arrays._cpu_view``): numpy's isfinite/compare/count loops are 3-9x faster than
 #   torch's at one thread. CUDA tensors and a ``pred`` that requires grad stay in torch, so
 #   ``epe`` / ``soft_edge_error`` keep their gradients there;
 # - the float32 sum over the zero-filled error map is pairwise (numpy) or cascaded (torch),

@@ -126,7 +126,7 @@ def flying_pixels(pred_disp, gt_disp, *, valid=None, rel_tol=0.05, band=3, thres
     """Count boundary-bleeding points: off the GT depth by more than ``rel_tol`` near edges.
 
     A predicted disparity ``d`` at a pixel inside the ``band`` x ``band`` dilated GT boundary
-    region (:func:`smdnets.sampling.boundary_mask`, jumps > ``threshold``) counts as flying when
+    region (:func:`smdnets.boundaries.boundary_mask`, jumps > ``threshold``) counts as flying when
     ``|d - d_gt| > rel_tol * d_gt`` (the relative depth error equals the relative disparity
     error to first order, so no calibration is needed).
 

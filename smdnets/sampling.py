@@ -18,12 +18,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-# boundary masks and their dilation live in smdnets.boundaries; re-exported here, where the
-# sampling that uses them is documented
-from smdnets.arrays import _as_tensor, _check_2d, _cpu_view, _valid_map  # noqa: F401
-from smdnets.boundaries import _dilate_torch, _jumps, boundary_mask, dilate  # noqa: F401
+from smdnets.arrays import _as_tensor, _check_2d, _cpu_view, _valid_map
+from smdnets.boundaries import _jumps, boundary_mask, dilate
 
-__all__ = ["boundary_mask", "dilate", "random_points", "dda_points", "lookup_nearest"]
+__all__ = ["random_points", "dda_points", "lookup_nearest"]
 
 
 def _draw(region: Tensor, n: int, generator, replacement: bool, count: int | None = None) -> Tensor:

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import torch
 
-from smdnets import metrics, postprocess, query, sampling
+from smdnets import boundaries, metrics, postprocess, query, sampling
 from smdnets.backbones import create_backbone, list_backbones
 from smdnets.cli import main as cli_main
 from smdnets.data import check_pair, create_dataset, read_disparity, read_image, write_pfm
@@ -242,7 +242,7 @@ def test_dda_points_never_sample_nonfinite_gt(gt):
 
 
 def test_boundary_mask_ignores_pairs_with_nonfinite_gt(gt):
-    mask = sampling.boundary_mask(gt)
+    mask = boundaries.boundary_mask(gt)
     assert not mask[:3].any()  # NaN/inf rows are never edges...
     assert mask[3:, 7:9].all() and mask[3:].sum() == 2 * 13  # ...only the real step is
 
@@ -373,7 +373,7 @@ def test_dda_points_negative_rho():
 
 def test_dilate_negative_rho():
     with pytest.raises(ValueError, match=r"rho must be a non-negative integer"):
-        sampling.dilate(torch.zeros(8, 8, dtype=torch.bool), -3)
+        boundaries.dilate(torch.zeros(8, 8, dtype=torch.bool), -3)
 
 
 def test_random_points_n_larger_than_valid_pixels_without_replacement():

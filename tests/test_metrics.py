@@ -1,11 +1,13 @@
 """Tests for smdnets.metrics on hand-computed maps (expected numbers worked out by hand)."""
 
 import math
+import sys
 
 import numpy as np
 import pytest
 import torch
 
+from smdnets.boundaries import boundary_mask
 from smdnets.metrics import (
     aggregate,
     bad,
@@ -15,7 +17,6 @@ from smdnets.metrics import (
     paper_metrics,
     soft_edge_error,
 )
-from smdnets.sampling import boundary_mask
 
 # GT with a vertical edge between cols 1 and 2 (edge pixels: cols 1 and 2, 6 pixels)
 GT = torch.tensor([[1.0, 1, 5, 5], [1, 1, 5, 5], [1, 1, 5, 5]])
@@ -307,7 +308,6 @@ def test_fused_blocks_boundaries_views_and_empty(monkeypatch):
 
 def test_torch_code_path_matches_numpy_path(monkeypatch):
     """CUDA tensors take the torch code path: run it on CPU by disabling the numpy views."""
-    import smdnets.metrics as metrics
     import smdnets.sampling as sampling
 
     pred, gt, valid = _random_case((29, 43), 11)
@@ -328,10 +328,18 @@ def test_torch_code_path_matches_numpy_path(monkeypatch):
         "mask": boundary_mask(g, 1.0, v),
         "dda": sampling.dda_points(g, 500, valid=v, generator=torch.Generator().manual_seed(0)),
     }
+    import smdnets.arrays as arrays
+
+    # every module that calls the helper holds its own binding of it: patch each of them
+    users = [m for name, m in sorted(sys.modules.items()) if name.startswith("smdnets.")
+             and getattr(m, "_cpu_view", None) is arrays._cpu_view]  # fmt: skip
+    names = {m.__name__ for m in users}
+    assert {"smdnets.boundaries", "smdnets.masked", "smdnets.metrics", "smdnets.sampling"} <= names
+    calls = []
+    for module in users:
+        monkeypatch.setattr(module, "_cpu_view", lambda t: calls.append(1))
     import smdnets.masked as masked
 
-    for module in (sampling, metrics, masked):
-        monkeypatch.setattr(module, "_cpu_view", lambda t: None)
     assert masked._fused_stats(p, g, v) is None  # the torch path is the one under test
     assert paper_metrics(p, g, v, d1=True) == pytest.approx(fast["row"], rel=1e-6, nan_ok=True)
     assert paper_metrics(p, g, v, edges) == pytest.approx(fast["row_e"], rel=1e-6, nan_ok=True)
@@ -346,7 +354,9 @@ def test_torch_code_path_matches_numpy_path(monkeypatch):
            for k in (3, 5) for c in (True, False)]  # fmt: skip
     for a, b in zip(see, fast["see"]):
         torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)
+    calls.clear()
     assert torch.equal(boundary_mask(g, 1.0, v), fast["mask"])
+    assert calls  # boundary_mask asked for a view and took the torch path
     c, val = sampling.dda_points(g, 500, valid=v, generator=torch.Generator().manual_seed(0))
     ok = v & torch.isfinite(g)
     assert ok[c[:, 1].long(), c[:, 0].long()].all() and torch.isfinite(val).all()

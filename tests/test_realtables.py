@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 import torch
 
+from smdnets.boundaries import boundary_mask
 from smdnets.data import create_dataset
 from smdnets.data.io import read_disparity, write_kitti_png
 from smdnets.engine import experiments
@@ -22,7 +23,6 @@ from smdnets.engine.checkpoint import save_checkpoint
 from smdnets.engine.config import get_preset, to_dict
 from smdnets.paper import kitti_submission, real_data, realtables, repository
 from smdnets.paper.report import paper_rows
-from smdnets.sampling import boundary_mask
 
 REPO = Path(__file__).resolve().parents[1]
 

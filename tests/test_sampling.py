@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from smdnets.sampling import boundary_mask, dda_points, dilate, lookup_nearest, random_points
+from smdnets.boundaries import boundary_mask, dilate
+from smdnets.sampling import dda_points, lookup_nearest, random_points
 
 
 def step_map(h=6, w=8, col=4, low=1.0, high=5.0):
@@ -221,7 +222,7 @@ def _random_gt(shape, seed):
 @pytest.mark.parametrize("shape", [(1, 1), (1, 7), (7, 1), (33, 47), (2, 19, 23)])
 def test_boundary_mask_matches_previous_and_torch_path(shape):
     from smdnets.bench import reference as ref
-    from smdnets.sampling import _jumps
+    from smdnets.boundaries import _jumps
 
     d, valid = _random_gt(shape, sum(shape))
     for v in (None, valid):
@@ -240,7 +241,7 @@ def test_boundary_mask_matches_previous_and_torch_path(shape):
 
 @pytest.mark.parametrize("rho", [2, 3, 4, 10, 11])
 def test_dilate_torch_path_matches_opencv(rho):
-    from smdnets.sampling import _dilate_torch
+    from smdnets.boundaries import _dilate_torch
 
     m = np.random.default_rng(rho).random((2, 29, 41)) < 0.03
     k = np.ones((rho, rho), np.uint8)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from smdnets.boundaries import boundary_mask
 from smdnets.data import create_dataset
 from smdnets.data.synthetic import (
     box_downsample,
@@ -15,7 +16,6 @@ from smdnets.data.synthetic import (
     make_frame,
     resolve_config,
 )
-from smdnets.sampling import boundary_mask
 
 FRAMES = [("train", 0), ("train", 1), ("test", 0), ("ood", 0), ("ood", 1)]
 SMALL = {"counts": {"train": 2, "val": 0, "test": 1, "ood": 1}}

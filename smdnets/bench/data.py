@@ -126,7 +126,8 @@ def bench_sampling(ctx):
 
 def _bench_dda(ctx, rng: random.Random, repeats: int) -> dict:
     """The ``dda_points`` row of :func:`bench_sampling`."""
-    from smdnets.sampling import boundary_mask, dda_points, dilate
+    from smdnets.boundaries import boundary_mask, dilate
+    from smdnets.sampling import dda_points
 
     dh, dw = ctx.pick((1536, 2048), (1536, 2048), (96, 128))
     n = ctx.pick(50_000, 50_000, 1000)
@@ -163,8 +164,8 @@ def _bench_dda(ctx, rng: random.Random, repeats: int) -> dict:
 
 def _bench_see(ctx, rng: random.Random, repeats: int) -> dict:
     """The ``soft_edge_error`` row of :func:`bench_sampling` (SEE_3 on a 4K map)."""
+    from smdnets.boundaries import boundary_mask
     from smdnets.metrics import soft_edge_error
-    from smdnets.sampling import boundary_mask
 
     sh, sw = ctx.pick(*_MAP_4K)
     gt = piecewise_disparity(sh, sw, objects=32, seed=2)

@@ -19,10 +19,12 @@ import math
 import torch
 from torch import Tensor
 
+from smdnets.arrays import _as_tensor, _check_2d
+
 # Helpers the rewrite left unchanged are the current ones, not copies of them.
 from smdnets.boundaries import _window_or
 from smdnets.masked import _check_reduction, _reduce
-from smdnets.sampling import _as_tensor, _check_2d, _check_n, _points_from_pixels
+from smdnets.sampling import _check_n, _points_from_pixels
 
 _tensor = _as_tensor
 # entropy constants of the previous implementation (copied: the package may retune them)

@@ -101,8 +101,8 @@ def cloud_comparison(
         "flying_map"}}``: ``flying`` flags the points (pixels of zero or negative disparity
         have no point), ``flying_map`` is the (H, W) mask counted in the table).
     """
+    from smdnets.boundaries import boundary_mask, dilate
     from smdnets.pointcloud import flying_pixels, write_ply
-    from smdnets.sampling import boundary_mask, dilate
 
     cam = camera or nominal_camera(sample)
     gt, valid = sample.disp.numpy(), sample.valid.numpy()

@@ -88,14 +88,14 @@ def map_statistics(maps: dict[str, np.ndarray], sample, *, band: int = 3) -> pd.
     Args:
         maps: :func:`output_maps` of ``sample``.
         sample: the StereoSample (GT grid = the maps' grid).
-        band: dilation (px) of the GT boundaries (:func:`smdnets.sampling.boundary_mask`).
+        band: dilation (px) of the GT boundaries (:func:`smdnets.boundaries.boundary_mask`).
 
     Returns:
         DataFrame indexed by region (``boundary band``, ``elsewhere``) with pixels, mean
         entropy (nats), mean mode separation ``|mu1 - mu2|`` (input px), the share of pixels whose
         estimate is mu1, and the EPE of the estimate (input px).
     """
-    from smdnets.sampling import boundary_mask, dilate
+    from smdnets.boundaries import boundary_mask, dilate
 
     valid = sample.valid.numpy()
     near = dilate(boundary_mask(sample.disp, valid=sample.valid), band).numpy() & valid

@@ -112,7 +112,7 @@ def zoom_center(
         window: side of the region in input px (default: a quarter of the input height).
         threshold: disparity jump (input px) that marks a boundary.
     """
-    from smdnets.sampling import boundary_mask
+    from smdnets.boundaries import boundary_mask
 
     h, w = sample.left.shape[-2:]
     window = int(window or max(4, h // 4))

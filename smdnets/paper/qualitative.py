@@ -19,9 +19,9 @@ import torch
 import torch.nn.functional as F
 
 from smdnets import metrics
+from smdnets.boundaries import boundary_mask
 from smdnets.engine import experiments
 from smdnets.engine.config import predict_method
-from smdnets.sampling import boundary_mask
 
 
 @dataclass
@@ -57,7 +57,7 @@ class Qualitative:
 def discontinuity_center(gt, valid=None, *, patch: int, threshold: float = 1.0):
     """(x, y) of a depth discontinuity to zoom on, from the GT only.
 
-    Among boundary pixels (:func:`smdnets.sampling.boundary_mask`) whose ``patch`` x ``patch``
+    Among boundary pixels (:func:`smdnets.boundaries.boundary_mask`) whose ``patch`` x ``patch``
     window lies inside the image, the one whose window spans the largest disparity range, ties
     broken by the density of boundary pixels in the window (first in raster order after that).
 

@@ -175,7 +175,7 @@ def jump_edges(disp, valid, *, threshold: float = 1.0, window: int = 7):
 
     A valid pixel is an edge if some valid pixel of its ``window`` x ``window`` neighbourhood
     differs by more than ``threshold`` (both sides are marked). The 4-neighbour rule of
-    :func:`smdnets.sampling.boundary_mask` finds nothing on KITTI's LiDAR GT, whose valid
+    :func:`smdnets.boundaries.boundary_mask` finds nothing on KITTI's LiDAR GT, whose valid
     pixels do not touch across a discontinuity (the occluded gap lies between them); a 7 x 7
     window at full resolution bridges the gap.
 
