@@ -115,6 +115,13 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _make_start() -> float | None:
+    try:
+        return float(os.environ["SMDNETS_MAKE_START"])
+    except (KeyError, ValueError):
+        return None
+
+
 class BuildRecord:
     """Wall times of one book build, per phase, saved as ``book_build-<profile>.json`` in the run
     store (the reference results' provenance reads it)."""
@@ -137,11 +144,10 @@ class BuildRecord:
     def wall_s(self) -> float:
         return time.time() - self.started
 
-    def save(self, runs_dir: Path) -> Path:
+    def as_dict(self) -> dict:
         from smdnets.engine.experiments import environment
-        from smdnets.files import atomic_write_json
 
-        record = {
+        return {
             "profile": self.profile, "workers": self.workers,
             "seeds_env": os.environ.get("SMDNETS_SEEDS") or None,
             "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.started)),
@@ -150,10 +156,33 @@ class BuildRecord:
             "notebooks_s": {k: round(v, 1) for k, v in self.notebooks.items()},
             "jobs": self.jobs, "environment": environment(),
             "cpu_count": os.cpu_count(),
+            # `make book` passes the time it started (before the install step)
+            "make_start": _make_start(),
+            "make_wall_s": round(time.time() - start, 1) if (start := _make_start()) else None,
         }  # fmt: skip
+
+    def save(self, runs_dir: Path) -> Path:
+        """Append this build to ``<runs>/book_build-<profile>.json`` (``{"history": [...]}``,
+        oldest first: the first entry is the build that trained the store's runs)."""
+        from smdnets.files import atomic_write_json
+
         path = runs_dir / f"book_build-{self.profile}.json"
-        atomic_write_json(path, record)
+        atomic_write_json(path, {"history": [*build_history(path), self.as_dict()]})
         return path
+
+
+def build_history(path: Path) -> list[dict]:
+    """The builds recorded in a ``book_build-<profile>.json`` (an older single-record file
+    counts as one build); [] when absent or unreadable."""
+    import json
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return []
+    if isinstance(data, dict) and isinstance(data.get("history"), list):
+        return data["history"]
+    return [data] if isinstance(data, dict) else []
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -201,8 +230,17 @@ def main(argv: list[str] | None = None) -> int:
     if not args.execute_only:
         with record.phase("html"):
             build_html(root=root)
-    path = record.save(Path(os.environ["SMDNETS_RUNS"]))
+    runs = Path(os.environ["SMDNETS_RUNS"])
+    path = record.save(runs)
     print(f"[book] done in {record.wall_s():.0f} s (profile={args.profile}); times in {path}")
+    if not (args.html_only or args.execute_only or args.only):
+        # a full build: its results become book/results/<profile>/ (compared by the next one)
+        from smdnets.paper.results import publish
+
+        history = build_history(path)
+        published = publish(args.profile, runs_dir=runs, history=history, root=root)
+        if published is not None:
+            print(f"[book] results of this build in {published}")
     return 0
 
 

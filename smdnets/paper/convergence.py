@@ -29,9 +29,13 @@ __all__ = [
     "EPE_CV_TOL",
     "LOSS_TOL",
     "TAIL",
+    "convergence_report",
     "epe_cv",
+    "plot_training_curves",
     "row_convergence",
+    "summary",
     "tail_change",
+    "training_curves",
 ]
 
 #: Fraction of the steps at the end of a run whose loss trend is tested.
@@ -107,3 +111,117 @@ def row_convergence(runs: pd.DataFrame) -> dict:
         "seeds_agree": agree,
         "converged": converged,
     }
+
+
+def training_curves(presets, *, profile: str, seeds, runs_dir=None) -> pd.DataFrame:
+    """The training logs of ``presets`` x ``seeds`` as one long frame.
+
+    Returns:
+        columns preset, seed, step, loss, lr_steps (the run's length); runs not trained yet
+        are left out.
+    """
+    from smdnets.engine import experiments
+
+    frames = []
+    for preset in dict.fromkeys(presets):
+        for seed in seeds:
+            config = experiments.resolve(preset, profile, {"optim.seed": seed})
+            run = experiments.Run(dir=experiments.run_dir_for(config, runs_dir), config=config)
+            log = run.train_log
+            if not len(log):
+                continue
+            frames.append(log[["step", "loss"]].assign(preset=preset, seed=seed,
+                                                       total_steps=config.optim.steps))  # fmt: skip
+    if not frames:
+        return pd.DataFrame(columns=["preset", "seed", "step", "loss", "total_steps"])
+    return pd.concat(frames, ignore_index=True)[["preset", "seed", "step", "loss", "total_steps"]]
+
+
+def convergence_report(curves: pd.DataFrame, rows: pd.DataFrame, *, metric="EPE_avg"):
+    """The criterion for every trained row: one line per row, and one per row and seed.
+
+    Args:
+        curves: :func:`training_curves`.
+        rows: the reference rows (:func:`smdnets.paper.results.rows_records`): the row's own
+            test EPE per seed is read from its in-domain evaluation (``evaluation_key``
+            starting with ``test/``) of ``metric``.
+
+    Returns:
+        (per_row, per_seed) frames: per_row has the columns of :func:`row_convergence` and
+        ``preset``; per_seed has preset, seed, tail_change, EPE.
+    """
+    own = rows[(rows["metric"] == metric) & rows["evaluation_key"].astype(str).str.match("test/")]
+    epe = own.drop_duplicates(["preset", "seed"]).set_index(["preset", "seed"])["value"]
+    per_seed = []
+    for (preset, seed), log in curves.groupby(["preset", "seed"], sort=False):
+        change = tail_change(log["step"], log["loss"], total_steps=int(log["total_steps"].iloc[0]))
+        per_seed.append({"preset": preset, "seed": int(seed), "tail_change": change,
+                         "final_loss": float(log["loss"].iloc[-1]),
+                         "EPE": float(epe.get((preset, seed), np.nan))})  # fmt: skip
+    per_seed = pd.DataFrame(
+        per_seed, columns=["preset", "seed", "tail_change", "final_loss", "EPE"]
+    )
+    per_row = [
+        {"preset": preset, **row_convergence(group)}
+        for preset, group in per_seed.groupby("preset", sort=False)
+    ]
+    return pd.DataFrame(per_row), per_seed
+
+
+def plot_training_curves(curves: pd.DataFrame, per_row: pd.DataFrame | None = None, *, ncols=4):
+    """Small multiples: one panel per row, every seed's training loss overlaid (log scale),
+    the tail window shaded and the criterion's values in the panel title. Returns the figure."""
+    import matplotlib.pyplot as plt
+
+    presets = list(dict.fromkeys(curves["preset"]))
+    nrows = max(1, -(-len(presets) // ncols))
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.2 * ncols, 2.4 * nrows), squeeze=False)
+    verdicts = {} if per_row is None else per_row.set_index("preset").to_dict("index")
+    for ax, preset in zip(axes.flat, presets):
+        sel = curves[curves["preset"] == preset]
+        for seed, log in sel.groupby("seed"):
+            ax.plot(log["step"], log["loss"], lw=0.8, label=f"seed {seed}")
+        total = int(sel["total_steps"].max())
+        ax.axvspan(total * (1 - TAIL), total, color="0.9", zorder=0)
+        ax.set_yscale("log")
+        v = verdicts.get(preset, {})
+        cv = v.get("epe_cv")
+        title = (
+            preset
+            if not v
+            else (
+                f"{preset}\ntail {100 * v['tail_change_min']:+.1f} %, EPE CV "
+                f"{'-' if cv is None or cv != cv else f'{100 * cv:.0f} %'}"
+            )
+        )
+        ax.set_title(title, fontsize=8, color="black" if v.get("converged") else "firebrick")
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(presets) :]:
+        ax.axis("off")
+    if presets:
+        axes.flat[0].legend(fontsize=7)
+    fig.supxlabel("step", fontsize=9)
+    fig.supylabel("training loss (log)", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def summary(per_row: pd.DataFrame) -> str:
+    """Markdown: how many rows meet the criterion, and which do not (and why)."""
+    if not len(per_row):
+        return "No trained row found in the run store."
+    judged = per_row[per_row["converged"].notna()]
+    failed = judged[~judged["converged"].astype(bool)]
+    text = f"**{len(judged) - len(failed)} of {len(judged)} rows converged** (criterion: tail "
+    text += f"change >= -{100 * LOSS_TOL:.0f} % for every seed, EPE CV < {100 * EPE_CV_TOL:.0f} %)"
+    if len(per_row) > len(judged):
+        text += f"; {len(per_row) - len(judged)} rows with one seed are not judged on the seeds"
+    if len(failed):
+        reasons = []
+        for r in failed.itertuples():
+            why = [] if r.loss_settled else [f"loss {100 * r.tail_change_min:+.1f} %"]
+            if r.seeds_agree is False:
+                why.append(f"EPE CV {100 * r.epe_cv:.0f} %")
+            reasons.append(f"`{r.preset}` ({', '.join(why)})")
+        text += ". Not converged: " + "; ".join(reasons)
+    return text + "."

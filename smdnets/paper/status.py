@@ -98,60 +98,76 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
     return replace(claim, note=f"{claim.note}; from {rel}")
 
 
-def _real_claims(profile: str, seeds, runs_dir, data_root=None) -> list:
-    """Tables 5 and 7 through :mod:`smdnets.paper.realtables` (when this build has it)."""
-    import importlib.util
-
-    from smdnets.paper.report import claims_real, missing_claim
-
-    text = "Ours improves SEE over the original backbone on real data."
-    if importlib.util.find_spec("smdnets.paper.realtables") is None:
-        return [
-            missing_claim(f"{t}.see", text, "smdnets.paper.realtables is not in this build")
-            for t in ("table5", "table7")
-        ]
+def _real_frames(profile: str, seeds, runs_dir, data_root=None) -> dict:
+    """{table5/table7: reproduced frame, or the reason it is missing (str)}."""
     from smdnets.paper import realtables
 
-    out = []
+    out = {}
     for table, plan_of in (("table5", realtables.table5_plan), ("table7", realtables.table7_plan)):
         try:
             plan = plan_of(profile=profile, data_root=data_root, runs_dir=runs_dir, seed=seeds[0])
             frame = realtables.reproduce_real(plan, profile=profile, seeds=seeds, runs_dir=runs_dir)
         except (FileNotFoundError, ValueError) as err:  # real data absent or unusable
-            out.append(missing_claim(f"{table}.see", text, str(err)))
+            out[table] = str(err)
             continue
-        found = claims_real(frame, table)
-        n = int(frame["n_images"].min()) if "n_images" in frame and len(frame) else 0
-        source = plan.data.get("source", "")
-        out += [replace(c, note=f"{n} pairs; {source}") for c in found]
+        frame.attrs["source"] = plan.data.get("source", "")
+        out[table] = frame
     return out
 
 
+def reproduced_frames(*, profile: str, seeds=None, runs_dir=None, data_root=None) -> dict:
+    """{table: the reproduced long frame} of Tables 1-4 (:func:`smdnets.paper.tables.reproduce`,
+    cached runs; trains what is missing) and Tables 5 and 7 (:mod:`smdnets.paper.realtables` on
+    ``data_root``; a str instead of a frame says why the real data is missing)."""
+    seeds = resolve_seeds(seeds, profile)
+    frames = {t: reproduce(t, profile=profile, seeds=seeds, runs_dir=runs_dir) for t in TABLE_ROWS}
+    return {**frames, **_real_frames(profile, seeds, runs_dir, data_root)}
+
+
+def _claims_of_frames(frames: dict) -> tuple[list, list]:
+    from smdnets.paper.report import claims_for, claims_real, missing_claim
+
+    claims, sources = [], []
+    for table, frame in frames.items():
+        if isinstance(frame, str):
+            text = "Ours improves SEE over the original backbone on real data."
+            found = [missing_claim(f"{table}.see", text, frame)]
+        elif table in TABLE_ROWS:
+            found = claims_for(table, frame)
+        else:
+            n = int(frame["n_images"].min()) if "n_images" in frame and len(frame) else 0
+            note = f"{n} pairs; {frame.attrs.get('source', '')}"
+            found = [replace(c, note=note) for c in claims_real(frame, table)]
+        claims += found
+        sources += [table.replace("table", "Table ")] * len(found)
+    return claims, sources
+
+
 def status_claims(
-    *, profile: str, seeds=None, runs_dir=None, data_root=None, fig5_csv=None, figures=True
+    *,
+    profile: str,
+    seeds=None,
+    runs_dir=None,
+    data_root=None,
+    fig5_csv=None,
+    figures=True,
+    frames=None,
 ):
     """Every claim of :data:`CLAIMS` checked on the reproduced numbers of ``profile``.
 
-    Tables 1-4 are reproduced through :func:`smdnets.paper.tables.reproduce` (cached runs; trains
-    what is missing), Tables 5 and 7 through :mod:`smdnets.paper.realtables` on ``data_root``
-    (None: its default, the real samples shipped in the repository), Fig. 5 from
-    :func:`fig5_claim`, Figs. 1-3 from :mod:`smdnets.paper.figure_claims` (``figures=False``
-    leaves them out).
+    Tables 1-5 and 7 from :func:`reproduced_frames` (or the ``frames`` it returned, to reuse
+    them), Fig. 5 from :func:`fig5_claim`, Figs. 1-3 from :mod:`smdnets.paper.figure_claims`
+    (``figures=False`` leaves them out).
 
     Returns:
         (claims, sources): :class:`smdnets.paper.report.Claim` objects and their paper source.
     """
-    from smdnets.paper.report import claims_for
-
     seeds = resolve_seeds(seeds, profile)
-    claims, sources = [], []
-    for table in TABLE_ROWS:
-        found = claims_for(table, reproduce(table, profile=profile, seeds=seeds, runs_dir=runs_dir))
-        claims += found
-        sources += [table.replace("table", "Table ")] * len(found)
-    real = _real_claims(profile, seeds, runs_dir, data_root)
-    claims += real
-    sources += [c.id.split(".")[0].replace("table", "Table ") for c in real]
+    if frames is None:
+        frames = reproduced_frames(
+            profile=profile, seeds=seeds, runs_dir=runs_dir, data_root=data_root
+        )
+    claims, sources = _claims_of_frames(frames)
     claims.append(fig5_claim(fig5_csv, profile=profile, runs_dir=runs_dir))
     sources.append("Fig. 5")
     if figures:

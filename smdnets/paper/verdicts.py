@@ -39,9 +39,11 @@ import numpy as np
 
 __all__ = [
     "LEVEL",
+    "MAGNITUDES",
     "Check",
     "compare",
     "combine",
+    "magnitude",
     "paired_interval",
     "seeds_needed",
     "t_quantile",
@@ -55,6 +57,15 @@ N_BOOT = 2000
 BOOT_SEED = 0
 
 HELD, NOT_HELD, INCONCLUSIVE, MISSING = "held", "not held", "inconclusive", "missing"
+
+#: The readings of :func:`magnitude`, beside the direction verdict.
+SMALLER, CONTAINS, LARGER, NO_PAPER = (
+    "smaller than the paper's effect",
+    "contains the paper's effect",
+    "larger than the paper's effect",
+    "n/a",
+)
+MAGNITUDES = (SMALLER, CONTAINS, LARGER, NO_PAPER)
 
 
 def t_quantile(p: float, df: int) -> float:
@@ -182,6 +193,8 @@ class Check:
     seeds_needed: int | None = None
     mean_a: float = float("nan")
     mean_b: float = float("nan")
+    var_seed: float = float("nan")
+    var_images: float = float("nan")
 
     def describe(self) -> str:
         """``label: 1.13 vs 1.29, -12.3 % [-20.1, -4.5] -> held`` (means, relative effect and
@@ -244,6 +257,8 @@ def compare(a, b, label: str, *, kind: str = "less", tolerance: float = 0.0) -> 
         seeds_needed=needed,
         mean_a=ci["mean_a"],
         mean_b=ci["mean_b"],
+        var_seed=ci["var_seed"],
+        var_images=ci["var_images"],
     )
 
 
@@ -257,3 +272,28 @@ def combine(checks: list[Check]) -> str:
     if all(v == HELD for v in verdicts):
         return HELD
     return INCONCLUSIVE
+
+
+def magnitude(lo: float, hi: float, paper_effect: float) -> str:
+    """Does the reproduced interval contain the paper's own effect, or exclude it on one side?
+
+    The "small telescopes" reading of a replication (Simonsohn 2015), reported beside the
+    direction verdict of :func:`compare` (which it does not change): an interval that excludes
+    zero may still exclude the paper's effect too, e.g. DDA lowers SEE here but by less than in
+    the paper.
+
+    Args:
+        lo, hi: the reproduced relative effect's interval (``mean(A) / mean(B) - 1``).
+        paper_effect: the same relative effect on the paper's printed numbers.
+
+    Returns:
+        :data:`SMALLER` (the interval lies between zero's side and the paper's effect, i.e. on
+        zero's side of it), :data:`CONTAINS`, :data:`LARGER` (beyond it, away from zero), or
+        :data:`NO_PAPER` when the paper's effect is zero, unknown or the interval is missing.
+    """
+    if not all(math.isfinite(v) for v in (lo, hi, paper_effect)) or paper_effect == 0.0:
+        return NO_PAPER
+    if lo <= paper_effect <= hi:
+        return CONTAINS
+    toward_zero = hi < paper_effect if paper_effect > 0 else lo > paper_effect
+    return SMALLER if toward_zero else LARGER

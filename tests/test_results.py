@@ -1,0 +1,112 @@
+"""Reference results (smdnets.paper.results): the files' round trip, the comparison line, the
+magnitude reading, and the committed cpu reference's schema."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from smdnets.paper import results, status, verdicts
+from smdnets.paper.report import Claim
+from smdnets.paper.verdicts import Check, magnitude
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _frame():
+    return pd.DataFrame(
+        [
+            {"preset": "psm-bimodal-dda10", "variant": "dda rho=10", "mode": "binocular",
+             "backbone": "psm", "metric": m, "seed_values": [v, v * 1.1], "seeds": [0, 1],
+             "eval_keys": ["test/none/gt"] * 2}
+            for m, v in (("EPE_avg", 1.0 / 3.0), ("SEE3_avg", 2.0 / 7.0))
+        ]
+    )  # fmt: skip
+
+
+def test_rows_round_trip_exactly_and_compare_identical(tmp_path):
+    rows = results.rows_records({"table2": _frame(), "table7": "no Middlebury data"})
+    assert list(rows.columns) == results.ROW_COLUMNS and len(rows) == 4
+    results._write_csv(tmp_path / "rows.csv", rows)
+    back = pd.read_csv(tmp_path / "rows.csv")
+    assert (back["value"].to_numpy() == rows["value"].to_numpy()).all()  # to the last bit
+    same = results.compare_rows(back, back.copy())
+    assert (same["identical"], same["total"], len(same["differ"])) == (4, 4, 0)
+    line = results.comparison_line(same, {"commit": "0123456789abcdef"})
+    assert line == "**4 of 4 numbers identical** to the reference build of `0123456789`."
+
+
+def test_compare_lists_what_moved_and_by_how_much():
+    rows = results.rows_records({"table2": _frame()})
+    moved = rows.copy()
+    moved.loc[0, "value"] *= 1.01
+    moved = moved.drop(index=3)
+    out = results.compare_rows(moved, rows)
+    assert (out["identical"], out["total"], out["missing"], out["new"]) == (2, 4, 1, 0)
+    assert out["differ"]["relative"].iloc[0] == pytest.approx(0.01)
+    line = results.comparison_line(out, {"commit": "abc"})
+    assert line.startswith("**2 of 4 numbers identical**")
+    assert (
+        "1 differ (largest relative difference 1 %" in line
+        and "1 reference numbers missing" in line
+    )
+    assert "No committed reference" in results.comparison_line(None, {})
+
+
+def test_magnitude_reads_the_interval_against_the_paper_effect():
+    assert magnitude(-0.2, -0.1, -0.3) == verdicts.SMALLER
+    assert magnitude(-0.4, -0.1, -0.3) == verdicts.CONTAINS
+    assert magnitude(-0.5, -0.35, -0.3) == verdicts.LARGER
+    assert magnitude(0.01, 0.05, 0.1) == verdicts.SMALLER  # positive paper effect
+    assert magnitude(-0.1, 0.1, 0.0) == magnitude(-0.1, 0.1, float("nan")) == verdicts.NO_PAPER
+
+
+def test_checks_records_carry_verdict_sizes_and_magnitude():
+    check = verdicts.compare(np.array([[0.8, 0.7], [0.75, 0.72]]), np.ones((2, 2)), "x vs y")
+    claim = Claim("table2.dda", "DDA", (check,))
+    frame = results.checks_records([claim], paper={("table2.dda", "x vs y"): -0.5})
+    r = frame.iloc[0]
+    assert list(frame.columns) == results.CHECK_COLUMNS
+    assert (r.claim, r.check_id, r.n_seeds, r.n_images) == (3, "table2.dda", 2, 2)
+    assert r.magnitude == magnitude(check.lo, check.hi, -0.5)
+    assert r.var_seed == pytest.approx(check.var_seed) and not r.added
+
+
+def test_publish_copies_with_provenance_and_skips_without_results(tmp_path):
+    runs, root = tmp_path / "runs", tmp_path / "repo"
+    assert results.publish("cpu", runs_dir=runs, root=root) is None
+    claim = Claim("table2.dda", "DDA", (Check("x", "held", -0.2, -0.3, -0.1, n_seeds=2,
+                                              n_images=40),))  # fmt: skip
+    results.write_store_results({"table2": _frame()}, [claim], profile="cpu", runs_dir=runs)
+    first = {"start": "s0", "end": "e0", "wall_s": 10.0, "make_wall_s": 12.0,
+             "phases_s": {"notebooks": 3.0}, "environment": {"git_sha": "aaa"}}  # fmt: skip
+    history = [first, {"start": "s1", "end": "e1", "environment": {"git_sha": "bbb"}}]
+    out = results.publish("cpu", runs_dir=runs, history=history, root=root)
+    prov = json.loads((out / "provenance.json").read_text())
+    assert out == root / "book" / "results" / "cpu"
+    assert (prov["commit"], prov["trained_at_commit"], prov["wall_s"]) == ("bbb", "aaa", 12.0)
+    assert (prov["start"], prov["end"], prov["seeds"], prov["numbers"]) == ("s0", "e1", [0, 1], 4)
+    assert prov["test_pairs"] == {"table2.dda": 40}
+    assert sorted(p.name for p in out.iterdir()) == ["checks.csv", "provenance.json", "rows.csv"]
+
+
+def test_the_committed_cpu_reference_has_the_schema_and_known_check_ids():
+    ref = REPO / "book" / "results" / "cpu"
+    rows, prov = results.read_reference(ref)
+    assert rows is not None, f"the committed reference results are missing in {ref}"
+    assert list(rows.columns) == results.ROW_COLUMNS and len(rows) == prov["numbers"]
+    checks = pd.read_csv(ref / "checks.csv")
+    assert list(checks.columns) == results.CHECK_COLUMNS
+    assert set(checks["check_id"]) <= set(status.CLAIM_NUMBER)
+    assert set(checks["verdict"]) <= {"held", "not held", "inconclusive", "missing"}
+    assert set(checks["magnitude"]) <= set(verdicts.MAGNITUDES)
+    # the paper's own comparisons keep their labels (a check renamed is a check lost)
+    paper = status.paper_effects()
+    own = checks[~checks["added"].astype(bool) & checks["check_id"].str.startswith("table")]
+    assert set(zip(own["check_id"], own["label"])) <= set(paper)
+    for key in ("commit", "start", "end", "wall_s", "phases_s", "machine", "torch", "seeds"):
+        assert prov.get(key) is not None, f"provenance.json lacks {key}"
