@@ -165,13 +165,13 @@ def fill_sparse(arr, size: int = 5) -> np.ndarray:
 
 def compare_scene(image, gt, disparity: dict, error: dict, *, center, patch: int, vmax_error=None,
                   sparse: int = 0, title: str = "", size: float = 2.6):  # fmt: skip
-    """A real scene, two methods: left image, GT and each prediction on one colour scale; their
-    |error| maps on one scale; and the zoomed crop (``patch`` px around ``center`` = (x, y)) of
-    each. Three rows of four panels:
+    """A real scene, two methods: left image, GT and each prediction on one colour scale;
+    their absolute-error maps on one scale; and the zoomed crop (``patch`` px around
+    ``center`` = (x, y)) of each. Three rows of four panels:
 
     1. left image, GT, prediction of each method (``magma``, the GT's range);
-    2. |error| of each method, full and zoomed (``hot``, ``[0, vmax_error]``, default the 99th
-       percentile of both);
+    2. the absolute error of each method, full and zoomed (``hot``, ``[0, vmax_error]``,
+       default the 99th percentile of both);
     3. zoom of the image, the GT and each prediction.
 
     ``sparse`` > 1: the GT and the error maps are sparse (KITTI) and drawn dilated by that many

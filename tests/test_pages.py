@@ -184,3 +184,40 @@ def test_scene_maps_on_a_shipped_middlebury_scene():
     fig = real_scenes.plot_scene(scene)
     assert "middlebury" in fig._suptitle.get_text()
     plt.close(fig)
+
+
+def test_clip_text_cuts_long_text_only():
+    frame = pd.DataFrame({"a": ["x" * 500, "short"], "n": [1.23456789, 2.0], "l": [[1, 2], [3]]})
+    out = pages.clip_text(frame, limit=100)
+    assert len(out.loc[0, "a"]) <= 100 and out.loc[0, "a"].endswith("chars)")
+    assert out.loc[1, "a"] == "short" and out["n"].tolist() == [1.23456789, 2.0]
+    assert out.loc[0, "l"] == "1, 2"
+
+
+_HIDDEN = {"hide-input", "hide-cell", "remove-input", "remove-cell"}
+
+
+def _visible_code(name):
+    import nbformat
+
+    repo = Path(__file__).resolve().parents[1]
+    nb = nbformat.read(repo / "notebooks" / f"{name}.ipynb", as_version=4)
+    return [c for c in nb.cells if c.cell_type == "code"
+            and not _HIDDEN & set(c.metadata.get("tags", []))]  # fmt: skip
+
+
+def _notebooks():
+    from smdnets.paper.book_build import toc_notebooks
+
+    return [n for n in toc_notebooks() if n != "reproduction_status"]  # the lead's page
+
+
+@pytest.mark.parametrize("name", _notebooks())
+def test_a_page_shows_the_parameters_and_at_most_one_call(name):
+    """Plumbing is behind a toggle: the visible code is the parameters cell and at most one
+    call a reader would copy, each line within the text column (88 characters)."""
+    cells = _visible_code(name)
+    assert "parameters" in cells[0].metadata.get("tags", []), f"{name}: parameters hidden"
+    assert len(cells) <= 2, f"{name}: {len(cells)} visible code cells"
+    long = [line for c in cells for line in c.source.splitlines() if len(line) > 88]
+    assert not long, f"{name}: visible lines over 88 characters: {long}"

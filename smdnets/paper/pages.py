@@ -20,8 +20,10 @@ from smdnets.paper.verdicts import LEVEL, t_quantile
 
 __all__ = [
     "MAX_COLUMNS",
+    "MAX_CELL",
     "checks_compact",
     "claims_summary",
+    "clip_text",
     "plot_seeds",
     "row_label",
     "seed_points",
@@ -31,6 +33,9 @@ __all__ = [
 
 #: The most columns (index included) a table on a book page has: it fits 800 px.
 MAX_COLUMNS = 10
+
+#: The longest text a table cell shows (characters); longer text is cut with its length said.
+MAX_CELL = 200
 
 _KINDS = ("held", "not held", "inconclusive", "missing")
 
@@ -178,3 +183,25 @@ def split_columns(frame: pd.DataFrame, max_columns: int = MAX_COLUMNS) -> list[p
         step = max(1, per // width)
         return [frame[groups[i : i + step]] for i in range(0, len(groups), step)]
     return [frame.iloc[:, i : i + per] for i in range(0, max(1, frame.shape[1]), per)]
+
+
+def clip_text(frame, limit: int = MAX_CELL):
+    """``frame`` (a DataFrame or Series) with every text cell longer than ``limit`` characters
+    cut, ending in ``... (+N chars)``; lists and dicts are shown as text first. Numbers are
+    never changed."""
+
+    def clip(v):
+        if isinstance(v, list | tuple | dict | set):
+            v = ", ".join(map(str, v)) if not isinstance(v, dict) else str(v)
+        if isinstance(v, str) and len(v) > limit:
+            tail = f"... (+{len(v) - (limit - 16)} chars)"
+            return v[: limit - len(tail)] + tail
+        return v
+
+    if isinstance(frame, pd.Series):
+        return frame.map(clip) if frame.dtype == object else frame
+    out = frame.copy()
+    for column in out.columns:
+        if out[column].dtype == object:
+            out[column] = out[column].map(clip)
+    return out

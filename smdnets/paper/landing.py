@@ -1,0 +1,110 @@
+"""The landing page says what reproduced: a Sphinx extension that writes the one-row-per-claim
+verdict table of this build into ``book/intro`` at build time.
+
+The table is made from the check verdicts the status page writes into the run store
+(``checks.csv`` of :func:`smdnets.paper.results.store_dir`, one line per check) through
+:func:`smdnets.paper.status.status_by_claim`, so that it is the status page's own verdicts, never
+recomputed. Where the committed reference results of the default build exist
+(``book/results/cpu/checks.csv``), their verdict stands beside each claim. ``_config.yml``
+loads the extension; the marker line :data:`MARKER` in ``book/intro.md`` is replaced.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pandas as pd
+
+__all__ = ["DEFAULT_PROFILE", "MARKER", "by_claim", "claims_frame", "landing_markdown", "setup"]
+
+#: The line of ``book/intro.md`` that the table replaces.
+MARKER = "<!-- verdict-table -->"
+#: The profile of the committed reference results.
+DEFAULT_PROFILE = "cpu"
+_DOC = "book/intro"
+_STATUS = "notebooks/reproduction_status"
+
+
+def claims_frame(checks: pd.DataFrame) -> pd.DataFrame:
+    """One row per claim id (``claim #``, ``id``, ``held``: its verdict by rule step 5 of
+    :mod:`smdnets.paper.verdicts`) from the rows of a ``checks.csv`` (one per check)."""
+    from smdnets.paper.verdicts import Check, combine
+
+    records = []
+    for (number, cid), group in checks.groupby(["claim", "check_id"], sort=False):
+        verdict = combine([Check(label=str(lab), verdict=str(v))
+                           for lab, v in zip(group["label"], group["verdict"])])  # fmt: skip
+        records.append({"claim #": int(number), "id": cid, "held": verdict})
+    return pd.DataFrame(records, columns=["claim #", "id", "held"])
+
+
+def by_claim(checks_csv: Path) -> pd.DataFrame | None:
+    """:func:`smdnets.paper.status.status_by_claim` of a ``checks.csv``; None when absent."""
+    from smdnets.paper.status import status_by_claim
+
+    if not Path(checks_csv).is_file():
+        return None
+    return status_by_claim(claims_frame(pd.read_csv(checks_csv)))
+
+
+def _cell(text) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def landing_markdown(profile: str, *, runs_dir=None, reference: Path | None = None) -> str:
+    """The markdown that replaces :data:`MARKER`: this build's verdict per claim (and the
+    reference build's, when its ``checks.csv`` exists), with a link to the status page."""
+    from smdnets.paper.results import reference_dir, store_dir
+
+    ours = by_claim(store_dir(profile, runs_dir) / "checks.csv")
+    ref_dir = reference if reference is not None else reference_dir(DEFAULT_PROFILE)
+    ref = by_claim(ref_dir / "checks.csv") if ref_dir is not None else None
+    link = f"{{doc}}`the reproduction status page <{_STATUS}>`"
+    if ours is None:
+        return (
+            f"*This build (profile `{profile}`) has not written its verdicts: the status page "
+            f"was not executed.* See {link}."
+        )
+    head = ["#", "claim", f"this build (`{profile}`)", "checks held / not held / inconclusive"]
+    if ref is not None:
+        head.append(f"reference `{DEFAULT_PROFILE}` build")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for number, row in ours.iterrows():
+        counts = f"{row['held']} / {row['not held']} / {row['inconclusive']}"
+        if row["missing"]:
+            counts += f" ({row['missing']} missing)"
+        cells = [str(number), _cell(row["claim"]), f"**{row['verdict']}**", counts]
+        if ref is not None:
+            cells.append(ref.loc[number, "verdict"] if number in ref.index else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    note = ""
+    if profile == "tiny":
+        note = " In the `tiny` profile the verdicts are noise (a few training steps)."
+    return (
+        f"The verdict of each claim of the paper in this build, by the rule of {link} (a 90 % "
+        f"interval over training seeds and test pairs).{note}\n\n" + "\n".join(lines)
+    )
+
+
+def _source_read(app, docname, source):
+    if docname != _DOC or MARKER not in source[0]:
+        return
+    profile = os.environ.get("SMDNETS_PROFILE") or DEFAULT_PROFILE
+    try:
+        text = landing_markdown(profile)
+    except Exception as err:  # the landing page must build; say why the table is absent
+        text = f"*The verdict table could not be made: {type(err).__name__}: {err}*"
+    source[0] = source[0].replace(MARKER, text)
+
+
+def _always_reread(app, env, added, changed, removed):
+    # the table comes from files outside the page: re-read it on every build
+    return [_DOC] if _DOC in env.found_docs else []
+
+
+def setup(app):
+    """Sphinx entry point (``sphinx.extra_extensions`` in ``_config.yml``)."""
+    app.connect("source-read", _source_read)
+    app.connect("env-get-outdated", _always_reread)
+    return {"parallel_read_safe": True, "parallel_write_safe": True}

@@ -1,0 +1,63 @@
+"""The landing page's verdict table, generated at build time from the status page's checks."""
+
+from types import SimpleNamespace
+
+import pandas as pd
+
+from smdnets.paper import landing
+from smdnets.paper.status import CLAIMS
+
+
+def _checks(verdicts: dict) -> pd.DataFrame:
+    """A checks.csv: {(claim #, check id): [verdict of each check]}."""
+    rows = [
+        {"claim": n, "check_id": cid, "label": f"{cid} {i}", "verdict": v}
+        for (n, cid), vs in verdicts.items()
+        for i, v in enumerate(vs)
+    ]
+    return pd.DataFrame(rows)
+
+
+def test_claims_frame_combines_checks_by_rule_step_5():
+    frame = landing.claims_frame(
+        _checks(
+            {
+                (1, "table1.see"): ["held", "inconclusive"],
+                (2, "table1.unimodal_epe"): ["held"],
+                (2, "table1.bimodal_epe"): ["not held", "held"],
+            }
+        )  # fmt: skip
+    )
+    assert frame["held"].tolist() == ["inconclusive", "held", "not held"]
+
+
+def test_landing_markdown_this_build_and_the_reference(tmp_path, monkeypatch):
+    store = tmp_path / "runs" / "results-tiny"
+    store.mkdir(parents=True)
+    ids = {n: f"c{n}" for n in CLAIMS}
+    _checks({(n, ids[n]): ["held"] for n in CLAIMS}).to_csv(store / "checks.csv", index=False)
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    _checks({(1, "c1"): ["not held"]}).to_csv(ref / "checks.csv", index=False)
+    text = landing.landing_markdown("tiny", runs_dir=tmp_path / "runs", reference=ref)
+    table = [line for line in text.splitlines() if line.startswith("| ")]
+    assert len(table) == 1 + len(CLAIMS)
+    assert "reference `cpu` build" in table[0]
+    assert table[1].endswith("| not held |") and "**held**" in table[1]
+    assert table[2].endswith("| missing |")  # claim 2 absent from the reference
+    assert "noise" in text and "notebooks/reproduction_status" in text
+
+
+def test_landing_markdown_without_verdicts_says_so(tmp_path):
+    text = landing.landing_markdown("tiny", runs_dir=tmp_path, reference=tmp_path / "none")
+    assert "has not written its verdicts" in text and "|" not in text
+
+
+def test_the_marker_is_replaced_in_the_intro_only(tmp_path, monkeypatch):
+    monkeypatch.setenv("SMDNETS_PROFILE", "tiny")
+    monkeypatch.setenv("SMDNETS_RUNS", str(tmp_path))
+    source = [f"# Title\n\n{landing.MARKER}\n"]
+    landing._source_read(SimpleNamespace(), "book/method", source)
+    assert landing.MARKER in source[0]
+    landing._source_read(SimpleNamespace(), "book/intro", source)
+    assert landing.MARKER not in source[0] and "status page" in source[0]
