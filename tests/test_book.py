@@ -1,10 +1,8 @@
 """The book as a reader gets it: a tiny build with -W, every page present, no broken links."""
 
-import os
 import re
 import shutil
 import subprocess
-import sys
 from html.parser import HTMLParser
 from pathlib import Path
 from urllib.parse import unquote, urlparse
@@ -53,25 +51,8 @@ def test_toc_lists_every_notebook_once():
     assert len(set(names)) == len(names)
 
 
-@pytest.fixture(scope="module")
-def tiny_book(tmp_path_factory) -> Path:
-    """A tiny-profile build of the book (with -W) in a temporary work folder: its HTML dir."""
-    env = {**os.environ, "SMDNETS_PROFILE": "tiny"}
-    env.setdefault("SMDNETS_RUNS", str(REPO / "runs"))
-    env.setdefault("SMDNETS_DATA", str(REPO / "data"))
-    work = tmp_path_factory.mktemp("book")
-    cmd = [
-        sys.executable,
-        "-m",
-        "smdnets.paper.book_build",
-        "--profile",
-        "tiny",
-        "--workdir",
-        str(work),
-    ]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=3000)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    return work / "_build" / "html"
+# the tiny book itself: the session fixture ``tiny_book`` of conftest.py (shared with
+# tests/test_browser.py, so that `make test` builds it once)
 
 
 @pytest.mark.slow

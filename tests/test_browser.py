@@ -1,0 +1,108 @@
+"""The built tiny book in a real browser: Debian's chromium driven by Playwright.
+
+Every page of the book at 1300x900 and 800x900: the page never scrolls sideways (wide tables
+scroll in their own box), every image loaded, every formula typeset (no raw ``\\(`` outside
+code), no JavaScript error on the console; a full-page screenshot of each goes to
+``_build/screenshots/<page>-<width>.png`` (ignored by git). Playwright's own browser download is
+never used: chromium comes from apt (``make browser``).
+"""
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SCREENSHOTS = REPO / "_build" / "screenshots"
+WIDTHS = (1300, 800)
+
+#: The text a page shows outside code cells (raw TeX would show there).
+_PROSE_JS = """() => {
+  const body = document.body.cloneNode(true);
+  const skip = 'pre, code, script, style, mjx-container, .MathJax';
+  body.querySelectorAll(skip).forEach(e => e.remove());
+  return body.innerText;
+}"""
+
+_IMAGES_JS = """() => Array.from(document.images).filter(i => i.getAttribute('src'))
+  .map(i => ({src: i.getAttribute('src').slice(0, 80), ok: i.complete && i.naturalWidth > 0}))"""
+
+_MATHJAX_JS = """async () => {
+  if (window.MathJax && MathJax.startup && MathJax.startup.promise) {
+    await MathJax.startup.promise;
+  }
+  return document.querySelectorAll('mjx-container').length;
+}"""
+
+
+def _chromium() -> str | None:
+    return (
+        os.environ.get("SMDNETS_CHROMIUM")
+        or shutil.which("chromium")
+        or shutil.which("chromium-browser")
+    )
+
+
+def _pages(html: Path) -> list[Path]:
+    return sorted(p for p in (html / "book").rglob("*.html") if "_static" not in p.parts)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    chromium = _chromium()
+    if chromium is None:
+        pytest.skip("chromium not installed (make browser installs Debian's): no browser test")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="pip install playwright")
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--disable-gpu"])
+        yield b
+        b.close()
+
+
+def check_page(browser, page_path: Path, width: int, shot: Path) -> list[str]:
+    """What is wrong with one page at one width (empty: nothing); writes its screenshot."""
+    problems: list[str] = []
+    context = browser.new_context(viewport={"width": width, "height": 900})
+    page = context.new_page()
+    page.on(
+        "console",
+        lambda m: (
+            problems.append(f"console {m.type}: {m.text[:200]}") if m.type == "error" else None
+        ),
+    )
+    page.on("pageerror", lambda e: problems.append(f"page error: {str(e)[:200]}"))
+    page.goto(page_path.as_uri(), wait_until="load")
+    page.evaluate(_MATHJAX_JS)
+    # lazy images load once they come near the viewport
+    page.evaluate("() => window.scrollTo(0, document.body.scrollHeight)")
+    page.wait_for_timeout(300)
+    page.evaluate("() => window.scrollTo(0, 0)")
+    page.wait_for_load_state("load")
+    scroll, inner = page.evaluate("() => [document.documentElement.scrollWidth, window.innerWidth]")
+    if scroll > inner:
+        problems.append(f"page scrolls sideways: scrollWidth {scroll} > {inner}")
+    bad = [i["src"] for i in page.evaluate(_IMAGES_JS) if not i["ok"]]
+    if bad:
+        problems.append(f"{len(bad)} image(s) not loaded: {bad[:3]}")
+    prose = page.evaluate(_PROSE_JS)
+    if "\\(" in prose or "$$" in prose:
+        problems.append("raw TeX on the page (MathJax did not typeset it)")
+    shot.parent.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(shot), full_page=True)
+    context.close()
+    return problems
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("width", WIDTHS)
+def test_every_page_reads_in_a_browser(browser, tiny_book, width):
+    pages = _pages(tiny_book)
+    assert len(pages) >= 15, f"only {len(pages)} pages under {tiny_book / 'book'}"
+    found = {}
+    for path in pages:
+        name = path.relative_to(tiny_book / "book").with_suffix("").as_posix().replace("/", "-")
+        problems = check_page(browser, path, width, SCREENSHOTS / f"{name}-{width}.png")
+        if problems:
+            found[name] = problems
+    assert not found, f"at {width} px: {found}"
