@@ -14,21 +14,23 @@ same weights::
         metrics.json     {evaluation key: aggregated metrics}, one entry per evaluation
         per_image.csv    per-image rows of every evaluation (column ``eval``)
         timings.json     seconds per image of each evaluation (kept apart: not deterministic)
+        manifest.json    size and sha256 of the files above (after training and each evaluation)
 
 The store is ``runs/`` in the working directory, or ``runs_dir=`` / ``$SMDNETS_RUNS``. Two
 processes asking for the same run serialise on a lock file: the second waits, then reuses what
-the first wrote. Every file is written atomically (temporary file + rename).
+the first wrote. Every file is written atomically (temporary file + rename). Every file read is
+checked (:mod:`smdnets.engine.store`): a failing evaluation output is recomputed with a warning,
+a failing config or checkpoint is an error naming the file and the fix.
 """
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
 import platform
 import subprocess
-from contextlib import contextmanager, nullcontext
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +38,7 @@ import pandas as pd
 import torch
 
 from smdnets import __version__
+from smdnets.engine import store
 from smdnets.engine.config import (
     ExperimentConfig,
     config_hash,
@@ -103,26 +106,6 @@ def environment() -> dict:
     }
 
 
-@contextmanager
-def locked(run_dir: Path):
-    """Hold an exclusive lock on ``run_dir`` (blocks while another process holds it)."""
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        handle = open(run_dir / ".lock", "w")
-    except OSError as err:  # permission, a file in place of a folder, read-only fs, disk full
-        raise type(err)(
-            err.errno,
-            f"cannot write to the run store at {run_dir}: {err.strerror}; "
-            "set --runs-dir or SMDNETS_RUNS to a writable directory",
-        ) from err
-    with handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
 def eval_key(split: str, postprocess: str, resolution: str) -> str:
     """Name of one evaluation of a run, e.g. ``test/none/gt``."""
     return f"{split}/{postprocess}/{resolution}"
@@ -141,20 +124,21 @@ class Run:
 
     @property
     def metrics(self) -> dict[str, dict]:
-        """{evaluation key: aggregated metrics} of every evaluation done so far."""
-        path = self.dir / "metrics.json"
-        return json.loads(path.read_text()) if path.is_file() else {}
+        """{evaluation key: aggregated metrics} of every evaluation done so far whose files
+        pass their checks (:func:`smdnets.engine.store.read_metrics`: the others are cache
+        misses, recomputed by :meth:`evaluate`, with a warning naming the file)."""
+        return store.read_metrics(self.dir)
 
     @property
     def per_image(self) -> pd.DataFrame:
-        """Per-image rows of every evaluation (column ``eval`` holds the evaluation key)."""
-        path = self.dir / "per_image.csv"
-        return pd.read_csv(path) if path.is_file() else pd.DataFrame()
+        """Per-image rows of every evaluation (column ``eval`` holds the evaluation key); empty,
+        with a warning naming the file, when ``per_image.csv`` fails its check."""
+        return store.read_per_image(self.dir)
 
     @property
     def train_log(self) -> pd.DataFrame:
-        path = self.dir / "train_log.csv"
-        return pd.read_csv(path) if path.is_file() else pd.DataFrame()
+        """The training log (empty, with a warning, when ``train_log.csv`` fails its check)."""
+        return store.read_train_log(self.dir)
 
     def load_model(self, device: str | torch.device = "cpu"):
         """The trained model, in eval mode (built from this run's config)."""
@@ -174,7 +158,7 @@ class Run:
         """The key of one evaluation in ``metrics.json`` / ``per_image.csv`` (same arguments as
         :meth:`evaluate`), e.g. ``test/none/gt``; ``test/none/gt/first4`` when the config's
         ``eval.max_images`` is 4."""
-        split, postprocess = self._eval_defaults(split, postprocess, dataset)
+        split, postprocess = self.eval_defaults(split, postprocess, dataset)
         source = split
         if dataset is not None:
             # options such as input_scale change the numbers: they are part of the cache key
@@ -185,8 +169,12 @@ class Run:
         n = self.config.eval.max_images
         return key if n is None else f"{key}/first{n}"
 
-    def _eval_defaults(self, split, postprocess, dataset) -> tuple[str | None, str]:
-        """(split, postprocess) with the config's defaults filled in."""
+    def eval_defaults(self, split, postprocess, dataset=None) -> tuple[str | None, str]:
+        """(split, postprocess) of an evaluation with the config's defaults filled in.
+
+        Args:
+            split, postprocess, dataset: as for :meth:`evaluate` (None: the config's).
+        """
         cfg = self.config
         if dataset is None:
             split = split or cfg.eval.split or cfg.data.test_split
@@ -231,13 +219,15 @@ class Run:
         from smdnets.metrics import aggregate
 
         cfg = self.config
-        split, postprocess = self._eval_defaults(split, postprocess, dataset)
+        split, postprocess = self.eval_defaults(split, postprocess, dataset)
         key = self.evaluation_key(split, postprocess, resolution, dataset, dataset_kw)
-        if not force and key in self.metrics:
-            return self.metrics[key]
-        with locked(self.dir):
-            if not force and key in self.metrics:
-                return self.metrics[key]
+        cached = store.read_metrics(self.dir, warn=False)  # a first look, without the lock
+        if not force and key in cached:
+            return cached[key]
+        with store.locked(self.dir):
+            cached = self.metrics
+            if not force and key in cached:
+                return cached[key]
             model = self.load_model(device)
             if dataset is None:
                 data = build_dataset(cfg, split, train=False)
@@ -255,18 +245,19 @@ class Run:
             )
             # wall-clock times go to timings.json: metrics of identical runs must be identical
             seconds = rows.pop("seconds")
-            timings_path = self.dir / "timings.json"
-            timings = json.loads(timings_path.read_text()) if timings_path.is_file() else {}
+            timings = store.read_json(self.dir, "timings.json")
             timings[key] = {"seconds_per_image": float(seconds.mean()), "images": len(seconds)}
-            atomic_write_json(timings_path, timings, remove_stale=True)
+            atomic_write_json(self.dir / "timings.json", timings, remove_stale=True)
             summary = aggregate(rows.drop(columns=["name"]).to_dict("records"))
-            metrics = {**self.metrics, key: summary}
+            metrics = {**cached, key: summary}
             rows.insert(0, "eval", key)
-            previous = self.per_image
+            previous = store.read_per_image(self.dir, warn=False)  # read_metrics warned
             if len(previous):
                 previous = previous[previous["eval"] != key]
-            _write_csv(self.dir / "per_image.csv", pd.concat([previous, rows], ignore_index=True))
+            frames = [previous, rows] if len(previous) else [rows]  # no columns of no rows
+            _write_csv(self.dir / "per_image.csv", pd.concat(frames, ignore_index=True))
             atomic_write_json(self.dir / "metrics.json", metrics, remove_stale=True)
+            store.write_manifest(self.dir, store.EVALUATION_FILES)
         return summary
 
 
@@ -337,10 +328,16 @@ def run(
     rank = int(os.environ.get("RANK", "0"))
     init = init_checkpoint(config, runs_dir=init_runs_dir, progress=progress)
     # The ranks of one torchrun job are one training: only rank 0 takes the run's lock.
-    with locked(run_dir) if rank == 0 else nullcontext():
-        if rank == 0 and not (run_dir / "env.json").is_file():
-            atomic_write_json(run_dir / "env.json", environment(), remove_stale=True)
+    with store.locked(run_dir) if rank == 0 else nullcontext():
+        if rank == 0:
+            store.check_primary(run_dir)  # a failing config or checkpoint: restore or retrain
+            store.drop_broken_summary(run_dir)  # rebuilt from the checkpoint by fit
+            before = store.stamps(run_dir, store.TRAINING_FILES)
+            if not (run_dir / "env.json").is_file():
+                atomic_write_json(run_dir / "env.json", environment(), remove_stale=True)
         fit(config, run_dir, progress=progress, init_checkpoint=init)
+        if rank == 0:
+            store.write_manifest(run_dir, store.TRAINING_FILES, since=before)
     result = Run(dir=run_dir, config=config)
     if evaluate and rank == 0:
         result.evaluate(split=split, resolution=resolution, progress=progress)
