@@ -37,7 +37,12 @@ sphinx:
     - sphinx.ext.autodoc
     - sphinx.ext.napoleon
     - sphinx.ext.viewcode
+    # the landing page's verdict table, written at build time from the status page's checks
+    - smdnets.paper.landing
   config:
+    # tables scroll inside their own box, never the page (book/_static/custom.css)
+    html_static_path: ["book/_static"]
+    html_css_files: ["custom.css"]
     mathjax_path: mathjax/tex-chtml.js
     autodoc_typehints: none
     autodoc_member_order: bysource
