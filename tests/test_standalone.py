@@ -71,9 +71,15 @@ def wheel(tmp_path_factory) -> Path:
         (source / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(REPO / name, source / name)
     out = tmp_path_factory.mktemp("wheel")
-    cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+    cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-v",
            "-w", str(out), str(source)]  # fmt: skip
-    subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=out)
+    done = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=out)
+    # -v shows the backend's warnings: none may be about this project's own metadata (e.g.
+    # setuptools' "`project.license` as a TOML table is deprecated ... By 2027-Feb-18")
+    log = (done.stdout + done.stderr).splitlines()
+    about_us = ("setuptools/config", "project.", "pyproject")
+    ours = [line for line in log if "Warning" in line and any(s in line for s in about_us)]
+    assert not ours, "the build warns about pyproject.toml:\n" + "\n".join(ours)
     (found,) = out.glob("smdnets-*.whl")
     return found
 
