@@ -121,7 +121,8 @@ def sd256() -> OrderedDict:
 
 def converted_model(sd, **kw):
     """Our model built like load_official_checkpoint, ``sd`` converted and loaded strictly."""
-    from smdnets.engine.convert import _build, _resolve
+    from smdnets.engine.convert import _build
+    from smdnets.engine.official_arch import _resolve
 
     arch = _resolve(inspect_official(sd), kw.get("max_disp"), kw.get("output"))
     state = official_to_smdnet(sd, **kw)

@@ -1,4 +1,5 @@
-"""The documented CUDA settings (``smdnets.engine.train.configure_cuda``) and run-to-run agreement.
+"""The documented CUDA settings (``smdnets.engine.runtime.configure_cuda``) and run-to-run
+agreement.
 
 CPU determinism (bit for bit, across processes and after kills) is tested in test_train.py and
 test_faults.py. On CUDA the deterministic mode cannot be bitwise (grid_sample / trilinear
@@ -16,7 +17,8 @@ import torch
 from smdnets.bench.gpu_check import CUDA_LOSS_RTOL, CUDA_WEIGHT_RTOL
 from smdnets.engine import checkpoint as ck
 from smdnets.engine.config import get_preset, override
-from smdnets.engine.train import DETERMINISTIC_ENV, configure_cuda, fit
+from smdnets.engine.runtime import DETERMINISTIC_ENV, configure_cuda
+from smdnets.engine.train import fit
 
 # Run-to-run tolerance of two deterministic-mode CUDA trainings (tiny profile, 30 steps):
 # CUDA_WEIGHT_RTOL (relative L2 of all weights) and CUDA_LOSS_RTOL (final logged loss), shared

@@ -9,7 +9,6 @@ import stat
 import pytest
 
 from smdnets import files
-from smdnets.engine import checkpoint
 
 
 def test_bytes_text_and_json_round_trip(tmp_path):
@@ -72,11 +71,6 @@ def test_stale_temporaries_are_removed_only_when_asked(tmp_path):
     files.atomic_write_json(tmp_path / "f.json", [2], remove_stale=True)
     assert not stale.exists() and other.exists()
     assert json.loads((tmp_path / "f.json").read_text()) == [2]
-
-
-def test_checkpoint_module_re_exports_the_same_writers():
-    assert checkpoint.atomic_write_bytes is files.atomic_write_bytes
-    assert checkpoint.atomic_write_json is files.atomic_write_json
 
 
 def test_to_numpy_detaches_moves_and_converts():

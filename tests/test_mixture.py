@@ -251,7 +251,7 @@ def test_entropy_gradient_and_errors():
 
 def test_entropy_equals_previous_implementation_both_paths():
     """The buffer-reusing no-graph loop and the numpy row sort leave the values unchanged."""
-    from smdnets.bench import reference as ref
+    from smdnets.bench import reference_entropy as ref
 
     g = torch.Generator().manual_seed(3)
     n = 5000

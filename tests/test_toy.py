@@ -7,14 +7,12 @@ import torch
 from smdnets.engine.config import resolve_profile
 from smdnets.paper.toy import (
     TOY_PROFILES,
-    ToyStep,
     bleeding_table,
     bleeding_width,
     fit_toy,
-    fourier_features,
-    make_step,
     plot_toy,
 )
+from smdnets.paper.toy_data import ToyStep, fourier_features, make_step
 
 # A fast setting (a few seconds per fit on 2 cores) at which the claim holds for seeds 0..7.
 FAST = {"steps": 1200, "n": 512, "hidden": (64, 32), "num_eval": 512, "lr": 3e-3}
@@ -148,10 +146,7 @@ def test_plot_toy():
         plot_toy(bi, l1)
 
 
-def test_toy_re_exports_its_data_module():
-    from smdnets.paper import toy, toy_data
-
-    assert toy.ToyStep is toy_data.ToyStep and toy.make_step is toy_data.make_step
-    x, d, step = toy.make_step(8, seed=1)
+def test_make_step_is_a_noise_free_step_by_default():
+    x, d, step = make_step(8, seed=1)
     assert x.shape == (8,) and step.x0 == 0.53
     assert torch.equal(d, torch.where(x < 0.53, 10.0, 30.0))  # noise-free step: 10 px | 30 px

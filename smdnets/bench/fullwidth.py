@@ -19,7 +19,7 @@ import pandas as pd
 import torch
 
 from smdnets.bench.common import _PAPER_HIDDEN, _med, _scratch, close_outputs, piecewise_disparity
-from smdnets.bench.runner import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child
+from smdnets.engine.measure import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child
 
 #: Official code, dense predict of a 256x512 input, 1 thread: scale -> (seconds, peak RSS GiB).
 OFFICIAL_PREDICT = {1: (10.9, 2.04), 2: (24.8, 2.81), 4: (103.0, 2.91), 8: (470.0, 3.19)}

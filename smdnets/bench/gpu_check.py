@@ -167,7 +167,8 @@ def run_to_run(folder: str | Path, steps: int = 30) -> dict:
 
     from smdnets.engine import checkpoint as ck
     from smdnets.engine.config import get_preset, override
-    from smdnets.engine.train import DETERMINISTIC_ENV, fit
+    from smdnets.engine.runtime import DETERMINISTIC_ENV
+    from smdnets.engine.train import fit
 
     folder = Path(folder)
     old = os.environ.get(DETERMINISTIC_ENV)

@@ -30,6 +30,7 @@ import torch
 
 from smdnets.bench import official as off
 from smdnets.bench import reference as ref
+from smdnets.bench import reference_entropy as ref_h
 from smdnets.bench.common import _med, piecewise_disparity, random_mixture
 from smdnets.bench.runner import interleave
 
@@ -212,17 +213,17 @@ def _bench_entropy(ctx, repeats):
     h_off = np.empty((h, w), np.float64)
     times = {"official": [0.0], "previous": [], "new": []}
     with torch.no_grad():
-        ref.entropy(params), entropy(params)  # warm-up
+        ref_h.entropy(params), entropy(params)  # warm-up
         for rows in blocks:
             sl = slice(int(rows[0]), int(rows[-1]) + 1)
             start = time.perf_counter()  # normalised units as the official network outputs
             h_off[sl] = off.official_entropy(*(f[sl] for f in norm)) + math.log(_MAXDISP)
             times["official"][0] += time.perf_counter() - start
-            for name, fn in (("previous", ref.entropy), ("new", entropy)):
+            for name, fn in (("previous", ref_h.entropy), ("new", entropy)):
                 start = time.perf_counter()
                 fn(params)
                 times[name].append(time.perf_counter() - start)
-        h_new, h_prev = entropy(params).numpy(), ref.entropy(params).numpy()
+        h_new, h_prev = entropy(params).numpy(), ref_h.entropy(params).numpy()
     m = ctx.pick(200, 40, 5)
     pick = np.random.default_rng(5).choice(h * w, m, replace=False)
     flat = [f.reshape(-1)[pick].astype(np.float64) for f in fields]

@@ -16,7 +16,8 @@ import pandas as pd
 import torch
 
 from smdnets.bench.common import _CPU_HIDDEN, _med, _mib, _scratch, close_outputs
-from smdnets.bench.runner import PeakRSS, interleave, rss_anon_bytes, ru_maxrss_bytes, run_child
+from smdnets.bench.runner import interleave
+from smdnets.engine.measure import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child
 
 # =============================================================================================
 # 2. dense prediction vs output size (children run in fresh processes)

@@ -372,11 +372,3 @@ def paper_metrics(pred, gt, valid_mask=None, edges=None, *, threshold: float = 1
         row["D1"] = d1_kitti(pred, gt, valid).item()
     row["n_valid"] = int(err.numel())
     return row
-
-
-# =============================================================================================
-# previous: smdnets.mixture.entropy (before the rewrite)
-
-
-# The previous entropy lives in its own module (size); re-exported so ``ref.entropy`` works.
-from smdnets.bench.reference_entropy import entropy  # noqa: E402, F401

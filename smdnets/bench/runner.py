@@ -43,28 +43,17 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-# Peak-memory and child-process helpers live in the engine (the paper's Fig. 5 uses them too);
-# re-exported here for the benchmarks.
-from smdnets.engine.measure import (  # noqa: F401
-    PeakRSS,
-    rss_anon_bytes,
-    ru_maxrss_bytes,
-    run_child,
-    write_csv,
-)
+from smdnets.engine.measure import write_csv
 from smdnets.files import atomic_write_text
 
 __all__ = [
     "BENCHMARKS",
     "BenchContext",
-    "PeakRSS",
     "default_out_dir",
     "git_state",
     "interleave",
     "machine_info",
-    "rss_anon_bytes",
     "run_benchmarks",
-    "run_child",
     "summarize",
     "time_calls",
 ]

@@ -31,8 +31,6 @@ import numpy as np
 import torch
 
 from smdnets.files import atomic_write
-from smdnets.files import atomic_write_bytes as atomic_write_bytes  # lived here before files.py
-from smdnets.files import atomic_write_json as atomic_write_json  # (re-exported, documented there)
 
 __all__ = [
     "CheckpointError",

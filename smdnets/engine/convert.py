@@ -8,8 +8,8 @@ that of ``lib/model/SMDHead.SMDHead`` (no DataParallel wrapper in the official s
 (``lib/model/Regressor.Regressor``, whose layers are registered as ``conv0 .. conv4``; its
 ``filters`` attribute is a plain list, so no ``filters.N`` names exist).
 
-Name mapping (:data:`RULES`, applied in order, first match wins; ``module.`` dropped first),
-official name -> our name [transform]:
+Name mapping (:data:`~smdnets.engine.official_arch.RULES`, applied in order, first match wins;
+``module.`` dropped first), official name -> our name [transform]:
 
 1. ``stereo_network.feature_extraction.firstconv.0.0.weight`` ->
    ``backbone.feature_extraction.firstconv.0.0.weight`` [input fold, see below].
@@ -90,14 +90,12 @@ from torch import Tensor
 from smdnets.engine.official_arch import (
     _FIRST_CONV,
     _INPUT_FORMATS,
+    OfficialArch,
     _resolve,
     _unwrap,
     inspect_official,
     map_name,
 )
-from smdnets.engine.official_arch import RULES as RULES  # re-exported, documented there
-from smdnets.engine.official_arch import OfficialArch as OfficialArch
-from smdnets.engine.official_arch import Rule as Rule
 
 __all__ = ["load_official_checkpoint", "main", "official_to_smdnet"]
 

@@ -18,8 +18,9 @@ argmax over its two modes switches abruptly. :func:`bleeding_width` measures the
 ``x`` where an estimate is more than ``tol`` px away from every surface: wide for L1, about a
 grid step for the mixture. Everything runs on the CPU and is deterministic by ``seed``.
 
-The row (:class:`ToyStep`, :func:`make_step`) and its feature (:func:`fourier_features`) are in
-``smdnets.paper.toy_data``, re-exported (and documented) here.
+The row (:class:`~smdnets.paper.toy_data.ToyStep`, :func:`~smdnets.paper.toy_data.make_step`)
+and its feature (:func:`~smdnets.paper.toy_data.fourier_features`) are in
+:mod:`smdnets.paper.toy_data`.
 """
 
 from __future__ import annotations
@@ -39,12 +40,9 @@ __all__ = [
     "KINDS",
     "TOY_PROFILES",
     "ToyResult",
-    "ToyStep",
     "bleeding_width",
     "fit_toy",
-    "fourier_features",
     "bleeding_table",
-    "make_step",
     "plot_toy",
 ]
 
