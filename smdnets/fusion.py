@@ -25,7 +25,14 @@ import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-__all__ = ["InferenceCache", "channels_last_3d", "fold_batchnorm", "inference_copy", "state_key"]
+__all__ = [
+    "InferenceCache",
+    "channels_last_3d",
+    "fold_batchnorm",
+    "inference_copy",
+    "prefers_channels_last",
+    "state_key",
+]
 
 _CONVS = (nn.Conv1d, nn.Conv2d, nn.Conv3d)
 _TRANSPOSED = (nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)
@@ -85,10 +92,18 @@ def inference_copy(module: nn.Module) -> nn.Module:
     with torch.no_grad():
         fast = copy.deepcopy(module).eval()
         fold_batchnorm(fast)
-        if all(p.device.type == "cpu" for p in fast.parameters()):
+        if all(prefers_channels_last(p.device) for p in fast.parameters()):
             channels_last_3d(fast)
     fast.requires_grad_(False)
     return fast
+
+
+def prefers_channels_last(device: str | torch.device) -> bool:
+    """Whether convolution weights are stored channels-last on ``device``: the one decision of
+    the layout (training models, :func:`smdnets.engine.builders.build_model`, and inference
+    copies, :func:`inference_copy`). CPU only: the layout was measured on oneDNN, not on
+    cuDNN."""
+    return torch.device(device).type == "cpu"
 
 
 def channels_last_3d(module: nn.Module) -> int:

@@ -116,7 +116,8 @@ def test_the_cache_is_no_submodule():
     assert isinstance(model._inference, InferenceCache)
 
 
-def test_channels_last_3d_keeps_values_and_training_uses_it():
+def test_channels_last_3d_keeps_values_and_the_layout_follows_the_device():
+    from smdnets.engine.builders import build_model
     from smdnets.engine.config import get_preset
     from smdnets.engine.train import _setup_model_and_optim
     from smdnets.fusion import channels_last_3d
@@ -133,9 +134,19 @@ def test_channels_last_3d_keeps_values_and_training_uses_it():
         got = bb(left, right).features
     for a, b in zip(ref, got):
         torch.testing.assert_close(b, a, atol=1e-10, rtol=1e-10)
-    model, *_ = _setup_model_and_optim(get_preset("psm-bimodal-dda10", "tiny"), torch.device("cpu"))
-    weights = [m.weight for m in model.modules() if isinstance(m, nn.Conv3d)]
-    assert weights and all(w.is_contiguous(memory_format=torch.channels_last_3d) for w in weights)
+    cfg = get_preset("psm-bimodal-dda10", "tiny")
+
+    def conv3d(model):
+        return [m.weight for m in model.modules() if isinstance(m, nn.Conv3d)]
+
+    def last(w):
+        return w.is_contiguous(memory_format=torch.channels_last_3d)
+
+    # the one decision (fusion.prefers_channels_last): a model built for CUDA keeps the
+    # default layout (checked on any machine: build_model does not move it), for the CPU not
+    assert all(w.is_contiguous() and not last(w) for w in conv3d(build_model(cfg, "cuda")))
+    model, *_ = _setup_model_and_optim(cfg, torch.device("cpu"))  # training on the CPU
+    assert conv3d(model) and all(last(w) for w in conv3d(model))
 
 
 def test_inference_copy_layout_on_cpu():

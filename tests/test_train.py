@@ -1,6 +1,7 @@
 """fit(): determinism, bit-identical resume (also after SIGKILL), idempotence, objectives."""
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -14,9 +15,9 @@ import torch
 from smdnets.data import collate
 from smdnets.engine import checkpoint as ck
 from smdnets.engine import train as train_mod
-from smdnets.engine.builders import build_dataset, build_loss, build_model
+from smdnets.engine.builders import ResumableSampler, build_dataset, build_loss, build_model
 from smdnets.engine.config import get_preset, override
-from smdnets.engine.train import ResumableSampler, fit
+from smdnets.engine.train import fit
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "psm-bimodal-dda10"  # the paper's model (tiny width); other presets: test_objectives
@@ -214,3 +215,18 @@ def test_cpu_amp_trains_the_backbone_in_bfloat16(tmp_path, data_root, monkeypatc
     # the same first batch and weights: the losses differ by bfloat16 rounding only
     assert l32 != l16 and abs(l32 - l16) < 0.05 * abs(l32)
     assert all(torch.isfinite(w).all() for w in weights(tmp_path / "bf16").values())
+
+
+def test_run_state_is_the_one_finished_run_check(tmp_path):
+    from smdnets.engine.train import run_state
+
+    assert run_state(tmp_path, "abc") == ("new", None)
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    assert run_state(tmp_path, "abc") == ("resume", None)  # no summary
+    (tmp_path / "summary.json").write_text('{"finished": tr')
+    assert run_state(tmp_path, "abc") == ("resume", None)  # unreadable summary
+    for finished, train_hash, state in ((False, "abc", "resume"), (True, "abc", "cached"),
+                                        (True, "xyz", "resume")):  # fmt: skip
+        summary = {"finished": finished, "train_hash": train_hash}
+        (tmp_path / "summary.json").write_text(json.dumps(summary))
+        assert run_state(tmp_path, "abc") == (state, summary)

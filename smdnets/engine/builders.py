@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset, Sampler
 
 from smdnets.engine.config import ExperimentConfig
+from smdnets.fusion import prefers_channels_last
 from smdnets.model import pad_to_stride
 
 __all__ = [
@@ -42,8 +43,11 @@ __all__ = [
 ]
 
 
-def build_model(config: ExperimentConfig) -> nn.Module:
-    """``SMDNet(create_backbone(...), SMDHead(...))`` as described by ``config.model``."""
+def build_model(config: ExperimentConfig, device: str | torch.device | None = None) -> nn.Module:
+    """``SMDNet(create_backbone(...), SMDHead(...))`` as described by ``config.model``, laid
+    out for ``device`` (None: CUDA if available, else the CPU): convolution weights
+    channels-last where :func:`smdnets.fusion.prefers_channels_last` says so (the model is
+    not moved)."""
     from smdnets.backbones import create_backbone
     from smdnets.head import SMDHead
     from smdnets.model import SMDNet
@@ -59,8 +63,9 @@ def build_model(config: ExperimentConfig) -> nn.Module:
         scale_map=m.scale_map,
     )
     model = SMDNet(backbone, head)
-    # CPU machines only: the CUDA path (cuDNN, AMP) was not measured with this layout
-    return model if torch.cuda.is_available() else channels_last(model)
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    return channels_last(model) if prefers_channels_last(device) else model
 
 
 def build_optimizer(config: ExperimentConfig, params: list) -> torch.optim.Optimizer:

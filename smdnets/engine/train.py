@@ -58,7 +58,6 @@ from smdnets.engine.config import (
     resolve_milestones,
     to_dict,
 )
-from smdnets.engine.runtime import DETERMINISTIC_ENV as DETERMINISTIC_ENV  # (re-exported)
 from smdnets.engine.runtime import (
     autocast_context,
     fp32_head,
@@ -69,11 +68,9 @@ from smdnets.engine.runtime import (
     train_device,
     worker_init,
 )
-from smdnets.engine.runtime import configure_cuda as configure_cuda  # (re-exported)
 from smdnets.files import atomic_write_json, atomic_write_text
-from smdnets.fusion import channels_last_3d
 
-__all__ = ["ResumableSampler", "fit"]
+__all__ = ["LOG_FIELDS", "fit", "run_state"]
 
 LOG_FIELDS = ("step", "loss", "lr", "grad_norm", "time")
 
@@ -107,6 +104,25 @@ def _init_path(init_from: str, init_checkpoint: str | Path | None) -> Path:
         "is resolved in the run store by smdnets.engine.experiments.run (or smdnets train); "
         "calling fit directly, pass init_checkpoint=<path of its checkpoint.pt>"
     )
+
+
+def run_state(run_dir: str | os.PathLike, train_hash: str) -> tuple[str, dict | None]:
+    """What ``run_dir`` holds for the training of ``train_hash``, and its summary (or None).
+
+    ``"new"``: no checkpoint. ``"resume"``: a checkpoint, and no readable summary or one of an
+    unfinished run (or of another config, whose train hash the summary names: :func:`fit`
+    refuses it). ``"cached"``: the finished run of ``train_hash``. The one definition of a
+    finished run, for :func:`fit` and ``smdnets train``.
+    """
+    run_dir = Path(run_dir)
+    if not (run_dir / "checkpoint.pt").is_file():
+        return "new", None
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return "resume", None  # no or unreadable summary: training resumes from the checkpoint
+    finished = summary.get("finished") and summary.get("train_hash") == train_hash
+    return ("cached" if finished else "resume"), summary
 
 
 class _Step(nn.Module):
@@ -154,17 +170,15 @@ def fit(
     try:
         if o.batch_size % world:
             raise ValueError(f"optim.batch_size={o.batch_size} is not divisible by {world} ranks")
-        ckpt_path, summary_path = run_dir / "checkpoint.pt", run_dir / "summary.json"
         train_hash = config_hash(config, scope="train")
-        if summary_path.is_file() and ckpt_path.is_file():
-            summary = json.loads(summary_path.read_text())
-            if summary.get("train_hash") != train_hash:
-                raise ValueError(
-                    f"{run_dir} holds a run of another config (train hash "
-                    f"{summary.get('train_hash')} vs {train_hash}); use another run directory"
-                )
-            if summary.get("finished"):
-                return summary
+        state, summary = run_state(run_dir, train_hash)
+        if summary is not None and summary.get("train_hash") != train_hash:
+            raise ValueError(
+                f"{run_dir} holds a run of another config (train hash "
+                f"{summary.get('train_hash')} vs {train_hash}); use another run directory"
+            )
+        if state == "cached":
+            return summary
         return _train(config, run_dir, rank=rank, world=world, progress=progress,
                       max_steps=max_steps, train_hash=train_hash,
                       init_checkpoint=init_checkpoint)  # fmt: skip
@@ -261,11 +275,7 @@ def _setup_model_and_optim(config: ExperimentConfig, device: torch.device):
     """Seed, then (model on ``device``, objective, trained params, Adam, MultiStepLR)."""
     o = config.optim
     seed_everything(o.seed)
-    model = build_model(config).to(device)
-    if device.type == "cpu":
-        # oneDNN keeps channels-last cost volumes without a reorder per 3D conv (~20 % per
-        # PSMNet step); not on CUDA, where this layout has not been measured
-        channels_last_3d(model)
+    model = build_model(config, device).to(device)
     objective = build_loss(config)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = build_optimizer(config, params)
