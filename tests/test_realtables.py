@@ -317,10 +317,11 @@ def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
     assert len(inits) == len(runs_d) and all(inits)
 
 
-def test_realtables_re_exports_the_data_and_submission_helpers():
-    assert realtables.resolve_data_root is real_data.resolve_data_root
-    assert realtables.SparseJumpEdges is real_data.SparseJumpEdges
-    assert realtables.write_kitti_submission is kitti_submission.write_kitti_submission
+def test_realtables_re_exports_only_what_the_kitti_notebook_reaches():
+    # notebooks/table5_6_kitti.ipynb calls realtables.<Table 6 name>; nothing else is re-exported
+    for name in ("SUBMISSION_FOLDERS", "paper_table6", "submission_d1", "write_kitti_submission"):
+        assert getattr(realtables, name) is getattr(kitti_submission, name)
+    assert not hasattr(realtables, "jump_edges") and not hasattr(realtables, "_parent_store")
     assert realtables.SUBMISSION_FOLDERS == {
         "original": "psm_original", "+CE+SM": "psm_ce_sm", "+Ours": "psm_smd"
     }  # fmt: skip

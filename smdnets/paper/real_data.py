@@ -165,7 +165,7 @@ def kitti_edge_source(root, frames) -> str:
         )
     return (
         f"disparity jumps of the sparse LiDAR GT (> 1 input px within a 7x7 full-resolution "
-        f"window, realtables.jump_edges): no instance maps under {inst} (the KITTI semantics "
+        f"window, real_data.jump_edges): no instance maps under {inst} (the KITTI semantics "
         "release provides them)"
     )
 

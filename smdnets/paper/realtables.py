@@ -40,12 +40,12 @@ trainingQ scenes.
   scenes with :meth:`smdnets.engine.experiments.Run.evaluate` ``(dataset="middlebury")``.
 
 The data helpers live in :mod:`smdnets.paper.real_data` and Table 6's submission folder in
-:mod:`smdnets.paper.kitti_submission`; this module holds the table plans and their evaluation
-and re-exports both, so ``realtables.<name>`` reaches every helper.
+:mod:`smdnets.paper.kitti_submission`; this module holds the table plans and their evaluation.
 
-Evaluations on another dataset are cached by the run store under ``<dataset>:<split>``; that key
-does not hold the dataset options (root, frames, input scale), so :func:`evaluate_real_row`
-keeps their signature in ``<run>/real_evals.json`` and recomputes when they change.
+Evaluations on another dataset are cached by the run store under a key that hashes the dataset
+options (:meth:`smdnets.engine.experiments.Run.evaluation_key`: ``<dataset>:<split>:<hash>``);
+:func:`evaluate_real_row` also keeps their signature (the resolved root, ``eval.max_images``)
+in ``<run>/real_evals.json`` and recomputes when it changes.
 """
 
 from __future__ import annotations
@@ -58,24 +58,21 @@ import pandas as pd
 
 from smdnets.engine import experiments
 
-# ``realtables.<name>`` reaches these as before the split (re-exported, documented there)
+# notebooks/table5_6_kitti.ipynb reaches Table 6 as ``realtables.<name>``: the one re-export
+# left (defined and documented in smdnets.paper.kitti_submission)
 from smdnets.paper.kitti_submission import SUBMISSION_FOLDERS as SUBMISSION_FOLDERS
 from smdnets.paper.kitti_submission import paper_table6 as paper_table6
 from smdnets.paper.kitti_submission import submission_d1 as submission_d1
 from smdnets.paper.kitti_submission import write_kitti_submission as write_kitti_submission
-from smdnets.paper.real_data import MIDDLEBURY_INPUT_OF_Q as MIDDLEBURY_INPUT_OF_Q
-from smdnets.paper.real_data import MIDDLEBURY_SPLITS as MIDDLEBURY_SPLITS
-from smdnets.paper.real_data import KittiSplit as KittiSplit
-from smdnets.paper.real_data import SparseJumpEdges as SparseJumpEdges
-from smdnets.paper.real_data import dataset_root as dataset_root
-from smdnets.paper.real_data import jump_edges as jump_edges
-from smdnets.paper.real_data import kitti_crop_box as kitti_crop_box
-from smdnets.paper.real_data import kitti_edge_source as kitti_edge_source
-from smdnets.paper.real_data import kitti_frames as kitti_frames
-from smdnets.paper.real_data import kitti_split as kitti_split
-from smdnets.paper.real_data import middlebury_setup as middlebury_setup
-from smdnets.paper.real_data import prepare_kitti_root as prepare_kitti_root
-from smdnets.paper.real_data import resolve_data_root as resolve_data_root
+from smdnets.paper.real_data import (
+    SparseJumpEdges,
+    dataset_root,
+    kitti_edge_source,
+    kitti_split,
+    middlebury_setup,
+    prepare_kitti_root,
+    resolve_data_root,
+)
 from smdnets.paper.report import TABLES
 from smdnets.paper.tables import METRICS, PER_IMAGE, PROFILE_NOTES, Row, seed_records
 
@@ -245,7 +242,7 @@ def evaluate_real_row(
     Like :func:`smdnets.paper.tables.evaluate_row`, but the evaluation is recomputed when the
     dataset options (root, frames, input scale) differ from those of the cached one.
     ``init_runs_dir``: where the synthetic parent run of a fine-tuning row (``optim.init_from``)
-    lives, see :func:`smdnets.engine.experiments.run`.
+    lives (default: the main store), see :func:`smdnets.engine.experiments.run`.
     """
     from smdnets.files import atomic_write_json
 
@@ -284,13 +281,6 @@ def _store(plan: RealPlan, runs_dir):
     return plan.store if plan.store is not None else runs_dir
 
 
-def _parent_store(runs_dir) -> Path:
-    """Where the synthetic parent of a fine-tuning row (``optim.init_from``) lives: the main
-    store, resolved here because ``experiments.run(init_runs_dir=None)`` would look in the
-    fine-tuning's own store and train the parent a second time there."""
-    return experiments.runs_root(runs_dir)
-
-
 def reproduce_real(
     plan: RealPlan, *, profile: str, seeds=(0,), runs_dir=None, progress: bool = False
 ) -> pd.DataFrame:
@@ -299,7 +289,7 @@ def reproduce_real(
     Columns as :func:`smdnets.paper.tables.reproduce`, plus ``n_images`` (evaluated pairs).
     """
     records = []
-    store, parents = _store(plan, runs_dir), _parent_store(runs_dir)
+    store = _store(plan, runs_dir)
     for row in plan.rows:
         per_seed = [
             evaluate_real_row(
@@ -309,7 +299,7 @@ def reproduce_real(
                 runs_dir=store,
                 overrides=plan.overrides,
                 progress=progress,
-                init_runs_dir=parents,
+                init_runs_dir=runs_dir,  # the parents live in the main store
             )
             for s in seeds
         ]
@@ -319,7 +309,7 @@ def reproduce_real(
 
 def plan_runs(plan: RealPlan, *, profile: str, seed: int = 0, runs_dir=None) -> dict:
     """{variant: Run} of a plan (trained if needed), e.g. for the submission writer."""
-    store, parents = _store(plan, runs_dir), _parent_store(runs_dir)
+    store = _store(plan, runs_dir)
     return {
         row.variant: experiments.run(
             row.preset,
@@ -328,7 +318,7 @@ def plan_runs(plan: RealPlan, *, profile: str, seed: int = 0, runs_dir=None) -> 
             runs_dir=store,
             evaluate=False,
             progress=False,
-            init_runs_dir=parents,
+            init_runs_dir=runs_dir,  # the parents live in the main store
         )
         for row in plan.rows
     }
