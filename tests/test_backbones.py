@@ -113,8 +113,6 @@ REFERENCE_COUNTS = {"psm": 5_224_768, "hsm": 3_174_132}
 
 @pytest.mark.parametrize("name", sorted(REFERENCE_COUNTS))
 def test_reference_parameter_counts(name: str) -> None:
-    if name not in NAMES:
-        pytest.skip(f"backbone {name!r} is not registered")
     for max_disp in (192, 256):
         net = create_backbone(name, max_disp=max_disp)
         assert count_parameters(net) == REFERENCE_COUNTS[name]

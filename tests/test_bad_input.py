@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import torch
 
-from smdnets import boundaries, metrics, postprocess, query, sampling
+from smdnets import boundaries, losses, metrics, postprocess, query, sampling
 from smdnets.backbones import create_backbone, list_backbones
 from smdnets.cli import main as cli_main
 from smdnets.data import check_pair, create_dataset, read_disparity, read_image, write_pfm
@@ -259,12 +259,7 @@ def test_metrics_treat_nonfinite_gt_as_invalid(gt):
     assert all(np.isfinite(v) for v in row.values()) and row["n_valid"] == int(finite.sum())
 
 
-def _losses():
-    return pytest.importorskip("smdnets.losses", reason="smdnets/losses.py not written yet")
-
-
 def test_losses_treat_nonfinite_gt_as_invalid(gt):
-    losses = _losses()
     from smdnets.mixture import MixtureParams
 
     target = gt.reshape(1, -1)
@@ -313,7 +308,6 @@ def test_dda_points_all_invalid_mask():
 
 
 def test_losses_all_invalid_gt():
-    losses = _losses()
     with pytest.raises(ValueError, match=r"(?i)valid"):
         losses.l1(torch.zeros(1, 4), torch.full((1, 4), float("nan")))
 

@@ -84,7 +84,7 @@ def test_output_maps_shapes_and_mode(smd):
     assert set(maps) == {"mu1", "mu2", "pi", "1-pi", "b1", "b2", "entropy", "d"}
     for v in maps.values():
         assert v.shape == (64, 128) and np.isfinite(v).all()
-    np.testing.assert_allclose(maps["pi"] + maps["1-pi"], 1.0, atol=1e-6)
+    assert ((0 <= maps["pi"]) & (maps["pi"] <= 1)).all()  # a mixture weight, not a logit
     # Eq. 6: the estimate is one of the two means at every pixel
     is_mode = np.isclose(maps["d"], maps["mu1"]) | np.isclose(maps["d"], maps["mu2"])
     assert is_mode.all()

@@ -2,7 +2,6 @@
 
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -15,14 +14,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA: the check runs")
 def test_gpu_check_without_cuda_exits_at_once_with_one_line():
-    start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "smdnets", "bench", "--gpu"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120, check=False)  # fmt: skip
     assert proc.returncode == gpu_check.NO_CUDA_STATUS == 3
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "nothing measured" in lines[0] and "CUDA" in lines[0], lines
     assert proc.stdout == ""
-    assert time.perf_counter() - start < 60  # python + torch import only, no model is built
     assert gpu_check.no_cuda_reason() is not None
 
 

@@ -1,7 +1,5 @@
 """Tests of the HSMNet backbone (smdnets.backbones.hsm)."""
 
-import time
-
 import pytest
 import torch
 
@@ -98,11 +96,10 @@ def test_float64_and_batch_of_one_in_training():
 def test_tiny_forward_backward_smoke():
     net = create_backbone("hsm", width="tiny").train()
     left, right = _pair()
-    start = time.perf_counter()
     out = net(left, right, original=True)
     (out.features[0].mean() + out.disparity[-1].mean()).backward()
-    # no timing assertion (shared machine); about 0.1 s on 2 CPU cores
-    assert time.perf_counter() - start >= 0
+    grads = [p.grad for p in net.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)  # gradients reach the weights
 
 
 def test_clean_threshold_marks_uncertain_pixels():

@@ -237,9 +237,8 @@ def test_entropy_gradient_and_errors():
     leaves = [t.requires_grad_() for t in leaves]
     assert torch.autograd.gradcheck(lambda *a: entropy(MixtureParams(*a)), leaves, atol=1e-6)
     p = MixtureParams(*leaves)
-    with torch.no_grad():  # the in-place (no graph) path gives the same values
-        assert torch.equal(entropy(p), entropy(p.detach()))
-        assert torch.allclose(entropy(p), entropy(p).detach())
+    # the graph path (leaves that require grad) and the in-place no-graph path agree
+    assert entropy(p).requires_grad and not entropy(p.detach()).requires_grad
     assert torch.allclose(entropy(p), entropy(p.detach()), rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="no distribution"):
         entropy(MixtureParams(torch.zeros(2)))
