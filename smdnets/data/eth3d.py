@@ -20,9 +20,9 @@ from pathlib import Path
 from torch.utils.data import Dataset
 
 from . import register_dataset
-from .io import read_calib, read_disparity, read_image
-from .middlebury import read_nocc_mask
-from .sample import StereoSample, make_sample, require_paths
+from .io import read_disparity
+from .middlebury import scene_sample
+from .sample import StereoSample, require_paths
 
 GT_NAMES = ("disp0GT.pfm", "disp0.pfm")
 
@@ -97,18 +97,5 @@ class ETH3D(Dataset):
         d = self.images / scene
         gt = self._gt_path(scene)
         disp, valid = read_disparity(gt)
-        nocc = None
-        if (gt.parent / "mask0nocc.png").is_file():
-            nocc = read_nocc_mask(gt.parent / "mask0nocc.png") & valid
-        calib = read_calib(d / "calib.txt") if (d / "calib.txt").is_file() else None
-        sample = make_sample(
-            read_image(d / "im0.png"),
-            read_image(d / "im1.png"),
-            disp,
-            valid,
-            name=scene,
-            input_scale=self.input_scale,
-            nocc=nocc,
-            calib=calib,
-        )
+        sample = scene_sample(d, gt.parent, disp, valid, name=scene, input_scale=self.input_scale)
         return self.transform(sample) if self.transform is not None else sample

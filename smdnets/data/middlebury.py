@@ -99,18 +99,28 @@ class Middlebury(Dataset):
         disp_r = valid_r = None
         if self.right_disparity and (d / "disp1GT.pfm").is_file():
             disp_r, valid_r = read_disparity(d / "disp1GT.pfm")
-        nocc = read_nocc_mask(d / "mask0nocc.png") if (d / "mask0nocc.png").is_file() else None
-        calib = read_calib(d / "calib.txt") if (d / "calib.txt").is_file() else None
-        sample = make_sample(
-            read_image(d / "im0.png"),
-            read_image(d / "im1.png"),
-            disp,
-            valid,
-            name=scene,
-            input_scale=self.input_scale,
-            disp_right=disp_r,
-            valid_right=valid_r,
-            nocc=None if nocc is None else nocc & valid,
-            calib=calib,
-        )
+        sample = scene_sample(d, d, disp, valid, name=scene, input_scale=self.input_scale,
+                              disp_right=disp_r, valid_right=valid_r)  # fmt: skip
         return self.transform(sample) if self.transform is not None else sample
+
+
+def scene_sample(
+    images: Path, gt_dir: Path, disp, valid, *, name: str, input_scale: float, **extra
+) -> StereoSample:
+    """The sample of one scene in the Middlebury layout (also ETH3D's): ``im0.png`` /
+    ``im1.png`` and the optional ``calib.txt`` in ``images``, the GT ``disp``/``valid`` and
+    the optional non-occlusion mask ``mask0nocc.png`` in ``gt_dir`` (AND ``valid``);
+    ``extra``: more keyword arguments of :func:`smdnets.data.sample.make_sample`."""
+    nocc = gt_dir / "mask0nocc.png"
+    calib = images / "calib.txt"
+    return make_sample(
+        read_image(images / "im0.png"),
+        read_image(images / "im1.png"),
+        disp,
+        valid,
+        name=name,
+        input_scale=input_scale,
+        nocc=read_nocc_mask(nocc) & valid if nocc.is_file() else None,
+        calib=read_calib(calib) if calib.is_file() else None,
+        **extra,
+    )
