@@ -2,12 +2,12 @@
 previous implementation of this package.
 
 Part of ``smdnets bench`` (runner: :mod:`smdnets.bench.runner`; references:
-:mod:`smdnets.bench.reference`). For every kernel three variants are timed back to back in one
-process, interleaved (official, previous, new, official, ...) so that a burst of load from
-another process hits all of them:
+:mod:`smdnets.bench.official` and :mod:`smdnets.bench.reference`). For every kernel three
+variants are timed back to back in one process, interleaved (official, previous, new,
+official, ...) so that a burst of load from another process hits all of them:
 
 - ``official``: a re-implementation of the official SMD-Nets approach (numpy / OpenCV, see
-  :mod:`smdnets.bench.reference`);
+  :mod:`smdnets.bench.official`);
 - ``previous``: this package's code before the rewrite (verbatim copy);
 - ``new``: the package's current function.
 
@@ -260,7 +260,7 @@ def bench_kernels(ctx):
     load1 = os.getloadavg()
     notes = [
         "variants per kernel timed interleaved in one process (medians); official = "
-        "re-implementation of the official SMD-Nets approach (smdnets.bench.reference.official_*), "
+        "re-implementation of the official SMD-Nets approach (smdnets.bench.official), "
         "previous = this package before the rewrite (verbatim copy), new = current code.",
         f"threads: torch {ctx.threads}, OpenCV {ctx.threads}; numpy elementwise is "
         "single-threaded. Load average before/after: "

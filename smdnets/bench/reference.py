@@ -7,9 +7,10 @@ Kept OUT of the package's code paths (the official-approach references are in
   "metrics at memory speed" rewrite (``smdnets.metrics`` epe/bad/d1_kitti/soft_edge_error/
   paper_metrics, ``smdnets.sampling`` boundary_mask/dilate/dda_points, ``smdnets.mixture``
   entropy). They keep their original names (``epe``, ``dda_points``, ``entropy`` ...), so the
-  copied code calls its own copies; the helpers the rewrite left unchanged (``_shift_or``,
-  ``_window_or``, ``_points_from_pixels``, ``_reduce``, ``_check_reduction``) are imported from
-  the current modules instead of copied. The bench checks the new code against them.
+  copied code calls its own copies; the helpers the rewrite left unchanged (``_window_or``,
+  ``_points_from_pixels``, ``_reduce``, ``_check_reduction``) are imported from the current
+  modules instead of copied; the previous entropy is in :mod:`smdnets.bench.reference_entropy`.
+  The bench checks the new code against them.
 """
 
 from __future__ import annotations

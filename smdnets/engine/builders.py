@@ -194,7 +194,7 @@ def item_seed(seed: int, draw: int) -> int:
 class TrainItems(Dataset):
     """Training view of a dataset: crop, augment, flip, (low-res GT), sample N points.
 
-    Indexed by ``(index, draw)`` (from :class:`smdnets.engine.train.ResumableSampler`) or by a plain
+    Indexed by ``(index, draw)`` (from :class:`ResumableSampler`) or by a plain
     ``index`` (then ``draw = index``). Every random choice of an item comes from a generator
     seeded by ``(seed, draw)``, so an item does not depend on the worker that loads it or on
     what was drawn before: a resumed run draws exactly the batches of an uninterrupted one.
