@@ -264,10 +264,8 @@ def entropy(
     (b from 1e-4 to 300, modes 0-30 scales apart, pi in [1e-3, 1 - 1e-3]): max error 7e-5 nats
     in float32 and float64 (``num=4``: 3e-6; ``num=2``: 2e-3). Cost: 51 nodes of ~10 elementwise
     ops per overlapping element, ``chunk`` elements at a time (peak extra memory about
-    ``chunk * 17 * 12`` values). Without a graph the node loop runs in preallocated buffers:
-    a 960x540 float32 map of :func:`smdnets.bench.common.random_mixture` (87 % of pixels
-    need the quadrature) takes about 0.23 s with one thread (``smdnets bench --only kernels``;
-    pixels with separated modes are free).
+    ``chunk * 17 * 12`` values). Without a graph the node loop runs in preallocated buffers;
+    pixels with separated modes are free (timings: ``smdnets bench --only kernels``).
     On an oversubscribed machine prefer ``torch.set_num_threads(1)``: intra-op threads thrash.
 
     Args:

@@ -122,8 +122,8 @@ def _build(arch: OfficialArch, *, activation: str = "sine", scale_map: str = "cl
 
 @functools.lru_cache(maxsize=8)
 def _target_layout(arch: OfficialArch) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
-    """{name: (shape, dtype)} of our model's state dict, in order (a CPU build: ~0.3 s; the
-    meta device would be slower, its normal_ init is decomposed op by op)."""
+    """{name: (shape, dtype)} of our model's state dict, in order (built on the CPU: the meta
+    device would be slower, its normal_ init is decomposed op by op)."""
     return {k: (tuple(v.shape), v.dtype) for k, v in _build(arch).state_dict().items()}
 
 
