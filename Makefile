@@ -27,7 +27,9 @@ SEEDS ?=
 # WORKERS=N: parallel one-thread trainings (default: the usable cores, os.sched_getaffinity).
 WORKERS ?=
 BOOK_ARGS := --profile $(PROFILE) $(if $(WORKERS),--workers $(WORKERS),)
-BOOK_ENV := SMDNETS_PROFILE=$(PROFILE) SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(if $(DATA_ROOT),$(DATA_ROOT),$(CURDIR)/data) $(if $(SEEDS),SMDNETS_SEEDS=$(SEEDS),)
+# when make started (before the install step): the book build's provenance records the wall time
+MAKE_START := $(shell date +%s)
+BOOK_ENV := SMDNETS_MAKE_START=$(MAKE_START) SMDNETS_PROFILE=$(PROFILE) SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(if $(DATA_ROOT),$(DATA_ROOT),$(CURDIR)/data) $(if $(SEEDS),SMDNETS_SEEDS=$(SEEDS),)
 
 notebooks: $(STAMP)
 	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build $(BOOK_ARGS) --execute-only

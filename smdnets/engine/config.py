@@ -36,7 +36,8 @@ from smdnets.head import OUTPUT_DIMS
 __all__ = ["DataConfig", "EvalConfig", "ExperimentConfig", "GT_RESOLUTIONS", "METHODS",
            "ModelConfig", "OptimConfig", "POSTPROCESS", "PREDICT_METHOD", "SAMPLING_METHODS",
            "SamplingConfig", "compose", "config_hash", "from_dict", "get_preset", "override",
-           "parse_set", "predict_method", "resolve_milestones", "resolve_profile", "to_dict"]
+           "parse_set", "predict_method", "resolve_milestones", "resolve_profile", "resolve_warmup",
+           "to_dict"]
 # fmt: on
 
 #: ``model.method`` -> how its runs predict (:func:`predict_method`): ``ce`` trains the cost
@@ -197,6 +198,7 @@ class OptimConfig(_Section):
     steps: int = 1500
     milestones: tuple[float, ...] = (0.75, 0.875)
     gamma: float = 0.1
+    warmup: float = 0.0
     grad_clip: float = 1.0
     weight_decay: float = 0.0
     num_workers: int = 0
@@ -208,7 +210,7 @@ class OptimConfig(_Section):
     init_from: str | None = None
 
     _positive = ("lr", "batch_size", "steps", "gamma", "log_every", "ckpt_every")
-    _nonneg = ("grad_clip", "weight_decay", "num_workers", "seed")
+    _nonneg = ("grad_clip", "weight_decay", "num_workers", "seed", "warmup")
     _ints = ("batch_size", "steps", "log_every", "ckpt_every", "num_workers", "seed")
 
     def __post_init__(self) -> None:
@@ -250,6 +252,16 @@ class ExperimentConfig:
                 f"data.flip (left-right swap) is invalid for model.mode={self.model.mode!r}; "
                 "set data.flip=false"
             )
+
+
+def resolve_warmup(optim: OptimConfig) -> int:
+    """Warm-up length in steps: a float in (0, 1) is a fraction of ``optim.steps``, else steps."""
+    w = optim.warmup
+    if isinstance(w, float) and 0 < w < 1:
+        return round(w * optim.steps)
+    if w >= 0 and w == int(w):
+        return int(w)
+    raise ValueError(f"optim.warmup is a fraction in (0, 1) or a whole number of steps, got {w!r}")
 
 
 def resolve_milestones(optim: OptimConfig) -> list[int]:
@@ -406,7 +418,7 @@ NON_RESULT_KEYS = ("optim.num_workers", "optim.log_every", "optim.ckpt_every", "
 
 #: Keys added after runs were stored, with the value that reproduces the older behaviour: at
 #: that value they are left out of :func:`config_hash`, so the existing run keys stay valid.
-HASH_NEUTRAL_DEFAULTS = {"optim.cpu_amp": False}
+HASH_NEUTRAL_DEFAULTS = {"optim.cpu_amp": False, "optim.warmup": 0.0}
 
 
 def config_hash(config: ExperimentConfig, *, scope: str = "all", length: int = 10) -> str:

@@ -39,19 +39,20 @@ PROFILES: dict[str, dict[str, Any]] = {
         "optim.batch_size": 2, "optim.steps": 20, "optim.log_every": 1, "optim.ckpt_every": 10,
         "eval.max_images": 4, "eval.chunk": 16384,
     },
-    # The book build on CPU. lr 1e-3, not the paper's 1e-4: with 1e-4, 1000 steps left the tiny
-    # PSMNet undertrained and every head equal (psm-bimodal-dda10 SEE3 1.74 vs the L1 head 1.79,
-    # seed 0); with 1e-3 1.28 vs 1.81. Recipe 2 (was 1000 steps, lr x0.1 at 0.75 and 0.875),
-    # changed for convergence before any of its results, from the training logs of recipe 1 only
-    # (issue 21): the regression rows sat on a loss plateau until step ~600 (one seed all run
-    # long) and the SMD rows' loss still fell at the last step. 1500 steps give the plateau
-    # 900 steps at the full lr (was 750); the drops at 0.6 and 0.8 leave the last 20 % at the
-    # final lr, so smdnets.paper.convergence tests whether a run is done, not the lr drop.
+    # The book build on CPU (sized by a CPU feasibility probe: 1000 steps keep the 21 rows of
+    # Tables 1-4 near an hour per seed on 2 cores). lr 1e-3, not the paper's 1e-4: with 1e-4,
+    # 1000 steps left the tiny PSMNet undertrained and every head equal (psm-bimodal-dda10 SEE3
+    # 1.74 vs the L1 head 1.79, seed 0); with 1e-3 1.28 vs 1.81.
+    # Recipe 2 (1500 steps, lr x0.1 at 0.6 and 0.8), tried for convergence (issue 21), is not
+    # adopted: its 2-seed build would take ~3.5 h here (0.41-0.56 s per PSMNet step with two
+    # workers), and it did not help the seeds that sit on the regression plateau
+    # (psm-disparity-random seed 1: loss 2.6-2.9 for all 1500 steps); nor did a 10 % lr
+    # warm-up or lr 3e-4 (smdnets.paper.recipe_search, book/results/cpu/recipe_search).
     "cpu": {
         "model.width": "tiny", "model.max_disp": 64, "model.head_hidden": (256, 128, 64),
         "data.dataset": "synthetic", "data.crop": (64, 128), "sampling.n_points": 2048,
-        "optim.lr": 1e-3, "optim.batch_size": 4, "optim.steps": 1500,
-        "optim.milestones": (0.6, 0.8), "optim.log_every": 10, "optim.ckpt_every": 250,
+        "optim.lr": 1e-3, "optim.batch_size": 4, "optim.steps": 1000, "optim.log_every": 10,
+        "optim.ckpt_every": 250,
     },
     # The published recipe on a GPU: 2048x1536 GT crops = 512x384 input (x4), N = 50,000.
     "paper": {

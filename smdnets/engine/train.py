@@ -56,6 +56,7 @@ from smdnets.engine.config import (
     ExperimentConfig,
     config_hash,
     resolve_milestones,
+    resolve_warmup,
     to_dict,
 )
 from smdnets.engine.runtime import (
@@ -279,10 +280,24 @@ def _setup_model_and_optim(config: ExperimentConfig, device: torch.device):
     objective = build_loss(config)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = build_optimizer(config, params)
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(
-        optimizer, milestones=resolve_milestones(o), gamma=o.gamma
-    )
-    return model, objective, params, optimizer, scheduler
+    return model, objective, params, optimizer, build_scheduler(o, optimizer)
+
+
+def build_scheduler(o, optimizer):
+    """MultiStepLR (x ``gamma`` at each milestone), after a linear warm-up when
+    ``optim.warmup`` > 0: the lr factor at step s is ``min(1, (s + 1) / W) * gamma**k``, k the
+    milestones passed. Without warm-up it is PyTorch's MultiStepLR itself (the checkpoints of
+    runs trained before the key existed resume unchanged)."""
+    import bisect
+
+    milestones, warm = resolve_milestones(o), resolve_warmup(o)
+    if warm == 0:
+        return torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=milestones, gamma=o.gamma)
+
+    def factor(step: int) -> float:
+        return min(1.0, (step + 1) / warm) * o.gamma ** bisect.bisect_right(milestones, step)
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
 def _resume_or_init(

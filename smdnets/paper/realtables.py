@@ -74,7 +74,15 @@ from smdnets.paper.real_data import (
     resolve_data_root,
 )
 from smdnets.paper.report import TABLES
-from smdnets.paper.tables import METRICS, PER_IMAGE, PROFILE_NOTES, Row, seed_records
+from smdnets.paper.tables import (
+    EVAL_KEY,
+    METRICS,
+    PER_IMAGE,
+    PROFILE_NOTES,
+    SEED,
+    Row,
+    seed_records,
+)
 
 __all__ = [
     "KITTI_SPLIT_LABEL",
@@ -273,7 +281,8 @@ def evaluate_real_row(
         sigs = json.loads(path.read_text()) if path.is_file() else {}
         sigs[key] = sig
         atomic_write_json(path, sigs, remove_stale=True)
-    return {**metrics, PER_IMAGE: run.per_image_rows(run.evaluation_key(**where))}
+    key = run.evaluation_key(**where)
+    return {**metrics, PER_IMAGE: run.per_image_rows(key), EVAL_KEY: key, SEED: seed}
 
 
 def _store(plan: RealPlan, runs_dir):

@@ -31,7 +31,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["CANDIDATES", "CASES", "DROP", "SEARCH_STEPS", "WINDOW", "adopted", "escaped", "main"]
+__all__ = [
+    "CANDIDATES",
+    "CASES",
+    "DROP",
+    "SEARCH_STEPS",
+    "WINDOW",
+    "adopted",
+    "escaped",
+    "load",
+    "main",
+    "plot_search",
+]
 
 #: (preset, seed) of the rows and seeds that stayed on the plateau in recipe 1 or 2.
 CASES = (("psm-disparity-random", 1), ("psm-disparity-random", 2), ("psm-original", 1))
@@ -127,6 +138,33 @@ def load(folder: Path) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
     folder = Path(folder)
     return (pd.read_csv(folder / "curves.csv"), pd.read_csv(folder / "verdicts.csv"),
             json.loads((folder / "search.json").read_text()))  # fmt: skip
+
+
+def plot_search(curves: pd.DataFrame, verdicts: pd.DataFrame):
+    """One panel per case (row, seed), every candidate's training loss overlaid (log scale), the
+    two windows of :func:`escaped` shaded; the legend says which candidates escaped."""
+    import matplotlib.pyplot as plt
+
+    cases = list(dict.fromkeys(zip(curves["preset"], curves["seed"])))
+    fig, axes = plt.subplots(1, len(cases), figsize=(4.0 * len(cases), 2.8), squeeze=False)
+    ok = verdicts.set_index(["candidate", "preset", "seed"])["escaped"]
+    for ax, (preset, seed) in zip(axes.flat, cases):
+        sel = curves[(curves["preset"] == preset) & (curves["seed"] == seed)]
+        for name, log in sel.groupby("candidate", sort=False):
+            # a rolling mean of 5 logged losses (50 steps) so the plateau is visible
+            smooth = log["loss"].rolling(5, min_periods=1).mean()
+            mark = "escaped" if ok.get((name, preset, seed), False) else "stayed"
+            ax.plot(log["step"], smooth, lw=1.0, label=f"{name} ({mark})")
+        ax.axvspan(*EARLY, color="0.92", zorder=0)
+        ax.axvspan(SEARCH_STEPS - WINDOW, SEARCH_STEPS, color="0.85", zorder=0)
+        ax.set_yscale("log")
+        ax.set_title(f"{preset}, seed {seed}", fontsize=9)
+        ax.set_xlabel("step", fontsize=8)
+        ax.legend(fontsize=7)
+        ax.tick_params(labelsize=7)
+    axes.flat[0].set_ylabel("training loss (50-step mean)", fontsize=8)
+    fig.tight_layout()
+    return fig
 
 
 if __name__ == "__main__":

@@ -126,11 +126,13 @@ def evaluate_row(
         dataset_kw=row.dataset_kw or None,
     )
     summary = run.evaluate(**where, progress=progress)
-    return {**summary, PER_IMAGE: run.per_image_rows(run.evaluation_key(**where))}
+    key = run.evaluation_key(**where)
+    return {**summary, PER_IMAGE: run.per_image_rows(key), EVAL_KEY: key, SEED: seed}
 
 
-#: Key of the per-image rows in the dicts of :func:`evaluate_row` (not a metric).
-PER_IMAGE = "_per_image"
+#: Keys of the dicts of :func:`evaluate_row` that are not metrics: the evaluation's per-image
+#: rows, its key in the run store (``test/none/gt``) and the training seed.
+PER_IMAGE, EVAL_KEY, SEED = "_per_image", "_eval_key", "_seed"
 
 
 def per_seed_samples(per_seed: list[dict], metric: str) -> np.ndarray | None:
@@ -223,6 +225,10 @@ def seed_records(table_id: str, row: Row, per_seed: list[dict], *, metrics, prof
                 "preset": row.preset,
                 "profile": profile,
                 "samples": samples,
+                # per seed, for the reference results (smdnets.paper.results)
+                "seed_values": values.tolist(),
+                "seeds": [m.get(SEED) for m in per_seed],
+                "eval_keys": [m.get(EVAL_KEY) for m in per_seed],
             }
         )
     return records

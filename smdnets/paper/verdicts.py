@@ -63,7 +63,7 @@ SMALLER, CONTAINS, LARGER, NO_PAPER = (
     "smaller than the paper's effect",
     "contains the paper's effect",
     "larger than the paper's effect",
-    "n/a",
+    "no paper effect",  # not "n/a": pandas reads that back as NaN
 )
 MAGNITUDES = (SMALLER, CONTAINS, LARGER, NO_PAPER)
 

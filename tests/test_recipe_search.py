@@ -1,0 +1,46 @@
+"""The plateau search's rules (smdnets.paper.recipe_search) on hand-made training logs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from smdnets.paper import recipe_search as rs
+
+
+def _log(early: float, late: float) -> pd.DataFrame:
+    steps = np.arange(10, rs.SEARCH_STEPS + 1, 10)
+    loss = np.where(steps <= 300, early, late).astype(float)
+    return pd.DataFrame({"step": steps, "loss": loss})
+
+
+def test_escaped_needs_the_late_loss_15_percent_below_the_early_one():
+    ok, change = rs.escaped(_log(3.0, 2.4))
+    assert ok and change == pytest.approx(-0.2)
+    stayed, change = rs.escaped(_log(2.8, 2.7))
+    assert not stayed and change == pytest.approx(2.7 / 2.8 - 1)
+    assert rs.escaped(_log(3.0, 3.0 * (1 - rs.DROP)))[0]  # exactly the threshold counts
+
+
+def test_adopted_is_the_first_candidate_whose_every_case_escaped():
+    rows = []
+    for name, result in (("recipe 2", True), ("warm-up 10 %", False), ("lr 3e-4", True)):
+        for i, (preset, seed) in enumerate(rs.CASES):
+            rows.append({"candidate": name, "preset": preset, "seed": seed,
+                         "escaped": result or i > 0})  # fmt: skip
+    frame = pd.DataFrame(rows)
+    # the baseline never counts; warm-up failed one case; lr 3e-4 escaped in all
+    assert rs.adopted(frame) == "lr 3e-4"
+    assert rs.adopted(frame[frame["candidate"] != "lr 3e-4"]) is None
+    fig = rs.plot_search(
+        pd.concat(
+            [
+                _log(3, 2).assign(candidate=c, preset=p, seed=s)
+                for c in ("recipe 2", "lr 3e-4")
+                for p, s in rs.CASES
+            ]
+        ),  # fmt: skip
+        frame,
+    )
+    assert len(fig.axes) == len(rs.CASES) and len(fig.axes[0].lines) == 2
