@@ -17,13 +17,8 @@ import torch
 import torch.nn.functional as F
 
 from smdnets import mixture
-from smdnets.engine.convert import (
-    inspect_official,
-    load_official_checkpoint,
-    main,
-    map_name,
-    official_to_smdnet,
-)
+from smdnets.engine.convert import load_official_checkpoint, main, official_to_smdnet
+from smdnets.engine.official_arch import inspect_official, map_name
 
 # ---------------------------------------------------------------------------------------------
 # The official layout: (name, shape) in registration order.
