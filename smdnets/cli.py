@@ -1,9 +1,11 @@
-"""Command line: ``smdnets train | evaluate | predict | bench`` (also ``python -m smdnets``).
+"""Command line: ``smdnets train | evaluate | predict | bench | store | plan`` (also
+``python -m smdnets``).
 
 Thin over :mod:`smdnets.engine.experiments`, :mod:`smdnets.model` and :mod:`smdnets.bench.runner`.
 Errors are printed as one line naming the problem and the exit status is non-zero; ``--debug`` shows
 the traceback instead. Repeatable options accumulate (``--set a=1 --set b=2`` is ``--set a=1 b=2``);
-a ``--set`` key given twice is an error. ``smdnets`` alone prints the help and exits 0.
+a ``--set`` key given twice is an error. ``smdnets`` alone prints the help and exits 0. A warning
+of the run store (a cached file that fails its check and is recomputed) is one line on stderr.
 """
 
 from __future__ import annotations
@@ -12,13 +14,15 @@ import argparse
 import json
 import os
 import sys
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
 from . import __version__
 
 DESCRIPTION = (
-    "SMD-Nets (Stereo Mixture Density Networks, CVPR 2021): train, evaluate, predict, bench."
+    "SMD-Nets (Stereo Mixture Density Networks, CVPR 2021): train, evaluate, predict, bench; "
+    "check the run store; plan the book build's trainings."
 )
 EPILOG = "Run 'smdnets COMMAND --help' for the options of each command."
 TRAIN_DESCRIPTION = (
@@ -27,6 +31,22 @@ TRAIN_DESCRIPTION = (
     "trained weights: when the store holds a finished run of the same training config it says "
     "'cached run, not retrained'; to train afresh use another store (--runs-dir) or delete the "
     "run directory."
+)
+STORE_VERIFY_DESCRIPTION = (
+    "Check every run of a run store, like git fsck: each file parses (JSON, CSV columns, the "
+    "per-image rows each evaluation needs, a whole checkpoint archive) and matches the size and "
+    "sha256 in the run's manifest.json when there is one. One line per problem, exit status 1 "
+    "if any. A failing derived file (metrics.json, per_image.csv, timings.json, summary.json, "
+    "...) is a cache miss, recomputed on next use; --repair deletes it. A failing primary file "
+    "(config.json, checkpoint.pt) is never deleted: restore it, or delete the run directory to "
+    "retrain."
+)
+PLAN_DESCRIPTION = (
+    "Print every training and evaluation the book build would run (smdnets.paper.schedule."
+    "plan_commands), one smdnets command per line in dependency order (KITTI fine-tunings "
+    "after their parents), to run elsewhere (a SLURM array, GNU parallel) into one run store "
+    "that the book build then reads without retraining. Table 5's KITTI evaluations are left "
+    "to the book build."
 )
 
 
@@ -176,7 +196,10 @@ def cmd_train(args) -> int:
         else:
             print(f"training {config.optim.steps} steps")
         sys.stdout.flush()
-        result = run(config, evaluate=not args.no_eval, progress=not args.quiet)
+        parents = Path(args.parent_runs_dir).resolve() if args.parent_runs_dir else None
+        result = run(
+            config, evaluate=not args.no_eval, progress=not args.quiet, init_runs_dir=parents
+        )
     print(f"run: {result.dir}")
     for key, metrics in result.metrics.items():
         shown = {k: round(v, 3) for k, v in metrics.items() if k in ("SEE3_avg", "EPE_avg")}
@@ -185,23 +208,28 @@ def cmd_train(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from smdnets.engine.config import from_dict
+    """``smdnets evaluate``: one evaluation of a trained run directory (cached), printed.
+
+    Args:
+        args: the parsed ``evaluate`` options.
+    """
     from smdnets.engine.experiments import Run
+    from smdnets.engine.store import read_config
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "config.json").is_file():
         raise CLIError(f"{run_dir} is not a run directory (no config.json); train one first")
     if not (run_dir / "checkpoint.pt").is_file():
         raise CLIError(f"{run_dir} has no checkpoint.pt; finish training with 'smdnets train'")
-    config = from_dict(json.loads((run_dir / "config.json").read_text()))
-    result = Run(dir=run_dir, config=config)
-    metrics = result.evaluate(
-        split=args.split,
-        postprocess=args.postprocess,
-        resolution=args.resolution,
-        force=args.force,
-        progress=not args.quiet,
-    )
+    config = read_config(run_dir)  # config.json or checkpoint.pt failing: names the fix
+    with _stores(args):
+        metrics = Run(dir=run_dir, config=config).evaluate(
+            split=args.split,
+            postprocess=args.postprocess,
+            resolution=args.resolution,
+            force=args.force,
+            progress=not args.quiet,
+        )
     print(json.dumps({k: v for k, v in metrics.items()}, indent=2))
     return 0
 
@@ -255,23 +283,64 @@ def cmd_bench(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``smdnets`` argument parser (its subcommands set ``func``)."""
-    parser = argparse.ArgumentParser(prog="smdnets", description=DESCRIPTION, epilog=EPILOG)
-    parser.add_argument(
-        "--version",
-        action="version",
-        version=f"smdnets {__version__}",
-        help="print the package version and exit",
-    )
-    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
-    # --debug is accepted after the subcommand too; SUPPRESS keeps the top-level value otherwise
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument(
-        "--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors"
-    )
-    sub = parser.add_subparsers(dest="command", title="commands", metavar="COMMAND")
+def cmd_store_verify(args) -> int:
+    """``smdnets store verify``: one line per problem of the run store; 1 if any is left.
 
+    Args:
+        args: the parsed ``store verify`` options.
+    """
+    from smdnets.engine.experiments import runs_root
+    from smdnets.engine.verify import verify
+
+    lines, left = verify(runs_root(args.runs_dir), repair=args.repair)
+    print("\n".join(lines))
+    return 1 if left else 0
+
+
+def _parse_seeds(text: str | None) -> tuple[int, ...] | None:
+    """The ``--seeds`` option as integers (None when not given).
+
+    Args:
+        text: e.g. ``0,1,2``.
+    """
+    if text is None:
+        return None
+    try:
+        seeds = tuple(int(s) for s in text.replace(" ", "").split(",") if s)
+    except ValueError:
+        raise CLIError(
+            f"--seeds must be comma-separated integers, e.g. 0,1,2; got {text!r}"
+        ) from None
+    if not seeds:
+        raise CLIError("--seeds is empty: give seeds like 0,1,2")
+    return seeds
+
+
+def cmd_plan(args) -> int:
+    """``smdnets plan``: the book build's trainings and evaluations as command lines.
+
+    Args:
+        args: the parsed ``plan`` options.
+    """
+    from smdnets.engine.config import resolve_profile
+    from smdnets.paper.schedule import plan_commands
+
+    def log(line: str) -> None:  # stdout is the plan
+        print(line, file=sys.stderr)
+
+    seeds = _parse_seeds(args.seeds)
+    with _stores(args):
+        lines = plan_commands(profile=resolve_profile(args.profile), seeds=seeds,
+                              runs_dir=args.runs_dir, data_dir=args.data_dir, log=log)  # fmt: skip
+    if args.json:
+        print(json.dumps(lines, indent=2))
+    else:
+        print("\n".join(line["command"] for line in lines))
+    return 0
+
+
+def _add_train(sub, common) -> None:
+    """The ``train`` subcommand's options."""
     p = sub.add_parser(
         "train",
         parents=[common],
@@ -292,10 +361,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--runs-dir", help="run store (default $SMDNETS_RUNS or ./runs)")
     p.add_argument("--data-dir", help="generated data store (default $SMDNETS_DATA or ./data)")
+    p.add_argument(
+        "--parent-runs-dir",
+        help="the store in which the run of optim.init_from (a fine-tuning's parent) is found, "
+        "and trained first if missing (default: the run store)",
+    )
     p.add_argument("--no-eval", action="store_true", help="train only")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_train)
 
+
+def _add_evaluate(sub, common) -> None:
+    """The ``evaluate`` subcommand's options."""
     p = sub.add_parser("evaluate", parents=[common], help="evaluate a trained run directory")
     p.add_argument("run_dir", help="runs/<preset>-<profile>-<hash>")
     p.add_argument("--split", help="dataset split (default: the config's test split)")
@@ -303,10 +380,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--postprocess", choices=["none", "bf", "sm"], help="post-processing of the original output"
     )
     p.add_argument("--resolution", default="gt", choices=["gt", "input"], help="evaluation grid")
+    p.add_argument("--data-dir", help="generated data store (default $SMDNETS_DATA or ./data)")
     p.add_argument("--force", action="store_true", help="recompute even if cached")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_evaluate)
 
+
+def _add_predict(sub, common) -> None:
+    """The ``predict`` subcommand's options."""
     p = sub.add_parser(
         "predict",
         parents=[common],
@@ -347,6 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_predict)
 
+
+def _add_bench(sub, common) -> None:
+    """The ``bench`` subcommand's options."""
     p = sub.add_parser("bench", parents=[common], help="benchmarks: print tables and write CSV")
     p.add_argument("--quick", action="store_true", help="small sizes, a few minutes on 2 cores")
     p.add_argument(
@@ -372,7 +456,85 @@ def build_parser() -> argparse.ArgumentParser:
         "CUDA it exits at once with status 3 and a one-line reason",
     )
     p.set_defaults(func=cmd_bench)
+
+
+def _add_store(sub, common) -> None:
+    """The ``store`` subcommand (``store verify``)."""
+    p = sub.add_parser("store", parents=[common], help="check the run store (store verify)")
+    actions = p.add_subparsers(dest="action", title="actions", metavar="ACTION", required=True)
+    v = actions.add_parser(
+        "verify",
+        parents=[common],
+        help="check every file of every run, one line per problem (exit 1 if any)",
+        description=STORE_VERIFY_DESCRIPTION,
+    )
+    v.add_argument("runs_dir", nargs="?", help="run store (default $SMDNETS_RUNS or ./runs)")
+    v.add_argument(
+        "--repair",
+        action="store_true",
+        help="delete the derived files that fail (recomputed on next use); primary files "
+        "(config.json, checkpoint.pt) and records (env.json, train_log.csv) are never deleted",
+    )
+    v.set_defaults(func=cmd_store_verify)
+
+
+def _add_plan(sub, common) -> None:
+    """The ``plan`` subcommand's options."""
+    p = sub.add_parser(
+        "plan",
+        parents=[common],
+        help="print the trainings and evaluations of the book build as smdnets commands",
+        description=PLAN_DESCRIPTION,
+    )
+    p.add_argument(
+        "--profile", default=None, help="tiny | cpu | paper (default $SMDNETS_PROFILE or cpu)"
+    )
+    p.add_argument(
+        "--seeds", help="comma-separated training seeds, e.g. 0,1,2 (default: the profile's)"
+    )
+    p.add_argument("--runs-dir", help="run store (default $SMDNETS_RUNS or ./runs)")
+    p.add_argument("--data-dir", help="data store written into every line (default: none)")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="a JSON list of objects (command, preset, seed, depends_on, run_dir, jobs)",
+    )
+    p.set_defaults(func=cmd_plan)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``smdnets`` argument parser (its subcommands set ``func``)."""
+    parser = argparse.ArgumentParser(prog="smdnets", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=f"smdnets {__version__}",
+        help="print the package version and exit",
+    )
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    # --debug is accepted after the subcommand too; SUPPRESS keeps the top-level value otherwise
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors"
+    )
+    sub = parser.add_subparsers(dest="command", title="commands", metavar="COMMAND")
+    for add in (_add_train, _add_evaluate, _add_predict, _add_bench, _add_store, _add_plan):
+        add(sub, common)
     return parser
+
+
+def _one_line_warning(command: str, show):
+    """A ``warnings.showwarning`` that prints the run store's warnings as one line."""
+
+    def showwarning(message, category, filename, lineno, file=None, line=None):
+        from smdnets.engine.store import StoreWarning
+
+        if issubclass(category, StoreWarning):
+            print(f"smdnets {command}: warning: {message}", file=sys.stderr)
+        else:
+            show(message, category, filename, lineno, file, line)
+
+    return showwarning
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -387,7 +549,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        return args.func(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning(args.command, warnings.showwarning)
+            return args.func(args)
     except KeyboardInterrupt:
         print("smdnets: interrupted", file=sys.stderr)
         return 130

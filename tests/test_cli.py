@@ -211,3 +211,68 @@ def test_train_of_an_unfinished_run_says_it_resumes(first, tmp_path, monkeypatch
         f"resuming the unfinished run ({STEPS} steps in all)",
     ]
     assert json.loads((run_dir / "summary.json").read_text())["step"] == STEPS
+
+
+# ---------------------------------------------------------------------------------------------
+# smdnets plan: the book build's trainings and evaluations as command lines
+
+
+def test_plan_lists_every_prefetch_job_once_with_fine_tunings_after_their_parents(
+    tmp_path, monkeypatch
+):
+    from smdnets.engine import experiments
+    from smdnets.paper.schedule import job_label, plan_commands, prefetch_jobs
+
+    monkeypatch.setenv("SMDNETS_DATA", str(tmp_path / "data"))  # the prepared KITTI frames
+    runs, quiet = (tmp_path / "runs").resolve(), lambda _: None
+    lines = plan_commands(profile="tiny", seeds=(0, 1), runs_dir=runs, log=quiet)
+    jobs = prefetch_jobs(profile="tiny", seeds=(0, 1), runs_dir=runs, log=quiet)
+    labels = [label for line in lines for label in line["jobs"]]
+    assert sorted(labels) == sorted(job_label(j) for j in jobs) and len(set(labels)) == len(jobs)
+    assert all(d < i for i, line in enumerate(lines) for d in line["depends_on"])
+    trains = [line for line in lines if line["command"].startswith("smdnets train ")]
+    assert len(trains) == len({(t["run_dir"]) for t in trains})  # each run trained once
+    assert lines[0]["command"] == (
+        f"smdnets train --preset unet-disparity-random --profile tiny --set optim.seed=0 "
+        f"--runs-dir {runs} --quiet"
+    )
+    fine_tunings = [line for line in lines if line["preset"].endswith("-kitti-ft")]
+    assert len(fine_tunings) == 3 * 2
+    for line in fine_tunings:
+        (parent,) = [lines[i] for i in line["depends_on"]]
+        assert parent["preset"] == line["preset"].removesuffix("-kitti-ft")
+        assert parent["seed"] == line["seed"] and parent["command"].startswith("smdnets train ")
+        assert f"--parent-runs-dir {runs} --no-eval --quiet" in line["command"]
+    # a row evaluated otherwise than its preset's default: an evaluate line on the shared run
+    bf = [line for line in lines if line["preset"] == "psm-original-bf" and line["seed"] == 1]
+    run_dir = experiments.run_dir_for(
+        experiments.resolve("psm-original", "tiny", {"optim.seed": 1}), runs
+    )
+    assert [line["command"] for line in bf] == [
+        f"smdnets evaluate {run_dir} --split test --postprocess bf --resolution gt --quiet",
+        f"smdnets evaluate {run_dir} --split ood --postprocess bf --resolution gt --quiet",
+    ]
+
+
+@pytest.mark.slow
+def test_plan_prints_the_commands_and_its_first_line_runs(tmp_path):
+    import shlex
+
+    runs, data = tmp_path / "runs", tmp_path / "data"
+    proc = smdnets("plan", "--profile", "tiny", "--seeds", "0", "--runs-dir", runs,
+                   "--data-dir", data, "--json", cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = json.loads(proc.stdout)
+    assert {tuple(sorted(line)) for line in lines} == {
+        ("command", "depends_on", "jobs", "preset", "run_dir", "seed")
+    }
+    text = smdnets("plan", "--profile", "tiny", "--seeds", "0", "--runs-dir", runs,
+                   "--data-dir", data, cwd=tmp_path)  # fmt: skip
+    assert text.stdout.splitlines() == [line["command"] for line in lines]
+    first = shlex.split(lines[0]["command"])
+    assert first[:2] == ["smdnets", "train"] and f"--data-dir {data}" in lines[0]["command"]
+    proc = smdnets(*first[1:], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run_dir = Path(lines[0]["run_dir"])
+    assert json.loads((run_dir / "summary.json").read_text())["finished"]
+    assert list(json.loads((run_dir / "metrics.json").read_text())) == ["test/none/gt/first4"]

@@ -197,3 +197,146 @@ def prefetch(
     trains = sum(j.after is None or j.fn is _prefetch_real for j in jobs)
     log(f"[prefetch] {trains} runs, {len(jobs)} evaluations, {workers} workers")
     return run_jobs(jobs, workers=workers, log=log)
+
+
+# ---------------------------------------------------------------------------------------------
+# The same schedule as command lines (smdnets plan)
+
+
+def job_label(job: PrefetchJob) -> str:
+    """A unique, readable name of a prefetch job: ``<split/mode/backbone or table5>/<variant>/
+    <preset>/seed<seed>``."""
+    row, seed = job.key[-2], job.key[-1]
+    where = "table5" if job.fn is _prefetch_real else f"{row.split}/{row.mode}/{row.backbone}"
+    return f"{where}/{row.variant}/{row.preset}/seed{seed}"
+
+
+def _dependency_order(jobs: list[PrefetchJob]) -> list[PrefetchJob]:
+    """``jobs`` with every job after the one it waits for (otherwise in their own order)."""
+    keys, done, out = {j.key for j in jobs}, set(), []
+    while len(out) < len(jobs):
+        ready = [j for j in jobs if j.key not in done and (j.after in done or j.after not in keys)]
+        if not ready:
+            raise ValueError("the prefetch jobs wait for each other in a cycle")
+        out += ready
+        done |= {j.key for j in ready}
+    return out
+
+
+def _command(*parts) -> str:
+    import shlex
+
+    return " ".join(shlex.quote(str(p)) for p in parts)
+
+
+def _stores(data_dir) -> list:
+    from pathlib import Path
+
+    return [] if data_dir is None else ["--data-dir", Path(data_dir).resolve()]
+
+
+def _train_command(preset, profile, sets, *, runs_dir, data_dir, parents=None, evaluate=True):
+    """``smdnets train --preset NAME --profile P --set KEY=VALUE ... --runs-dir DIR ...``."""
+    args = ["smdnets", "train", "--preset", preset, "--profile", profile]
+    for key, value in sets.items():
+        value = ",".join(map(str, value)) if isinstance(value, list | tuple) else value
+        args += ["--set", f"{key}={value}"]
+    args += ["--runs-dir", experiments.runs_root(runs_dir)]
+    if parents is not None:
+        args += ["--parent-runs-dir", experiments.runs_root(parents)]
+    args += _stores(data_dir)
+    return _command(*args, *([] if evaluate else ["--no-eval"]), "--quiet")
+
+
+def _evaluate_command(row, run_dir, config, owner_config, data_dir) -> tuple[str, str]:
+    """(the ``smdnets evaluate RUN_DIR ...`` line of ``row``, its evaluation key).
+
+    ``smdnets evaluate`` reads the run's ``config.json`` (that of the preset that trained it,
+    ``owner_config``): every option is given, and the key it makes is checked to be the row's.
+    """
+    split, post = experiments.Run(dir=run_dir, config=config).eval_defaults(
+        row.eval_split, row.postprocess
+    )
+    key = experiments.Run(dir=run_dir, config=config).evaluation_key(split, post, row.resolution)
+    made = experiments.Run(dir=run_dir, config=owner_config)
+    if made.evaluation_key(split, post, row.resolution) != key:
+        raise ValueError(
+            f"{row.preset}: its evaluation {key} is not what smdnets evaluate makes on the run "
+            f"of {owner_config.preset}; the two presets' eval.max_images differ"
+        )
+    return _command("smdnets", "evaluate", run_dir, "--split", split, "--postprocess", post,
+                    "--resolution", row.resolution, *_stores(data_dir), "--quiet"), key  # fmt: skip
+
+
+def plan_commands(
+    *, profile: str, seeds=None, runs_dir=None, data_dir=None, log=print
+) -> list[dict]:
+    """Every training and evaluation of the book build (:func:`prefetch`) as ``smdnets``
+    command lines, in dependency order, to run elsewhere (a SLURM array, GNU parallel) into one
+    run store that the book build then reads without retraining.
+
+    A row's run is trained by ``smdnets train --preset NAME --profile P --set optim.seed=S``
+    (with the preset's own evaluation); a row evaluated otherwise (another split,
+    post-processing or output grid) gets an ``smdnets evaluate RUN_DIR ...`` line after it,
+    and a row whose evaluation another line makes gets none (its job is listed with that
+    line). The KITTI fine-tunings of Table 5 come after the training of their parents, in
+    their own store (``--runs-dir``) with their parents in the main one
+    (``--parent-runs-dir``); their KITTI evaluation (dataset options that ``smdnets evaluate``
+    does not take) is left to the book build. Like :func:`prefetch_jobs`, this prepares the
+    KITTI training frames.
+
+    Args:
+        profile: ``tiny`` | ``cpu`` | ``paper``.
+        seeds: training seeds (default :func:`smdnets.paper.tables.default_seeds`).
+        runs_dir: the main run store (default ``$SMDNETS_RUNS`` or ``./runs``), written into
+            every line as an absolute path.
+        data_dir: the generated data store, given to every line as ``--data-dir`` (default:
+            none given, each line uses ``$SMDNETS_DATA`` or ``./data`` where it runs).
+        log: where :func:`prefetch_jobs` reports a skipped table.
+    Returns:
+        one dict per line: ``command``, ``preset``, ``seed``, ``depends_on`` (indices of the
+        lines that must finish first), ``run_dir`` and ``jobs`` (:func:`job_label` of the
+        prefetch jobs whose result the line completes: each job on exactly one line; a
+        ``--no-eval`` training followed by its evaluation line has none).
+    """
+    root = experiments.runs_root(runs_dir)
+    jobs = prefetch_jobs(profile=profile, seeds=seeds, runs_dir=root, log=log)
+    by_key = {j.key: j for j in jobs}
+    lines: list[dict] = []
+    trains: dict[tuple, int] = {}  # key of a job that trains a run -> index of its train line
+    makes: dict[tuple, int] = {}  # (run dir, evaluation key) -> index of the line that makes it
+
+    def add(command, job, run_dir, after) -> int:
+        row, _, seed = job.args[:3]
+        depends = [trains[after]] if after in trains else []
+        lines.append({"command": command, "preset": row.preset, "seed": seed,
+                      "depends_on": depends, "run_dir": str(run_dir), "jobs": []})  # fmt: skip
+        return len(lines) - 1
+
+    for job in _dependency_order(jobs):
+        row, _, seed = job.args[:3]
+        if job.fn is _prefetch_real:
+            _, _, _, store, overrides, parents, _ = job.args
+            sets = {"optim.seed": seed, **overrides}
+            run_dir = experiments.run_dir_for(experiments.resolve(row.preset, profile, sets), store)
+            command = _train_command(row.preset, profile, sets, runs_dir=store, parents=parents,
+                                     data_dir=data_dir, evaluate=False)  # fmt: skip
+            trains[job.key] = add(command, job, run_dir, job.after)
+            lines[trains[job.key]]["jobs"].append(job_label(job))
+            continue
+        config = experiments.resolve(row.preset, profile, {"optim.seed": seed})
+        owner = job if job.after is None else by_key[job.after]
+        owner_config = experiments.resolve(owner.args[0].preset, profile, {"optim.seed": seed})
+        run_dir = experiments.run_dir_for(owner_config, root)
+        command, key = _evaluate_command(row, run_dir, config, owner_config, data_dir)
+        if job.after is None:  # the job that trains the run, with the preset's evaluation
+            default = experiments.Run(dir=run_dir, config=config).evaluation_key()
+            train = _train_command(row.preset, profile, {"optim.seed": seed}, runs_dir=root,
+                                   data_dir=data_dir, evaluate=key == default)  # fmt: skip
+            trains[job.key] = add(train, job, run_dir, None)
+            if key == default:
+                makes[(run_dir, key)] = trains[job.key]
+        if (run_dir, key) not in makes:  # an evaluation no line makes yet
+            makes[(run_dir, key)] = add(command, job, run_dir, owner.key)
+        lines[makes[(run_dir, key)]]["jobs"].append(job_label(job))
+    return lines
