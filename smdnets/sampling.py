@@ -125,9 +125,10 @@ def dda_points(
 ) -> tuple[Tensor, Tensor]:
     """Depth Discontinuity Aware (DDA) sampling (paper Sec. 3.4).
 
-    The boundary mask (:func:`boundary_mask`, 4-connected jumps > ``threshold``) is dilated by a
-    ``rho x rho`` kernel (:func:`dilate`). ``n // 2`` points are drawn from the valid pixels of
-    that band and ``n - n // 2`` from the remaining valid pixels, each a pixel chosen uniformly
+    The boundary mask (:func:`~smdnets.boundaries.boundary_mask`, 4-connected jumps >
+    ``threshold``) is dilated by a ``rho x rho`` kernel (:func:`~smdnets.boundaries.dilate`).
+    ``n // 2`` points are drawn from the valid pixels of that band and ``n - n // 2`` from the
+    remaining valid pixels, each a pixel chosen uniformly
     (with replacement) plus a uniform sub-pixel offset. When one region is empty (no boundary,
     or the band covers every valid pixel) all ``n`` points come from the other region.
     A region covering >= 1/32 of the map is drawn by rejection (uniform map pixels kept inside

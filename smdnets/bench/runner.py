@@ -16,8 +16,9 @@ Measurement rules (the machine is shared and noisy):
 - times are medians of repeated runs after a warm-up call (:func:`time_calls`); alternatives
   that are compared are run *interleaved* (A, B, A, B, ...) by :func:`interleave`, so a burst of
   load from another process hits both, and their ratio is taken within one run;
-- peak memory is measured in a FRESH child process per configuration (:func:`run_child`), so
-  that allocator caches and earlier peaks of other configurations cannot contaminate it. The
+- peak memory is measured in a FRESH child process per configuration
+  (:func:`~smdnets.engine.measure.run_child`), so that allocator caches and earlier peaks of
+  other configurations cannot contaminate it. The
   child samples its own anonymous resident memory (``RssAnon`` of ``/proc/self/status``, i.e.
   heap and tensors, NOT pages of memory-mapped output files) in a background thread
   (:class:`PeakRSS`) and also reports ``ru_maxrss`` (high-water mark of all resident pages,

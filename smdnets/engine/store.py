@@ -10,11 +10,12 @@ A run directory (:mod:`smdnets.engine.experiments`) holds three kinds of file:
   warns once with one line naming the file (:class:`StoreWarning`) and the result is
   recomputed (the evaluation runs again; ``summary.json`` is rebuilt from the checkpoint).
 - **records** (``env.json``, ``train_log.csv``): how the run was trained. One that fails is
-  reported (a warning when read, a problem in :func:`verify`); only retraining remakes it.
+  reported (a warning when read, a problem in :func:`~smdnets.engine.verify.verify`); only
+  retraining remakes it.
 
 The checks: a JSON file parses to an object (``config.json`` to a valid config, and in
-:func:`verify` one whose train hash is the directory's key); a CSV file has its columns
-(``per_image.csv``: ``eval``, ``name`` and every metric column of each evaluation in
+:func:`~smdnets.engine.verify.verify` one whose train hash is the directory's key); a CSV file
+has its columns (``per_image.csv``: ``eval``, ``name`` and every metric column of each evaluation in
 ``metrics.json``, with the ``n_images`` rows it says); a checkpoint is a whole zip archive; and
 each file that ``manifest.json`` lists has the size and sha256 recorded there. The manifest is
 written atomically at the end of a run's training and after each evaluation, with the entries of
@@ -22,8 +23,9 @@ the files written then; a store written before manifests existed gets the other 
 
 Readers do not hold the run's lock: a check that fails while another process holds it (its
 files may be mid-update) is retried for up to :data:`RETRY_S` seconds, and under the lock once
-it is free, before it counts. :func:`verify` checks a whole store (``smdnets store verify``);
-``repair=True`` deletes the derived files that fail (never a primary file or a record).
+it is free, before it counts. :func:`~smdnets.engine.verify.verify` checks a whole store
+(``smdnets store verify``); ``repair=True`` deletes the derived files that fail (never a
+primary file or a record).
 """
 
 from __future__ import annotations

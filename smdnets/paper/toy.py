@@ -4,8 +4,9 @@ One image row carries a disparity step (background ``d_left`` px left of ``x0``,
 ``d_right`` px from ``x0`` on, optionally slanted, optionally with a little Gaussian noise). The
 row coordinate ``x`` is continuous in ``[0, 1]`` (the row's width is 1; a pixel of a ``W``-px row
 is ``1 / W`` wide). A point's feature is a FIXED low-bandwidth Fourier embedding of ``x``
-(:func:`fourier_features`, standing in for the bilinearly interpolated, hence smooth, backbone
-features of Eq. 3), fed to the real :class:`smdnets.head.SMDHead` (sine MLP). The head is fitted
+(:func:`~smdnets.paper.toy_data.fourier_features`, standing in for the bilinearly interpolated,
+hence smooth, backbone features of Eq. 3), fed to the real :class:`smdnets.head.SMDHead` (sine
+MLP). The head is fitted
 to random continuous samples of the row
 
 - ``kind="l1"``: ``output="disparity"`` with the L1 loss on ``d`` (the regression baseline);
@@ -164,7 +165,8 @@ def fit_toy(
         hidden: hidden widths of the head (sine activations, official init).
         n: number of training samples.
         num_eval: size N of the evaluation grid (pixel centres of an N-px row).
-        bands: frequencies of :func:`fourier_features` (the input's bandwidth).
+        bands: frequencies of :func:`~smdnets.paper.toy_data.fourier_features` (the input's
+            bandwidth).
         lr: Adam learning rate.
         max_disp: head output range [0, max_disp] px.
         scale_floor: smallest Laplacian scale b (px).
@@ -174,7 +176,8 @@ def fit_toy(
             starting means one mode can win everywhere and the other die (b large, weight ~0),
             and the surviving mode then regresses across the step like L1; on the ``cpu``
             setting this happened for some seeds without the spread.
-        **step_kw: keyword arguments of :func:`make_step` (x0, d_left, d_right, slopes, noise).
+        **step_kw: keyword arguments of :func:`~smdnets.paper.toy_data.make_step` (x0, d_left,
+            d_right, slopes, noise).
 
     Returns:
         A :class:`ToyResult` with the dense curves on the evaluation grid.
@@ -276,7 +279,8 @@ def bleeding_width(x, estimate, gt, tol: float = 1.0) -> float:
         x: (N,) increasing coordinates (row-width units, or px: the result has x's units).
         estimate: (N,) disparity estimate (px).
         gt: (N,) one GT curve, or (K, N) K surfaces each evaluated over the whole row (e.g.
-            :meth:`ToyStep.surfaces`): a point bleeds when it is more than ``tol`` from all K.
+            :meth:`~smdnets.paper.toy_data.ToyStep.surfaces`): a point bleeds when it is more
+            than ``tol`` from all K.
         tol: tolerance in px (> 0).
 
     Returns:
