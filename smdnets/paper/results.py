@@ -76,7 +76,8 @@ def checks_records(claims, *, paper=None, added=frozenset()) -> pd.DataFrame:
     """checks.csv: one line per check of every claim (:data:`CHECK_COLUMNS`).
 
     Args:
-        claims: :class:`smdnets.paper.report.Claim` objects (:func:`status_claims`).
+        claims: :class:`smdnets.paper.report.Claim` objects
+            (:func:`~smdnets.paper.status.status_claims`).
         paper: {(check id, label): the paper's relative effect}; default
             :func:`smdnets.paper.status.paper_effects`.
         added: check ids that are not the paper's own comparisons (marked ``added``).
