@@ -94,19 +94,49 @@ def test_publish_copies_with_provenance_and_skips_without_results(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["checks.csv", "provenance.json", "rows.csv"]
 
 
-def test_the_committed_cpu_reference_has_the_schema_and_known_check_ids():
-    ref = REPO / "book" / "results" / "cpu"
-    rows, prov = results.read_reference(ref)
-    assert rows is not None, f"the committed reference results are missing in {ref}"
-    assert list(rows.columns) == results.ROW_COLUMNS and len(rows) == prov["numbers"]
-    checks = pd.read_csv(ref / "checks.csv")
-    assert list(checks.columns) == results.CHECK_COLUMNS
-    assert set(checks["check_id"]) <= set(status.CLAIM_NUMBER)
-    assert set(checks["verdict"]) <= {"held", "not held", "inconclusive", "missing"}
-    assert set(checks["magnitude"]) <= set(verdicts.MAGNITUDES)
-    # the paper's own comparisons keep their labels (a check renamed is a check lost)
-    paper = status.paper_effects()
-    own = checks[~checks["added"].astype(bool) & checks["check_id"].str.startswith("table")]
-    assert set(zip(own["check_id"], own["label"])) <= set(paper)
-    for key in ("commit", "start", "end", "wall_s", "phases_s", "machine", "torch", "seeds"):
-        assert prov.get(key) is not None, f"provenance.json lacks {key}"
+def _references() -> list[Path]:
+    root = REPO / "book" / "results"
+    return sorted(p for p in root.iterdir() if (p / "rows.csv").is_file()) if root.is_dir() else []
+
+
+def test_the_committed_references_have_the_schema_and_known_check_ids():
+    refs = _references()
+    assert [p.name for p in refs if p.name == "tiny"], "book/results/tiny/ is not committed"
+    for ref in refs:
+        rows, prov = results.read_reference(ref)
+        assert list(rows.columns) == results.ROW_COLUMNS and len(rows) == prov["numbers"]
+        checks = pd.read_csv(ref / "checks.csv")
+        assert list(checks.columns) == results.CHECK_COLUMNS
+        assert set(checks["check_id"]) <= set(status.CLAIM_NUMBER)
+        assert set(checks["verdict"]) <= {"held", "not held", "inconclusive", "missing"}
+        assert set(checks["magnitude"]) <= set(verdicts.MAGNITUDES)
+        # the paper's own comparisons keep their labels (a check renamed is a check lost)
+        paper = status.paper_effects()
+        own = checks[~checks["added"].astype(bool) & checks["check_id"].str.startswith("table")]
+        assert set(zip(own["check_id"], own["label"])) <= set(paper)
+        for key in ("commit", "start", "end", "wall_s", "phases_s", "machine", "torch", "seeds"):
+            assert prov.get(key) is not None, f"{ref}/provenance.json lacks {key}"
+
+
+@pytest.mark.slow
+def test_a_fresh_tiny_book_build_reproduces_the_committed_numbers(tiny_book):
+    """The tiny book built by this test run (a fresh store in CI) against book/results/tiny/."""
+    built = tiny_book.parents[1] / "book" / "results" / "tiny" / "rows.csv"
+    assert built.is_file(), f"the tiny book build wrote no results ({built})"
+    reference, prov = results.read_reference(REPO / "book" / "results" / "tiny")
+    out = results.compare_rows(pd.read_csv(built), reference)
+    line = results.comparison_line(out, prov)
+    assert out["identical"] == out["total"] and not out["new"], (
+        f"{line}\nA change moved these numbers: rebuild with `make book PROFILE=tiny` and commit "
+        "book/results/tiny/ with the change."
+    )
+
+
+def test_publish_leaves_an_identical_reference_untouched(tmp_path):
+    runs, root = tmp_path / "runs", tmp_path / "repo"
+    claim = Claim("table2.dda", "DDA", (Check("x", "held", -0.2, -0.3, -0.1, n_seeds=2,
+                                              n_images=40),))  # fmt: skip
+    results.write_store_results({"table2": _frame()}, [claim], profile="cpu", runs_dir=runs)
+    out = results.publish("cpu", runs_dir=runs, history=[{"start": "first"}], root=root)
+    results.publish("cpu", runs_dir=runs, history=[{"start": "second"}], root=root)
+    assert json.loads((out / "provenance.json").read_text())["start"] == "first"

@@ -216,6 +216,7 @@ class OptimConfig(_Section):
     def __post_init__(self) -> None:
         super().__post_init__()
         resolve_milestones(self)
+        resolve_warmup(self)
 
 
 @dataclass(frozen=True)

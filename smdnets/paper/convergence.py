@@ -36,6 +36,7 @@ __all__ = [
     "summary",
     "tail_change",
     "training_curves",
+    "training_presets",
 ]
 
 #: Fraction of the steps at the end of a run whose loss trend is tested.
@@ -111,6 +112,23 @@ def row_convergence(runs: pd.DataFrame) -> dict:
         "seeds_agree": agree,
         "converged": converged,
     }
+
+
+def training_presets(profile: str) -> list[str]:
+    """One preset per distinct training of Tables 1-4, in table order (rows that differ only in
+    evaluation, e.g. ``psm-original-bf``, share the training of the first)."""
+    from smdnets.engine import experiments
+    from smdnets.engine.config import config_hash
+    from smdnets.paper.tables import TABLE_ROWS, presets
+
+    seen, out = set(), []
+    for table in TABLE_ROWS:
+        for preset in presets(table):
+            key = config_hash(experiments.resolve(preset, profile), scope="train")
+            if key not in seen:
+                seen.add(key)
+                out.append(preset)
+    return out
 
 
 def training_curves(presets, *, profile: str, seeds, runs_dir=None) -> pd.DataFrame:

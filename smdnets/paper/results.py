@@ -201,7 +201,9 @@ def comparison_line(result: dict | None, provenance: dict) -> str:
 def publish(profile: str, *, runs_dir=None, history=(), root=None) -> Path | None:
     """Copy this build's results into ``book/results/<profile>/`` with its provenance.
 
-    Called at the end of a full book build (every notebook executed). ``history``: the builds
+    Called at the end of a full book build (every notebook executed); when rows.csv and
+    checks.csv equal the committed ones byte for byte nothing is written, so the reference keeps
+    the provenance of the build that made it. ``history``: the builds
     recorded in the run store (:func:`smdnets.paper.book_build.build_history`), oldest first:
     the first trained the runs (its times are the from-scratch cost), the last wrote these
     numbers. Returns the folder, or None when the build wrote no results (the status page did
@@ -213,6 +215,8 @@ def publish(profile: str, *, runs_dir=None, history=(), root=None) -> Path | Non
     from smdnets.files import atomic_write_json
 
     rows = pd.read_csv(src / "rows.csv")
+    if _unchanged(src, dst):  # the reference keeps the provenance of the build that made it
+        return dst
     history = list(history)
     first, last = (history[0], history[-1]) if history else ({}, {})
     env = last.get("environment", {})
@@ -235,6 +239,14 @@ def publish(profile: str, *, runs_dir=None, history=(), root=None) -> Path | Non
         (dst / f".{name}.partial").replace(dst / name)
     atomic_write_json(dst / "provenance.json", provenance)
     return dst
+
+
+def _unchanged(src: Path, dst: Path) -> bool:
+    """Both results files of ``src`` are byte-identical to those of ``dst``."""
+    return all(
+        (dst / name).is_file() and (src / name).read_bytes() == (dst / name).read_bytes()
+        for name in FILES[:2]
+    )
 
 
 def _test_pairs(folder: Path) -> dict:
