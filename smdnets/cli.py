@@ -114,24 +114,14 @@ def parse_overrides(items: list[str] | None) -> dict[str, str]:
 
 
 def _stored_state(run_dir: Path, train_hash: str) -> str:
-    """``"cached"`` (finished run of ``train_hash``), ``"resume"`` (a checkpoint) or ``"new"``.
+    """``"cached"``, ``"resume"`` or ``"new"``: :func:`smdnets.engine.train.run_state`."""
+    from smdnets.engine.train import run_state
 
-    Args:
-        run_dir: the run directory :func:`smdnets.experiments.run_dir_for` resolved.
-        train_hash: ``config_hash(config, scope="train")`` of the requested config.
-    """
-    if not (run_dir / "checkpoint.pt").is_file():
-        return "new"
-    try:
-        summary = json.loads((run_dir / "summary.json").read_text())
-    except (OSError, ValueError):
-        return "resume"  # no or unreadable summary: training resumes from the checkpoint
-    finished = summary.get("finished") and summary.get("train_hash") == train_hash
-    return "cached" if finished else "resume"
+    return run_state(run_dir, train_hash)[0]
 
 
 def _shown(data: dict, key: str) -> str:
-    """The value of dotted ``key`` in a config dict (:func:`smdnets.config.to_dict`), as typed.
+    """The value of dotted ``key`` in a config dict (:func:`smdnets.engine.config.to_dict`).
 
     Args:
         data: a config as a nested dict (e.g. a run's ``config.json``).

@@ -13,12 +13,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 NAME = re.compile(r"(?<![\w./-])smdnets(?:\.\w+)+")
-#: stale names in files another change owns, {name: file}; each must still be stale (drop it
-#: from here once fixed: the last test fails until then)
-KNOWN_STALE = {
-    "smdnets.experiments.run_dir_for": "smdnets/cli.py",
-    "smdnets.config.to_dict": "smdnets/cli.py",
-}
 
 
 def _docstrings(path: Path) -> str:
@@ -75,9 +69,7 @@ def test_the_docs_cite_names():
 
 
 def test_every_cited_name_resolves():
-    missing = {
-        n: sorted(set(f)) for n, f in cited().items() if n not in KNOWN_STALE and not resolves(n)
-    }
+    missing = {n: sorted(set(f)) for n, f in cited().items() if not resolves(n)}
     assert not missing, "names that do not exist:\n" + "\n".join(
         f"  {n}  (in {', '.join(f)})" for n, f in sorted(missing.items())
     )
@@ -88,9 +80,3 @@ def test_every_cited_name_resolves():
 )
 def test_a_missing_name_is_caught(name):
     assert not resolves(name)
-
-
-def test_known_stale_names_are_still_cited_and_stale():
-    names = cited()
-    for name, path in KNOWN_STALE.items():
-        assert path in names.get(name, []) and not resolves(name), f"{name} is fixed: drop it"

@@ -44,6 +44,7 @@ from smdnets.engine.config import (
     config_hash,
     get_preset,
     override,
+    predict_method,
     resolve_profile,
 )
 from smdnets.files import atomic_write_json, atomic_write_text
@@ -236,7 +237,7 @@ class Run:
             rows = evaluate(
                 model,
                 data,
-                method="smd" if cfg.model.method == "smd" else "original",
+                method=predict_method(cfg),
                 postprocess_name=postprocess,
                 resolution=resolution,
                 chunk=cfg.eval.chunk,
