@@ -40,6 +40,10 @@ sphinx:
     # the landing page's verdict table, written at build time from the status page's checks
     - smdnets.paper.landing
   config:
+    html_context:
+      # the theme's mode when the reader has chosen none: without it pydata-sphinx-theme logs
+      # "Got invalid theme mode" on the console of every first visit
+      default_mode: auto
     # tables scroll inside their own box, never the page (book/_static/custom.css)
     html_static_path: ["book/_static"]
     html_css_files: ["custom.css"]

@@ -229,8 +229,11 @@ def compare_scene(image, gt, disparity: dict, error: dict, *, center, patch: int
     show(axes[2, 1], zoom(show_gt, center, patch), "GT, zoom", **d_kw)
     show(axes[2, 2], zoom(to_numpy(disparity[a], np.float64), center, patch), f"{a}, zoom", **d_kw)
     show(axes[2, 3], zoom(to_numpy(disparity[b], np.float64), center, patch), f"{b}, zoom", **d_kw)
-    fig.colorbar(d_im, ax=axes[[0, 2], 3].tolist(), shrink=0.6, label="disparity (px)")
-    fig.colorbar(e_im, ax=axes[1, 3], shrink=0.9, label="|error| (px)")
+    # one colour bar per row, beside its row: a bar shared by rows 1 and 3 spans row 2 too and
+    # covers the error bar
+    for row, im, label in ((0, d_im, "disparity (px)"), (1, e_im, "|error| (px)"),
+                           (2, d_im, "disparity (px)")):  # fmt: skip
+        fig.colorbar(im, ax=axes[row, :].tolist(), shrink=0.9, label=label, pad=0.01)
     note = f"disparity {lo:.1f}-{hi:.1f} px, error clipped at {emax:.2f} px"
     if sparse > 1:
         note += f"; sparse GT and errors drawn dilated by {sparse} px"

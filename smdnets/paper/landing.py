@@ -6,7 +6,8 @@ The table is made from the check verdicts the status page writes into the run st
 :func:`smdnets.paper.status.status_by_claim`, so that it is the status page's own verdicts, never
 recomputed. Where the committed reference results of the default build exist
 (``book/results/cpu/checks.csv``), their verdict stands beside each claim. ``_config.yml``
-loads the extension; the marker line :data:`MARKER` in ``book/intro.md`` is replaced.
+loads the extension; the marker line :data:`MARKER` in ``book/intro.md`` is replaced. It also
+keeps every inline script of a page single (``_inline_scripts_once``, a Sphinx 7.4 bug).
 """
 
 from __future__ import annotations
@@ -103,8 +104,31 @@ def _always_reread(app, env, added, changed, removed):
     return [_DOC] if _DOC in env.found_docs else []
 
 
+def _inline_scripts_once(app, env, docnames):
+    """Every inline ``<script>`` of the page once: Sphinx 7.4 keeps an inline script added after
+    the builder started (``sphinx-thebe``'s ``const THEBE_JS_URL``, ``sphinx-togglebutton``'s
+    selector) under the file name None and adds it again under ``''`` before writing, so every
+    page declared the constant twice (a JavaScript error; fixed upstream in Sphinx PR 13402)."""
+    try:
+        from sphinx.builders.html._assets import _JavaScript
+    except ImportError:  # another Sphinx: nothing to fix
+        return
+    files = getattr(app.builder, "_js_files", None)
+    if not isinstance(files, list):
+        return
+    fixed = [
+        _JavaScript("", priority=js.priority, **js.attributes)
+        if isinstance(js, _JavaScript) and js.filename is None
+        else js
+        for js in files
+    ]
+    files[:] = list(dict.fromkeys(fixed))
+
+
 def setup(app):
     """Sphinx entry point (``sphinx.extra_extensions`` in ``_config.yml``)."""
     app.connect("source-read", _source_read)
     app.connect("env-get-outdated", _always_reread)
+    # after sphinx-thebe's own env-before-read-docs handler (default priority 500)
+    app.connect("env-before-read-docs", _inline_scripts_once, priority=900)
     return {"parallel_read_safe": True, "parallel_write_safe": True}
