@@ -8,7 +8,8 @@ and :mod:`smdnets.paper.realtables`; this module only presents them (no number i
   one row per check (no joined-evidence cell), one line of verdicts for the top of a page;
 - :func:`seed_points` and :func:`plot_seeds`: every row's metric per training seed, its mean with
   the seed interval and the paper's value (Tables 1-4);
-- :func:`split_columns`: a wide table as several tables of at most ``max_columns`` columns.
+- :func:`split_columns`: a wide table as several tables of at most ``max_columns`` columns
+  (:func:`labelled` first, so that every part keeps its rows' labels).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ __all__ = [
     "checks_compact",
     "claims_summary",
     "clip_text",
+    "labelled",
     "plot_seeds",
     "row_label",
     "seed_points",
@@ -32,7 +34,7 @@ __all__ = [
 ]
 
 #: The most columns (index included) a table on a book page has: it fits 800 px.
-MAX_COLUMNS = 10
+MAX_COLUMNS = 9
 
 #: The longest text a table cell shows (characters); longer text is cut with its length said.
 MAX_CELL = 200
@@ -171,18 +173,36 @@ def plot_seeds(results: pd.DataFrame, table: str, metrics=("SEE3_avg", "EPE_avg"
 
 
 def split_columns(frame: pd.DataFrame, max_columns: int = MAX_COLUMNS) -> list[pd.DataFrame]:
-    """``frame`` as consecutive tables of at most ``max_columns`` columns, index included.
+    """``frame`` as consecutive tables of at most ``max_columns`` columns, index included
+    (every level of the index counts as a column and is repeated in every part).
 
     A column MultiIndex (metric, reproduced / paper / diff) is split at its first level only,
     so that a metric's columns stay together.
     """
-    per = max(1, max_columns - 1)
+    per = max(1, max_columns - frame.index.nlevels)
     if isinstance(frame.columns, pd.MultiIndex):
         groups = list(dict.fromkeys(frame.columns.get_level_values(0)))
         width = max(1, len(frame.columns) // max(1, len(groups)))
         step = max(1, per // width)
         return [frame[groups[i : i + step]] for i in range(0, len(groups), step)]
     return [frame.iloc[:, i : i + per] for i in range(0, max(1, frame.shape[1]), per)]
+
+
+def labelled(frame: pd.DataFrame, max_labels: int = 2) -> pd.DataFrame:
+    """``frame`` with its leading text columns (at most ``max_labels``: e.g. a benchmark's
+    ``impl`` and ``pass``) moved into the index, so that every part of :func:`split_columns`
+    still says which row it shows. A frame whose index is already set, or that starts with a
+    number column, is returned as it is."""
+    if not isinstance(frame.index, pd.RangeIndex) or isinstance(frame.columns, pd.MultiIndex):
+        return frame
+    keys = []
+    for column in frame.columns[:max_labels]:
+        if not _is_text(frame[column]):
+            break
+        keys.append(column)
+    if not keys or len(keys) == frame.shape[1]:
+        return frame
+    return frame.set_index(keys)
 
 
 def clip_text(frame, limit: int = MAX_CELL):
@@ -199,9 +219,14 @@ def clip_text(frame, limit: int = MAX_CELL):
         return v
 
     if isinstance(frame, pd.Series):
-        return frame.map(clip) if frame.dtype == object else frame
+        return frame.map(clip) if _is_text(frame) else frame
     out = frame.copy()
     for column in out.columns:
-        if out[column].dtype == object:
+        if _is_text(out[column]):
             out[column] = out[column].map(clip)
     return out
+
+
+def _is_text(column: pd.Series) -> bool:
+    """An object column (text, lists, dicts) or a text column (pandas >= 3: ``str``)."""
+    return column.dtype == object or pd.api.types.is_string_dtype(column)
