@@ -90,10 +90,28 @@ def execute_notebooks(
             cwd=str(root),
             progress_bar=False,
         )
+        hide_injected_parameters(tmp)
         os.replace(tmp, dst)
         timings[name] = time.perf_counter() - start
         log(f"[book] {name}: {timings[name]:.1f} s")
     return timings
+
+
+def hide_injected_parameters(path: Path) -> None:
+    """Tag papermill's injected-parameters cell of an executed notebook ``hide-input``: the page
+    shows the notebook's own ``parameters`` cell, and the values this build passed stay one
+    click away ("show code cell source") instead of a second visible parameters cell."""
+    import nbformat
+
+    nb = nbformat.read(path, as_version=4)
+    changed = False
+    for cell in nb.cells:
+        tags = cell.metadata.get("tags", [])
+        if "injected-parameters" in tags and "hide-input" not in tags:
+            cell.metadata["tags"] = [*tags, "hide-input"]
+            changed = True
+    if changed:
+        nbformat.write(nb, path)
 
 
 def build_html(*, root: Path | None = None, builder: str = "html") -> Path:
