@@ -17,7 +17,7 @@ the origin does not move, input px coords are also coords of the padded image, w
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -39,6 +39,19 @@ def pad_to_stride(x: Tensor | None, stride: int) -> Tensor | None:
         return None
     ph, pw = (-x.shape[-2]) % stride, (-x.shape[-1]) % stride
     return F.pad(x, (0, pw, 0, ph), mode="replicate") if ph or pw else x
+
+
+def _read_outputs(params: MixtureParams, wanted: Sequence[str], ent_kw: Mapping) -> dict:
+    """The ``wanted`` maps of mixture ``params``: Eq. 6 disparity, Eq. 7 entropy or a field."""
+    res = {}
+    for k in wanted:
+        if k == "disparity":
+            res[k] = mixture.mode(params)  # Eq. 6; mu1 for other kinds
+        elif k == "entropy":
+            res[k] = mixture.entropy(params, **ent_kw)
+        else:
+            res[k] = getattr(params, k)
+    return res
 
 
 class SMDNet(nn.Module):
@@ -234,40 +247,16 @@ class SMDNet(nn.Module):
         self._check_inputs(left, right)
         h, w = left.shape[-2:]
         size = self.output_size((h, w), out_size, scale)
-        available = self.available_outputs(with_entropy)
-        wanted = list(keys) if keys is not None else list(outputs) if outputs else available
-        unknown = [k for k in wanted if k not in available]
-        if unknown:
-            raise ValueError(f"outputs {unknown} are not available; this model gives {available}")
+        wanted = self._wanted_outputs(keys, outputs, with_entropy)
         ent_kw = dict(entropy_kw or {})
         precision = check_precision(precision)
-        head_kw = {} if precision == "float32" else {"precision": precision}
         chunk = self.chunk_size(chunk, chunk_bytes, left.dtype, precision=precision)
         was_training = self.training
         self.eval()
         try:
             backbone = self.inference_backbone()  # outside inference mode: a reusable copy
             with torch.inference_mode():
-                with backbone_autocast(left.device, precision):
-                    feats, padded = self._features(left, right, backbone)
-                if precision != "float32":
-                    # once here, not per chunk (sample_features samples in float32 anyway)
-                    feats = [f.float() for f in feats]
-                batch = left.shape[0]
-
-                def query(coords: Tensor) -> dict[str, Tensor]:
-                    c = coords.expand(batch, -1, -1)
-                    params = self.head(sample_features(feats, c, padded, check=False), **head_kw)
-                    res = {}
-                    for k in wanted:
-                        if k == "disparity":
-                            res[k] = mixture.mode(params)  # Eq. 6; mu1 for other kinds
-                        elif k == "entropy":
-                            res[k] = mixture.entropy(params, **ent_kw)
-                        else:
-                            res[k] = getattr(params, k)
-                    return res
-
+                query = self._head_query(left, right, backbone, wanted, ent_kw, precision)
                 return predict_dense(
                     query,
                     size,
@@ -281,6 +270,45 @@ class SMDNet(nn.Module):
                 )
         finally:
             self.train(was_training)
+
+    def _wanted_outputs(
+        self,
+        keys: Sequence[str] | None,
+        outputs: Mapping[str, np.ndarray | Tensor] | None,
+        with_entropy: bool,
+    ) -> list[str]:
+        """Keys :meth:`predict` computes (``keys``, else those of ``outputs``, else all)."""
+        available = self.available_outputs(with_entropy)
+        wanted = list(keys) if keys is not None else list(outputs) if outputs else available
+        unknown = [k for k in wanted if k not in available]
+        if unknown:
+            raise ValueError(f"outputs {unknown} are not available; this model gives {available}")
+        return wanted
+
+    def _head_query(
+        self,
+        left: Tensor,
+        right: Tensor | None,
+        backbone: nn.Module,
+        wanted: Sequence[str],
+        ent_kw: Mapping,
+        precision: str,
+    ) -> Callable[[Tensor], dict[str, Tensor]]:
+        """Run ``backbone`` once; return the head's ``(1, N, 2) coords -> {key: (B, N)}`` map."""
+        head_kw = {} if precision == "float32" else {"precision": precision}
+        with backbone_autocast(left.device, precision):
+            feats, padded = self._features(left, right, backbone)
+        if precision != "float32":
+            # once here, not per chunk (sample_features samples in float32 anyway)
+            feats = [f.float() for f in feats]
+        batch = left.shape[0]
+
+        def query(coords: Tensor) -> dict[str, Tensor]:
+            c = coords.expand(batch, -1, -1)
+            params = self.head(sample_features(feats, c, padded, check=False), **head_kw)
+            return _read_outputs(params, wanted, ent_kw)
+
+        return query
 
     def original_outputs(
         self, left: Tensor, right: Tensor | None = None

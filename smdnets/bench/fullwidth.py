@@ -128,7 +128,6 @@ def bench_full_predict(ctx):
     previous_scales = ctx.pick((1, 2), (1, 2), ())
     hidden = ctx.pick(_PAPER_HIDDEN, _PAPER_HIDDEN, (64, 32))
     folder = _scratch(ctx, "full_predict")
-    gib = 2**30
     series = [
         ("SMDNet.predict (chunk_bytes default)", None, DEFAULT_CHUNK_BYTES, scales, "float32"),
         (f"previous: chunk={PREVIOUS_CHUNK} points", PREVIOUS_CHUNK, None, previous_scales,
@@ -138,44 +137,62 @@ def bench_full_predict(ctx):
     rows = []
     for label, chunk, chunk_bytes, todo, precision in series:
         for s in todo:
-            ho, wo = in_size[0] * s, in_size[1] * s
-            reps = 1 if ho * wo > 2e6 or ctx.quick else 2
-            res = run_child("smdnets.bench.fullwidth:child_full_predict", {
-                "in_size": list(in_size), "scale": s, "max_disp": _MAX_DISP,
-                "hidden": list(hidden), "chunk": chunk, "chunk_bytes": chunk_bytes,
-                "repeats": reps, "folder": str(folder), "precision": precision},
-                threads=ctx.threads)  # fmt: skip
-            same = tuple(in_size) == _IN_SIZE and tuple(hidden) == _PAPER_HIDDEN
-            off_s, off_gib = OFFICIAL_PREDICT.get(s, (math.nan,) * 2) if same else (math.nan,) * 2
-            t = _med(res["times"])
-            rows.append({
-                "impl": label, "scale": float(s), "input": f"{in_size[0]}x{in_size[1]}",
-                "out_size": f"{ho}x{wo}", "out_mpx": ho * wo / 1e6,
-                "chunk": res["chunk_points"], "chunk_bytes": chunk_bytes,
-                "median_s": t, "min_s": min(res["times"]), "repeats": len(res["times"]),
-                "peak_rss_gib": res["ru_maxrss"] / gib, "peak_anon_gib": res["peak_anon"] / gib,
-                "official_s": off_s, "official_peak_gib": off_gib,
-                "time_vs_official": t / off_s,
-                "peak_vs_official": res["ru_maxrss"] / gib / off_gib, "finite": res["finite"],
-                "max_abs_diff_px": res["max_abs_diff"],
-            })  # fmt: skip
+            rows.append(_full_predict_row(ctx, label, chunk, chunk_bytes, precision, s, in_size,
+                                          hidden, folder))  # fmt: skip
+    df = _full_predict_frame(rows, [label for label, *_ in series])
+    notes = _full_predict_notes(ctx, df, [series[0][0], series[2][0]], max(scales), in_size, hidden)
+    return df, notes
+
+
+def _full_predict_row(ctx, label, chunk, chunk_bytes, precision, s, in_size, hidden, folder):
+    """One (series, scale) row from a fresh child: times (s), peak memory (GiB), vs official."""
+    gib = 2**30
+    ho, wo = in_size[0] * s, in_size[1] * s
+    reps = 1 if ho * wo > 2e6 or ctx.quick else 2
+    res = run_child("smdnets.bench.fullwidth:child_full_predict", {
+        "in_size": list(in_size), "scale": s, "max_disp": _MAX_DISP,
+        "hidden": list(hidden), "chunk": chunk, "chunk_bytes": chunk_bytes,
+        "repeats": reps, "folder": str(folder), "precision": precision},
+        threads=ctx.threads)  # fmt: skip
+    same = tuple(in_size) == _IN_SIZE and tuple(hidden) == _PAPER_HIDDEN
+    off_s, off_gib = OFFICIAL_PREDICT.get(s, (math.nan,) * 2) if same else (math.nan,) * 2
+    t = _med(res["times"])
+    return {
+        "impl": label, "scale": float(s), "input": f"{in_size[0]}x{in_size[1]}",
+        "out_size": f"{ho}x{wo}", "out_mpx": ho * wo / 1e6,
+        "chunk": res["chunk_points"], "chunk_bytes": chunk_bytes,
+        "median_s": t, "min_s": min(res["times"]), "repeats": len(res["times"]),
+        "peak_rss_gib": res["ru_maxrss"] / gib, "peak_anon_gib": res["peak_anon"] / gib,
+        "official_s": off_s, "official_peak_gib": off_gib,
+        "time_vs_official": t / off_s,
+        "peak_vs_official": res["ru_maxrss"] / gib / off_gib, "finite": res["finite"],
+        "max_abs_diff_px": res["max_abs_diff"],
+    }  # fmt: skip
+
+
+def _full_predict_frame(rows: list[dict], labels: list[str]) -> pd.DataFrame:
+    """The rows as a frame, with ``peak_vs_x1`` per series and ``time_vs_previous``."""
     df = pd.DataFrame(rows)
-    for label, *_ in series:
+    for label in labels:
         mine = df["impl"] == label
         ref = df[mine & (df["scale"] == 1.0)]
         if len(ref):
             df.loc[mine, "peak_vs_x1"] = df.loc[mine, "peak_rss_gib"] / ref["peak_rss_gib"].iloc[0]
-    new, old = df[df["impl"] == series[0][0]], df[df["impl"] == series[1][0]]
+    new, old = df[df["impl"] == labels[0]], df[df["impl"] == labels[1]]
     for s in old["scale"]:
         t_new = new.loc[new["scale"] == s, "median_s"]
         t_old = old.loc[old["scale"] == s, "median_s"]
         if len(t_new) and len(t_old):
-            df.loc[(df["impl"] == series[0][0]) & (df["scale"] == s), "time_vs_previous"] = float(
+            df.loc[(df["impl"] == labels[0]) & (df["scale"] == s), "time_vs_previous"] = float(
                 t_new.iloc[0]
             ) / float(t_old.iloc[0])
-    top = max(scales)
+    return df
+
+
+def _full_predict_notes(ctx, df, judged, top, in_size, hidden) -> list[str]:
+    """What the rows of :func:`bench_full_predict` measure, with a verdict per ``judged`` label."""
     verdicts = []
-    for label, *_ in (series[0], series[2]):
+    for label in judged:
         mine = df[df["impl"] == label]
         grow = mine.loc[mine["scale"] == top, "peak_rss_gib"].iloc[0] / mine["peak_rss_gib"].iloc[0]
         ratios = mine["time_vs_official"].dropna()
@@ -210,7 +227,7 @@ def bench_full_predict(ctx):
     if ctx.quick:
         notes.append("quick mode: scales 1 and 2 only; `smdnets bench --only full_predict` "
                      "measures 1/2/4/8 (x8 takes minutes).")  # fmt: skip
-    return df, notes
+    return notes
 
 
 # ---------------------------------------------------------------------------------------------

@@ -174,8 +174,6 @@ def _chunk_sweep(ctx, in_size, max_disp, hidden) -> list[dict]:
 
 def bench_predict(ctx):
     """Time and peak memory of SMDNet.predict vs output scale, against the original upsampling."""
-    from smdnets.query import DEFAULT_CHUNK_BYTES
-
     # quick: 128x256 = 32,768 points at x1, more than one default chunk of the cpu head (19,968)
     in_size = ctx.pick((540, 960), (128, 256), (32, 64))
     scales = ctx.pick((1, 2, 2.5, 4, 8, 16), (1, 2, 2.5, 4, 8), (1, 2))
@@ -193,49 +191,70 @@ def bench_predict(ctx):
         three = [x for x in scales if x in (1, 4, max(scales))]
         todo = three if method == "smd" and ctx.quick else scales
         for s in todo:
-            ho, wo = round(in_size[0] * s), round(in_size[1] * s)
-            px = ho * wo
-            row = {
-                "method": method,
-                "chunk": ck,
-                "scale": float(s),
-                "out_size": f"{ho}x{wo}",
-                "out_mpx": px / 1e6,
-                "chunk_bytes": DEFAULT_CHUNK_BYTES if method == "smd" else math.nan,
-            }
-            est = 3 * max_disp * px * 4  # logits + softmax + product, float32
-            if method == "original" and est > budget:
-                row.update(median_s=math.nan, note=f"skipped: est. {est / 2**30:.1f} GiB volume")
-                rows.append(row)
-                continue
-            reps = 1 if px > 2e6 or ctx.quick else 3
-            res = run_child("smdnets.bench.predict:child_predict", {
-                "in_size": list(in_size), "scale": s, "max_disp": max_disp,
-                "hidden": list(hidden), "chunk": ck, "repeats": reps, "folder": str(folder),
-                "method": method.split()[0], "chunk_bytes": None},
-                threads=ctx.threads)  # fmt: skip
-            t = _med(res["times"])
-            row.update(
-                median_s=t, min_s=min(res["times"]), repeats=len(res["times"]),
-                s_per_mpx=t / (px / 1e6), peak_anon_mib=_mib(res["peak_anon"]),
-                base_anon_mib=_mib(res["base_anon"]),
-                delta_anon_mib=_mib(res["peak_anon"] - res["base_anon"]),
-                ru_maxrss_mib=_mib(res["ru_maxrss"]), finite=res["finite"],
-                chunk=res["chunk_points"] if method != "original" else math.nan,
-                outputs="+".join(res["keys"]), note="",
-            )  # fmt: skip
-            rows.append(row)
+            rows.append(_predict_row(ctx, method, ck, s, in_size, max_disp, hidden, budget, folder))
     rows += _chunk_sweep(ctx, in_size, max_disp, hidden)
+    df = _predict_frame(rows, [method for method, _ in series])
+    plot = ctx.out_dir / "bench_memory_time.png"
+    _plot_memory_time(df, plot, f"tiny PSM + SMD head {hidden}, input {in_size[0]}x{in_size[1]}, "
+                      f"{ctx.threads} threads ({ctx.mode} mode)")  # fmt: skip
+    return df, _predict_notes(df, in_size, scales, max_disp, hidden, small, budget, plot)
+
+
+def _predict_row(ctx, method, ck, s, in_size, max_disp, hidden, budget, folder) -> dict:
+    """One (series, scale) row: a fresh child's times (s) and memory (MiB), or why it is skipped."""
+    from smdnets.query import DEFAULT_CHUNK_BYTES
+
+    ho, wo = round(in_size[0] * s), round(in_size[1] * s)
+    px = ho * wo
+    row = {
+        "method": method,
+        "chunk": ck,
+        "scale": float(s),
+        "out_size": f"{ho}x{wo}",
+        "out_mpx": px / 1e6,
+        "chunk_bytes": DEFAULT_CHUNK_BYTES if method == "smd" else math.nan,
+    }
+    est = 3 * max_disp * px * 4  # logits + softmax + product, float32
+    if method == "original" and est > budget:
+        row.update(median_s=math.nan, note=f"skipped: est. {est / 2**30:.1f} GiB volume")
+        return row
+    reps = 1 if px > 2e6 or ctx.quick else 3
+    res = run_child("smdnets.bench.predict:child_predict", {
+        "in_size": list(in_size), "scale": s, "max_disp": max_disp,
+        "hidden": list(hidden), "chunk": ck, "repeats": reps, "folder": str(folder),
+        "method": method.split()[0], "chunk_bytes": None},
+        threads=ctx.threads)  # fmt: skip
+    t = _med(res["times"])
+    row.update(
+        median_s=t, min_s=min(res["times"]), repeats=len(res["times"]),
+        s_per_mpx=t / (px / 1e6), peak_anon_mib=_mib(res["peak_anon"]),
+        base_anon_mib=_mib(res["base_anon"]),
+        delta_anon_mib=_mib(res["peak_anon"] - res["base_anon"]),
+        ru_maxrss_mib=_mib(res["ru_maxrss"]), finite=res["finite"],
+        chunk=res["chunk_points"] if method != "original" else math.nan,
+        outputs="+".join(res["keys"]), note="",
+    )  # fmt: skip
+    return row
+
+
+def _predict_frame(rows: list[dict], methods: list[str]) -> pd.DataFrame:
+    """The rows as a frame, with ``vs_x1``: each series' peak_anon over its own at scale 1."""
     df = pd.DataFrame(rows)
-    for method, _ in series:
+    for method in methods:
         sel = (df["method"] == method) & (df["scale"] == 1.0)
         if sel.any() and "peak_anon_mib" in df:
             mine = df["method"] == method
             ref = df.loc[sel, "peak_anon_mib"].iloc[0]
             df.loc[mine, "vs_x1"] = df.loc[mine, "peak_anon_mib"] / ref
+    return df
+
+
+def _predict_notes(df, in_size, scales, max_disp, hidden, small, budget, plot) -> list[str]:
+    """What the rows of :func:`bench_predict` measure, with its memory growth and linearity."""
+    from smdnets.query import DEFAULT_CHUNK_BYTES
+
     smd = df[df["method"] == "smd"].set_index("scale")
     smd_small = df[df["method"] == f"smd chunk={small}"].set_index("scale")
-
     top = max(scales)
 
     def growth(frame, column) -> str:
@@ -245,10 +264,7 @@ def bench_predict(ctx):
 
     second = sorted(scales)[-2]
     lin = smd_small.loc[top, "s_per_mpx"] / smd_small.loc[second, "s_per_mpx"]
-    plot = ctx.out_dir / "bench_memory_time.png"
-    _plot_memory_time(df, plot, f"tiny PSM + SMD head {hidden}, input {in_size[0]}x{in_size[1]}, "
-                      f"{ctx.threads} threads ({ctx.mode} mode)")  # fmt: skip
-    notes = [
+    return [
         f"input {in_size[0]}x{in_size[1]}, tiny PSMNet (max_disp {max_disp}) + SMDHead{hidden}, "
         f"chunks of the default {DEFAULT_CHUNK_BYTES // 2**20} MiB "
         f"({smd['chunk'].iloc[0]:.0f} points of this head), untrained weights; outputs "
@@ -268,4 +284,3 @@ def bench_predict(ctx):
         "budget, same process, interleaved; vs_default = time / time(default budget).",
         f"plot: {plot}",
     ]
-    return df, notes

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
+from smdnets.backbones.base import MODES
 from smdnets.files import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 from . import register_dataset
@@ -121,7 +122,8 @@ def render_scene(scene: dict, supersample: int = 2, active=None, max_samples: in
     """Render both views and their GT at GT resolution (H, W), row band by row band.
 
     Args:
-        scene: from :func:`smdnets.data.textures.sample_scene`. supersample: samples per GT pixel per axis (images).
+        scene: from :func:`smdnets.data.textures.sample_scene`. supersample: samples per GT
+            pixel per axis (images).
         active: None, or (pattern_seed, cell GT px, projector width GT px) for the active
             mode. max_samples: bound on the samples held at once (memory).
     Returns: dict: ``image0``/``image1`` float32 (H, W, C) in [0, 1] (active: C = 1, image1 = the
@@ -175,7 +177,6 @@ SYNTHETIC_PROFILES: dict[str, dict] = {
 """Sizes (input (h, w); GT = input * gt_scale), frame counts per split, disparity ranges in
 INPUT px, foreground object count range, image samples per GT pixel and axis (the input
 pixel averages ``gt_scale**2 * supersample**2`` samples in any case)."""
-MODES = ("binocular", "monocular", "active")
 UNITS = ("Disp0/Disp1 .npy: float32 disparity in GT pixels (divide by gt_scale for input "
          "pixels); images: 8-bit PNG at input resolution")  # fmt: skip
 FORMAT_VERSION = 1

@@ -165,14 +165,7 @@ def evaluate(
     rows = []
     for i in tqdm(range(n), disable=not progress, desc="evaluate"):
         sample = dataset[i]
-        left = sample.left[None].to(device)
-        right = None if sample.right is None else sample.right[None].to(device)
-        gt, valid = sample.disp, sample.valid
-        edges = getattr(sample, "edges", None)
-        if resolution == "input":
-            size = tuple(left.shape[-2:])
-            gt, valid = resize_nearest(gt, size), resize_nearest(valid, size)
-            edges = None if edges is None else resize_nearest(edges, size)
+        left, right, gt, valid, edges = _sample_on(sample, device, resolution)
         start = time.perf_counter()
         out = predict_sample(
             model,
@@ -189,18 +182,37 @@ def evaluate(
         )
         seconds = time.perf_counter() - start
         pred = out["disparity"][0].float().cpu()
-        row = {
-            "name": sample.name,
-            **metrics.paper_metrics(pred, gt, valid, edges),
-            "seconds": seconds,
-        }
-        if with_uncertainty and "entropy" in out:
-            err = (pred - gt).abs()
-            row["AUSE"] = uncertainty.ause(err, out["entropy"][0].cpu(), valid=valid)["ause"]
+        row = _image_row(sample.name, pred, out, gt, valid, edges, seconds, with_uncertainty)
         if save_dir is not None:
             _save_prediction(Path(save_dir), sample.name, pred, gt, valid)
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _sample_on(sample, device: torch.device, resolution: str) -> tuple:
+    """(left, right, gt, valid, edges): (1, C, h, w) views on ``device``, GT at ``resolution``."""
+    left = sample.left[None].to(device)
+    right = None if sample.right is None else sample.right[None].to(device)
+    gt, valid = sample.disp, sample.valid
+    edges = getattr(sample, "edges", None)
+    if resolution == "input":
+        size = tuple(left.shape[-2:])
+        gt, valid = resize_nearest(gt, size), resize_nearest(valid, size)
+        edges = None if edges is None else resize_nearest(edges, size)
+    return left, right, gt, valid, edges
+
+
+def _image_row(name, pred, out, gt, valid, edges, seconds, with_uncertainty) -> dict:
+    """One image's row: the paper's metrics of ``pred`` (H, W) in input px, seconds, AUSE."""
+    row = {
+        "name": name,
+        **metrics.paper_metrics(pred, gt, valid, edges),
+        "seconds": seconds,
+    }
+    if with_uncertainty and "entropy" in out:
+        err = (pred - gt).abs()
+        row["AUSE"] = uncertainty.ause(err, out["entropy"][0].cpu(), valid=valid)["ause"]
+    return row
 
 
 def _save_prediction(save_dir: Path, name: str, pred, gt, valid) -> None:
