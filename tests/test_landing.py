@@ -61,3 +61,17 @@ def test_the_marker_is_replaced_in_the_intro_only(tmp_path, monkeypatch):
     assert landing.MARKER in source[0]
     landing._source_read(SimpleNamespace(), "book/intro", source)
     assert landing.MARKER not in source[0] and "status page" in source[0]
+
+
+def test_inline_scripts_are_written_once():
+    """Sphinx 7.4 re-adds an inline script registered after the builder started under the file
+    name '' beside its None copy; the extension leaves one of each."""
+    from sphinx.builders.html._assets import _JavaScript
+
+    files = [_JavaScript("a.js"), _JavaScript(None, priority=500, body="const X = 1")]
+    app = SimpleNamespace(builder=SimpleNamespace(_js_files=files))
+    landing._inline_scripts_once(app, None, [])
+    again = _JavaScript("", priority=500, body="const X = 1")  # what prepare_writing adds
+    if again not in files:  # as StandaloneHTMLBuilder.add_js_file does
+        files.append(again)
+    assert [js.filename for js in files] == ["a.js", ""]

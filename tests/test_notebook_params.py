@@ -67,3 +67,18 @@ def test_a_misspelt_parameter_fails_naming_the_valid_ones(tmp_path, monkeypatch)
             progress_bar=False,
         )
     assert "gt_scale" in str(err.value) and "gt_resolution" in str(err.value)
+
+
+def test_the_injected_parameters_cell_is_hidden_in_the_book(tmp_path):
+    from smdnets.paper.book_build import hide_injected_parameters
+
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [
+        nbformat.v4.new_code_cell("a = 1", metadata={"tags": ["parameters"]}),
+        nbformat.v4.new_code_cell("a = 2", metadata={"tags": ["injected-parameters"]}),
+    ]
+    path = tmp_path / "nb.ipynb"
+    nbformat.write(nb, path)
+    hide_injected_parameters(path)
+    tags = [c.metadata["tags"] for c in nbformat.read(path, as_version=4).cells]
+    assert tags == [["parameters"], ["injected-parameters", "hide-input"]]

@@ -116,6 +116,17 @@ def test_split_columns_keeps_a_metric_together_and_fits():
     assert [p.shape[1] for p in pages.split_columns(flat, max_columns=9)] == [8, 8, 1]
 
 
+def test_labelled_parts_keep_their_row_labels():
+    bench = pd.DataFrame({"impl": ["a", "b"], "pass": pd.Series(["fwd", "bwd"], dtype="str"),
+                          **{f"m{i}": [1.0, 2.0] for i in range(12)}})  # fmt: skip
+    parts = pages.split_columns(pages.labelled(bench), max_columns=9)
+    assert all(p.index.names == ["impl", "pass"] and p.shape[1] + 2 <= 9 for p in parts)
+    assert sum(p.shape[1] for p in parts) == 12
+    numbers_first = pd.DataFrame({"n": [1, 2], "name": ["a", "b"]})
+    assert pages.labelled(numbers_first) is numbers_first
+    assert pages.clip_text(pd.Series(["x" * 300], dtype="str")).str.len().max() <= 200
+
+
 def test_claims_of_a_real_table_frame_summarise():
     from smdnets.paper.report import load_reported
 
