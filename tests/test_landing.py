@@ -75,3 +75,14 @@ def test_inline_scripts_are_written_once():
     if again not in files:  # as StandaloneHTMLBuilder.add_js_file does
         files.append(again)
     assert [js.filename for js in files] == ["a.js", ""]
+
+
+def test_by_claim_counts_every_check_as_the_status_page_does(tmp_path):
+    """Counts are of checks (one line of checks.csv each), as in the status page's claim table;
+    the verdict is rule step 5 over all the claim's checks."""
+    path = tmp_path / "checks.csv"
+    _checks({(1, "a"): ["held", "inconclusive"], (1, "b"): ["held"]}).to_csv(path, index=False)
+    table = landing.by_claim(path)
+    first = table.loc[1]
+    assert (first["held"], first["not held"], first["inconclusive"]) == (2, 0, 1)
+    assert first["verdict"] == "inconclusive" and table.loc[2, "verdict"] == "missing"

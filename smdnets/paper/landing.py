@@ -2,9 +2,9 @@
 verdict table of this build into ``book/intro`` at build time.
 
 The table is made from the check verdicts the status page writes into the run store
-(``checks.csv`` of :func:`smdnets.paper.results.store_dir`, one line per check) through
-:func:`smdnets.paper.status.status_by_claim`, so that it is the status page's own verdicts, never
-recomputed. Where the committed reference results of the default build exist
+(``checks.csv`` of :func:`smdnets.paper.results.store_dir`, one line per check), counted and
+combined per claim as the status page's claim table does (:func:`by_claim`), so that it shows
+the status page's own verdicts. Where the committed reference results of the default build exist
 (``book/results/cpu/checks.csv``), their verdict stands beside each claim. ``_config.yml``
 loads the extension; the marker line :data:`MARKER` in ``book/intro.md`` is replaced. It also
 keeps every inline script of a page single (``_inline_scripts_once``, a Sphinx 7.4 bug).
@@ -23,6 +23,7 @@ __all__ = ["DEFAULT_PROFILE", "MARKER", "by_claim", "claims_frame", "landing_mar
 MARKER = "<!-- verdict-table -->"
 #: The profile of the committed reference results.
 DEFAULT_PROFILE = "cpu"
+_KINDS = ("held", "not held", "inconclusive", "missing")
 _DOC = "book/intro"
 _STATUS = "notebooks/reproduction_status"
 
@@ -41,12 +42,26 @@ def claims_frame(checks: pd.DataFrame) -> pd.DataFrame:
 
 
 def by_claim(checks_csv: Path) -> pd.DataFrame | None:
-    """:func:`smdnets.paper.status.status_by_claim` of a ``checks.csv``; None when absent."""
-    from smdnets.paper.status import status_by_claim
+    """One row per claim of :data:`smdnets.paper.status.CLAIMS` from a ``checks.csv`` (None when
+    absent): how many of its checks held / were not held / inconclusive / missing and its
+    verdict, rule step 5 of :mod:`smdnets.paper.verdicts` over all its checks, the counts and
+    the verdict of the status page's own claim table
+    (:func:`smdnets.paper.status_view.claim_lines`)."""
+    from smdnets.paper.status import CLAIMS
+    from smdnets.paper.verdicts import Check, combine
 
     if not Path(checks_csv).is_file():
         return None
-    return status_by_claim(claims_frame(pd.read_csv(checks_csv)))
+    checks = pd.read_csv(checks_csv)
+    records = []
+    for number, text in CLAIMS.items():
+        group = checks[checks["claim"] == number]
+        counts = {k: int((group["verdict"] == k).sum()) for k in _KINDS}
+        found = [Check(label=str(lab), verdict=str(v))
+                 for lab, v in zip(group["label"], group["verdict"])]  # fmt: skip
+        verdict = combine(found) if found else "missing"
+        records.append({"claim #": number, "claim": text, **counts, "verdict": verdict})
+    return pd.DataFrame(records).set_index("claim #")
 
 
 def _cell(text) -> str:
