@@ -140,3 +140,19 @@ def test_publish_leaves_an_identical_reference_untouched(tmp_path):
     out = results.publish("cpu", runs_dir=runs, history=[{"start": "first"}], root=root)
     results.publish("cpu", runs_dir=runs, history=[{"start": "second"}], root=root)
     assert json.loads((out / "provenance.json").read_text())["start"] == "first"
+
+
+def test_evaluation_keys_are_portable_across_clones():
+    # the dataset-options hash covers the data root's absolute path: another clone, another hash
+    assert (
+        results.portable_key("kitti2015:val:9846e0b7/none/gt/first4")
+        == "kitti2015:val/none/gt/first4"
+    )
+    assert (
+        results.portable_key("middlebury:trainingQ:b8cda9b3/sm/gt") == "middlebury:trainingQ/sm/gt"
+    )
+    assert results.portable_key("test/none/gt") == "test/none/gt"
+    frame = _frame().assign(eval_keys=[["kitti2015:val:0123abcd/none/gt"] * 2] * 2)
+    assert set(results.rows_records({"table5": frame})["evaluation_key"]) == {
+        "kitti2015:val/none/gt"
+    }

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 
@@ -31,6 +32,7 @@ __all__ = [
     "checks_records",
     "compare_rows",
     "comparison_line",
+    "portable_key",
     "publish",
     "read_reference",
     "reference_dir",
@@ -51,6 +53,17 @@ FILES = ("rows.csv", "checks.csv", "provenance.json")
 IDENTICAL = 0.0
 
 
+#: ``<dataset>:<split>:<hash of the dataset options>/...``: the options hold absolute paths.
+_OPTIONS_HASH = re.compile(r"^([^:/]+:[^:/]+):[0-9a-f]{8}/")
+
+
+def portable_key(key) -> str:
+    """An evaluation key without its dataset-options hash (``kitti2015:val:9846e0b7/none/gt`` ->
+    ``kitti2015:val/none/gt``): that hash covers the data root's absolute path, so the same
+    evaluation in another clone has another one, and the reference must compare across clones."""
+    return _OPTIONS_HASH.sub(r"\1/", str(key))
+
+
 def rows_records(frames: dict) -> pd.DataFrame:
     """rows.csv: one line per reproduced table row, seed and metric (:data:`ROW_COLUMNS`).
 
@@ -67,7 +80,7 @@ def rows_records(frames: dict) -> pd.DataFrame:
                 records.append({"table": table, "preset": rec["preset"],
                                 "variant": rec["variant"], "mode": rec["mode"],
                                 "backbone": rec["backbone"], "seed": seed,
-                                "evaluation_key": key, "metric": rec["metric"],
+                                "evaluation_key": portable_key(key), "metric": rec["metric"],
                                 "value": value})  # fmt: skip
     return pd.DataFrame(records, columns=ROW_COLUMNS)
 
