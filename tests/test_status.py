@@ -60,3 +60,8 @@ def test_status_summary_counts():
     assert "seeds [0, 1, 2]: 2 of 5 checks held, 1 did not hold, 1 were inconclusive" in text
     assert "1 could not be checked" in text
     assert tables.PROFILE_NOTES["cpu"] in text
+    # one line per check (checks.csv) counts the checks, not their groups
+    checks = pd.DataFrame({"verdict": ["held"] * 3 + ["inconclusive"], "held": "not held"})
+    assert "3 of 4 checks held, 0 did not hold, 1 were inconclusive" in status.status_summary(
+        checks, profile="cpu", seeds=(0,)
+    )

@@ -329,8 +329,14 @@ def status_by_claim(frame: pd.DataFrame) -> pd.DataFrame:
 
 def status_summary(frame: pd.DataFrame, *, profile: str, seeds=None) -> str:
     """Markdown: how many checks held, did not hold, were inconclusive or could not be checked,
-    with the seeds and what the profile's numbers stand for."""
-    counts = frame["held"].value_counts()
+    with the seeds and what the profile's numbers stand for.
+
+    Args:
+        frame: one line per check with a ``verdict`` column (``checks.csv``,
+            :func:`smdnets.paper.results.checks_records`), or the older one line per check group
+            of :func:`claims_table` (column ``held``).
+    """
+    counts = frame["verdict" if "verdict" in frame.columns else "held"].value_counts()
     held, not_held, unsure, missing = (
         int(counts.get(k, 0)) for k in ("held", "not held", "inconclusive", "missing")
     )
