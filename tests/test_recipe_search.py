@@ -44,3 +44,34 @@ def test_adopted_is_the_first_candidate_whose_every_case_escaped():
         frame,
     )
     assert len(fig.axes) == len(rs.CASES) and len(fig.axes[0].lines) == 2
+
+
+def test_round_one_is_reproduced_from_its_committed_curves():
+    """The generalised rule (sixths of the run) gives round 1's committed verdicts exactly."""
+    from smdnets.paper.results import reference_dir
+
+    curves, verdicts, search = rs.load(reference_dir("cpu") / "recipe_search")
+    for _, row in verdicts.iterrows():
+        sel = curves[(curves["candidate"] == row["candidate"]) & (curves["preset"] == row["preset"])
+                     & (curves["seed"] == row["seed"])]  # fmt: skip
+        ok, change = rs.escaped(sel, steps=rs.SEARCH_STEPS)
+        assert ok == row["escaped"] and change == pytest.approx(row["change"], abs=1e-12)
+    assert rs.windows(900) == (search["early"][0], search["early"][1], 900 - search["window"])
+    assert rs.adopted(verdicts) is None and search["adopted"] is None
+
+
+def test_round_two_candidates_keep_recipe_one_cost_and_a_shorter_run_is_judged_on_its_own():
+    search = rs.ROUNDS["plateau-2"]
+    assert search.baseline is None and search.base == {}
+    for name, keys in search.candidates.items():
+        images = keys.get("optim.batch_size", 4) * rs.run_steps(search, name)
+        assert images == 4 * 1000, name  # every candidate sees recipe 1's 4000 crops
+    assert rs.run_steps(search, "batch 8, 500 steps") == 500
+    assert rs.windows(500) == (83, 166, 417)
+    # a 500-step log that falls after its own second sixth escapes
+    steps = np.arange(10, 501, 10)
+    log = pd.DataFrame({"step": steps, "loss": np.where(steps <= 300, 5.0, 3.0)})
+    assert rs.escaped(log, steps=500) == (True, pytest.approx(-0.4))
+    frame = pd.DataFrame([{"candidate": c, "preset": p, "seed": s, "escaped": c == "no clipping"}
+                          for c in search.candidates for p, s in search.cases])  # fmt: skip
+    assert rs.adopted(frame, search) == "no clipping"

@@ -1,24 +1,39 @@
 """Which cpu recipe lets every seed leave the regression plateau? A search on training loss only.
 
-Recipe 1 (1000 steps) and recipe 2 (1500 steps, see :data:`smdnets.engine.presets.PROFILES`)
-share one failure, read in their training logs: PSMNet rows trained by regression (the original
-backbone's smooth-L1, the L1 head) sit on a loss plateau, and whether a seed leaves it decides
-its final numbers (``psm-disparity-random`` seed 1 under recipe 2: loss 2.6-2.9 for all 1500
-steps, while seed 0 left it at ~400). This module tests, before any new table result, recipe
-changes that might remove it. The protocol (fixed here before the search ran):
+Recipe 1 (1000 steps, the ``cpu`` profile of :data:`smdnets.engine.presets.PROFILES`) and recipe
+2 (1500 steps, lr x0.1 at 0.6 and 0.8) share one failure, read in their training logs: PSMNet rows
+trained by regression (the original backbone's smooth-L1, the L1 head) sit on a loss plateau, and
+whether a seed leaves it decides its final numbers (``psm-disparity-random`` seed 1 under recipe
+2: loss 2.6-2.9 for all 1500 steps, while seed 0 left it at ~400). On the plateau the network
+ignores the images: ``psm-original`` seed 1 after 150 steps predicts 2.8-5.3 input px on test
+pairs whose GT spans 1.7-23.5 px (about the median disparity; correlation with the GT 0.01-0.06).
+This module tests, before any new table result, recipe changes that might remove it. The protocol
+of each round (:data:`ROUNDS`, fixed in code before that round ran):
 
-- **Cases** (:data:`CASES`): the rows and seeds that stayed on the plateau under recipe 1 or 2.
-- **Candidates** (:data:`CANDIDATES`): recipe 2 itself (the baseline), a linear lr warm-up over
-  the first 10 % of steps, and lr 3e-4 instead of 1e-3; one knob each, the same for every row.
-- Each case trains :data:`SEARCH_STEPS` steps of the 1500-step schedule (the full-lr phase:
-  the first drop is at step 900), logging the training loss.
-- **Escaped** (:func:`escaped`): the mean loss over the last :data:`WINDOW` steps is at least
-  :data:`DROP` (15 %) below its mean over steps 150-300, i.e. the loss left its early level.
-- **Adopted**: the first candidate in :data:`CANDIDATES` order (the smallest change first)
-  whose every case escaped; none when no candidate does.
+- **Cases**: the rows and seeds that stayed on the plateau.
+- **Candidates**: config keys changed from the round's base recipe, one knob each (or one
+  budget-neutral pair), the same for every row; the first is the baseline unless it is omitted
+  because its logs are already known.
+- Each case trains the round's ``steps`` steps, logging the training loss.
+- **Escaped** (:func:`escaped`): the mean loss over the last sixth of the steps is at least
+  ``drop`` (15 %) below its mean over the second sixth (steps 150-300 of 900), i.e. the loss
+  left its early level.
+- **Adopted** (:func:`adopted`): the first candidate in order, other than a baseline, whose every
+  case escaped; none when no candidate does.
+
+Round 1 (``plateau-1``, committed in ``book/results/cpu/recipe_search/``): recipe 2 as the base,
+900 steps (its full-lr phase), a 10 % warm-up and lr 3e-4; none escaped. Round 2 (``plateau-2``,
+in ``recipe_search/plateau-2/``): recipe 1 as the base and the full 1000-step schedule, the four
+recipe-1 seeds of the regression rows that ended on the plateau at 946a9ab; no baseline run (its
+logs are those of the 946a9ab build: final losses 5.44 / 5.25 and 2.96 / 2.85), candidates at
+recipe 1's cost: lr 3e-3 (larger steps out of the flat region), no gradient clipping (clipping at
+norm 1 was active on most plateau steps: logged norms 1-13), and batch 8 for 500 steps (the same
+images and compute in half the updates, less gradient noise). A round-2 candidate that is adopted
+becomes the ``cpu`` recipe, to be judged by :mod:`smdnets.paper.convergence` on a full build.
 
 Only training losses are read: no test split, no comparison of two rows.
-``python -m smdnets.paper.recipe_search --out DIR`` reruns it (about 30 min on 2 cores).
+``python -m smdnets.paper.recipe_search --round plateau-2 --out DIR --runs STORE`` reruns a round
+(30-45 min on 2 cores).
 """
 
 from __future__ import annotations
@@ -26,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,8 +51,9 @@ __all__ = [
     "CANDIDATES",
     "CASES",
     "DROP",
+    "ROUNDS",
     "SEARCH_STEPS",
-    "WINDOW",
+    "Round",
     "adopted",
     "escaped",
     "load",
@@ -44,37 +61,91 @@ __all__ = [
     "plot_search",
 ]
 
-#: (preset, seed) of the rows and seeds that stayed on the plateau in recipe 1 or 2.
-CASES = (("psm-disparity-random", 1), ("psm-disparity-random", 2), ("psm-original", 1))
-#: name -> config keys changed from recipe 2, in order of preference (smallest change first).
-CANDIDATES = {
-    "recipe 2": {},
-    "warm-up 10 %": {"optim.warmup": 0.1},
-    "lr 3e-4": {"optim.lr": 3e-4},
-}
-SEARCH_STEPS = 900
-WINDOW = 150
 DROP = 0.15
-EARLY = (150, 300)
 
 
-def escaped(log: pd.DataFrame, *, steps: int = SEARCH_STEPS) -> tuple[bool, float]:
-    """(escaped, relative change): the mean loss of the last :data:`WINDOW` steps vs steps
-    150-300 (negative = lower); escaped when it fell by at least :data:`DROP`."""
-    early = log[(log["step"] > EARLY[0]) & (log["step"] <= EARLY[1])]["loss"].mean()
-    late = log[log["step"] > steps - WINDOW]["loss"].mean()
+@dataclass(frozen=True)
+class Round:
+    """One search round: the base recipe (keys changed from the ``cpu`` profile), the plateau
+    cases (preset, seed), the candidates (name -> keys changed from the base) and the steps."""
+
+    base: dict
+    cases: tuple
+    candidates: dict
+    steps: int
+    baseline: str | None = None
+    drop: float = DROP
+    note: str = field(default="", compare=False)
+
+
+#: Recipe 2, the base of round 1, as keys changed from the cpu profile (recipe 1).
+RECIPE_2 = {"optim.steps": 1500, "optim.milestones": (0.6, 0.8)}
+
+ROUNDS = {
+    "plateau-1": Round(
+        base=RECIPE_2,
+        cases=(("psm-disparity-random", 1), ("psm-disparity-random", 2), ("psm-original", 1)),
+        candidates={
+            "recipe 2": {},
+            "warm-up 10 %": {"optim.warmup": 0.1},
+            "lr 3e-4": {"optim.lr": 3e-4},
+        },
+        steps=900,
+        baseline="recipe 2",
+    ),
+    "plateau-2": Round(
+        base={},
+        cases=(
+            ("psm-original", 1),
+            ("psm-original", 2),
+            ("psm-disparity-random", 1),
+            ("psm-disparity-random", 2),
+        ),  # fmt: skip
+        candidates={
+            "lr 3e-3": {"optim.lr": 3e-3},
+            "no clipping": {"optim.grad_clip": 0.0},
+            "batch 8, 500 steps": {"optim.batch_size": 8, "optim.steps": 500},
+        },
+        steps=1000,
+    ),
+}
+#: Round 1's cases, candidates and steps (the committed search in ``recipe_search/``).
+CASES = ROUNDS["plateau-1"].cases
+CANDIDATES = ROUNDS["plateau-1"].candidates
+SEARCH_STEPS = ROUNDS["plateau-1"].steps
+
+
+def windows(steps: int) -> tuple[int, int, int]:
+    """(early start, early end, late start) in steps: the second sixth and the last sixth."""
+    return steps // 6, steps // 3, steps - steps // 6
+
+
+def escaped(log: pd.DataFrame, *, steps: int = SEARCH_STEPS, drop: float = DROP):
+    """(escaped, relative change): the mean loss of the last sixth of ``steps`` vs the second
+    sixth (negative = lower); escaped when it fell by at least ``drop``."""
+    lo, hi, late_start = windows(steps)
+    early = log[(log["step"] > lo) & (log["step"] <= hi)]["loss"].mean()
+    late = log[log["step"] > late_start]["loss"].mean()
     change = float(late / early - 1.0)
-    return bool(np.isfinite(change) and change <= -DROP), change
+    return bool(np.isfinite(change) and change <= -drop), change
 
 
-def adopted(verdicts: pd.DataFrame) -> str | None:
-    """The first candidate (in :data:`CANDIDATES` order) other than the baseline whose every
+def adopted(verdicts: pd.DataFrame, search: Round | None = None) -> str | None:
+    """The first candidate of ``search`` (default round 1), other than its baseline, whose every
     case escaped; None when none did."""
-    for name in list(CANDIDATES)[1:]:
+    search = search or ROUNDS["plateau-1"]
+    for name in search.candidates:
+        if name == search.baseline:
+            continue
         sel = verdicts[verdicts["candidate"] == name]
-        if len(sel) == len(CASES) and sel["escaped"].all():
+        if len(sel) == len(search.cases) and sel["escaped"].all():
             return name
     return None
+
+
+def run_steps(search: Round, name: str) -> int:
+    """Steps trained by candidate ``name``: the round's, or the candidate's own shorter run."""
+    return min(search.steps, int(search.candidates[name].get("optim.steps", search.steps)))
 
 
 def _train(args) -> dict:
@@ -83,12 +154,14 @@ def _train(args) -> dict:
     from smdnets.engine import experiments
     from smdnets.engine.train import fit
 
-    name, preset, seed, runs_dir = args
+    round_name, name, preset, seed, runs_dir = args
+    search = ROUNDS[round_name]
     torch.set_num_threads(1)
-    config = experiments.resolve(preset, "cpu", {"optim.seed": seed, **CANDIDATES[name]})
+    keys = {**search.base, "optim.seed": seed, **search.candidates[name]}
+    config = experiments.resolve(preset, "cpu", keys)
     run_dir = experiments.run_dir_for(config, runs_dir)
     start = time.perf_counter()
-    fit(config, run_dir, max_steps=SEARCH_STEPS, progress=False)
+    fit(config, run_dir, max_steps=run_steps(search, name), progress=False)
     log = pd.read_csv(run_dir / "train_log.csv")
     return {"candidate": name, "preset": preset, "seed": seed, "run": run_dir.name,
             "seconds": round(time.perf_counter() - start, 1), "log": log}  # fmt: skip
@@ -97,20 +170,24 @@ def _train(args) -> dict:
 def main(argv=None) -> int:
     from concurrent.futures import ProcessPoolExecutor
 
+    from smdnets.engine.experiments import environment
     from smdnets.files import atomic_write_json, atomic_write_text
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--round", choices=list(ROUNDS), default="plateau-1")
     parser.add_argument("--out", type=Path, required=True, help="folder for the CSV and JSON")
     parser.add_argument("--runs", type=Path, required=True, help="run store for the trainings")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
-    jobs = [(name, p, s, args.runs) for name in CANDIDATES for p, s in CASES]
+    search = ROUNDS[args.round]
+    jobs = [(args.round, name, p, s, args.runs) for name in search.candidates
+            for p, s in search.cases]  # fmt: skip
     started = time.time()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         done = list(pool.map(_train, jobs))
     curves, verdicts = [], []
     for d in done:
-        ok, change = escaped(d["log"])
+        ok, change = escaped(d["log"], steps=run_steps(search, d["candidate"]), drop=search.drop)
         verdicts.append({k: d[k] for k in ("candidate", "preset", "seed", "run", "seconds")}
                         | {"escaped": ok, "change": change})  # fmt: skip
         curves.append(d["log"][["step", "loss", "lr"]].assign(
@@ -119,17 +196,18 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "curves.csv", pd.concat(curves).to_csv(index=False))
     atomic_write_text(args.out / "verdicts.csv", verdicts.to_csv(index=False))
-    from smdnets.engine.experiments import environment
-
+    lo, hi, late = windows(search.steps)
     atomic_write_json(args.out / "search.json", {
-        "adopted": adopted(verdicts), "cases": CASES, "candidates": CANDIDATES,
-        "search_steps": SEARCH_STEPS, "window": WINDOW, "drop": DROP, "early": EARLY,
+        "round": args.round, "adopted": adopted(verdicts, search), "base": search.base,
+        "cases": search.cases, "candidates": search.candidates, "baseline": search.baseline,
+        "search_steps": search.steps, "window": search.steps - late, "drop": search.drop,
+        "early": (lo, hi),
         "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
         "wall_s": round(time.time() - started, 1), "workers": args.workers,
         "environment": environment(),
     })  # fmt: skip
     print(verdicts.to_string(index=False))
-    print("adopted:", adopted(verdicts))
+    print("adopted:", adopted(verdicts, search))
     return 0
 
 
@@ -141,25 +219,27 @@ def load(folder: Path) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
 
 
 def plot_search(curves: pd.DataFrame, verdicts: pd.DataFrame):
-    """One panel per case (row, seed), every candidate's training loss overlaid (log scale), the
-    two windows of :func:`escaped` shaded; the legend says which candidates escaped."""
+    """One panel per case (row, seed), every candidate's training loss overlaid (log scale)
+    against the fraction of its run, the two windows of :func:`escaped` shaded; the legend says
+    which candidates escaped."""
     import matplotlib.pyplot as plt
 
     cases = list(dict.fromkeys(zip(curves["preset"], curves["seed"])))
-    fig, axes = plt.subplots(1, len(cases), figsize=(4.0 * len(cases), 2.8), squeeze=False)
+    fig, axes = plt.subplots(1, len(cases), figsize=(3.6 * len(cases), 2.8), squeeze=False)
     ok = verdicts.set_index(["candidate", "preset", "seed"])["escaped"]
     for ax, (preset, seed) in zip(axes.flat, cases):
         sel = curves[(curves["preset"] == preset) & (curves["seed"] == seed)]
         for name, log in sel.groupby("candidate", sort=False):
-            # a rolling mean of 5 logged losses (50 steps) so the plateau is visible
+            # a rolling mean of 5 logged losses so the plateau is visible; x is the fraction
+            # of the candidate's own run (a shorter candidate run is drawn on the same axis)
             smooth = log["loss"].rolling(5, min_periods=1).mean()
             mark = "escaped" if ok.get((name, preset, seed), False) else "stayed"
-            ax.plot(log["step"], smooth, lw=1.0, label=f"{name} ({mark})")
-        ax.axvspan(*EARLY, color="0.92", zorder=0)
-        ax.axvspan(SEARCH_STEPS - WINDOW, SEARCH_STEPS, color="0.85", zorder=0)
+            ax.plot(log["step"] / log["step"].max(), smooth, lw=1.0, label=f"{name} ({mark})")
+        ax.axvspan(1 / 6, 1 / 3, color="0.92", zorder=0)
+        ax.axvspan(5 / 6, 1.0, color="0.85", zorder=0)
         ax.set_yscale("log")
         ax.set_title(f"{preset}, seed {seed}", fontsize=9)
-        ax.set_xlabel("step", fontsize=8)
+        ax.set_xlabel("fraction of the run", fontsize=8)
         ax.legend(fontsize=7)
         ax.tick_params(labelsize=7)
     axes.flat[0].set_ylabel("training loss (50-step mean)", fontsize=8)
