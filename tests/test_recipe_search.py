@@ -50,7 +50,8 @@ def test_round_one_is_reproduced_from_its_committed_curves():
     """The generalised rule (sixths of the run) gives round 1's committed verdicts exactly."""
     from smdnets.paper.results import reference_dir
 
-    curves, verdicts, search = rs.load(reference_dir("cpu") / "recipe_search")
+    rounds = dict(rs.committed(reference_dir("cpu") / "recipe_search"))
+    curves, verdicts, search = rs.load(rounds["plateau-1"])
     for _, row in verdicts.iterrows():
         sel = curves[(curves["candidate"] == row["candidate"]) & (curves["preset"] == row["preset"])
                      & (curves["seed"] == row["seed"])]  # fmt: skip

@@ -21,9 +21,9 @@ of each round (:data:`ROUNDS`, fixed in code before that round ran):
 - **Adopted** (:func:`adopted`): the first candidate in order, other than a baseline, whose every
   case escaped; none when no candidate does.
 
-Round 1 (``plateau-1``, committed in ``book/results/cpu/recipe_search/``): recipe 2 as the base,
-900 steps (its full-lr phase), a 10 % warm-up and lr 3e-4; none escaped. Round 2 (``plateau-2``,
-in ``recipe_search/plateau-2/``): recipe 1 as the base and the full 1000-step schedule, the four
+Round 1 (``plateau-1``, in ``book/results/cpu/recipe_search/plateau-1/``): recipe 2 as the base,
+900 steps (its full-lr phase), a 10 % warm-up and lr 3e-4; none escaped. Round 2 (``plateau-2``, in
+``recipe_search/plateau-2/``): recipe 1 as the base and the full 1000-step schedule, the four
 recipe-1 seeds of the regression rows that ended on the plateau at 946a9ab; no baseline run (its
 logs are those of the 946a9ab build: final losses 5.44 / 5.25 and 2.96 / 2.85), candidates at
 recipe 1's cost: lr 3e-3 (larger steps out of the flat region), no gradient clipping (clipping at
@@ -55,6 +55,7 @@ __all__ = [
     "SEARCH_STEPS",
     "Round",
     "adopted",
+    "committed",
     "escaped",
     "load",
     "main",
@@ -209,6 +210,12 @@ def main(argv=None) -> int:
     print(verdicts.to_string(index=False))
     print("adopted:", adopted(verdicts, search))
     return 0
+
+
+def committed(root: Path) -> list[tuple[str, Path]]:
+    """(round, folder) of every round of :data:`ROUNDS` whose output is in ``root/<round>/``."""
+    return [(name, Path(root) / name) for name in ROUNDS
+            if (Path(root) / name / "search.json").is_file()]  # fmt: skip
 
 
 def load(folder: Path) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
