@@ -46,19 +46,26 @@ def test_adopted_is_the_first_candidate_whose_every_case_escaped():
     assert len(fig.axes) == len(rs.CASES) and len(fig.axes[0].lines) == 2
 
 
-def test_round_one_is_reproduced_from_its_committed_curves():
-    """The generalised rule (sixths of the run) gives round 1's committed verdicts exactly."""
+def test_committed_rounds_are_reproduced_from_their_curves():
+    """The rule (sixths of each candidate's run) gives every committed round's verdicts and
+    outcome exactly; round 1's windows are the 150-300 / 750-900 steps it was run with."""
     from smdnets.paper.results import reference_dir
 
     rounds = dict(rs.committed(reference_dir("cpu") / "recipe_search"))
-    curves, verdicts, search = rs.load(rounds["plateau-1"])
-    for _, row in verdicts.iterrows():
-        sel = curves[(curves["candidate"] == row["candidate"]) & (curves["preset"] == row["preset"])
-                     & (curves["seed"] == row["seed"])]  # fmt: skip
-        ok, change = rs.escaped(sel, steps=rs.SEARCH_STEPS)
-        assert ok == row["escaped"] and change == pytest.approx(row["change"], abs=1e-12)
-    assert rs.windows(900) == (search["early"][0], search["early"][1], 900 - search["window"])
-    assert rs.adopted(verdicts) is None and search["adopted"] is None
+    assert set(rounds) == {"plateau-1", "plateau-2"}
+    for name, folder in rounds.items():
+        search = rs.ROUNDS[name]
+        curves, verdicts, saved = rs.load(folder)
+        assert len(verdicts) == len(search.cases) * len(search.candidates)
+        for _, row in verdicts.iterrows():
+            key = ["candidate", "preset", "seed"]
+            sel = curves[(curves[key] == row[key].values).all(axis=1)]
+            steps = rs.run_steps(search, row["candidate"])
+            assert sel["step"].max() == steps
+            ok, change = rs.escaped(sel, steps=steps, drop=search.drop)
+            assert ok == row["escaped"] and change == pytest.approx(row["change"], abs=1e-12)
+        assert rs.adopted(verdicts, search) == saved["adopted"]
+    assert rs.windows(900) == (150, 300, 750)
 
 
 def test_round_two_candidates_keep_recipe_one_cost_and_a_shorter_run_is_judged_on_its_own():

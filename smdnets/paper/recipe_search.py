@@ -1,14 +1,14 @@
 """Which cpu recipe lets every seed leave the regression plateau? A search on training loss only.
 
-Recipe 1 (1000 steps, the ``cpu`` profile of :data:`smdnets.engine.presets.PROFILES`) and recipe
-2 (1500 steps, lr x0.1 at 0.6 and 0.8) share one failure, read in their training logs: PSMNet rows
+Recipe 1 (1000 steps, the ``cpu`` profile of :data:`smdnets.engine.presets.PROFILES`) and recipe 2
+(1500 steps, lr x0.1 at 0.6 and 0.8) share one failure, read in their training logs: PSMNet rows
 trained by regression (the original backbone's smooth-L1, the L1 head) sit on a loss plateau, and
-whether a seed leaves it decides its final numbers (``psm-disparity-random`` seed 1 under recipe
-2: loss 2.6-2.9 for all 1500 steps, while seed 0 left it at ~400). On the plateau the network
-ignores the images: ``psm-original`` seed 1 after 150 steps predicts 2.8-5.3 input px on test
-pairs whose GT spans 1.7-23.5 px (about the median disparity; correlation with the GT 0.01-0.06).
-This module tests, before any new table result, recipe changes that might remove it. The protocol
-of each round (:data:`ROUNDS`, fixed in code before that round ran):
+whether a seed leaves it decides its final numbers (``psm-disparity-random`` seed 1 under recipe 2:
+loss 2.6-2.9 for all 1500 steps, while seed 0 left it at ~400). On the plateau the network ignores
+the images: ``psm-original`` seed 1 after 150 steps predicts 2.8-5.3 input px on test pairs whose
+GT spans 1.7-23.5 px (about the median disparity; correlation with the GT -0.03 to 0.06). This
+module tests, before any new table result, recipe changes that might remove it. The protocol of
+each round (:data:`ROUNDS`, fixed in code before that round ran):
 
 - **Cases**: the rows and seeds that stayed on the plateau.
 - **Candidates**: config keys changed from the round's base recipe, one knob each (or one
@@ -30,6 +30,7 @@ recipe 1's cost: lr 3e-3 (larger steps out of the flat region), no gradient clip
 norm 1 was active on most plateau steps: logged norms 1-13), and batch 8 for 500 steps (the same
 images and compute in half the updates, less gradient noise). A round-2 candidate that is adopted
 becomes the ``cpu`` recipe, to be judged by :mod:`smdnets.paper.convergence` on a full build.
+Outcome of round 2: none adopted; 2 of its 12 runs left the plateau, each under another candidate.
 
 Only training losses are read: no test split, no comparison of two rows.
 ``python -m smdnets.paper.recipe_search --round plateau-2 --out DIR --runs STORE`` reruns a round
