@@ -293,17 +293,14 @@ def _parse_seeds(text: str | None) -> tuple[int, ...] | None:
     Args:
         text: e.g. ``0,1,2``.
     """
+    from smdnets.paper.tables import parse_seeds
+
     if text is None:
         return None
     try:
-        seeds = tuple(int(s) for s in text.replace(" ", "").split(",") if s)
-    except ValueError:
-        raise CLIError(
-            f"--seeds must be comma-separated integers, e.g. 0,1,2; got {text!r}"
-        ) from None
-    if not seeds:
-        raise CLIError("--seeds is empty: give seeds like 0,1,2")
-    return seeds
+        return parse_seeds(text, source="--seeds")
+    except ValueError as err:
+        raise CLIError(str(err)) from None
 
 
 def cmd_plan(args) -> int:

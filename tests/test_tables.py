@@ -23,6 +23,22 @@ def test_resolve_seeds():
         tables.resolve_seeds([], "cpu")
 
 
+def test_seed_lists_parse_one_way_for_the_environment_and_the_cli(monkeypatch):
+    from smdnets.cli import main
+
+    assert tables.parse_seeds(" 0, 1,2,", source="x") == (0, 1, 2)
+    with pytest.raises(ValueError, match=r"^--seeds must be comma-separated integers.*'0,a'"):
+        tables.parse_seeds("0,a", source="--seeds")
+    with pytest.raises(ValueError, match="^x is empty"):
+        tables.parse_seeds(",", source="x")
+    monkeypatch.setenv("SMDNETS_SEEDS", "3,4")
+    assert tables.default_seeds("tiny") == (3, 4)
+    monkeypatch.setenv("SMDNETS_SEEDS", "0;1")
+    with pytest.raises(ValueError, match="SMDNETS_SEEDS .*unset it"):
+        tables.default_seeds("cpu")
+    assert main(["plan", "--profile", "tiny", "--seeds", "0,a"]) == 2  # a usage error
+
+
 @pytest.mark.parametrize("table", ["table1", "table2", "table3", "table4"])
 def test_problems_empty_on_complete_results(table):
     assert tables.problems(_fake_results(table), table) == []

@@ -240,20 +240,26 @@ def seed_records(table_id: str, row: Row, per_seed: list[dict], *, metrics, prof
 DEFAULT_SEEDS = {"tiny": (0,), "cpu": (0, 1, 2), "paper": (0,)}
 
 
+def parse_seeds(text: str, *, source: str) -> tuple[int, ...]:
+    """Seeds from comma-separated integers (``"0,1,2"``); ValueError naming ``source`` (e.g.
+    ``--seeds`` or ``SMDNETS_SEEDS``) when the text is not such a list or is empty."""
+    try:
+        seeds = tuple(int(s) for s in text.replace(" ", "").split(",") if s)
+    except ValueError:
+        raise ValueError(
+            f"{source} must be comma-separated integers, e.g. 0,1,2; got {text!r}"
+        ) from None
+    if not seeds:
+        raise ValueError(f"{source} is empty: give seeds like 0,1,2")
+    return seeds
+
+
 def default_seeds(profile: str) -> tuple[int, ...]:
     """The seeds a profile trains every row with: ``$SMDNETS_SEEDS`` (e.g. ``0,1,2,3,4,5``, what
     ``make book SEEDS=...`` sets), else :data:`DEFAULT_SEEDS` (fixed before looking at results)."""
     env = os.environ.get("SMDNETS_SEEDS", "").strip()
     if env:
-        try:
-            seeds = tuple(int(s) for s in env.replace(" ", "").split(",") if s)
-        except ValueError:
-            raise ValueError(
-                f"SMDNETS_SEEDS={env!r} is not a comma-separated list of integers, e.g. 0,1,2"
-            ) from None
-        if not seeds:
-            raise ValueError("SMDNETS_SEEDS is empty: give seeds like 0,1,2 or unset it")
-        return seeds
+        return parse_seeds(env, source="SMDNETS_SEEDS (unset it for the profile's seeds)")
     return DEFAULT_SEEDS[profile]
 
 
