@@ -195,6 +195,30 @@ def test_scene_maps_on_a_shipped_middlebury_scene():
     fig = real_scenes.plot_scene(scene)
     assert "middlebury" in fig._suptitle.get_text()
     plt.close(fig)
+    # the 3D view: one cloud per map, a point per valid GT pixel, with the scene's calibration
+    from smdnets.paper.fig1_point_clouds import nominal_camera, plot_point_clouds
+
+    clouds = real_scenes.scene_clouds(plan, scene, index=0)
+    assert list(clouds) == ["GT", *scene.disparity]
+    sample = real_scenes.scene_sample(plan, 0)
+    assert nominal_camera(sample)["source"] == "calib.txt"
+    ok = np.isfinite(scene.gt) & (np.nan_to_num(scene.gt) > 0)
+    cam = nominal_camera(sample)
+    for label, c in clouds.items():
+        assert len(c["points"]) == len(c["index"]) == int(ok.sum())
+        np.testing.assert_array_equal(c["disp"], sample.disp.numpy() if label == "GT"
+                                      else scene.disparity[label])  # fmt: skip
+        # Z = f * B / (d * scale + doffs) at the first point, by hand
+        i = c["index"][0]
+        d = c["disp"].ravel()[i] * float(sample.scale)
+        z = cam["focal"] * cam["baseline"] / (d + cam["doffs"])
+        assert c["points"][0, 2] == pytest.approx(z, rel=1e-6)
+    assert not clouds["GT"]["flying"].any()  # the GT has no error, so no flying pixel
+    fig = plot_point_clouds(clouds, max_points=2000)
+    assert len(fig.axes) == 2 * len(clouds)
+    plt.close(fig)
+    with pytest.raises(ValueError, match="not"):
+        real_scenes.scene_clouds(plan, scene, index=1)
 
 
 def test_clip_text_cuts_long_text_only():

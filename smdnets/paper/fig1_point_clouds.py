@@ -22,6 +22,7 @@ from smdnets.paper.figure_runs import predict_gt
 __all__ = [
     "CLOUD_PRESETS",
     "cloud_comparison",
+    "clouds_of",
     "nominal_camera",
     "plot_point_clouds",
     "point_cloud",
@@ -81,6 +82,41 @@ def point_cloud(disp, sample, *, camera: dict | None = None, valid=None):
     return points, colors, index
 
 
+def clouds_of(
+    preds: dict, sample, *, camera: dict | None = None, rel_tol: float = 0.05, band: int = 3
+) -> dict:
+    """Point clouds of disparity maps on the GT grid of ``sample``, flying pixels flagged.
+
+    Args:
+        preds: ``{label: (H, W) disparity in INPUT px on the GT grid}`` (e.g. the GT and the
+            predictions of :func:`smdnets.paper.figure_runs.predict_gt`).
+        sample: the StereoSample (GT, valid mask, colours, calibration).
+        camera: :func:`nominal_camera` dict (default: that of the sample).
+        rel_tol, band: a pixel within ``band`` px of a GT depth boundary is flying when its
+            error exceeds ``rel_tol`` x its GT disparity (:func:`smdnets.pointcloud.flying_pixels`).
+
+    Returns:
+        ``{label: {"disp", "points", "colors", "index", "flying", "flying_map"}}``: points
+        where the GT is valid and positive; ``flying`` flags the points, ``flying_map`` is the
+        (H, W) mask.
+    """
+    from smdnets.boundaries import boundary_mask, dilate
+
+    cam = camera or nominal_camera(sample)
+    gt = sample.disp.numpy()
+    ok = sample.valid.numpy() & np.isfinite(gt) & (gt > 0)
+    region = dilate(boundary_mask(torch.from_numpy(gt), valid=torch.from_numpy(ok)), band).numpy()
+    region &= ok
+    clouds = {}
+    for label, disp in preds.items():
+        disp = np.asarray(disp)
+        points, colors, index = point_cloud(disp, sample, camera=cam, valid=ok)
+        flying_map = region & (np.abs(disp - gt) > rel_tol * np.where(ok, gt, np.inf))
+        clouds[label] = {"disp": disp, "points": points, "colors": colors, "index": index,
+                         "flying": flying_map.ravel()[index], "flying_map": flying_map}  # fmt: skip
+    return clouds
+
+
 def cloud_comparison(
     models: dict, runs: dict[str, experiments.Run], sample, *, out_dir=None, rel_tol=0.05,
     band=3, camera: dict | None = None,
@@ -101,33 +137,27 @@ def cloud_comparison(
         "flying_map"}}``: ``flying`` flags the points (pixels of zero or negative disparity
         have no point), ``flying_map`` is the (H, W) mask counted in the table).
     """
-    from smdnets.boundaries import boundary_mask, dilate
     from smdnets.pointcloud import flying_pixels, write_ply
 
-    cam = camera or nominal_camera(sample)
-    gt, valid = sample.disp.numpy(), sample.valid.numpy()
-    gt_t = torch.from_numpy(gt)
-    ok = valid & np.isfinite(gt) & (gt > 0)
-    region = (dilate(boundary_mask(gt_t, valid=torch.from_numpy(ok)), band).numpy()) & ok
+    gt = sample.disp.numpy()
+    ok = sample.valid.numpy() & np.isfinite(gt) & (gt > 0)
     preds = {"GT": gt}
     for label, run in runs.items():
         preds[label] = predict_gt(models[label], run, sample)
-    rows, clouds = [], {}
-    for label, disp in preds.items():
-        points, colors, index = point_cloud(disp, sample, camera=cam, valid=ok)
-        err = np.abs(disp - gt)
-        flying_map = region & (err > rel_tol * np.where(ok, gt, np.inf))
-        stats = flying_pixels(disp, gt, valid=ok, rel_tol=rel_tol, band=band)
+    clouds = clouds_of(preds, sample, camera=camera, rel_tol=rel_tol, band=band)
+    rows = []
+    for label, c in clouds.items():
+        stats = flying_pixels(c["disp"], gt, valid=ok, rel_tol=rel_tol, band=band)
         path = None
         if out_dir is not None:
-            path = write_ply(Path(out_dir) / f"{label.replace(' ', '_')}.ply", points, colors)
-        clouds[label] = {"disp": disp, "points": points, "colors": colors, "index": index,
-                         "flying": flying_map.ravel()[index], "flying_map": flying_map}  # fmt: skip
+            name = f"{label.replace(' ', '_')}.ply"
+            path = write_ply(Path(out_dir) / name, c["points"], c["colors"])
+        err = np.abs(c["disp"] - gt)
         rows.append(
             {
                 "method": label,
                 "preset": runs[label].config.preset if label in runs else "-",
-                "points": len(points),
+                "points": len(c["points"]),
                 "flying": stats["count"],
                 "band_pixels": stats["band_pixels"],
                 "flying_fraction": stats["fraction"],

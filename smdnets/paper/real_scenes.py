@@ -7,6 +7,10 @@ nearest-upsampled). The zoom is centred on a depth boundary chosen from the GT a
 (:func:`smdnets.paper.qualitative.discontinuity_center`), never from a prediction.
 :func:`plot_scene` draws it with :func:`smdnets.plotting.compare_scene` (one colour scale for the
 GT and both predictions, one for both error maps; KITTI's sparse GT drawn dilated).
+:func:`scene_clouds` turns the GT and both predictions into point clouds with the scene's own
+calibration (Middlebury's ``calib.txt``), flying pixels flagged as in Figs. 1 and 7
+(:func:`smdnets.paper.fig1_point_clouds.clouds_of`), for
+:func:`smdnets.paper.fig1_point_clouds.plot_point_clouds`.
 """
 
 from __future__ import annotations
@@ -16,7 +20,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-__all__ = ["SCENE_METHODS", "RealScene", "plot_scene", "scene_maps", "scene_sample"]
+__all__ = [
+    "SCENE_METHODS",
+    "RealScene",
+    "plot_scene",
+    "scene_clouds",
+    "scene_maps",
+    "scene_sample",
+]
 
 #: The two methods shown: the original backbone and SMD (variant names of the plans' rows).
 SCENE_METHODS = ("original", "+Ours")
@@ -132,3 +143,19 @@ def plot_scene(scene: RealScene, *, title: str = "", max_error: float | None = N
         sparse=5 if scene.sparse else 0,
         title=title or f"{scene.dataset} {scene.name}",
     )
+
+
+def scene_clouds(plan, scene: RealScene, *, index: int = 0) -> dict:
+    """Point clouds of the GT and of both predictions of ``scene`` (scene ``index`` of
+    ``plan``, as given to :func:`scene_maps`), with the scene's calibration when it has one.
+
+    Returns:
+        ``{"GT": cloud, method title: cloud, ...}`` as
+        :func:`smdnets.paper.fig1_point_clouds.clouds_of` (points where the GT is valid).
+    """
+    from smdnets.paper.fig1_point_clouds import clouds_of
+
+    sample = scene_sample(plan, index)
+    if str(sample.name) != scene.name:
+        raise ValueError(f"scene {index} of the plan is {sample.name}, not {scene.name}")
+    return clouds_of({"GT": sample.disp.numpy(), **scene.disparity}, sample)
