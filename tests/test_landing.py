@@ -18,17 +18,21 @@ def _checks(verdicts: dict) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def test_claims_frame_combines_checks_by_rule_step_5():
-    frame = landing.claims_frame(
-        _checks(
-            {
-                (1, "table1.see"): ["held", "inconclusive"],
-                (2, "table1.unimodal_epe"): ["held"],
-                (2, "table1.bimodal_epe"): ["not held", "held"],
-            }
-        )  # fmt: skip
-    )
-    assert frame["held"].tolist() == ["inconclusive", "held", "not held"]
+def test_by_claim_counts_and_combines_checks_by_rule_step_5(tmp_path):
+    path = tmp_path / "checks.csv"
+    _checks(
+        {
+            (1, "table1.see"): ["held", "inconclusive"],
+            (2, "table1.unimodal_epe"): ["held"],
+            (2, "table1.bimodal_epe"): ["not held", "held"],
+        }
+    ).to_csv(path, index=False)  # fmt: skip
+    frame = landing.by_claim(path)
+    # one "inconclusive" keeps claim 1 from holding; one "not held" decides claim 2
+    assert frame.loc[1, "verdict"] == "inconclusive" and frame.loc[2, "verdict"] == "not held"
+    assert frame.loc[2, ["held", "not held", "inconclusive"]].tolist() == [2, 1, 0]
+    assert frame.loc[3, "verdict"] == "missing" and len(frame) == len(CLAIMS)
+    assert landing.by_claim(tmp_path / "absent.csv") is None
 
 
 def test_landing_markdown_this_build_and_the_reference(tmp_path, monkeypatch):

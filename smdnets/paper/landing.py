@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pandas as pd
 
-__all__ = ["DEFAULT_PROFILE", "MARKER", "by_claim", "claims_frame", "landing_markdown", "setup"]
+__all__ = ["DEFAULT_PROFILE", "MARKER", "by_claim", "landing_markdown", "setup"]
 
 #: The line of ``book/intro.md`` that the table replaces.
 MARKER = "<!-- verdict-table -->"
@@ -26,19 +26,6 @@ DEFAULT_PROFILE = "cpu"
 _KINDS = ("held", "not held", "inconclusive", "missing")
 _DOC = "book/intro"
 _STATUS = "notebooks/reproduction_status"
-
-
-def claims_frame(checks: pd.DataFrame) -> pd.DataFrame:
-    """One row per claim id (``claim #``, ``id``, ``held``: its verdict by rule step 5 of
-    :mod:`smdnets.paper.verdicts`) from the rows of a ``checks.csv`` (one per check)."""
-    from smdnets.paper.verdicts import Check, combine
-
-    records = []
-    for (number, cid), group in checks.groupby(["claim", "check_id"], sort=False):
-        verdict = combine([Check(label=str(lab), verdict=str(v))
-                           for lab, v in zip(group["label"], group["verdict"])])  # fmt: skip
-        records.append({"claim #": int(number), "id": cid, "held": verdict})
-    return pd.DataFrame(records, columns=["claim #", "id", "held"])
 
 
 def by_claim(checks_csv: Path) -> pd.DataFrame | None:
