@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -225,11 +224,11 @@ def publish(profile: str, *, runs_dir=None, history=(), root=None) -> Path | Non
     src, dst = store_dir(profile, runs_dir), reference_dir(profile, root)
     if dst is None or not (src / "rows.csv").is_file():
         return None
-    from smdnets.files import atomic_write_json
+    from smdnets.files import atomic_write_bytes, atomic_write_json
 
-    rows = pd.read_csv(src / "rows.csv")
     if _unchanged(src, dst):  # the reference keeps the provenance of the build that made it
         return dst
+    rows = pd.read_csv(src / "rows.csv")
     history = list(history)
     first, last = (history[0], history[-1]) if history else ({}, {})
     env = last.get("environment", {})
@@ -248,8 +247,7 @@ def publish(profile: str, *, runs_dir=None, history=(), root=None) -> Path | Non
     }  # fmt: skip
     dst.mkdir(parents=True, exist_ok=True)
     for name in FILES[:2]:
-        shutil.copyfile(src / name, dst / f".{name}.partial")
-        (dst / f".{name}.partial").replace(dst / name)
+        atomic_write_bytes(dst / name, (src / name).read_bytes())
     atomic_write_json(dst / "provenance.json", provenance)
     return dst
 
