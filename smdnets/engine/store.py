@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import io
 import json
 import time
 import warnings
@@ -164,8 +165,10 @@ def _warn(problems: list[str]) -> None:
 # The manifest
 
 
-def digest(path: Path) -> dict:
-    """``{"size": bytes, "sha256": hex}`` of a file."""
+def digest(path: Path, data: bytes | None = None) -> dict:
+    """``{"size": bytes, "sha256": hex}`` of a file (of ``data``, its content when read)."""
+    if data is not None:
+        return {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -236,22 +239,24 @@ def _reason(err: BaseException) -> str:
     return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
-def _parse(path: Path):
-    """The content of a run file (dict, DataFrame, or None for a checkpoint); raises if bad."""
+def _parse(path: Path, data: bytes | None):
+    """The content of a run file (dict, DataFrame, or None for a checkpoint) from ``data``, its
+    bytes (None: a checkpoint read in place, its zip directory only); raises if bad."""
     name = path.name
     if name == "checkpoint.pt":
-        with zipfile.ZipFile(path) as archive:  # a truncated file has no central directory
+        source = path if data is None else io.BytesIO(data)
+        with zipfile.ZipFile(source) as archive:  # a truncated file has no central directory
             if not archive.namelist():
                 raise ValueError("an empty archive")
         return None
     if name.endswith(".csv"):
-        frame = pd.read_csv(path)
+        frame = pd.read_csv(io.BytesIO(data))
         need = ["eval", "name"] if name == "per_image.csv" else _log_fields()
         missing = [c for c in need if c not in frame.columns]
         if missing:
             raise ValueError(f"no column {', '.join(missing)} (columns: {list(frame.columns)})")
         return frame
-    data = json.loads(path.read_text())
+    data = json.loads(data)
     if not isinstance(data, dict):
         raise ValueError(f"a JSON {type(data).__name__}, not an object")
     if name == "config.json":
@@ -278,16 +283,19 @@ def _log_fields() -> list[str]:
 def load_checked(run_dir: Path, name: str, manifest: dict | None):
     """(content or None, the problem or None) of one file; None, None when it is absent."""
     path = run_dir / name
+    entry = (manifest or {}).get(name)
     try:
-        content = _parse(path)
+        # one read serves the parse and the checksum; a checkpoint without a manifest entry is
+        # only opened (its zip directory), not read whole
+        data = None if entry is None and name == "checkpoint.pt" else path.read_bytes()
+        content = _parse(path, data)
     except FileNotFoundError:
         listed = manifest is not None and name in manifest and kind(name) != "derived"
         return None, (f"{path} is missing (manifest.json lists it)" if listed else None)
     except Exception as err:  # noqa: BLE001 - any parse failure is the file's problem
         return None, f"{path} is unreadable ({_reason(err)})"
-    entry = (manifest or {}).get(name)
     if entry is not None:
-        found = digest(path)
+        found = digest(path, data)
         if found["size"] != entry["size"]:
             return None, (
                 f"{path} has {found['size']} bytes, manifest.json says {entry['size']} "
