@@ -198,9 +198,10 @@ def test_scene_maps_on_a_shipped_middlebury_scene():
     # the 3D view: one cloud per map, a point per valid GT pixel, with the scene's calibration
     from smdnets.paper.fig1_point_clouds import nominal_camera, plot_point_clouds
 
-    clouds = real_scenes.scene_clouds(plan, scene, index=0)
+    clouds = real_scenes.scene_clouds(scene)
     assert list(clouds) == ["GT", *scene.disparity]
-    sample = real_scenes.scene_sample(plan, 0)
+    sample = scene.sample
+    assert str(sample.name) == scene.name == str(real_scenes.scene_sample(plan, 0).name)
     assert nominal_camera(sample)["source"] == "calib.txt"
     ok = np.isfinite(scene.gt) & (np.nan_to_num(scene.gt) > 0)
     cam = nominal_camera(sample)
@@ -217,8 +218,6 @@ def test_scene_maps_on_a_shipped_middlebury_scene():
     fig = plot_point_clouds(clouds, max_points=2000)
     assert len(fig.axes) == 2 * len(clouds)
     plt.close(fig)
-    with pytest.raises(ValueError, match="not"):
-        real_scenes.scene_clouds(plan, scene, index=1)
 
 
 def test_clip_text_cuts_long_text_only():

@@ -47,6 +47,7 @@ class RealScene:
         metrics: per-method metrics of this scene (SEE3_avg, EPE_avg, ...).
         center, patch: the zoom: (x, y) in GT px and its side.
         runs: method title -> run directory name.
+        sample: the StereoSample the maps were made from (calibration, colours, valid mask).
     """
 
     name: str
@@ -60,6 +61,7 @@ class RealScene:
     center: tuple[int, int]
     patch: int
     runs: dict[str, str] = field(default_factory=dict)
+    sample: object = None
 
 
 def scene_sample(plan, index: int = 0):
@@ -124,6 +126,7 @@ def scene_maps(plan, runs: dict, *, index: int = 0, patch: int | None = None) ->
         center=(int(center[0]), int(center[1])),
         patch=side,
         runs=names,
+        sample=sample,
     )
 
 
@@ -145,9 +148,9 @@ def plot_scene(scene: RealScene, *, title: str = "", max_error: float | None = N
     )
 
 
-def scene_clouds(plan, scene: RealScene, *, index: int = 0) -> dict:
-    """Point clouds of the GT and of both predictions of ``scene`` (scene ``index`` of
-    ``plan``, as given to :func:`scene_maps`), with the scene's calibration when it has one.
+def scene_clouds(scene: RealScene) -> dict:
+    """Point clouds of the GT and of both predictions of ``scene`` (from :func:`scene_maps`),
+    with the scene's calibration when it has one.
 
     Returns:
         ``{"GT": cloud, method title: cloud, ...}`` as
@@ -155,7 +158,5 @@ def scene_clouds(plan, scene: RealScene, *, index: int = 0) -> dict:
     """
     from smdnets.paper.fig1_point_clouds import clouds_of
 
-    sample = scene_sample(plan, index)
-    if str(sample.name) != scene.name:
-        raise ValueError(f"scene {index} of the plan is {sample.name}, not {scene.name}")
+    sample = scene.sample
     return clouds_of({"GT": sample.disp.numpy(), **scene.disparity}, sample)

@@ -42,7 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +77,6 @@ class Round:
     steps: int
     baseline: str | None = None
     drop: float = DROP
-    note: str = field(default="", compare=False)
 
 
 #: Recipe 2, the base of round 1, as keys changed from the cpu profile (recipe 1).
