@@ -8,42 +8,45 @@ import pytest
 
 from smdnets.paper import recipe_search as rs
 
+ROUND1 = rs.ROUNDS["plateau-1"]
+
 
 def _log(early: float, late: float) -> pd.DataFrame:
-    steps = np.arange(10, rs.SEARCH_STEPS + 1, 10)
+    steps = np.arange(10, ROUND1.steps + 1, 10)
     loss = np.where(steps <= 300, early, late).astype(float)
     return pd.DataFrame({"step": steps, "loss": loss})
 
 
 def test_escaped_needs_the_late_loss_15_percent_below_the_early_one():
-    ok, change = rs.escaped(_log(3.0, 2.4))
+    ok, change = rs.escaped(_log(3.0, 2.4), steps=ROUND1.steps)
     assert ok and change == pytest.approx(-0.2)
-    stayed, change = rs.escaped(_log(2.8, 2.7))
+    stayed, change = rs.escaped(_log(2.8, 2.7), steps=ROUND1.steps)
     assert not stayed and change == pytest.approx(2.7 / 2.8 - 1)
-    assert rs.escaped(_log(3.0, 3.0 * (1 - rs.DROP)))[0]  # exactly the threshold counts
+    # exactly the threshold counts
+    assert rs.escaped(_log(3.0, 3.0 * (1 - rs.DROP)), steps=ROUND1.steps)[0]
 
 
 def test_adopted_is_the_first_candidate_whose_every_case_escaped():
     rows = []
     for name, result in (("recipe 2", True), ("warm-up 10 %", False), ("lr 3e-4", True)):
-        for i, (preset, seed) in enumerate(rs.CASES):
+        for i, (preset, seed) in enumerate(ROUND1.cases):
             rows.append({"candidate": name, "preset": preset, "seed": seed,
                          "escaped": result or i > 0})  # fmt: skip
     frame = pd.DataFrame(rows)
     # the baseline never counts; warm-up failed one case; lr 3e-4 escaped in all
-    assert rs.adopted(frame) == "lr 3e-4"
-    assert rs.adopted(frame[frame["candidate"] != "lr 3e-4"]) is None
+    assert rs.adopted(frame, ROUND1) == "lr 3e-4"
+    assert rs.adopted(frame[frame["candidate"] != "lr 3e-4"], ROUND1) is None
     fig = rs.plot_search(
         pd.concat(
             [
                 _log(3, 2).assign(candidate=c, preset=p, seed=s)
                 for c in ("recipe 2", "lr 3e-4")
-                for p, s in rs.CASES
+                for p, s in ROUND1.cases
             ]
         ),  # fmt: skip
         frame,
     )
-    assert len(fig.axes) == len(rs.CASES) and len(fig.axes[0].lines) == 2
+    assert len(fig.axes) == len(ROUND1.cases) and len(fig.axes[0].lines) == 2
 
 
 def test_committed_rounds_are_reproduced_from_their_curves():

@@ -49,11 +49,8 @@ import numpy as np
 import pandas as pd
 
 __all__ = [
-    "CANDIDATES",
-    "CASES",
     "DROP",
     "ROUNDS",
-    "SEARCH_STEPS",
     "Round",
     "adopted",
     "committed",
@@ -110,18 +107,12 @@ ROUNDS = {
         steps=1000,
     ),
 }
-#: Round 1's cases, candidates and steps (the committed search in ``recipe_search/``).
-CASES = ROUNDS["plateau-1"].cases
-CANDIDATES = ROUNDS["plateau-1"].candidates
-SEARCH_STEPS = ROUNDS["plateau-1"].steps
-
-
 def windows(steps: int) -> tuple[int, int, int]:
     """(early start, early end, late start) in steps: the second sixth and the last sixth."""
     return steps // 6, steps // 3, steps - steps // 6
 
 
-def escaped(log: pd.DataFrame, *, steps: int = SEARCH_STEPS, drop: float = DROP):
+def escaped(log: pd.DataFrame, *, steps: int, drop: float = DROP):
     """(escaped, relative change): the mean loss of the last sixth of ``steps`` vs the second
     sixth (negative = lower); escaped when it fell by at least ``drop``."""
     lo, hi, late_start = windows(steps)
@@ -131,10 +122,9 @@ def escaped(log: pd.DataFrame, *, steps: int = SEARCH_STEPS, drop: float = DROP)
     return bool(np.isfinite(change) and change <= -drop), change
 
 
-def adopted(verdicts: pd.DataFrame, search: Round | None = None) -> str | None:
-    """The first candidate of ``search`` (default round 1), other than its baseline, whose every
-    case escaped; None when none did."""
-    search = search or ROUNDS["plateau-1"]
+def adopted(verdicts: pd.DataFrame, search: Round) -> str | None:
+    """The first candidate of ``search``, other than its baseline, whose every case escaped;
+    None when none did."""
     for name in search.candidates:
         if name == search.baseline:
             continue
