@@ -107,6 +107,8 @@ ROUNDS = {
         steps=1000,
     ),
 }
+
+
 def windows(steps: int) -> tuple[int, int, int]:
     """(early start, early end, late start) in steps: the second sixth and the last sixth."""
     return steps // 6, steps // 3, steps - steps // 6
