@@ -156,3 +156,39 @@ def test_evaluation_keys_are_portable_across_clones():
     assert set(results.rows_records({"table5": frame})["evaluation_key"]) == {
         "kitti2015:val/none/gt"
     }
+
+
+def test_rebuild_refuses_unknown_presets_and_a_missing_reference(tmp_path):
+    with pytest.raises(ValueError, match="unknown \\['psm-nope'\\].*valid presets"):
+        results.rebuild(["psm-nope"], profile="tiny", seeds=[0], runs_dir=tmp_path)
+    with pytest.raises(ValueError, match="seeds \\[\\]"):
+        results.rebuild(["psm-bimodal-dda10"], profile="tiny", seeds=[], runs_dir=tmp_path)
+    assert results.rebuild_lines("cpu", root=tmp_path) == []
+
+
+def test_rebuild_lines_read_the_committed_records(tmp_path):
+    folder = tmp_path / "book" / "results" / "cpu" / "rebuilds"
+    folder.mkdir(parents=True)
+    (folder / "clone-2.json").write_text(json.dumps({
+        "commit": "0123456789abcdef", "presets": ["a", "b"], "seeds": [0], "wall_s": 61.2,
+        "where": "a second clone", "line": "**4 of 4 numbers identical** to x.",
+    }))  # fmt: skip
+    assert results.rebuild_lines("cpu", root=tmp_path) == [
+        "Rebuild `clone-2` (commit `0123456789`, a second clone, seeds [0], a, b; 61 s): "
+        "**4 of 4 numbers identical** to x."
+    ]
+
+
+@pytest.mark.slow
+def test_a_rebuild_from_scratch_reproduces_the_committed_tiny_numbers(tmp_path):
+    """One row retrained in an empty store gives the committed tiny numbers to the last bit."""
+    rows, out = results.rebuild(["unet-bimodal-random"], profile="tiny", seeds=[0],
+                                runs_dir=tmp_path / "runs")  # fmt: skip
+    assert set(rows["preset"]) == {"unet-bimodal-random"} and set(rows["table"]) == {"table1"}
+    assert out["total"] == len(rows) > 0 and not out["new"] and not out["missing"]
+    assert out["identical"] == out["total"], results.comparison_line(out, {})
+    assert results.main(["rebuild", "--profile", "tiny", "--preset", "unet-bimodal-random",
+                         "--runs", str(tmp_path / "runs"), "--out",
+                         str(tmp_path / "r.json")]) == 0  # fmt: skip
+    rec = json.loads((tmp_path / "r.json").read_text())
+    assert (rec["identical"], rec["total"], rec["differ"]) == (out["total"], out["total"], [])

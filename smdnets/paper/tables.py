@@ -160,6 +160,7 @@ def reproduce(
     runs_dir=None,
     overrides: dict | None = None,
     progress: bool = False,
+    only=None,
 ) -> pd.DataFrame:
     """The reproduced numbers of ``table`` as a long frame (mean and std over seeds).
 
@@ -170,6 +171,8 @@ def reproduce(
         runs_dir: the run store (default ``$SMDNETS_RUNS`` or ``./runs``).
         overrides: config keys applied to every row (e.g. ``{"data.root": ...}``).
         progress: progress bars.
+        only: only the rows trained by these presets (default: every row); a rebuild of a
+            subset of the book (:func:`smdnets.paper.results.rebuild`).
 
     Returns:
         DataFrame with columns table, split, mode, backbone, variant, metric, value (mean over
@@ -178,6 +181,8 @@ def reproduce(
     """
     records = []
     for row in rows(table):
+        if only is not None and row.preset not in only:
+            continue
         per_seed = [
             evaluate_row(
                 row,
