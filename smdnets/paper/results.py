@@ -339,7 +339,13 @@ def main(argv: list[str] | None = None) -> int:
     cmd.add_argument("--runs", type=Path, required=True, help="run store (empty: from scratch)")
     cmd.add_argument("--where", default="another clone", help="said beside the line")
     cmd.add_argument("--out", type=Path, help="write the record (JSON) here")
+    cmd.add_argument("--threads", type=int, default=1,
+                     help="torch threads (1: as the book build's workers, so the sums of every "
+                     "kernel run in the same order)")  # fmt: skip
     args = parser.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(args.threads)
     seeds = parse_seeds(args.seeds, source="--seeds")
     _, prov = read_reference(reference_dir(args.profile))
     start = time.time()
@@ -353,7 +359,8 @@ def main(argv: list[str] | None = None) -> int:
         atomic_write_json(args.out, {
             "commit": env.get("git_sha"), "reference_commit": prov.get("commit"),
             "profile": args.profile, "presets": args.preset, "seeds": list(seeds),
-            "where": args.where, "wall_s": round(time.time() - start, 1),
+            "where": args.where, "threads": args.threads,
+            "wall_s": round(time.time() - start, 1),
             "machine": {"platform": env.get("platform"), "device": env.get("device")},
             "identical": comparison["identical"], "total": comparison["total"],
             "missing": comparison["missing"], "new": comparison["new"], "differ": differ,
