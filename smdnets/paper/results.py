@@ -280,10 +280,11 @@ def rebuild(presets, *, profile: str, seeds, runs_dir=None, reference=None):
         (rows, comparison): this rebuild's rows.csv lines and :func:`compare_rows` against the
         reference lines of the same tables, presets and seeds.
     """
+    from smdnets.paper import tables
     from smdnets.paper.tables import TABLE_ROWS, reproduce
 
     presets, seeds = list(dict.fromkeys(presets)), [int(s) for s in seeds]
-    known = {r.preset for table_rows in TABLE_ROWS.values() for r in table_rows}
+    known = {p for table in TABLE_ROWS for p in tables.presets(table)}
     unknown = [p for p in presets if p not in known]
     if unknown or not presets or not seeds:
         raise ValueError(f"rebuild needs presets of Tables 1-4 and seeds; unknown {unknown}, "
@@ -347,10 +348,10 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     seeds = parse_seeds(args.seeds, source="--seeds")
-    _, prov = read_reference(reference_dir(args.profile))
+    reference, prov = read_reference(reference_dir(args.profile))
     start = time.time()
     rows, comparison = rebuild(args.preset, profile=args.profile, seeds=seeds,
-                               runs_dir=args.runs)  # fmt: skip
+                               runs_dir=args.runs, reference=reference)  # fmt: skip
     line = comparison_line(comparison, prov)
     print(line)
     if args.out:
