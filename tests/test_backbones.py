@@ -16,7 +16,12 @@ from smdnets.backbones import (
     get_backbone_class,
     list_backbones,
 )
-from smdnets.backbones.psm_blocks import _pool_window, concat_cost_volume, soft_argmin
+from smdnets.backbones.psm_blocks import (
+    _pool_window,
+    concat_cost_volume,
+    groupwise_correlation_volume,
+    soft_argmin,
+)
 
 MAX_DISP = 128  # a multiple of every backbone's disparity granularity
 NAMES = list_backbones()
@@ -229,6 +234,50 @@ def test_concat_cost_volume_matches_reference_loop(num_disp: int, w: int) -> Non
         ref[:, :3, d, :, d:] = left[..., d:]
         ref[:, 3:, d, :, d:] = right[..., : w - d]
     torch.testing.assert_close(concat_cost_volume(left, right, num_disp), ref, rtol=0, atol=0)
+
+
+def test_groupwise_correlation_hand_case() -> None:
+    # 4 channels in 2 groups; left(x) = (1, 2, 3, 4) * x, right(x) = (1, 1, 2, 2) at every x.
+    left = torch.tensor([1.0, 2, 3, 4]).view(1, 4, 1, 1) * torch.arange(3.0).view(1, 1, 1, 3)
+    right = torch.tensor([1.0, 1, 2, 2]).view(1, 4, 1, 1).expand(1, 4, 1, 3)
+    vol = groupwise_correlation_volume(left, right, num_disp=2, groups=2)
+    assert vol.shape == (1, 2, 2, 1, 3)
+    # group 0: mean(1 * 1, 2 * 1) * x = 1.5 x; group 1: mean(3 * 2, 4 * 2) * x = 7 x; x < d is 0
+    torch.testing.assert_close(vol[0, 0, 0, 0], torch.tensor([0.0, 1.5, 3.0]))
+    torch.testing.assert_close(vol[0, 1, 1, 0], torch.tensor([0.0, 7.0, 14.0]))
+
+
+def test_groupwise_correlation_peaks_at_the_true_disparity() -> None:
+    # right(x) = scene(x + 3), left(x) = scene(x): right(x - 3) = left(x), disparity 3
+    g = torch.Generator().manual_seed(0)
+    scene = torch.randn(1, 8, 2, 24, generator=g)
+    left, right = scene[..., :16], scene[..., 3:19]
+    vol = groupwise_correlation_volume(left, right, num_disp=8, groups=4)
+    assert vol.shape == (1, 4, 8, 2, 16)
+    # columns x >= 7 see every level; each group's mean correlation is largest at d = 3
+    per_level = vol[0, :, :, :, 7:].mean(dim=(2, 3))  # (groups, levels)
+    assert per_level.argmax(dim=1).tolist() == [3, 3, 3, 3]
+
+
+def test_groupwise_correlation_rejects_groups_that_do_not_divide() -> None:
+    x = torch.zeros(1, 6, 1, 4)
+    with pytest.raises(ValueError, match="divide the 6 feature channels"):
+        groupwise_correlation_volume(x, x, num_disp=2, groups=4)
+    with pytest.raises(ValueError, match="correlation_groups must be 0 or divide the 16"):
+        create_backbone("psm", width="tiny", max_disp=64, correlation_groups=3)
+
+
+def test_psmnet_with_correlation_groups_widens_only_the_first_3d_conv() -> None:
+    plain = create_backbone("psm", width="tiny", max_disp=64)
+    gwc = create_backbone("psm", width="tiny", max_disp=64, correlation_groups=4)
+    # 4 more input channels x 8 output channels x 27 taps in dres0's first conv, nothing else
+    assert count_parameters(gwc) - count_parameters(plain) == 4 * 8 * 27
+    assert count_parameters(create_backbone("psm", max_disp=192)) == 5_224_768  # default: PSMNet
+    x = torch.rand(1, 3, 32, 64)
+    gwc.eval()
+    with torch.no_grad():
+        out = gwc(x, x.flip(-1), original=True)
+    assert out.features[0].shape == (1, 16, 8, 16) and out.disparity[0].shape == (1, 32, 64)
 
 
 def test_soft_argmin_and_pool_window() -> None:

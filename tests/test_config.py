@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from smdnets.engine import checkpoint as ck
+from smdnets.engine.builders import build_model
 from smdnets.engine.config import (
     ExperimentConfig,
     ModelConfig,
@@ -274,3 +275,17 @@ def test_keys_added_later_keep_the_stored_run_keys():
     assert (config_hash(cfg), config_hash(cfg, scope="train")) == ("0d9051b345", "d5db7408fa")
     # ... and the key is hashed once it changes the weights
     assert config_hash(override(cfg, {"optim.cpu_amp": True}), scope="train") != "d5db7408fa"
+    # model.correlation_groups (added for the plateau search) likewise
+    assert cfg.model.correlation_groups == 0
+    gwc = override(cfg, {"model.correlation_groups": 4})
+    assert config_hash(gwc, scope="train") != "d5db7408fa"
+    assert build_model(gwc, "cpu").backbone.correlation_groups == 4
+
+
+def test_correlation_groups_are_psmnet_only_and_a_nonnegative_int():
+    cfg = get_preset("unet-bimodal-random", "tiny")
+    with pytest.raises(ValueError, match="PSMNet's cost volume only; set it to 0"):
+        override(cfg, {"model.correlation_groups": 2})
+    psm = get_preset("psm-original", "tiny")
+    with pytest.raises(ValueError, match=r"model.correlation_groups must be an int >= 0"):
+        override(psm, {"model.correlation_groups": -1})

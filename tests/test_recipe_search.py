@@ -55,18 +55,18 @@ def test_committed_rounds_are_reproduced_from_their_curves():
     from smdnets.paper.results import reference_dir
 
     rounds = dict(rs.committed(reference_dir("cpu") / "recipe_search"))
-    assert set(rounds) == {"plateau-1", "plateau-2"}
+    assert {"plateau-1", "plateau-2"} <= set(rounds)
+    key = ["candidate", "preset", "seed"]
     for name, folder in rounds.items():
         search = rs.ROUNDS[name]
         curves, verdicts, saved = rs.load(folder)
         assert len(verdicts) == len(search.cases) * len(search.candidates)
         for _, row in verdicts.iterrows():
-            key = ["candidate", "preset", "seed"]
             sel = curves[(curves[key] == row[key].values).all(axis=1)]
-            steps = rs.run_steps(search, row["candidate"])
-            assert sel["step"].max() == steps
-            ok, change = rs.escaped(sel, steps=steps, drop=search.drop)
-            assert ok == row["escaped"] and change == pytest.approx(row["change"], abs=1e-12)
+            assert sel["step"].max() == rs.run_steps(search, row["candidate"])
+        judged = verdicts[key].merge(rs.judge(curves, search), on=key, validate="one_to_one")
+        assert judged["escaped"].tolist() == verdicts["escaped"].tolist()
+        np.testing.assert_allclose(judged["change"], verdicts["change"], rtol=0, atol=1e-12)
         assert rs.adopted(verdicts, search) == saved["adopted"]
     assert rs.windows(900) == (150, 300, 750)
 
@@ -86,3 +86,34 @@ def test_round_two_candidates_keep_recipe_one_cost_and_a_shorter_run_is_judged_o
     frame = pd.DataFrame([{"candidate": c, "preset": p, "seed": s, "escaped": c == "no clipping"}
                           for c in search.candidates for p, s in search.cases])  # fmt: skip
     assert rs.adopted(frame, search) == "no clipping"
+
+
+def test_round_three_compares_each_case_with_the_baseline_run_on_it():
+    search = rs.ROUNDS["plateau-3"]
+    assert search.against == "baseline" and search.baseline == "recipe 1"
+    assert search.candidates["recipe 1"] == {} and search.cases == rs.ROUNDS["plateau-2"].cases
+    steps = np.arange(10, 1001, 10)
+    plateau = np.where(steps <= 500, 4.8, 4.6)  # never falls 15 %: stays
+    early_escape = np.where(steps <= 100, 4.8, np.where(steps <= 500, 2.2, 2.0))  # -9 % only
+    frames = []
+    for name, loss in (("recipe 1", plateau), ("gwc 4 groups", early_escape)):
+        for preset, seed in search.cases:
+            frames.append(pd.DataFrame({"step": steps, "loss": loss, "candidate": name,
+                                        "preset": preset, "seed": seed}))  # fmt: skip
+    curves = pd.concat(frames)
+    verdicts = rs.judge(curves, search)
+    base = verdicts[verdicts["candidate"] == "recipe 1"]
+    gwc = verdicts[verdicts["candidate"] == "gwc 4 groups"]
+    # the baseline by its own early level; the candidate by the baseline's late level
+    assert not base["escaped"].any()
+    np.testing.assert_allclose(base["change"], 4.6 / 4.8 - 1, atol=1e-12)
+    assert gwc["escaped"].all()
+    np.testing.assert_allclose(gwc["change"], 2.0 / 4.6 - 1, atol=1e-12)
+    assert (
+        rs.escaped(curves[curves["candidate"] == "gwc 4 groups"].iloc[:100], steps=1000)[0] is False
+    )
+    assert rs.adopted(verdicts, search) == "gwc 4 groups"
+    # 10 % below the baseline is not enough
+    near = curves.assign(loss=np.where(curves["candidate"] == "recipe 1", curves["loss"],
+                                       4.6 * 0.9))  # fmt: skip
+    assert rs.adopted(rs.judge(near, search), search) is None

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import torch
 from torch import Tensor, nn
 
 from .base import WIDTHS, Backbone, BackboneOutput, check_choice, register_backbone
@@ -28,6 +29,7 @@ from .psm_blocks import (
     classifier,
     concat_cost_volume,
     conv_bn_3d,
+    groupwise_correlation_volume,
     soft_argmin,
     upsample_logits,
 )
@@ -65,6 +67,9 @@ class PSMNet(Backbone):
         width: "full" (published network) or "tiny" (CPU tests).
         mode: "binocular" (RGB pair) or "active" (grey image + reference pattern, 1 channel each).
         in_channels: channels of one view (default 3 for binocular, 1 for active).
+        correlation_groups: 0 (PSMNet's concatenation volume only, the default and the
+            published network) or G > 0: G group-wise correlation channels (GwcNet) appended
+            to it, an addition outside PSMNet that the ``cpu`` recipe search tests.
 
     Call: ``psm(left, right, original=False) -> BackboneOutput`` with left/right (B, C, H, W),
     H and W multiples of 16 (``stride``). features = [logits (B, max_disp/4, H/4, W/4),
@@ -85,6 +90,7 @@ class PSMNet(Backbone):
         width: str = "full",
         mode: str = "binocular",
         in_channels: int | None = None,
+        correlation_groups: int = 0,
     ) -> None:
         # Stride 16: features at 1/4 and two stride-2 3D convs in each hourglass need the volume's
         # height, width and disparity sides to be multiples of 4.
@@ -95,6 +101,12 @@ class PSMNet(Backbone):
         self.width = width
         self.num_disp = max_disp // 4
         fc, vc = cfg["feature_channels"], cfg["volume_channels"]
+        if correlation_groups < 0 or (correlation_groups and fc % correlation_groups):
+            raise ValueError(
+                f"correlation_groups must be 0 or divide the {fc} feature channels of width "
+                f"{width!r}, got {correlation_groups}"
+            )
+        self.correlation_groups = correlation_groups
         self.feature_extraction = FeatureExtraction(
             in_channels=self.in_channels,
             stem=cfg["stem"],
@@ -105,7 +117,7 @@ class PSMNet(Backbone):
             out_channels=fc,
         )
         self.dres0 = nn.Sequential(
-            conv_bn_3d(2 * fc, vc, 3, 1, 1),
+            conv_bn_3d(2 * fc + correlation_groups, vc, 3, 1, 1),
             nn.ReLU(inplace=True),
             conv_bn_3d(vc, vc, 3, 1, 1),
             nn.ReLU(inplace=True),
@@ -140,6 +152,11 @@ class PSMNet(Backbone):
         feat_l = self.feature_extraction(left)
         feat_r = self.feature_extraction(right)
         cost = concat_cost_volume(feat_l, feat_r, self.num_disp)
+        if self.correlation_groups:
+            gwc = groupwise_correlation_volume(
+                feat_l, feat_r, self.num_disp, self.correlation_groups
+            )
+            cost = torch.cat([cost, gwc], dim=1)
 
         cost0 = self.dres0(cost)
         cost0 = self.dres1(cost0) + cost0

@@ -3,7 +3,9 @@
 Layer list follows the public reference implementation (JiaRenChang/PSMNet, ``models/submodule.py``
 and ``models/stackhourglass.py``), re-written: 2D residual feature extractor with spatial pyramid
 pooling (SPP), concatenation cost volume, 3D hourglass, and the soft-argmin regression.
-All convolutions are bias-free and followed by batch normalisation, as in the reference.
+:func:`groupwise_correlation_volume` (GwcNet, Guo et al. CVPR 2019) is an optional addition to
+the concatenation volume, not part of PSMNet. All convolutions are bias-free and followed by
+batch normalisation, as in the reference.
 """
 
 from __future__ import annotations
@@ -156,6 +158,31 @@ def concat_cost_volume(left: Tensor, right: Tensor, num_disp: int) -> Tensor:
     x = torch.arange(w, device=left.device).view(1, 1, -1)
     left_vol = left.unsqueeze(2) * (x >= d).to(left.dtype)  # (B, C, D, h, w)
     return torch.cat([left_vol, right_vol], dim=1)
+
+
+def groupwise_correlation_volume(left: Tensor, right: Tensor, num_disp: int, groups: int) -> Tensor:
+    """Group-wise correlation volume (GwcNet, Guo et al. CVPR 2019, Eq. 1).
+
+    The C feature channels are split into ``groups`` groups of C / groups channels; at level d
+    and column x, group g holds the mean over its channels of left(x) * right(x - d). It hands
+    the 3D convolutions the matching evidence as a product, which a concatenation volume leaves
+    them to learn.
+
+    Args:
+        left, right: features (B, C, h, w) of the two views at the volume resolution, C a
+            multiple of ``groups``.
+        num_disp: number of disparity levels d = 0..num_disp-1 in px of that resolution.
+        groups: number of channel groups (>= 1).
+
+    Returns:
+        (B, groups, num_disp, h, w); columns x < d are zero, as in the concatenation volume.
+    """
+    b, c, h, w = left.shape
+    if groups < 1 or c % groups:
+        raise ValueError(f"groups must be >= 1 and divide the {c} feature channels, got {groups}")
+    vol = concat_cost_volume(left, right, num_disp)  # the shift and the x < d zeros, once
+    product = vol[:, :c] * vol[:, c:]
+    return product.view(b, groups, c // groups, num_disp, h, w).mean(dim=2)
 
 
 class Hourglass(nn.Module):

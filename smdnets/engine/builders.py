@@ -53,7 +53,8 @@ def build_model(config: ExperimentConfig, device: str | torch.device | None = No
     from smdnets.model import SMDNet
 
     m = config.model
-    backbone = create_backbone(m.backbone, max_disp=m.max_disp, width=m.width, mode=m.mode)
+    extra = {"correlation_groups": m.correlation_groups} if m.correlation_groups else {}
+    backbone = create_backbone(m.backbone, max_disp=m.max_disp, width=m.width, mode=m.mode, **extra)
     head = SMDHead(
         backbone.feature_dim,
         output=m.output,

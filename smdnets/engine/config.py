@@ -90,6 +90,8 @@ class ModelConfig(_Section):
     ``scale_floor`` (input px) is the Laplacian scale floor of the head; None = head default
     (0.01 * max_disp, the official eps). ``scale_map``: ``"smooth"`` (the head's smooth floor,
     used for training here) or ``"clamp"`` (the official code's clamp, for converted weights).
+    ``correlation_groups`` (PSMNet only): 0 = PSMNet's concatenation cost volume; G > 0 appends
+    G group-wise correlation channels (GwcNet), an addition outside the published network.
     """
 
     backbone: str = "psm"
@@ -101,10 +103,12 @@ class ModelConfig(_Section):
     head_hidden: tuple[int, ...] = (1024, 512, 256, 128)
     scale_floor: float | None = None
     scale_map: str = "smooth"
+    correlation_groups: int = 0
 
     _choices = {"width": WIDTHS, "mode": MODES, "method": METHODS, "output": tuple(OUTPUT_DIMS),
                 "scale_map": ("smooth", "clamp")}  # fmt: skip
-    _positive, _ints = ("max_disp", "scale_floor"), ("max_disp",)
+    _positive, _nonneg = ("max_disp", "scale_floor"), ("correlation_groups",)
+    _ints = ("max_disp", "correlation_groups")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -114,6 +118,11 @@ class ModelConfig(_Section):
             raise ValueError(
                 f"model.backbone must be one of {list_backbones()} (registered with "
                 f"smdnets.backbones.register_backbone), got {self.backbone!r}"
+            )
+        if self.correlation_groups and self.backbone != "psm":
+            raise ValueError(
+                "model.correlation_groups adds correlation channels to PSMNet's cost volume "
+                f"only; set it to 0 for model.backbone={self.backbone!r}"
             )
         if not self.head_hidden or any(h <= 0 for h in self.head_hidden):
             raise ValueError(f"model.head_hidden must be positive ints, got {self.head_hidden!r}")
@@ -419,7 +428,11 @@ NON_RESULT_KEYS = ("optim.num_workers", "optim.log_every", "optim.ckpt_every", "
 
 #: Keys added after runs were stored, with the value that reproduces the older behaviour: at
 #: that value they are left out of :func:`config_hash`, so the existing run keys stay valid.
-HASH_NEUTRAL_DEFAULTS = {"optim.cpu_amp": False, "optim.warmup": 0.0}
+HASH_NEUTRAL_DEFAULTS = {
+    "optim.cpu_amp": False,
+    "optim.warmup": 0.0,
+    "model.correlation_groups": 0,
+}
 
 
 def config_hash(config: ExperimentConfig, *, scope: str = "all", length: int = 10) -> str:

@@ -32,6 +32,20 @@ images and compute in half the updates, less gradient noise). A round-2 candidat
 becomes the ``cpu`` recipe, to be judged by :mod:`smdnets.paper.convergence` on a full build.
 Outcome of round 2: none adopted; 2 of its 12 runs left the plateau, each under another candidate.
 
+Round 3 (``plateau-3``, fixed in code before it ran): no optimiser knob moved every seed, so the
+candidate is in the network. On the plateau the tiny PSMNet's 3D convolutions have not yet
+learned to compare the two views: a concatenation volume (PSMNet) holds left(x) and right(x - d)
+side by side and leaves the product that measures a match to be learned, by 8 volume channels.
+The candidate appends 4 group-wise correlation channels (GwcNet, Guo et al. CVPR 2019, the mean
+of left * right over each group of 4 of the 16 feature channels), a matching signal from the first
+step; +864 parameters in the first 3D convolution, the rest of the network unchanged. Same four
+cases and 1000 steps as round 2, with the recipe-1 baseline run again (its runs reproduce the
+946a9ab logs) because the rule compares with it (``against="baseline"``): a candidate escapes a
+case when its last-sixth mean loss is at least 15 % below the baseline's on that case (a run that
+never sits on the plateau need not fall 15 % after its second sixth). A candidate adopted here
+changes the PSMNet rows of every table (all of them use the backbone); it is disclosed with the
+tables, and the full-width ``paper`` network stays PSMNet (``correlation_groups`` 0).
+
 Only training losses are read: no test split, no comparison of two rows.
 ``python -m smdnets.paper.recipe_search --round plateau-2 --out DIR --runs STORE`` reruns a round
 (30-45 min on 2 cores).
@@ -74,6 +88,10 @@ class Round:
     steps: int
     baseline: str | None = None
     drop: float = DROP
+    #: what a candidate's late loss is compared with: ``"early"``, its own second sixth
+    #: (:func:`escaped`), or ``"baseline"``, the baseline's last sixth on the same case
+    #: (:func:`below_baseline`); the baseline itself is always judged against its early level
+    against: str = "early"
 
 
 #: Recipe 2, the base of round 1, as keys changed from the cpu profile (recipe 1).
@@ -106,6 +124,22 @@ ROUNDS = {
         },
         steps=1000,
     ),
+    "plateau-3": Round(
+        base={},
+        cases=(
+            ("psm-original", 1),
+            ("psm-original", 2),
+            ("psm-disparity-random", 1),
+            ("psm-disparity-random", 2),
+        ),  # fmt: skip
+        candidates={
+            "recipe 1": {},
+            "gwc 4 groups": {"model.correlation_groups": 4},
+        },
+        steps=1000,
+        baseline="recipe 1",
+        against="baseline",
+    ),
 }
 
 
@@ -122,6 +156,43 @@ def escaped(log: pd.DataFrame, *, steps: int, drop: float = DROP):
     late = log[log["step"] > late_start]["loss"].mean()
     change = float(late / early - 1.0)
     return bool(np.isfinite(change) and change <= -drop), change
+
+
+def late_mean(log: pd.DataFrame, *, steps: int) -> float:
+    """The mean logged loss over the last sixth of ``steps``."""
+    return float(log[log["step"] > windows(steps)[2]]["loss"].mean())
+
+
+def below_baseline(log: pd.DataFrame, base: pd.DataFrame, *, steps: int, drop: float = DROP):
+    """(escaped, relative change): the last sixth's mean loss of ``log`` vs that of the
+    baseline's ``base`` on the same case; escaped when at least ``drop`` lower. For a candidate
+    that leaves the plateau early (or never sits on it) its own early-vs-late drop can be small;
+    ending well below where the plateau run ends is what counts."""
+    change = late_mean(log, steps=steps) / late_mean(base, steps=steps) - 1.0
+    return bool(np.isfinite(change) and change <= -drop), float(change)
+
+
+def judge(curves: pd.DataFrame, search: Round) -> pd.DataFrame:
+    """One line per candidate and case of ``search`` (candidate, preset, seed, escaped,
+    change) from its logged ``curves`` (columns candidate, preset, seed, step, loss), by the
+    round's rule (``search.against``)."""
+    rows = []
+    for name in search.candidates:
+        steps = run_steps(search, name)
+        for preset, seed in search.cases:
+
+            def case(candidate, preset=preset, seed=seed):
+                sel = (curves["candidate"] == candidate) & (curves["preset"] == preset)
+                return curves[sel & (curves["seed"] == seed)]
+
+            if search.against == "baseline" and name != search.baseline:
+                ok, change = below_baseline(case(name), case(search.baseline), steps=steps,
+                                            drop=search.drop)  # fmt: skip
+            else:
+                ok, change = escaped(case(name), steps=steps, drop=search.drop)
+            rows.append({"candidate": name, "preset": preset, "seed": seed, "escaped": ok,
+                         "change": change})  # fmt: skip
+    return pd.DataFrame(rows)
 
 
 def adopted(verdicts: pd.DataFrame, search: Round) -> str | None:
@@ -167,7 +238,7 @@ def main(argv=None) -> int:
     from smdnets.files import atomic_write_json, atomic_write_text
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--round", choices=list(ROUNDS), default="plateau-1")
+    parser.add_argument("--round", choices=list(ROUNDS), default="plateau-3")
     parser.add_argument("--out", type=Path, required=True, help="folder for the CSV and JSON")
     parser.add_argument("--runs", type=Path, required=True, help="run store for the trainings")
     parser.add_argument("--workers", type=int, default=2)
@@ -178,23 +249,21 @@ def main(argv=None) -> int:
     started = time.time()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         done = list(pool.map(_train, jobs))
-    curves, verdicts = [], []
-    for d in done:
-        ok, change = escaped(d["log"], steps=run_steps(search, d["candidate"]), drop=search.drop)
-        verdicts.append({k: d[k] for k in ("candidate", "preset", "seed", "run", "seconds")}
-                        | {"escaped": ok, "change": change})  # fmt: skip
-        curves.append(d["log"][["step", "loss", "lr"]].assign(
-            candidate=d["candidate"], preset=d["preset"], seed=d["seed"]))  # fmt: skip
-    verdicts = pd.DataFrame(verdicts)
+    curves = pd.concat([d["log"][["step", "loss", "lr"]].assign(
+        candidate=d["candidate"], preset=d["preset"], seed=d["seed"]) for d in done])  # fmt: skip
+    runs = pd.DataFrame([{k: d[k] for k in ("candidate", "preset", "seed", "run", "seconds")}
+                         for d in done])  # fmt: skip
+    key = ["candidate", "preset", "seed"]
+    verdicts = runs.merge(judge(curves, search), on=key, how="left", validate="one_to_one")
     args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.out / "curves.csv", pd.concat(curves).to_csv(index=False))
+    atomic_write_text(args.out / "curves.csv", curves.to_csv(index=False))
     atomic_write_text(args.out / "verdicts.csv", verdicts.to_csv(index=False))
     lo, hi, late = windows(search.steps)
     atomic_write_json(args.out / "search.json", {
         "round": args.round, "adopted": adopted(verdicts, search), "base": search.base,
         "cases": search.cases, "candidates": search.candidates, "baseline": search.baseline,
         "search_steps": search.steps, "window": search.steps - late, "drop": search.drop,
-        "early": (lo, hi),
+        "early": (lo, hi), "against": search.against,
         "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
         "wall_s": round(time.time() - started, 1), "workers": args.workers,
         "environment": environment(),
