@@ -532,6 +532,9 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = build_parser()
     args = parser.parse_args(argv)
+    from smdnets.engine.runtime import pin_cpu_isa
+
+    pin_cpu_isa()  # before any tensor op: the reference numbers' CPU kernels
     if args.command is None:  # plain ``smdnets``: the help, as with -h
         parser.print_help()
         return 0

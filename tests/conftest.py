@@ -4,6 +4,12 @@ from pathlib import Path
 
 import pytest
 
+from smdnets.engine.runtime import pin_cpu_isa
+
+# Before any test runs a tensor op: the CPU kernels of the committed reference numbers (the tiny
+# book's reference is compared to the last bit), on any x86 machine.
+pin_cpu_isa()
+
 #: The real stereo samples shipped in the repository (see data_scripts/samples/SOURCES.md).
 SAMPLES = Path(__file__).resolve().parents[1] / "data_scripts" / "samples"
 

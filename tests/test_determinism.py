@@ -82,3 +82,50 @@ def test_cuda_run_to_run(tmp_path, monkeypatch):
     assert _relative(flat_a, flat_b) <= CUDA_WEIGHT_RTOL
     la, lb = (s["final_loss"] for s in summaries)
     assert abs(la - lb) <= CUDA_LOSS_RTOL * abs(lb)
+
+
+X86 = __import__("platform").machine().lower() in ("x86_64", "amd64")
+
+
+@pytest.mark.skipif(not X86, reason="the pinned kernels are x86's")
+def test_cpu_kernels_are_pinned_and_reproduce_an_avx2_machine(tmp_path):
+    """conftest pins the kernels (pin_cpu_isa) before any test: the first logged loss of a
+    ``cpu`` psm-original training, seed 1, is the one the AVX2-only machine of the committed
+    plateau-1 search logged (book/results/cpu/recipe_search/plateau-1/curves.csv), to the last
+    printed digit, here too (an AVX-512 machine without the pin: 23.728127098083)."""
+    import pandas as pd
+
+    from smdnets.engine.experiments import resolve, run_dir_for
+    from smdnets.engine.runtime import PINNED_CPU_ISA
+    from smdnets.paper.results import reference_dir
+
+    assert torch.backends.cpu.get_cpu_capability() == "AVX2"
+    assert all(os.environ[k] == v for k, v in PINNED_CPU_ISA.items())
+    curves = pd.read_csv(reference_dir("cpu") / "recipe_search" / "plateau-1" / "curves.csv")
+    old = curves[(curves["candidate"] == "recipe 2") & (curves["preset"] == "psm-original")
+                 & (curves["seed"] == 1)]["loss"].iloc[0]  # fmt: skip
+    torch.set_num_threads(1)
+    config = resolve("psm-original", "cpu", {"optim.seed": 1})
+    run = run_dir_for(config, tmp_path)
+    fit(config, run, max_steps=10, progress=False)
+    assert pd.read_csv(run / "train_log.csv")["loss"].iloc[0] == old
+
+
+@pytest.mark.skipif(not X86, reason="the pinned kernels are x86's")
+def test_native_opts_out_of_the_pin_in_a_fresh_process():
+    import subprocess
+    import sys
+
+    code = ("import os; from smdnets.engine.runtime import pin_cpu_isa; c = pin_cpu_isa(); "
+            "print(c, os.environ.get('ONEDNN_MAX_CPU_ISA'))")  # fmt: skip
+    env = {k: v for k, v in os.environ.items() if k not in ("ONEDNN_MAX_CPU_ISA",
+           "ATEN_CPU_CAPABILITY", "SMDNETS_CPU_ISA")}  # fmt: skip
+
+    def run(**extra):
+        out = subprocess.run([sys.executable, "-c", code], env={**env, **extra}, check=True,
+                             capture_output=True, text=True)  # fmt: skip
+        return out.stdout.split()
+
+    assert run() == ["AVX2", "AVX2"]
+    native, onednn = run(SMDNETS_CPU_ISA="native")
+    assert onednn == "None" and native in ("AVX2", "AVX512", "DEFAULT", "ZVECTOR")

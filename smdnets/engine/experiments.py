@@ -103,6 +103,7 @@ def environment() -> dict:
         "platform": platform.platform(),
         "device": torch.cuda.get_device_name(0) if cuda else "cpu",
         "threads": torch.get_num_threads(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "git_sha": sha,
     }
 

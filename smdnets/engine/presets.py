@@ -47,8 +47,9 @@ PROFILES: dict[str, dict[str, Any]] = {
     # adopted: its 2-seed build would take ~3.5 h here (0.41-0.56 s per PSMNet step with two
     # workers), and it did not help the seeds that sit on the regression plateau
     # (psm-disparity-random seed 1: loss 2.6-2.9 for all 1500 steps); nor did a 10 % lr
-    # warm-up, lr 3e-4, lr 3e-3, no clipping or batch 8 x 500 steps (smdnets.paper.
-    # recipe_search rounds plateau-1 and plateau-2, book/results/cpu/recipe_search).
+    # warm-up, lr 3e-4, lr 3e-3, no clipping or batch 8 x 500 steps, nor 4 group-wise
+    # correlation channels in the tiny PSMNet's cost volume (smdnets.paper.recipe_search
+    # rounds plateau-1 to plateau-3, book/results/cpu/recipe_search).
     "cpu": {
         "model.width": "tiny", "model.max_disp": 64, "model.head_hidden": (256, 128, 64),
         "data.dataset": "synthetic", "data.crop": (64, 128), "sampling.n_points": 2048,

@@ -1,11 +1,14 @@
-"""Process and device set-up of a training run: torchrun ranks, global RNG states, the CUDA
-settings, autocast and the fp32 head (used by :mod:`smdnets.engine.train`).
+"""Process and device set-up of a training run: torchrun ranks, global RNG states, the CPU
+kernels (:func:`pin_cpu_isa`), the CUDA settings, autocast and the fp32 head (used by
+:mod:`smdnets.engine.train`).
 """
 
 from __future__ import annotations
 
 import os
+import platform
 import random
+import warnings
 from contextlib import nullcontext
 
 import numpy as np
@@ -14,10 +17,13 @@ import torch.distributed as dist
 from torch import nn
 
 __all__ = [
+    "CPU_ISA_ENV",
     "DETERMINISTIC_ENV",
+    "PINNED_CPU_ISA",
     "autocast_context",
     "configure_cuda",
     "fp32_head",
+    "pin_cpu_isa",
     "rng_state",
     "seed_everything",
     "set_rng_state",
@@ -79,6 +85,47 @@ def worker_init(worker_id: int) -> None:
     seed = torch.initial_seed() % (1 << 32)
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002
+
+
+#: ``native`` lets PyTorch pick the widest CPU kernels (faster, numbers differ by machine).
+CPU_ISA_ENV = "SMDNETS_CPU_ISA"
+#: The x86 CPU kernels the committed reference numbers were computed with: oneDNN's
+#: convolutions and ATen's vectorised loops at AVX2 width.
+PINNED_CPU_ISA = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
+
+
+def pin_cpu_isa() -> str:
+    """Pin PyTorch's x86 CPU kernels to AVX2 so that trainings agree bit for bit across machines.
+
+    PyTorch picks its CPU kernels by what the processor offers: on an AVX-512 machine oneDNN's
+    convolutions and ATen's reductions use 16-float vectors instead of 8, which changes the
+    order of float additions. The first logged loss of a ``cpu`` PSMNet training then differs
+    in the 5th digit, and 1000 steps later a seed may have left the regression plateau on one
+    machine and not on the other. Pinned, an AVX-512 machine reproduces the numbers of an
+    AVX2-only one to the last bit (about 15-20 % slower per step). The book build, the
+    ``smdnets`` commands and the test suite call this first; ``SMDNETS_CPU_ISA=native`` opts
+    out. Variables the caller set already are kept. Not x86 (e.g. aarch64): nothing is pinned.
+
+    Returns:
+        The CPU capability PyTorch uses (``torch.backends.cpu.get_cpu_capability()``).
+    """
+    native = os.environ.get(CPU_ISA_ENV, "").strip().lower() == "native"
+    if not native and platform.machine().lower() in ("x86_64", "amd64"):
+        for key, value in PINNED_CPU_ISA.items():
+            os.environ.setdefault(key, value)
+    capability = torch.backends.cpu.get_cpu_capability()
+    wanted = os.environ.get("ATEN_CPU_CAPABILITY", "").upper()
+    if not native and wanted and capability != wanted:
+        # the capability is fixed at the first CPU kernel call of the process
+        warnings.warn(
+            f"PyTorch already chose its {capability} CPU kernels before pin_cpu_isa() ran, so "
+            f"numbers may differ in the last bits from the reference ({wanted}); call it before "
+            "any tensor operation, or start the process with "
+            + " ".join(f"{k}={v}" for k, v in PINNED_CPU_ISA.items()),
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return capability
 
 
 def configure_cuda(*, deterministic: bool = False) -> None:

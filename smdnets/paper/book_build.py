@@ -223,6 +223,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-prefetch", action="store_true", help="train inside the notebooks")
     args = parser.parse_args(argv)
     from smdnets.engine.config import resolve_profile
+    from smdnets.engine.runtime import pin_cpu_isa
+
+    pin_cpu_isa()  # the training workers and the notebook kernels inherit it
 
     args.profile = resolve_profile(args.profile)
     repo = _repo()

@@ -45,6 +45,12 @@ case when its last-sixth mean loss is at least 15 % below the baseline's on that
 never sits on the plateau need not fall 15 % after its second sixth). A candidate adopted here
 changes the PSMNet rows of every table (all of them use the backbone); it is disclosed with the
 tables, and the full-width ``paper`` network stays PSMNet (``correlation_groups`` 0).
+Outcome of round 3: none adopted. ``psm-original`` seed 1 stayed on the plateau with the
+correlation channels too (last-sixth loss 4.964 vs 4.966 without). The round ran on an AVX-512
+machine before the CPU kernels were pinned (:func:`smdnets.engine.runtime.pin_cpu_isa`), so
+its recipe-1 runs are not those of the AVX2 machine that chose the cases: two of the four
+(``psm-original`` seed 2, ``psm-disparity-random`` seed 1) left the plateau here under recipe 1
+itself, from float rounding alone (the first logged loss differs in the 5th digit).
 
 Only training losses are read: no test split, no comparison of two rows.
 ``python -m smdnets.paper.recipe_search --round plateau-2 --out DIR --runs STORE`` reruns a round
@@ -243,6 +249,9 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=Path, required=True, help="run store for the trainings")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
+    from smdnets.engine.runtime import pin_cpu_isa
+
+    pin_cpu_isa()  # the workers inherit it
     search = ROUNDS[args.round]
     jobs = [(args.round, name, p, s, args.runs) for name in search.candidates
             for p, s in search.cases]  # fmt: skip

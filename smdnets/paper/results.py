@@ -346,6 +346,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     import torch
 
+    from smdnets.engine.runtime import pin_cpu_isa
+
+    pin_cpu_isa()
     torch.set_num_threads(args.threads)
     seeds = parse_seeds(args.seeds, source="--seeds")
     reference, prov = read_reference(reference_dir(args.profile))
