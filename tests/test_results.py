@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from smdnets.paper import results, status, verdicts
+from smdnets.paper import rebuilds, results, status, verdicts
 from smdnets.paper.report import Claim
 from smdnets.paper.verdicts import Check, magnitude
 
@@ -160,10 +160,10 @@ def test_evaluation_keys_are_portable_across_clones():
 
 def test_rebuild_refuses_unknown_presets_and_a_missing_reference(tmp_path):
     with pytest.raises(ValueError, match="unknown \\['psm-nope'\\].*valid presets"):
-        results.rebuild(["psm-nope"], profile="tiny", seeds=[0], runs_dir=tmp_path)
+        rebuilds.rebuild(["psm-nope"], profile="tiny", seeds=[0], runs_dir=tmp_path)
     with pytest.raises(ValueError, match="seeds \\[\\]"):
-        results.rebuild(["psm-bimodal-dda10"], profile="tiny", seeds=[], runs_dir=tmp_path)
-    assert results.rebuild_lines("cpu", root=tmp_path) == []
+        rebuilds.rebuild(["psm-bimodal-dda10"], profile="tiny", seeds=[], runs_dir=tmp_path)
+    assert rebuilds.rebuild_lines("cpu", root=tmp_path) == []
 
 
 def test_rebuild_lines_read_the_committed_records(tmp_path):
@@ -173,21 +173,66 @@ def test_rebuild_lines_read_the_committed_records(tmp_path):
         "commit": "0123456789abcdef", "presets": ["a", "b"], "seeds": [0], "wall_s": 61.2,
         "where": "a second clone", "line": "**4 of 4 numbers identical** to x.",
     }))  # fmt: skip
-    assert results.rebuild_lines("cpu", root=tmp_path) == [
+    assert rebuilds.rebuild_lines("cpu", root=tmp_path) == [
         "Rebuild `clone-2` (commit `0123456789`, a second clone, seeds [0], a, b; 61 s): "
         "**4 of 4 numbers identical** to x."
     ]
 
 
+def test_compare_build_records_a_full_build_elsewhere(tmp_path):
+    """A finished build's run store compared with the committed tiny reference: identical when
+    its rows.csv is; one moved number is named; the record is listed as a full build."""
+    ref = results.reference_dir("tiny")
+    runs = tmp_path / "runs"
+    store = results.store_dir("tiny", runs)
+    store.mkdir(parents=True)
+    for name in ("rows.csv", "checks.csv"):
+        (store / name).write_bytes((ref / name).read_bytes())
+    history = [
+        {
+            "make_wall_s": 3600.0,
+            "phases_s": {"notebooks": 60.0},
+            "workers": 2,
+            "start": "s",
+            "end": "e",
+            "cpu_count": 2,
+            "environment": {"git_sha": "fedcba9876543210", "cpu_capability": "AVX2"},
+        }
+    ]
+    (runs / "book_build-tiny.json").write_text(json.dumps({"history": history}))  # fmt: skip
+    rec = rebuilds.compare_build("tiny", runs)
+    n = len(pd.read_csv(ref / "rows.csv"))
+    assert (rec["kind"], rec["identical"], rec["total"], rec["differ"]) == ("build", n, n, [])
+    assert rec["checks_identical"] and rec["wall_s"] == 3600.0
+    assert rec["machine"]["cpu_capability"] == "AVX2" and rec["commit"] == "fedcba9876543210"
+    rows = pd.read_csv(store / "rows.csv")
+    rows.loc[0, "value"] = rows.loc[0, "value"] * 2 + 1
+    rows.to_csv(store / "rows.csv", index=False)
+    moved = rebuilds.compare_build("tiny", runs)
+    assert (moved["identical"], len(moved["differ"])) == (n - 1, 1)
+    assert not moved["checks_identical"] and f"{n - 1} of {n} numbers identical" in moved["line"]
+    folder = tmp_path / "book" / "results" / "tiny" / "rebuilds"
+    folder.mkdir(parents=True)
+    (folder / "full.json").write_text(json.dumps({**rec, "where": "another machine"}))
+    (line,) = rebuilds.rebuild_lines("tiny", root=tmp_path)
+    n_presets = len(rec["presets"])
+    assert line.startswith(
+        "Full build `full` (commit `fedcba9876`, another machine, seeds [0], "
+        f"every row ({n_presets} presets); 60 min from make to HTML)"
+    )
+    with pytest.raises(FileNotFoundError, match="no finished full build.*run make book there"):
+        rebuilds.compare_build("tiny", tmp_path / "empty")
+
+
 @pytest.mark.slow
 def test_a_rebuild_from_scratch_reproduces_the_committed_tiny_numbers(tmp_path):
     """One row retrained in an empty store gives the committed tiny numbers to the last bit."""
-    rows, out = results.rebuild(["unet-bimodal-random"], profile="tiny", seeds=[0],
+    rows, out = rebuilds.rebuild(["unet-bimodal-random"], profile="tiny", seeds=[0],
                                 runs_dir=tmp_path / "runs")  # fmt: skip
     assert set(rows["preset"]) == {"unet-bimodal-random"} and set(rows["table"]) == {"table1"}
     assert out["total"] == len(rows) > 0 and not out["new"] and not out["missing"]
     assert out["identical"] == out["total"], results.comparison_line(out, {})
-    assert results.main(["rebuild", "--profile", "tiny", "--preset", "unet-bimodal-random",
+    assert rebuilds.main(["rebuild", "--profile", "tiny", "--preset", "unet-bimodal-random",
                          "--runs", str(tmp_path / "runs"), "--out",
                          str(tmp_path / "r.json")]) == 0  # fmt: skip
     rec = json.loads((tmp_path / "r.json").read_text())

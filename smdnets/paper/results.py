@@ -34,8 +34,7 @@ __all__ = [
     "portable_key",
     "publish",
     "read_reference",
-    "rebuild",
-    "rebuild_lines",
+    "results_unchanged",
     "reference_dir",
     "rows_records",
     "store_dir",
@@ -228,7 +227,7 @@ def publish(profile: str, *, runs_dir=None, history=(), root=None) -> Path | Non
         return None
     from smdnets.files import atomic_write_bytes, atomic_write_json
 
-    if _unchanged(src, dst):  # the reference keeps the provenance of the build that made it
+    if results_unchanged(src, dst):  # the reference keeps the provenance of the build that made it
         return dst
     rows = pd.read_csv(src / "rows.csv")
     history = list(history)
@@ -254,123 +253,12 @@ def publish(profile: str, *, runs_dir=None, history=(), root=None) -> Path | Non
     return dst
 
 
-def _unchanged(src: Path, dst: Path) -> bool:
+def results_unchanged(src: Path, dst: Path) -> bool:
     """Both results files of ``src`` are byte-identical to those of ``dst``."""
     return all(
         (dst / name).is_file() and (src / name).read_bytes() == (dst / name).read_bytes()
         for name in FILES[:2]
     )
-
-
-def rebuild(presets, *, profile: str, seeds, runs_dir=None, reference=None):
-    """Retrain and re-evaluate the Tables 1-4 rows of ``presets`` and compare them with a reference.
-
-    A second build of a subset of the book: in an empty ``runs_dir`` (another clone, another
-    machine) every run is trained from scratch, so identical numbers mean the recipe reproduces
-    bit for bit, not that a cache was read.
-
-    Args:
-        presets: preset names that rows of Tables 1-4 train (e.g. ``psm-bimodal-dda10``).
-        profile: the profile of the reference.
-        seeds: training seeds to rebuild.
-        runs_dir: the run store to train into.
-        reference: rows.csv of the reference (default: the committed ``book/results/<profile>/``).
-
-    Returns:
-        (rows, comparison): this rebuild's rows.csv lines and :func:`compare_rows` against the
-        reference lines of the same tables, presets and seeds.
-    """
-    from smdnets.paper import tables
-    from smdnets.paper.tables import TABLE_ROWS, reproduce
-
-    presets, seeds = list(dict.fromkeys(presets)), [int(s) for s in seeds]
-    known = {p for table in TABLE_ROWS for p in tables.presets(table)}
-    unknown = [p for p in presets if p not in known]
-    if unknown or not presets or not seeds:
-        raise ValueError(f"rebuild needs presets of Tables 1-4 and seeds; unknown {unknown}, "
-                         f"seeds {seeds}; valid presets: {sorted(known)}")  # fmt: skip
-    if reference is None:
-        reference, _ = read_reference(reference_dir(profile))
-        if reference is None:
-            raise FileNotFoundError(f"no committed reference for profile {profile!r} "
-                                    f"(book/results/{profile}/rows.csv): build it with make book "
-                                    f"PROFILE={profile}")  # fmt: skip
-    frames = {
-        table: reproduce(table, profile=profile, seeds=seeds, runs_dir=runs_dir, only=presets)
-        for table, table_rows in TABLE_ROWS.items()
-        if any(r.preset in presets for r in table_rows)
-    }
-    rows = rows_records(frames)
-    wanted = (reference["table"].isin(list(frames)) & reference["preset"].isin(presets)
-              & reference["seed"].astype("int64").isin(seeds))  # fmt: skip
-    return rows, compare_rows(rows, reference[wanted])
-
-
-def rebuild_lines(profile: str, root: Path | None = None) -> list[str]:
-    """Markdown lines of the committed rebuild records (``book/results/<profile>/rebuilds/``)."""
-    folder = reference_dir(profile, root)
-    if folder is None or not (folder / "rebuilds").is_dir():
-        return []
-    lines = []
-    for path in sorted((folder / "rebuilds").glob("*.json")):
-        rec = json.loads(path.read_text())
-        what = ", ".join(rec["presets"])
-        lines.append(f"Rebuild `{path.stem}` (commit `{(rec.get('commit') or '?')[:10]}`, "
-                     f"{rec.get('where', 'another clone')}, seeds {rec['seeds']}, {what}; "
-                     f"{rec['wall_s']:.0f} s): {rec['line']}")  # fmt: skip
-    return lines
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m smdnets.paper.results rebuild ...``: rebuild a subset and compare it."""
-    import argparse
-    import time
-
-    from smdnets.engine.experiments import environment
-    from smdnets.files import atomic_write_json
-    from smdnets.paper.tables import parse_seeds
-
-    parser = argparse.ArgumentParser(prog="python -m smdnets.paper.results")
-    sub = parser.add_subparsers(dest="command", required=True)
-    cmd = sub.add_parser("rebuild", help="retrain rows of Tables 1-4 and compare with the "
-                         "committed reference")  # fmt: skip
-    cmd.add_argument("--profile", default="cpu")
-    cmd.add_argument("--preset", action="append", required=True, help="repeat for several")
-    cmd.add_argument("--seeds", default="0", help="comma-separated, e.g. 0,1")
-    cmd.add_argument("--runs", type=Path, required=True, help="run store (empty: from scratch)")
-    cmd.add_argument("--where", default="another clone", help="said beside the line")
-    cmd.add_argument("--out", type=Path, help="write the record (JSON) here")
-    cmd.add_argument("--threads", type=int, default=1,
-                     help="torch threads (1: as the book build's workers, so the sums of every "
-                     "kernel run in the same order)")  # fmt: skip
-    args = parser.parse_args(argv)
-    import torch
-
-    from smdnets.engine.runtime import pin_cpu_isa
-
-    pin_cpu_isa()
-    torch.set_num_threads(args.threads)
-    seeds = parse_seeds(args.seeds, source="--seeds")
-    reference, prov = read_reference(reference_dir(args.profile))
-    start = time.time()
-    rows, comparison = rebuild(args.preset, profile=args.profile, seeds=seeds,
-                               runs_dir=args.runs, reference=reference)  # fmt: skip
-    line = comparison_line(comparison, prov)
-    print(line)
-    if args.out:
-        differ = comparison["differ"].to_dict("records")
-        env = environment()
-        atomic_write_json(args.out, {
-            "commit": env.get("git_sha"), "reference_commit": prov.get("commit"),
-            "profile": args.profile, "presets": args.preset, "seeds": list(seeds),
-            "where": args.where, "threads": args.threads,
-            "wall_s": round(time.time() - start, 1),
-            "machine": {"platform": env.get("platform"), "device": env.get("device")},
-            "identical": comparison["identical"], "total": comparison["total"],
-            "missing": comparison["missing"], "new": comparison["new"], "differ": differ,
-            "line": line,
-        })  # fmt: skip
-    return 0 if comparison["identical"] == comparison["total"] and comparison["total"] else 1
 
 
 def _test_pairs(folder: Path) -> dict:
@@ -381,7 +269,3 @@ def _test_pairs(folder: Path) -> dict:
         if len(n) and math.isfinite(float(n.max())):
             out[cid] = int(n.max())
     return out
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

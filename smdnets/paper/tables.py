@@ -172,7 +172,7 @@ def reproduce(
         overrides: config keys applied to every row (e.g. ``{"data.root": ...}``).
         progress: progress bars.
         only: only the rows trained by these presets (default: every row); a rebuild of a
-            subset of the book (:func:`smdnets.paper.results.rebuild`).
+            subset of the book (:func:`smdnets.paper.rebuilds.rebuild`).
 
     Returns:
         DataFrame with columns table, split, mode, backbone, variant, metric, value (mean over
