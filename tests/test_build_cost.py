@@ -6,9 +6,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from smdnets.paper import build_cost
+from smdnets.paper import build_cost, results
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -58,3 +59,35 @@ def test_the_committed_tiny_build_replays_within_grahams_bounds():
         # any list schedule: at least the mean load and the longest job, at most their sum
         floor = max(sum(jobs) / n, max(jobs))
         assert floor - 1e-9 <= replay <= sum(jobs) / n + max(jobs) + 1e-9
+
+
+def test_scaled_jobs_repeat_trainings_per_seed_and_scale_evaluations_by_pairs():
+    jobs = [{"preset": "a", "seed": 0, "s": 10.0}, {"preset": "a", "seed": 1, "s": 12.0},
+            {"preset": "a", "seed": 0, "s": 2.0}, {"preset": "b", "seed": 0, "s": 5.0},
+            {"preset": "a", "seed": 1, "s": 3.0}, {"preset": "b", "seed": 1, "s": 7.0}]  # fmt: skip
+    prov = {"builds": [{"jobs": jobs, "phases_s": {"notebooks": 60.0, "html": 6.0}}],
+            "seeds": [0, 1], "test_pairs": {"t.x": 40, "t.real": 8}}  # fmt: skip
+    # seed 2 repeats seed 0's jobs; a (preset, seed)'s later jobs are evaluations: x 80 / 40
+    got = build_cost.scaled_jobs(prov, seeds=3, pairs=80)
+    assert sorted(got) == sorted([10.0, 4.0, 12.0, 6.0, 10.0, 4.0, 5.0, 7.0, 5.0])
+    table = build_cost.plan_cost(prov, seeds=3, pairs=80, workers=(1, 2))
+    # minutes, rounded to 0.1 by the table
+    assert table.loc[1, "trainings and evaluations"] == pytest.approx(sum(got) / 60, abs=0.06)
+    # two workers, longest first: 12 | 10, 10 | 7, 6 | 5, 5 | 4, 4 ends at 33 s (30 and 33)
+    assert table.loc[2, "trainings and evaluations"] == pytest.approx(33 / 60, abs=0.06)
+    assert table.loc[2, "total"] == pytest.approx((33 + 66) / 60, abs=0.06)
+    with pytest.raises(ValueError, match="seeds and pairs must be >= 1"):
+        build_cost.scaled_jobs(prov, seeds=0, pairs=40)
+
+
+def test_plan_cost_at_the_recorded_sizes_is_the_cost_table():
+    """The committed cpu reference resized to its own 3 seeds and 40 pairs costs what it cost."""
+    prov = json.loads((results.reference_dir("cpu") / "provenance.json").read_text())
+    same = build_cost.plan_cost(prov, seeds=3, pairs=40)
+    table = build_cost.cost_table(prov)
+    for col in ("trainings and evaluations", "total"):
+        np.testing.assert_allclose(same[col], table[col], atol=0.11)
+    # one worker runs every job in turn: 8 / 3 of the trainings, evaluations x 8/3 x 190/40
+    bigger = build_cost.plan_cost(prov, seeds=8, pairs=190, workers=(1,))
+    train = "trainings and evaluations"
+    assert bigger.loc[1, train] >= same.loc[1, train] * 8 / 3 - 0.1

@@ -12,6 +12,10 @@ do not parallelise. The job times were measured with the record's own number of 
 on ``N`` dedicated cores a job runs at least as fast (two workers on two hyperthreads slow each
 other), so the figures are an upper estimate for the trainings, and no build can be faster than
 its longest job.
+
+:func:`plan_cost` asks the same of a build at other sample sizes (the seeds and test pairs of a
+sample-size plan, :mod:`smdnets.paper.sizing`): each recorded training is repeated for the new
+seeds and each evaluation's time is scaled by the ratio of test pairs.
 """
 
 from __future__ import annotations
@@ -20,7 +24,16 @@ import heapq
 
 import pandas as pd
 
-__all__ = ["PHASES", "WORKERS", "cost_table", "expected_wall", "lpt_makespan", "phase_table"]
+__all__ = [
+    "PHASES",
+    "WORKERS",
+    "cost_table",
+    "expected_wall",
+    "lpt_makespan",
+    "phase_table",
+    "plan_cost",
+    "scaled_jobs",
+]
 
 #: Worker counts of :func:`cost_table`.
 WORKERS = (1, 2, 4, 8, 16, 32)
@@ -98,4 +111,61 @@ def cost_table(provenance: dict, workers=WORKERS) -> pd.DataFrame:
     for n in workers:
         minutes = {k: v / 60 for k, v in expected_wall(provenance, n).items()}
         records.append({"workers": n, **minutes, "longest job": longest / 60})
+    return pd.DataFrame(records).set_index("workers").round(1)
+
+
+def scaled_jobs(provenance: dict, *, seeds: int, pairs: int) -> list[float]:
+    """The recorded job times of the from-scratch build, resized to ``seeds`` seeds per row and
+    ``pairs`` synthetic test pairs.
+
+    A (preset, seed)'s first job in the record trains it, the later ones evaluate it (the
+    scheduler runs a run's evaluations after its training). Seed ``k`` of a preset takes the
+    recorded times of seed ``k mod n`` (``n`` the recorded seeds); evaluation times scale with
+    ``pairs`` over the recorded test pairs (an upper estimate: the real-data evaluations keep
+    their shipped pairs).
+
+    Args:
+        provenance: ``provenance.json`` of a build (``builds``, ``seeds``, ``test_pairs``).
+        seeds: seeds per row (>= 1). pairs: synthetic test pairs (>= 1).
+
+    Returns:
+        The job times (s) of the resized build, unordered.
+    """
+    if seeds < 1 or pairs < 1:
+        raise ValueError(f"seeds and pairs must be >= 1, got {seeds} and {pairs}")
+    build = _first_build(provenance)
+    recorded_seeds = sorted(provenance.get("seeds") or {j["seed"] for j in build["jobs"]})
+    recorded_pairs = max((provenance.get("test_pairs") or {}).values(), default=pairs)
+    trains, evals, seen = {}, {}, set()
+    for job in build.get("jobs") or []:
+        key = (job["preset"], job["seed"])
+        (evals if key in seen else trains).setdefault(key, []).append(float(job["s"]))
+        seen.add(key)
+    out = []
+    for preset in dict.fromkeys(p for p, _ in trains):
+        for k in range(seeds):
+            source = (preset, recorded_seeds[k % len(recorded_seeds)])
+            out += trains.get(source, [])
+            out += [s * pairs / recorded_pairs for s in evals.get(source, [])]
+    return out
+
+
+def plan_cost(provenance: dict, *, seeds: int, pairs: int, workers=WORKERS) -> pd.DataFrame:
+    """:func:`cost_table` of the build resized by :func:`scaled_jobs` (the notebooks and the
+    HTML as recorded, a lower estimate for them: the status page's bootstrap grows with the
+    sizes)."""
+    build = _first_build(provenance)
+    jobs = scaled_jobs(provenance, seeds=seeds, pairs=pairs)
+    phases = build.get("phases_s") or {}
+    fixed = {
+        "install": max(0.0, (build.get("make_wall_s") or 0.0) - (build.get("wall_s") or 0.0)),
+        "notebooks": float(phases.get("notebooks", 0.0)),
+        "html": float(phases.get("html", 0.0)),
+    }
+    records = []
+    for n in workers:
+        minutes = {k: v / 60 for k, v in {**fixed, _TRAIN: lpt_makespan(jobs, n)}.items()}
+        minutes = {k: minutes[k] for k in ("install", _TRAIN, "notebooks", "html")}
+        records.append({"workers": n, **minutes, "total": sum(minutes.values()),
+                        "longest job": max(jobs) / 60})  # fmt: skip
     return pd.DataFrame(records).set_index("workers").round(1)
