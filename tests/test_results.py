@@ -237,3 +237,17 @@ def test_a_rebuild_from_scratch_reproduces_the_committed_tiny_numbers(tmp_path):
                          str(tmp_path / "r.json")]) == 0  # fmt: skip
     rec = json.loads((tmp_path / "r.json").read_text())
     assert (rec["identical"], rec["total"], rec["differ"]) == (out["total"], out["total"], [])
+
+
+def test_every_committed_rebuild_record_is_listed_and_reproduced_its_numbers():
+    """The records of book/results/<profile>/rebuilds/ (subset rebuilds and full builds
+    elsewhere) each give one status-page line, and each found every number identical."""
+    for profile in ("tiny", "cpu"):
+        folder = results.reference_dir(profile) / "rebuilds"
+        paths = sorted(folder.glob("*.json")) if folder.is_dir() else []
+        lines = rebuilds.rebuild_lines(profile)
+        assert len(lines) == len(paths)
+        for path, line in zip(paths, lines, strict=True):
+            rec = json.loads(path.read_text())
+            assert rec["identical"] == rec["total"] > 0 and rec["differ"] == [], path.name
+            assert f"`{path.stem}`" in line and rec["line"] in line
