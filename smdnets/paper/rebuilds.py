@@ -43,8 +43,9 @@ def rebuild(presets, *, profile: str, seeds, runs_dir=None, reference=None):
         reference: rows.csv of the reference (default: the committed ``book/results/<profile>/``).
 
     Returns:
-        (rows, comparison): this rebuild's rows.csv lines and :func:`smdnets.paper.results.compare_rows` against the
-        reference lines of the same tables, presets and seeds.
+        (rows, comparison): this rebuild's rows.csv lines and
+        :func:`smdnets.paper.results.compare_rows` against the reference lines of the same
+        tables, presets and seeds.
     """
     from smdnets.paper import tables
     from smdnets.paper.tables import TABLE_ROWS, reproduce

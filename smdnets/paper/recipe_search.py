@@ -106,6 +106,15 @@ class Round:
 #: Recipe 2, the base of round 1, as keys changed from the cpu profile (recipe 1).
 RECIPE_2 = {"optim.steps": 1500, "optim.milestones": (0.6, 0.8)}
 
+#: The four recipe-1 runs of the PSMNet regression rows that ended on the plateau in the
+#: 946a9ab build (AVX2 kernels): the cases of rounds 2 and 3.
+PLATEAU_CASES = (
+    ("psm-original", 1),
+    ("psm-original", 2),
+    ("psm-disparity-random", 1),
+    ("psm-disparity-random", 2),
+)
+
 ROUNDS = {
     "plateau-1": Round(
         base=RECIPE_2,
@@ -120,12 +129,7 @@ ROUNDS = {
     ),
     "plateau-2": Round(
         base={},
-        cases=(
-            ("psm-original", 1),
-            ("psm-original", 2),
-            ("psm-disparity-random", 1),
-            ("psm-disparity-random", 2),
-        ),  # fmt: skip
+        cases=PLATEAU_CASES,
         candidates={
             "lr 3e-3": {"optim.lr": 3e-3},
             "no clipping": {"optim.grad_clip": 0.0},
@@ -135,12 +139,7 @@ ROUNDS = {
     ),
     "plateau-3": Round(
         base={},
-        cases=(
-            ("psm-original", 1),
-            ("psm-original", 2),
-            ("psm-disparity-random", 1),
-            ("psm-disparity-random", 2),
-        ),  # fmt: skip
+        cases=PLATEAU_CASES,
         candidates={
             "recipe 1": {},
             "gwc 4 groups": {"model.correlation_groups": 4},
