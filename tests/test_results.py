@@ -220,6 +220,16 @@ def test_compare_build_records_a_full_build_elsewhere(tmp_path):
         "Full build `full` (commit `fedcba9876`, another machine, seeds [0], "
         f"every row ({n_presets} presets); 60 min from make to HTML)"
     )
+    # a build that stopped before its record: the trainings' env.json say where it ran
+    (runs / "book_build-tiny.json").unlink()
+    (runs / "a-run").mkdir()
+    (runs / "a-run" / "env.json").write_text(json.dumps({"git_sha": "abc", "cpu_capability": "X"}))
+    bare = rebuilds.compare_build("tiny", runs)
+    assert (bare["commit"], bare["machine"]["cpu_capability"], bare["wall_s"]) == ("abc", "X", None)
+    # a build whose HTML step failed saved no record of its times: the line says so
+    (folder / "full.json").write_text(json.dumps({**rec, "wall_s": None, "where": "x"}))
+    assert "every row" in rebuilds.rebuild_lines("tiny", root=tmp_path)[0]
+    assert "; wall time not recorded)" in rebuilds.rebuild_lines("tiny", root=tmp_path)[0]
     with pytest.raises(FileNotFoundError, match="no finished full build.*run make book there"):
         rebuilds.compare_build("tiny", tmp_path / "empty")
 

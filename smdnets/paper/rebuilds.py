@@ -83,9 +83,12 @@ def rebuild_lines(profile: str, root: Path | None = None) -> list[str]:
         rec = json.loads(path.read_text())
         full = rec.get("kind") == "build"
         what = f"every row ({len(rec['presets'])} presets)" if full else ", ".join(rec["presets"])
-        cost = (
-            f"{rec['wall_s'] / 60:.0f} min from make to HTML" if full else f"{rec['wall_s']:.0f} s"
-        )
+        if rec.get("wall_s") is None:  # a build that saved no record of its times
+            cost = "wall time not recorded"
+        elif full:
+            cost = f"{rec['wall_s'] / 60:.0f} min from make to HTML"
+        else:
+            cost = f"{rec['wall_s']:.0f} s"
         lines.append(f"{'Full build' if full else 'Rebuild'} `{path.stem}` (commit "
                      f"`{(rec.get('commit') or '?')[:10]}`, {rec.get('where', 'another clone')}, "
                      f"seeds {rec['seeds']}, {what}; {cost}): {rec['line']}")  # fmt: skip
@@ -120,7 +123,8 @@ def compare_build(profile: str, runs_dir: Path, reference_folder: Path | None = 
     comparison = compare_rows(rows, reference)
     history = build_history(Path(runs_dir) / f"book_build-{profile}.json")
     first, last = (history[0], history[-1]) if history else ({}, {})
-    env = last.get("environment", {})
+    # a build that stopped before saving its record: its trainings' own env.json say where
+    env = last.get("environment") or _trained_environment(Path(runs_dir))
     return {
         "kind": "build", "commit": env.get("git_sha"), "reference_commit": prov.get("commit"),
         "profile": profile, "presets": sorted(rows["preset"].unique()),
@@ -134,6 +138,17 @@ def compare_build(profile: str, runs_dir: Path, reference_folder: Path | None = 
         "checks_identical": results_unchanged(src, folder),
         **_comparison_fields(comparison, prov),
     }  # fmt: skip
+
+
+def _trained_environment(runs_dir: Path) -> dict:
+    """The ``env.json`` of the first run (by name) of a store, {} when none: where its runs
+    were trained."""
+    for path in sorted(runs_dir.glob("*/env.json")):
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+    return {}
 
 
 def _comparison_fields(comparison: dict, prov: dict) -> dict:
