@@ -29,7 +29,7 @@ from .psm_blocks import (
     classifier,
     concat_cost_volume,
     conv_bn_3d,
-    groupwise_correlation_volume,
+    correlation_of_concat,
     soft_argmin,
     upsample_logits,
 )
@@ -153,10 +153,7 @@ class PSMNet(Backbone):
         feat_r = self.feature_extraction(right)
         cost = concat_cost_volume(feat_l, feat_r, self.num_disp)
         if self.correlation_groups:
-            gwc = groupwise_correlation_volume(
-                feat_l, feat_r, self.num_disp, self.correlation_groups
-            )
-            cost = torch.cat([cost, gwc], dim=1)
+            cost = torch.cat([cost, correlation_of_concat(cost, self.correlation_groups)], dim=1)
 
         cost0 = self.dres0(cost)
         cost0 = self.dres1(cost0) + cost0

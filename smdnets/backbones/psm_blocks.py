@@ -177,12 +177,19 @@ def groupwise_correlation_volume(left: Tensor, right: Tensor, num_disp: int, gro
     Returns:
         (B, groups, num_disp, h, w); columns x < d are zero, as in the concatenation volume.
     """
-    b, c, h, w = left.shape
+    return correlation_of_concat(concat_cost_volume(left, right, num_disp), groups)
+
+
+def correlation_of_concat(volume: Tensor, groups: int) -> Tensor:
+    """:func:`groupwise_correlation_volume` from the concatenation volume of the same features
+    ((B, 2C, D, h, w), :func:`concat_cost_volume`), which holds the shift and the x < d zeros:
+    a network that builds both volumes shifts the right features once."""
+    b, c2, d, h, w = volume.shape
+    c = c2 // 2
     if groups < 1 or c % groups:
         raise ValueError(f"groups must be >= 1 and divide the {c} feature channels, got {groups}")
-    vol = concat_cost_volume(left, right, num_disp)  # the shift and the x < d zeros, once
-    product = vol[:, :c] * vol[:, c:]
-    return product.view(b, groups, c // groups, num_disp, h, w).mean(dim=2)
+    product = volume[:, :c] * volume[:, c:]
+    return product.view(b, groups, c // groups, d, h, w).mean(dim=2)
 
 
 class Hourglass(nn.Module):

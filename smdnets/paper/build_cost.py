@@ -87,11 +87,13 @@ def phase_table(provenance: dict) -> pd.DataFrame:
     return frame.assign(minutes=frame["seconds"] / 60, share=frame["seconds"] / total)
 
 
-def expected_wall(provenance: dict, workers: int) -> dict:
-    """Expected seconds of each phase with ``workers`` workers (see the module docstring)."""
+def expected_wall(provenance: dict, workers: int, jobs=None) -> dict:
+    """Expected seconds of each phase with ``workers`` workers (see the module docstring);
+    ``jobs``: job times to replay instead of the recorded ones (e.g. :func:`scaled_jobs`)."""
     build = _first_build(provenance)
     phases = build.get("phases_s") or {}
-    jobs = [j["s"] for j in build.get("jobs") or []]
+    if jobs is None:
+        jobs = [j["s"] for j in build.get("jobs") or []]
     out = {
         "install": max(0.0, (build.get("make_wall_s") or 0.0) - (build.get("wall_s") or 0.0)),
         _TRAIN: lpt_makespan(jobs, workers) if jobs else float(phases.get(_TRAIN, 0.0)),
@@ -102,14 +104,16 @@ def expected_wall(provenance: dict, workers: int) -> dict:
     return out
 
 
-def cost_table(provenance: dict, workers=WORKERS) -> pd.DataFrame:
+def cost_table(provenance: dict, workers=WORKERS, jobs=None) -> pd.DataFrame:
     """One row per worker count: the expected minutes of each phase and in total, and the
-    longest single job (the floor of the trainings)."""
+    longest single job (the floor of the trainings); ``jobs`` as in :func:`expected_wall`."""
     build = _first_build(provenance)
-    longest = max((j["s"] for j in build.get("jobs") or []), default=float("nan"))
+    if jobs is None:
+        jobs = [j["s"] for j in build.get("jobs") or []]
+    longest = max(jobs, default=float("nan"))
     records = []
     for n in workers:
-        minutes = {k: v / 60 for k, v in expected_wall(provenance, n).items()}
+        minutes = {k: v / 60 for k, v in expected_wall(provenance, n, jobs).items()}
         records.append({"workers": n, **minutes, "longest job": longest / 60})
     return pd.DataFrame(records).set_index("workers").round(1)
 
@@ -154,18 +158,4 @@ def plan_cost(provenance: dict, *, seeds: int, pairs: int, workers=WORKERS) -> p
     """:func:`cost_table` of the build resized by :func:`scaled_jobs` (the notebooks and the
     HTML as recorded, a lower estimate for them: the status page's bootstrap grows with the
     sizes)."""
-    build = _first_build(provenance)
-    jobs = scaled_jobs(provenance, seeds=seeds, pairs=pairs)
-    phases = build.get("phases_s") or {}
-    fixed = {
-        "install": max(0.0, (build.get("make_wall_s") or 0.0) - (build.get("wall_s") or 0.0)),
-        "notebooks": float(phases.get("notebooks", 0.0)),
-        "html": float(phases.get("html", 0.0)),
-    }
-    records = []
-    for n in workers:
-        minutes = {k: v / 60 for k, v in {**fixed, _TRAIN: lpt_makespan(jobs, n)}.items()}
-        minutes = {k: minutes[k] for k in ("install", _TRAIN, "notebooks", "html")}
-        records.append({"workers": n, **minutes, "total": sum(minutes.values()),
-                        "longest job": max(jobs) / 60})  # fmt: skip
-    return pd.DataFrame(records).set_index("workers").round(1)
+    return cost_table(provenance, workers, jobs=scaled_jobs(provenance, seeds=seeds, pairs=pairs))

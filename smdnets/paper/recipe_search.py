@@ -184,20 +184,17 @@ def judge(curves: pd.DataFrame, search: Round) -> pd.DataFrame:
     """One line per candidate and case of ``search`` (candidate, preset, seed, escaped,
     change) from its logged ``curves`` (columns candidate, preset, seed, step, loss), by the
     round's rule (``search.against``)."""
+    logs = dict(list(curves.groupby(["candidate", "preset", "seed"], sort=False)))
     rows = []
     for name in search.candidates:
         steps = run_steps(search, name)
         for preset, seed in search.cases:
-
-            def case(candidate, preset=preset, seed=seed):
-                sel = (curves["candidate"] == candidate) & (curves["preset"] == preset)
-                return curves[sel & (curves["seed"] == seed)]
-
+            log = logs[(name, preset, seed)]
             if search.against == "baseline" and name != search.baseline:
-                ok, change = below_baseline(case(name), case(search.baseline), steps=steps,
-                                            drop=search.drop)  # fmt: skip
+                base = logs[(search.baseline, preset, seed)]
+                ok, change = below_baseline(log, base, steps=steps, drop=search.drop)
             else:
-                ok, change = escaped(case(name), steps=steps, drop=search.drop)
+                ok, change = escaped(log, steps=steps, drop=search.drop)
             rows.append({"candidate": name, "preset": preset, "seed": seed, "escaped": ok,
                          "change": change})  # fmt: skip
     return pd.DataFrame(rows)
