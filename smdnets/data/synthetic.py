@@ -167,7 +167,7 @@ SYNTHETIC_PROFILES: dict[str, dict] = {
              "counts": {"train": 8, "val": 2, "test": 4, "ood": 4},
              "disp_range": (1.0, 10.0), "ood_disp_range": (4.0, 14.0)},
     "cpu": {"input_size": (64, 128), "gt_scale": 4, "objects": (4, 8), "supersample": 1,
-            "counts": {"train": 400, "val": 40, "test": 40, "ood": 40},
+            "counts": {"train": 400, "val": 40, "test": 190, "ood": 190},
             "disp_range": (1.0, 24.0), "ood_disp_range": (6.0, 36.0)},
     "paper": {"input_size": (540, 960), "gt_scale": 4, "objects": (6, 12), "supersample": 1,
               "counts": {"train": 200, "val": 20, "test": 20, "ood": 20},
@@ -293,7 +293,9 @@ def generate_benchmark(
     if is_complete(root, cfg):
         return root
     meta_path = root / "meta.json"
-    if meta_path.is_file() and json.loads(meta_path.read_text()) != cfg:
+    old = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+    # frames are seeded by (seed, split, index): other counts only add or drop frames
+    if old is not None and {**old, "counts": None} != {**cfg, "counts": None}:
         raise ValueError(f"{root} holds a synthetic benchmark with another config (see "
                          f"{meta_path}); choose another root or delete it")  # fmt: skip
     atomic_write_json(meta_path, cfg, indent=1)

@@ -70,13 +70,35 @@ def resolve(preset_or_config, profile: str | None = None, overrides: dict | None
 
 
 def run_dir_for(config: ExperimentConfig, runs_dir: str | Path | None = None) -> Path:
-    """The directory of the run that trains ``config``'s weights (existing one reused)."""
+    """The directory of the run that trains ``config``'s weights (existing one reused).
+
+    The key is ``<profile>-<train hash>``, plus :func:`~smdnets.engine.runtime.numerics_tag`
+    when this process would train on other CPU kernels or thread counts than the reference
+    (e.g. ``psm-bimodal-dda10-cpu-9f9bf22927-avx512-t2``). A finished reference run is
+    reused by any process (reading it is safe); a process with other numerics never resumes
+    or overwrites it, it trains under its own key.
+    """
+    from smdnets.engine.runtime import numerics_tag
+
     root = runs_root(runs_dir)
     key = f"{config.profile}-{config_hash(config, scope='train')}"
+    name = f"{config.preset or 'custom'}-{key}"
+    tag = numerics_tag()
     existing = sorted(root.glob(f"*-{key}")) if root.is_dir() else []
-    if existing:
+    if existing and (not tag or _finished(existing[0])):
         return existing[0]
-    return root / f"{config.preset or 'custom'}-{key}"
+    if not tag:
+        return root / name
+    tagged = sorted(root.glob(f"*-{key}-{tag}")) if root.is_dir() else []
+    return tagged[0] if tagged else root / f"{name}-{tag}"
+
+
+def _finished(run_dir: Path) -> bool:
+    """The run's ``summary.json`` says its training finished."""
+    try:
+        return bool(json.loads((run_dir / "summary.json").read_text()).get("finished"))
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def _write_csv(path: Path, frame: pd.DataFrame) -> None:

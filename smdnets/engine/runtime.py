@@ -23,7 +23,9 @@ __all__ = [
     "autocast_context",
     "configure_cuda",
     "fp32_head",
+    "numerics_tag",
     "pin_cpu_isa",
+    "REFERENCE_NUMERICS",
     "rng_state",
     "seed_everything",
     "set_rng_state",
@@ -126,6 +128,36 @@ def pin_cpu_isa() -> str:
             stacklevel=2,
         )
     return capability
+
+
+#: What the committed ``cpu`` reference was trained on: one process, one thread, AVX2 kernels.
+#: Two threads split some reductions in another order (the first logged losses of a ``cpu``
+#: PSMNet training differ in the 5th digit), so the thread count is part of it.
+REFERENCE_NUMERICS = {"cpu_capability": "AVX2", "threads": 1, "world_size": 1}
+
+
+def numerics_tag() -> str:
+    """How a CPU training in this process would differ from :data:`REFERENCE_NUMERICS`.
+
+    ``""`` on the reference numerics (and on CUDA, which has no reference), else e.g.
+    ``"avx512-t2"`` (the kernels' capability, the thread count, ``w<N>`` for N torchrun ranks).
+    :func:`smdnets.engine.experiments.run_dir_for` appends it to the run key, so a run trained
+    on other kernels or threads can never be taken for a reference run.
+    """
+    if torch.cuda.is_available():
+        return ""
+    capability = torch.backends.cpu.get_cpu_capability()
+    threads = torch.get_num_threads()
+    world = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    ref = REFERENCE_NUMERICS
+    parts = []
+    if capability != ref["cpu_capability"]:
+        parts.append(capability.lower())
+    if threads != ref["threads"]:
+        parts.append(f"t{threads}")
+    if world != ref["world_size"]:
+        parts.append(f"w{world}")
+    return "-".join(parts)
 
 
 def configure_cuda(*, deterministic: bool = False) -> None:

@@ -23,7 +23,17 @@ from smdnets.paper.figure_runs import load_runs
 from smdnets.paper.report import Claim, missing_claim
 from smdnets.paper.verdicts import compare
 
-__all__ = ["FIG_CLAIM_TEXT", "fig1_claim", "fig2_claim", "fig3_claim", "figure_claims"]
+__all__ = [
+    "FIG1_PARAMS",
+    "FIG3_PARAMS",
+    "FIG_CLAIM_TEXT",
+    "fig1_claim",
+    "fig2_claim",
+    "fig3_claim",
+    "figure_claims",
+    "flying_counts",
+    "map_values",
+]
 
 FIG_CLAIM_TEXT = {
     "fig1.flying": "SMD has fewer flying pixels at object boundaries than the original backbone.",
@@ -41,25 +51,46 @@ def _pairs(run, n_pairs: int) -> list:
     return [data[i] for i in range(min(n_pairs, len(data)))]
 
 
-def fig3_samples(*, profile: str, seeds, runs_dir=None, n_pairs: int = 8, band: int = 3) -> dict:
-    """{statistic: (band, elsewhere)} arrays ``(n_seeds, n_pairs)`` of the Fig. 3 run."""
-    out = {"entropy [nats]": ([], []), "|mu1 - mu2| [px]": ([], [])}
-    for seed in seeds:
-        run = load_runs(
-            {"SMD": fig3_maps.FIG3_PRESET}, profile=profile, seed=seed, runs_dir=runs_dir
-        )["SMD"]
-        model = run.load_model()
-        rows = {k: ([], []) for k in out}
-        for sample in _pairs(run, n_pairs):
-            stats = fig3_maps.map_statistics(
-                fig3_maps.output_maps(model, sample, chunk=run.config.eval.chunk), sample, band=band
-            )
-            for k in out:
-                rows[k][0].append(stats.loc["boundary band", k])
-                rows[k][1].append(stats.loc["elsewhere", k])
+#: The settings of the Fig. 1 / 7 and Fig. 3 per-pair values (the shards keep them).
+FIG1_PARAMS = {"n_pairs": 4, "rel_tol": 0.05, "band": 3}
+FIG3_PARAMS = {"n_pairs": 8, "band": 3}
+_FIG3_STATS = ("entropy [nats]", "|mu1 - mu2| [px]")
+
+
+def map_values(run, model, *, n_pairs: int = 8, band: int = 3) -> dict:
+    """Fig. 3 statistics of one run on its first ``n_pairs`` test pairs: ``{statistic:
+    {"band": [...], "elsewhere": [...]}}`` (one value per pair, band = the GT boundary band)."""
+    out = {k: {"band": [], "elsewhere": []} for k in _FIG3_STATS}
+    for sample in _pairs(run, n_pairs):
+        stats = fig3_maps.map_statistics(
+            fig3_maps.output_maps(model, sample, chunk=run.config.eval.chunk), sample, band=band
+        )
         for k in out:
-            out[k][0].append(rows[k][0])
-            out[k][1].append(rows[k][1])
+            out[k]["band"].append(float(stats.loc["boundary band", k]))
+            out[k]["elsewhere"].append(float(stats.loc["elsewhere", k]))
+    return out
+
+
+def fig3_samples(*, profile: str, seeds, runs_dir=None, n_pairs: int = 8, band: int = 3) -> dict:
+    """{statistic: (band, elsewhere)} arrays ``(n_seeds, n_pairs)`` of the Fig. 3 run.
+
+    A seed whose committed shard holds these values at these settings is read from it
+    (:func:`smdnets.paper.reference.figure_entry`); the others are computed from the run.
+    """
+    from smdnets.paper.reference import figure_entry
+
+    params = {"n_pairs": n_pairs, "band": band}
+    out = {k: ([], []) for k in _FIG3_STATS}
+    for seed in seeds:
+        entry = figure_entry("fig3", fig3_maps.FIG3_PRESET, seed, profile=profile, params=params)
+        if entry is None:
+            run = load_runs(
+                {"SMD": fig3_maps.FIG3_PRESET}, profile=profile, seed=seed, runs_dir=runs_dir
+            )["SMD"]
+            entry = {"values": map_values(run, run.load_model(), **params)}
+        for k in out:
+            out[k][0].append(entry["values"][k]["band"])
+            out[k][1].append(entry["values"][k]["elsewhere"])
     return {k: (np.array(b, dtype=float), np.array(e, dtype=float)) for k, (b, e) in out.items()}
 
 
@@ -72,27 +103,43 @@ def fig3_claim(samples: dict) -> Claim:
     return Claim("fig3.uncertainty", FIG_CLAIM_TEXT["fig3.uncertainty"], tuple(checks))
 
 
+def flying_counts(run, model, *, n_pairs: int = 4, rel_tol=0.05, band: int = 3) -> list:
+    """Flying pixels of one run's predictions on its first ``n_pairs`` test pairs (Figs. 1 /
+    7; counted per model, :func:`smdnets.paper.fig1_point_clouds.cloud_comparison`)."""
+    out = []
+    for sample in _pairs(run, n_pairs):
+        table, _ = fig1_point_clouds.cloud_comparison(
+            {"run": model}, {"run": run}, sample, rel_tol=rel_tol, band=band
+        )
+        out.append(float(table.set_index("method").loc["run", "flying"]))
+    return out
+
+
 def fig1_samples(
     *, profile: str, seeds, runs_dir=None, n_pairs: int = 4, rel_tol=0.05, band: int = 3
 ) -> dict:
-    """{mode: (smd, original)} flying-pixel counts ``(n_seeds, n_pairs)`` (Figs. 1 and 7)."""
+    """{mode: (smd, original)} flying-pixel counts ``(n_seeds, n_pairs)`` (Figs. 1 and 7).
+
+    A (preset, seed) whose committed shard holds the counts at these settings is read from it
+    (:func:`smdnets.paper.reference.figure_entry`); the others are counted on the run.
+    """
+    from smdnets.paper.reference import figure_entry
+
+    params = {"n_pairs": n_pairs, "rel_tol": rel_tol, "band": band}
     out = {}
     for mode, presets in fig1_point_clouds.CLOUD_PRESETS.items():
-        smd, orig = [], []
+        counts = {"SMD": [], "original": []}
         for seed in seeds:
-            runs = load_runs(presets, profile=profile, seed=seed, runs_dir=runs_dir)
-            models = {label: r.load_model() for label, r in runs.items()}
-            counts = {"SMD": [], "original": []}
-            for sample in _pairs(runs["SMD"], n_pairs):
-                table, _ = fig1_point_clouds.cloud_comparison(
-                    models, runs, sample, rel_tol=rel_tol, band=band
-                )
-                table = table.set_index("method")
-                for label in counts:
-                    counts[label].append(float(table.loc[label, "flying"]))
-            smd.append(counts["SMD"])
-            orig.append(counts["original"])
-        out[mode] = (np.array(smd, dtype=float), np.array(orig, dtype=float))
+            for label in counts:
+                entry = figure_entry("fig1", presets[label], seed, profile=profile,
+                                     params=params)  # fmt: skip
+                if entry is None:
+                    run = load_runs({label: presets[label]}, profile=profile, seed=seed,
+                                    runs_dir=runs_dir)[label]  # fmt: skip
+                    entry = {"flying": flying_counts(run, run.load_model(), **params)}
+                counts[label].append(entry["flying"])
+        out[mode] = (np.array(counts["SMD"], dtype=float),
+                     np.array(counts["original"], dtype=float))  # fmt: skip
     return out
 
 

@@ -244,6 +244,7 @@ def evaluate_real_row(
     overrides=None,
     progress=False,
     init_runs_dir=None,
+    reference: bool = True,
 ) -> dict:
     """Train (if needed) and evaluate one row on its dataset; aggregated metrics.
 
@@ -251,8 +252,16 @@ def evaluate_real_row(
     dataset options (root, frames, input scale) differ from those of the cached one.
     ``init_runs_dir``: where the synthetic parent run of a fine-tuning row (``optim.init_from``)
     lives (default: the main store), see :func:`smdnets.engine.experiments.run`.
+    ``reference``: as for :func:`~smdnets.paper.tables.evaluate_row` (a committed shard first).
     """
     from smdnets.files import atomic_write_json
+
+    if reference:
+        from smdnets.paper.reference import reference_evaluation
+
+        found = reference_evaluation(row, profile=profile, seed=seed, overrides=overrides)
+        if found is not None:
+            return found
 
     run = experiments.run(
         row.preset,

@@ -107,13 +107,23 @@ def presets(table: str) -> list[str]:
 
 
 def evaluate_row(
-    row: Row, *, profile: str, seed: int = 0, runs_dir=None, overrides=None, progress=False
-) -> dict:
+    row: Row, *, profile: str, seed: int = 0, runs_dir=None, overrides=None, progress=False,
+    reference: bool = True,
+) -> dict:  # fmt: skip
     """Train (if needed) and evaluate the run of one row for one seed: aggregated metrics.
 
     The returned dict also holds ``PER_IMAGE``: the evaluation's per-image rows (sorted by pair
     name), from which :func:`seed_records` builds the paired samples of the verdicts.
+    ``reference``: read the evaluation from the committed shard of the run when there is one
+    (:func:`smdnets.paper.reference.reference_evaluation`; ``SMDNETS_SHARDS=off`` or False:
+    always train and evaluate in ``runs_dir``).
     """
+    if reference:
+        from smdnets.paper.reference import reference_evaluation
+
+        found = reference_evaluation(row, profile=profile, seed=seed, overrides=overrides)
+        if found is not None:
+            return found
     changes = {"optim.seed": seed, **(overrides or {})}
     run = experiments.run(
         row.preset, profile, overrides=changes, runs_dir=runs_dir, evaluate=False, progress=progress

@@ -1,0 +1,335 @@
+"""The committed reference plan and its shards, as the book reads them.
+
+``book/results/<profile>/plan.json`` is the plan frozen before its trainings ran (seeds, test
+pairs, the shards and their evaluations, the commit and training-path hash it was frozen at,
+the sizing output it came from). ``book/results/<profile>/shards/`` holds the committed shards
+(:mod:`smdnets.paper.shards`) and ``shards/manifest.json`` their sha256. This module answers
+the book's questions from them:
+
+- :func:`reference_evaluation`: a table row's evaluation for one seed (what
+  :func:`smdnets.paper.tables.evaluate_row` would compute after training);
+- :func:`figure_entry`, :func:`train_log`: a shard's figure values and training curve;
+- :func:`progress`, :func:`complete_seeds`: how much of the plan is committed (the book says
+  "interim (k of N shards)" until it is complete, and reads the seeds whose shards are all
+  committed);
+- :func:`add_shard`: write a shard and its manifest entry (the one writer,
+  :mod:`smdnets.paper.reproduce`), after :func:`acceptance` said it belongs to the plan.
+
+Every shard read is checked against the manifest (a failing one is an error naming the file).
+``SMDNETS_SHARDS=off`` makes every question here answer "not committed".
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import pandas as pd
+
+from smdnets.engine import experiments
+from smdnets.engine.config import config_hash
+from smdnets.paper.shards import (
+    ShardError,
+    read_shard,
+    shard_bytes,
+    shards_enabled,
+    training_path_hash,
+)
+
+__all__ = [
+    "MANIFEST",
+    "PLAN",
+    "SHARDS",
+    "acceptance",
+    "add_shard",
+    "complete_seeds",
+    "figure_entry",
+    "manifest",
+    "plan",
+    "progress",
+    "reference_evaluation",
+    "shard_for",
+    "shards_dir",
+    "train_log",
+]
+
+PLAN, SHARDS, MANIFEST = "plan.json", "shards", "manifest.json"
+
+
+def results_dir(profile: str) -> Path | None:
+    """``book/results/<profile>/`` of the source repository (None outside one)."""
+    from smdnets.paper.results import reference_dir
+
+    return reference_dir(profile)
+
+
+def shards_dir(profile: str) -> Path | None:
+    """``book/results/<profile>/shards/`` (None outside a source repository)."""
+    folder = results_dir(profile)
+    return None if folder is None else folder / SHARDS
+
+
+def plan(profile: str) -> dict | None:
+    """The frozen plan of ``profile`` (``plan.json``), or None when it has none."""
+    folder = results_dir(profile)
+    path = None if folder is None else folder / PLAN
+    if path is None or not path.is_file():
+        return None
+    return _read_json(path)
+
+
+@lru_cache(maxsize=16)
+def _read_json_cached(path: str, stamp: tuple) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def _read_json(path: Path) -> dict:
+    st = path.stat()
+    return _read_json_cached(str(path), (st.st_mtime_ns, st.st_size))
+
+
+def manifest(profile: str) -> dict:
+    """``{shard file relative to shards/: {"sha256", "bytes", ...}}`` ({} when none)."""
+    folder = shards_dir(profile)
+    path = None if folder is None else folder / MANIFEST
+    if path is None or not path.is_file():
+        return {}
+    return _read_json(path).get("shards", {})
+
+
+def _file_of(name: str) -> str:
+    return f"{name}.json.gz"
+
+
+@lru_cache(maxsize=512)
+def _load(path: str, sha: str) -> dict:
+    return read_shard(Path(path), sha256=sha)
+
+
+def load(profile: str, name: str) -> dict | None:
+    """The committed shard ``<preset>/seed<k>`` (checked), or None when it is not committed."""
+    if not shards_enabled():
+        return None
+    entry = manifest(profile).get(_file_of(name))
+    if entry is None:
+        return None
+    return _load(str(shards_dir(profile) / _file_of(name)), entry["sha256"])
+
+
+@lru_cache(maxsize=64)
+def _owners(profile: str, stamp: tuple) -> dict:
+    """{(train hash, seed): shard name} of the plan's shards (from ``plan.json``)."""
+    frozen = plan(profile) or {}
+    return {(s["train_hash"], int(s["seed"])): s["name"] for s in frozen.get("shards", [])}
+
+
+def shard_for(config, profile: str) -> str | None:
+    """The name of the plan's shard that trains ``config`` (None if the plan has none)."""
+    folder = results_dir(profile)
+    path = None if folder is None else folder / PLAN
+    if path is None or not path.is_file():
+        return None
+    st = path.stat()
+    owners = _owners(profile, (st.st_mtime_ns, st.st_size))
+    return owners.get((config_hash(config, scope="train"), int(config.optim.seed)))
+
+
+def reference_evaluation(row, *, profile: str, seed: int, overrides=None) -> dict | None:
+    """What :func:`smdnets.paper.tables.evaluate_row` returns for ``row``, read from the
+    committed shard of its run; None when that shard or evaluation is not committed (then
+    the caller trains). Only the plan's own configs qualify: ``overrides`` other than the
+    fine-tuning plan's data keys make it None."""
+    from smdnets.paper.results import portable_key
+    from smdnets.paper.tables import EVAL_KEY, PER_IMAGE, SEED
+
+    if not shards_enabled() or plan(profile) is None:
+        return None
+    extra = {k: v for k, v in (overrides or {}).items() if not k.startswith("data.")}
+    if extra:
+        return None
+    config = experiments.resolve(row.preset, profile, {"optim.seed": seed, **(overrides or {})})
+    name = shard_for(config, profile)
+    shard = load(profile, name) if name else None
+    if shard is None:
+        return None
+    run = experiments.Run(dir=Path("."), config=config)
+    key = run.evaluation_key(split=row.eval_split, postprocess=row.postprocess,
+                             resolution=row.resolution, dataset=row.dataset,
+                             dataset_kw=row.dataset_kw or None)  # fmt: skip
+    entry = shard["evaluations"].get(portable_key(key))
+    if entry is None:
+        return None
+    per_image = pd.DataFrame(entry["per_image"])
+    if "name" in per_image:
+        per_image["name"] = per_image["name"].astype(str)
+    per_image.insert(0, "eval", key)
+    return {**entry["metrics"], PER_IMAGE: per_image, EVAL_KEY: key, SEED: seed}
+
+
+def figure_entry(fig: str, preset: str, seed: int, *, profile: str, params: dict) -> dict | None:
+    """A shard's values of figure ``fig`` for ``preset`` / ``seed`` when they were computed at
+    ``params``; None otherwise (then the caller computes them from the run)."""
+    if not shards_enabled() or plan(profile) is None:
+        return None
+    config = experiments.resolve(preset, profile, {"optim.seed": seed})
+    name = shard_for(config, profile)
+    shard = load(profile, name) if name else None
+    entry = (shard or {}).get("figures", {}).get(fig)
+    if entry is None or entry.get("params") != params:
+        return None
+    return entry
+
+
+def train_log(preset: str, seed: int, *, profile: str, overrides=None) -> pd.DataFrame | None:
+    """The training curve of the committed shard that trains ``preset`` / ``seed``, or None."""
+    config = experiments.resolve(preset, profile, {"optim.seed": seed, **(overrides or {})})
+    name = shard_for(config, profile)
+    shard = load(profile, name) if name else None
+    return None if shard is None else pd.DataFrame(shard["train_log"])
+
+
+def progress(profile: str) -> tuple[int, int]:
+    """(committed shards, shards of the plan); (0, 0) without a plan."""
+    frozen = plan(profile)
+    if frozen is None:
+        return 0, 0
+    have = manifest(profile) if shards_enabled() else {}
+    names = [s["name"] for s in frozen["shards"]]
+    return sum(_file_of(n) in have for n in names), len(names)
+
+
+def complete_seeds(profile: str) -> tuple[int, ...]:
+    """The plan's seeds whose shards are all committed, in order."""
+    frozen = plan(profile)
+    if frozen is None or not shards_enabled():
+        return ()
+    have = manifest(profile)
+    out = []
+    for seed in frozen["seeds"]:
+        names = [s["name"] for s in frozen["shards"] if int(s["seed"]) == int(seed)]
+        if names and all(_file_of(n) in have for n in names):
+            out.append(int(seed))
+    return tuple(out)
+
+
+CERTIFICATES = "certificates.json"
+
+
+def certificates(profile: str) -> list[dict]:
+    """The committed certificates (``shards/certificates.json``): each a shard retrained from
+    scratch by a later commit's code, with the number of its numbers identical to the
+    committed shard."""
+    folder = shards_dir(profile)
+    path = None if folder is None else folder / CERTIFICATES
+    if path is None or not path.is_file():
+        return []
+    return list(_read_json(path).get("certificates", []))
+
+
+def certified_hashes(profile: str) -> set[str]:
+    """Training-path hashes accepted besides the freeze's: each has a certificate of a shard
+    retrained at it with every number identical (:func:`certificates`)."""
+    return {c["path_hash"] for c in certificates(profile)
+            if c.get("total") and c.get("identical") == c.get("total")}  # fmt: skip
+
+
+def acceptance(shard: dict, *, profile: str) -> list[str]:
+    """Why ``shard`` cannot join the plan of ``profile`` (empty when it can): it must be one
+    of the plan's shards, trained on the reference numerics (AVX2 kernels, one thread, one
+    process) by code whose training-path hash is the freeze's (or certified), and evaluated
+    on the plan's test pairs."""
+    from smdnets.engine.runtime import REFERENCE_NUMERICS
+
+    frozen = plan(profile)
+    if frozen is None:
+        return [f"book/results/{profile}/{PLAN} does not exist: freeze a plan first"]
+    problems = []
+    spec = next((s for s in frozen["shards"] if s["name"] == shard.get("name")), None)
+    if spec is None:
+        return [f"{shard.get('name')} is not a shard of the plan"]
+    if shard.get("train_hash") != spec["train_hash"]:
+        problems.append(f"train hash {shard.get('train_hash')} is not the plan's "
+                        f"{spec['train_hash']}")  # fmt: skip
+    env = shard.get("environment", {})
+    if env.get("device", "cpu") != "cpu":
+        problems.append(f"trained on {env.get('device')}, the plan is CPU")
+    if env.get("cpu_capability") != REFERENCE_NUMERICS["cpu_capability"]:
+        problems.append(f"trained with {env.get('cpu_capability')} CPU kernels, the plan's are "
+                        f"{REFERENCE_NUMERICS['cpu_capability']} (pin_cpu_isa)")  # fmt: skip
+    if env.get("threads") != REFERENCE_NUMERICS["threads"]:
+        problems.append(f"trained with {env.get('threads')} threads, the plan's is "
+                        f"{REFERENCE_NUMERICS['threads']}")  # fmt: skip
+    ok_hashes = {frozen["path_hash"], *certified_hashes(profile)}
+    if shard.get("path_hash") not in ok_hashes:
+        problems.append(f"training-path hash {shard.get('path_hash')} is neither the "
+                        f"freeze's ({frozen['path_hash']}) nor certified by a bit-identical "
+                        "retrain")  # fmt: skip
+    wanted = sorted(spec["evaluations"])
+    got = sorted(f"{t}:{k}" for k, e in shard.get("evaluations", {}).items() for t in e["tables"])
+    if got != wanted:
+        problems.append(f"evaluations {got} are not the plan's {wanted}")
+    pairs = frozen.get("test_pairs", {})
+    for key, entry in shard.get("evaluations", {}).items():
+        split = key.split("/")[0]
+        if split in pairs and int(entry["metrics"].get("n_images", -1)) != int(pairs[split]):
+            problems.append(f"{key} has {entry['metrics'].get('n_images')} test pairs, the "
+                            f"plan {pairs[split]} (regenerate the synthetic data: delete its "
+                            "folder)")  # fmt: skip
+    if sorted(shard.get("figures", {})) != sorted(spec.get("figures", [])):
+        problems.append(f"figure values {sorted(shard.get('figures', {}))} are not the "
+                        f"plan's {spec.get('figures')}")  # fmt: skip
+    return problems
+
+
+def add_shard(profile: str, shard: dict, *, folder: Path | None = None, weights=None) -> Path:
+    """Write ``shard`` (and, given, its model ``weights``) and its manifest entry.
+
+    Raises:
+        ShardError: when :func:`acceptance` finds a problem (each one named).
+    """
+    from smdnets.files import atomic_write_bytes, atomic_write_json
+
+    problems = acceptance(shard, profile=profile)
+    if problems:
+        raise ShardError(f"shard {shard.get('name')} is not accepted: " + "; ".join(problems))
+    folder = folder or shards_dir(profile)
+    data = shard_bytes(shard)
+    rel = _file_of(shard["name"])
+    path = atomic_write_bytes(folder / rel, data)
+    path_m = folder / MANIFEST
+    current = json.loads(path_m.read_text()) if path_m.is_file() else {"shards": {}}
+    entry = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+             "commit": shard["made"]["commit"], "path_hash": shard["path_hash"],
+             "date": shard["made"]["date"], "job_s": shard["seconds"]["job"]}  # fmt: skip
+    if weights is not None:
+        import io
+
+        import torch
+
+        buf = io.BytesIO()
+        torch.save(weights, buf)
+        wrel = f"{shard['name']}.weights.pt"
+        atomic_write_bytes(folder / wrel, buf.getvalue())
+        entry["weights"] = {"file": wrel, "sha256": hashlib.sha256(buf.getvalue()).hexdigest()}
+    current["shards"][rel] = entry
+    current["shards"] = dict(sorted(current["shards"].items()))
+    atomic_write_json(path_m, current, indent=1)
+    return path
+
+
+def current_path_hash() -> str:
+    """:func:`smdnets.paper.shards.training_path_hash` of this checkout."""
+    return training_path_hash()
+
+
+__all__ += [
+    "CERTIFICATES",
+    "ShardError",
+    "certificates",
+    "certified_hashes",
+    "current_path_hash",
+    "load",
+    "results_dir",
+]

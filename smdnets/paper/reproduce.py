@@ -1,0 +1,253 @@
+"""Train the shards of the frozen reference plan: ``smdnets reproduce`` / ``make reproduce``.
+
+Every shard of ``book/results/<profile>/plan.json`` not yet committed is trained, evaluated
+and written in the committed layout (:func:`smdnets.paper.reference.add_shard`), on
+``workers`` one-thread processes, the lowest seed first (so that whole seeds complete early)
+and within a seed the longest training first; a Table 5 fine-tuning waits for the shard of
+its parent. Each finished shard is written at once, so a run that is stopped loses only the
+shards in flight, and a rerun continues with the missing ones. The same jobs as command lines
+for a cluster: ``smdnets reproduce --print`` (each line one shard).
+
+The plan is checked before anything trains: the shards :func:`smdnets.paper.shards.plan_specs`
+makes now must be the frozen ones, and this checkout's training path must be the freeze's
+(:func:`smdnets.paper.shards.training_path_hash`) or certified by a bit-identical retrain.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from smdnets.paper import reference
+from smdnets.paper.shards import ShardError, ShardSpec, make_shard, plan_specs
+
+__all__ = ["check_plan", "freeze", "jobs_of", "main", "reproduce", "status_lines"]
+
+
+def check_plan(profile: str, specs: list[ShardSpec]) -> dict:
+    """The frozen plan, after checking that ``specs`` (made now) are its shards; ShardError
+    naming what differs otherwise (the code no longer makes the frozen plan)."""
+    frozen = reference.plan(profile)
+    if frozen is None:
+        raise ShardError(f"book/results/{profile}/plan.json does not exist: the plan must be "
+                         "frozen before its shards are trained")  # fmt: skip
+    now = {s.name: s.describe(profile) for s in specs}
+    was = {s["name"]: s for s in frozen["shards"]}
+    for name in sorted(set(now) | set(was)):
+        a, b = now.get(name), was.get(name)
+        if a is None or b is None or any(a[k] != b.get(k) for k in a):
+            raise ShardError(f"shard {name}: this code plans {a}, the frozen plan has {b}; "
+                             "the plan cannot change after its freeze")  # fmt: skip
+    path_hash = reference.current_path_hash()
+    if path_hash not in {frozen["path_hash"], *reference.certified_hashes(profile)}:
+        raise ShardError(f"this checkout's training path (hash {path_hash}) is not the one the "
+                         f"plan was frozen with ({frozen['path_hash']}) nor certified: its "
+                         "shards would not be accepted. Certify it first (python -m "
+                         "smdnets.paper.reproduce --certify NAME retrains a committed shard "
+                         "and compares it bit for bit)")  # fmt: skip
+    return frozen
+
+
+def jobs_of(specs: list[ShardSpec], *, seeds=None, presets=None, have=()) -> list[ShardSpec]:
+    """The shards still to train: of ``seeds`` / ``presets`` (None: all), not in ``have``."""
+    return [s for s in specs if (seeds is None or s.seed in seeds)
+            and (presets is None or s.preset in presets)
+            and f"{s.name}.json.gz" not in have]  # fmt: skip
+
+
+def _cost(spec: ShardSpec, profile: str) -> float:
+    from smdnets.engine import experiments
+    from smdnets.paper.schedule import train_cost
+
+    return train_cost(experiments.resolve(spec.preset, profile))
+
+
+def _job(args):
+    import torch
+
+    spec, profile, runs_dir, weights = args
+    torch.set_num_threads(1)
+    return make_shard(spec, profile=profile, runs_dir=runs_dir, weights=weights)
+
+
+def _prepare_data(specs: list[ShardSpec], profile: str, log) -> None:
+    """Generate each synthetic benchmark once, here, before the workers race for it."""
+    from smdnets.engine import experiments
+    from smdnets.engine.builders import build_dataset, data_root
+
+    roots = {}
+    for spec in specs:
+        if not spec.real:
+            config = experiments.resolve(spec.preset, profile, {"optim.seed": spec.seed})
+            roots.setdefault(data_root(config), config)
+    for root, config in roots.items():
+        sizes = {s: len(build_dataset(config, s)) for s in ("train", "test", "ood")}
+        log(f"[reproduce] data {root}: {sizes}")
+
+
+def reproduce(*, profile: str = "cpu", seeds=None, presets=None, workers: int = 2,
+              runs_dir=None, weights_seeds=(0,), log=print) -> list[str]:  # fmt: skip
+    """Train and commit (write) the missing shards of the plan; returns the names written.
+
+    Args:
+        profile: the plan's profile.
+        seeds, presets: only these (None: every missing shard of the plan).
+        workers: one-thread worker processes.
+        runs_dir: the run store the trainings are cached in (a stopped run resumes there).
+        weights_seeds: seeds whose trained weights are written beside their shards (the
+            figures of the book read them instead of training).
+    """
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from smdnets.engine import experiments
+    from smdnets.paper.shards import figure_weight_presets
+
+    runs_dir = experiments.runs_root(runs_dir)
+    frozen = reference.plan(profile)
+    if frozen is None:
+        check_plan(profile, [])
+    specs = plan_specs(profile=profile, seeds=frozen["seeds"], runs_dir=runs_dir)
+    check_plan(profile, specs)
+    todo = jobs_of(specs, seeds=seeds, presets=presets, have=reference.manifest(profile))
+    total = len(specs)
+    log(f"[reproduce] {reference.progress(profile)[0]} of {total} shards committed; "
+        f"{len(todo)} to train on {workers} workers")  # fmt: skip
+    if not todo:
+        return []
+    _prepare_data(todo, profile, log)
+    names = {s.name for s in todo}
+    from smdnets.engine.config import get_preset
+
+    parent = {}
+    for s in todo:
+        init = get_preset(s.preset, profile).optim.init_from if s.real else None
+        parent[s.name] = f"{init}/seed{s.seed}" if init else None
+    costs = {s.name: _cost(s, profile) for s in todo}
+    keep_presets = figure_weight_presets()
+    pending, running, done, written = list(todo), {}, set(), []
+    started = time.time()
+
+    def take():
+        ready = [s for s in pending if parent[s.name] is None or parent[s.name] not in names
+                 or parent[s.name] in done]  # fmt: skip
+        if not ready:
+            return None
+        low = min(s.seed for s in ready)
+        job = max((s for s in ready if s.seed == low), key=lambda s: costs[s.name])
+        pending.remove(job)
+        return job
+
+    def finish(spec, shard):
+        weights = shard.pop("_weights", None)
+        reference.add_shard(profile, shard, weights=weights)
+        done.add(spec.name)
+        written.append(spec.name)
+        k, n = reference.progress(profile)
+        left = sum(costs[s.name] for s in pending) + sum(costs[s.name] for s in running.values())
+        rate = (time.time() - started) / max(sum(costs[x] for x in done), 1e-9)
+        log(f"[reproduce] {spec.name} done in {shard['seconds']['job']:.0f} s "
+            f"(train {shard['seconds']['train_call']:.0f} s): {k} of {n} shards committed; "
+            f"this batch {len(written)} of {len(todo)}, "
+            f"about {left * rate / 60:.0f} min left")  # fmt: skip
+
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        while pending or running:
+            while len(running) < workers and (job := take()) is not None:
+                keep = job.seed in tuple(weights_seeds) and job.preset in keep_presets
+                args = (job, profile, runs_dir, keep)
+                running[pool.submit(_job, args)] = job
+                log(f"[reproduce] {job.name} started")
+            if not running:
+                raise ShardError("the remaining shards wait for parents that are not planned")
+            ended, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in ended:
+                spec = running.pop(future)
+                finish(spec, future.result())
+    return written
+
+
+def freeze(*, profile: str, seeds, test_pairs: dict, sizing: dict, runs_dir=None) -> dict:
+    """Write ``book/results/<profile>/plan.json``: the plan, before any of its shards trains.
+
+    Args:
+        profile: the plan's profile.
+        seeds: every seed of the plan.
+        test_pairs: ``{split: pairs}`` the synthetic evaluations must have (e.g. test, ood).
+        sizing: where the sizes came from (the sizing output, its source), stored as given.
+    Raises:
+        ShardError: a plan exists already (a frozen plan is never rewritten), or the training
+            path has uncommitted changes (the freeze names a commit).
+    """
+    import subprocess
+
+    from smdnets.engine.experiments import environment
+    from smdnets.engine.runtime import REFERENCE_NUMERICS
+    from smdnets.files import atomic_write_json
+    from smdnets.paper.repository import require_source_root
+
+    root = require_source_root("freezing a plan")
+    path = reference.results_dir(profile) / reference.PLAN
+    if path.exists():
+        raise ShardError(f"{path} exists: a frozen plan is never rewritten")
+    dirty = subprocess.run(["git", "status", "--porcelain", "--", "smdnets"], cwd=root,
+                           capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    if dirty:
+        raise ShardError(f"uncommitted changes under smdnets/ ({dirty.splitlines()[0]} "
+                         "...): commit them first, the plan names the commit it was frozen "
+                         "at")  # fmt: skip
+    specs = plan_specs(profile=profile, seeds=seeds, runs_dir=runs_dir)
+    plan = {
+        "profile": profile, "seeds": [int(s) for s in seeds], "test_pairs": test_pairs,
+        "frozen_at": environment()["git_sha"],
+        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "path_hash": reference.current_path_hash(), "numerics": REFERENCE_NUMERICS,
+        "sizing": sizing,
+        "shards": [s.describe(profile) for s in specs],
+    }  # fmt: skip
+    atomic_write_json(path, plan, indent=1)
+    return plan
+
+
+def status_lines(profile: str = "cpu") -> list[str]:
+    """What is committed and what remains, one line per seed."""
+    frozen = reference.plan(profile)
+    if frozen is None:
+        return [f"no plan for {profile}"]
+    have = reference.manifest(profile)
+    k, n = reference.progress(profile)
+    lines = [f"{k} of {n} shards of the {profile} plan committed"]
+    for seed in frozen["seeds"]:
+        names = [s["name"] for s in frozen["shards"] if int(s["seed"]) == int(seed)]
+        got = [x for x in names if f"{x}.json.gz" in have]
+        missing = [x.split("/")[0] for x in names if f"{x}.json.gz" not in have]
+        tail = f"; missing: {', '.join(missing)}" if 0 < len(missing) < len(names) else ""
+        lines.append(f"seed {seed}: {len(got)} of {len(names)}{tail}")
+    return lines
+
+
+def main(argv=None) -> int:
+    from smdnets.engine.runtime import pin_cpu_isa
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--profile", default="cpu")
+    parser.add_argument("--seeds", default=None, help="comma-separated seeds (default: all)")
+    parser.add_argument("--presets", default=None, help="comma-separated presets (default: all)")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--runs-dir", default=None)
+    parser.add_argument("--status", action="store_true", help="print the progress and exit")
+    args = parser.parse_args(argv)
+    pin_cpu_isa()
+    if args.status:
+        print("\n".join(status_lines(args.profile)))
+        return 0
+    from smdnets.paper.tables import parse_seeds
+
+    seeds = parse_seeds(args.seeds, source="--seeds") if args.seeds else None
+    presets = [p for p in args.presets.split(",") if p] if args.presets else None
+    reproduce(profile=args.profile, seeds=seeds, presets=presets, workers=args.workers,
+              runs_dir=args.runs_dir)  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,381 @@
+"""Result shards: what one training of the reference plan leaves for the book, as one file.
+
+The ``cpu`` reference is the plan of ``book/results/cpu/plan.json`` (seeds, test pairs, the
+trainings and their evaluations), frozen before its trainings ran. Each training of it is a
+**shard**, committed as ``book/results/<profile>/shards/<preset>/seed<k>.json.gz``: the
+config and run key, the training curve, the environment it ran in (commit, CPU model and
+capability, threads, torch, wall times), the hash of the training path's code
+(:func:`training_path_hash`), every evaluation the book's tables, verdicts and real-data pages
+read (aggregated metrics and every per-image row) and the per-pair values of the figure claims
+(Figs. 1, 3). ``shards/manifest.json`` holds the sha256 and size of every shard file; a shard
+is checked against it whenever it is read (:class:`ShardError` names the file and the fix).
+
+A shard is :func:`make_shard` (train, evaluate, collect) in a run store; which shards a plan
+has is :func:`plan_specs`. The book reads committed shards through :func:`reference_evaluation`
+and the figure helpers (:mod:`smdnets.paper.figure_claims`) instead of training:
+``SMDNETS_SHARDS=off`` turns that off (a from-scratch build, or the rebuild of a shard).
+Training them is :mod:`smdnets.paper.reproduce`.
+"""
+
+from __future__ import annotations
+
+import ast
+import gzip
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import pandas as pd
+
+from smdnets.engine import experiments
+from smdnets.engine.config import config_hash, to_dict
+from smdnets.paper.results import portable_key
+from smdnets.paper.tables import EVAL_KEY, PER_IMAGE, TABLE_ROWS, Row, evaluate_row, rows
+
+__all__ = [
+    "SHARDS_ENV",
+    "SHARD_VERSION",
+    "TRAINING_PATH",
+    "ShardError",
+    "ShardSpec",
+    "make_shard",
+    "plan_specs",
+    "read_shard",
+    "shard_bytes",
+    "shard_numbers",
+    "shards_enabled",
+    "training_path_hash",
+]
+
+SHARD_VERSION = 1
+#: ``off``: the book trains what it needs instead of reading the committed shards.
+SHARDS_ENV = "SMDNETS_SHARDS"
+#: The package files whose code decides a shard's numbers (training, evaluation, data, the
+#: figure values), relative to the package folder; :func:`training_path_hash` covers them.
+TRAINING_PATH = (
+    "*.py",
+    "backbones/*.py",
+    "data/*.py",
+    "engine/*.py",
+    "resources/splits/*.txt",
+    "paper/real_data.py",
+    "paper/fig1_point_clouds.py",
+    "paper/fig3_maps.py",
+    "paper/figure_runs.py",
+)
+#: Modules of :data:`TRAINING_PATH` that never run in a training or an evaluation.
+_NOT_TRAINING = {"cli.py", "cli_parser.py", "__main__.py", "engine/convert.py",
+                 "engine/official_arch.py", "engine/verify.py", "plotting.py"}  # fmt: skip
+
+
+class ShardError(ValueError):
+    """A shard file that is missing, fails its checksum or does not belong to the plan."""
+
+
+def shards_enabled() -> bool:
+    """False when ``$SMDNETS_SHARDS`` is ``off`` (train instead of reading the shards)."""
+    return os.environ.get(SHARDS_ENV, "").strip().lower() != "off"
+
+
+def _code_digest(path: Path) -> bytes:
+    """The file's code without docstrings, comments or formatting (its AST), or its bytes."""
+    if path.suffix != ".py":
+        return path.read_bytes()
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(body, list) and body and isinstance(body[0], ast.Expr):
+            if isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
+                node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree, include_attributes=False).encode()
+
+
+def training_path_hash(package: Path | None = None) -> str:
+    """sha256 (16 hex digits) of the code of :data:`TRAINING_PATH` (docstrings, comments and
+    formatting do not count): two commits with the same hash train and evaluate the same."""
+    package = package or Path(__file__).resolve().parents[1]
+    files = sorted({p for pattern in TRAINING_PATH for p in package.glob(pattern)})
+    h = hashlib.sha256()
+    for path in files:
+        rel = path.relative_to(package).as_posix()
+        if rel in _NOT_TRAINING:
+            continue
+        h.update(rel.encode() + b"\0" + hashlib.sha256(_code_digest(path)).digest())
+    return h.hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------------------------------
+# Which shards a plan has
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """One training of the plan and what is read from it.
+
+    Args:
+        preset: the preset that trains the run (the first row of the tables that uses it).
+        seed: training seed.
+        evaluations: ``(table, Row)`` pairs evaluated on the run (rows sharing the run).
+        figures: names of the figure values kept (``fig1``, ``fig3``).
+        real: the Table 5 fine-tuning plan's overrides and store apply (``*-kitti-ft``).
+    """
+
+    preset: str
+    seed: int
+    evaluations: tuple = ()
+    figures: tuple = ()
+    real: bool = False
+    overrides: dict = field(default_factory=dict, hash=False, compare=False)
+    store: str | None = field(default=None, hash=False, compare=False)
+
+    @property
+    def name(self) -> str:
+        """``<preset>/seed<k>``: the shard's file name without suffix."""
+        return f"{self.preset}/seed{self.seed}"
+
+    def describe(self, profile: str) -> dict:
+        """The portable description written into ``plan.json``."""
+        changes = {"optim.seed": self.seed, **(self.overrides if self.real else {})}
+        config = experiments.resolve(self.preset, profile, changes)
+        return {"name": self.name, "preset": self.preset, "seed": self.seed,
+                "train_hash": config_hash(config, scope="train"),
+                "real": self.real, "figures": list(self.figures),
+                "evaluations": sorted({f"{t}:{_row_key(r, profile, self)}"
+                                       for t, r in self.evaluations})}  # fmt: skip
+
+
+def _row_config(row: Row, profile: str, seed: int, overrides=None):
+    return experiments.resolve(row.preset, profile, {"optim.seed": seed, **(overrides or {})})
+
+
+def _row_key(row: Row, profile: str, spec: ShardSpec) -> str:
+    """The portable evaluation key of ``row`` on the run of ``spec``."""
+    config = _row_config(row, profile, spec.seed, spec.overrides if spec.real else None)
+    run = experiments.Run(dir=Path("."), config=config)
+    where = dict(split=row.eval_split, postprocess=row.postprocess, resolution=row.resolution,
+                 dataset=row.dataset, dataset_kw=row.dataset_kw or None)  # fmt: skip
+    return portable_key(run.evaluation_key(**where))
+
+
+def _figure_presets() -> dict[str, list[str]]:
+    from smdnets.paper.fig1_point_clouds import CLOUD_PRESETS
+    from smdnets.paper.fig3_maps import FIG3_PRESET
+
+    fig1 = [p for presets in CLOUD_PRESETS.values() for p in presets.values()]
+    return {"fig1": fig1, "fig3": [FIG3_PRESET]}
+
+
+def figure_weight_presets() -> set[str]:
+    """The presets whose seed-0 weights are kept beside their shards: the runs the book's
+    figures predict with (Figs. 1, 3, 5, 6, 7 and the real scenes of Tables 5 and 7), so that
+    a build draws them without training."""
+    from smdnets.paper.fig5_resolution import FIG5_PRESETS
+    from smdnets.paper.realtables import TABLE5_PRESETS, TABLE7_PRESETS
+
+    table4_psm = {r.preset for r in rows("table4") if r.backbone == "psm"}
+    found = {p for presets in _figure_presets().values() for p in presets}
+    return (
+        found
+        | set(FIG5_PRESETS.values())
+        | set(TABLE5_PRESETS.values())
+        | set(TABLE7_PRESETS.values())
+        | table4_psm
+    )
+
+
+def plan_specs(*, profile: str, seeds, runs_dir=None, data_root=None) -> list[ShardSpec]:
+    """Every shard of a plan: one per training of Tables 1-4, 5 (the KITTI fine-tunings) and
+    7, per seed, in seed order (each seed's trainings in table order).
+
+    Rows that share a run (same ``config_hash(scope="train")``) are evaluations of one shard,
+    owned by the first preset that trains it; Table 7's rows evaluate Table 4's runs on
+    Middlebury. The real-data plans (:func:`smdnets.paper.realtables.table5_plan`,
+    ``table7_plan``) come from ``data_root`` (default: the shipped samples).
+    """
+    from smdnets.paper import realtables
+
+    table_rows = [(t, r) for t in TABLE_ROWS for r in rows(t)]
+    table_rows += [("table7", r) for r in realtables.table7_plan(
+        profile=profile, data_root=data_root, runs_dir=runs_dir).rows]  # fmt: skip
+    kitti = realtables.table5_plan(profile=profile, data_root=data_root, runs_dir=runs_dir)
+    figures = _figure_presets()
+    out = []
+    for seed in seeds:
+        owners: dict[str, str] = {}  # train hash -> owner preset
+        groups: dict[str, list] = {}
+        for table, row in table_rows:
+            h = config_hash(_row_config(row, profile, seed), scope="train")
+            owner = owners.setdefault(h, row.preset)
+            groups.setdefault(owner, []).append((table, row))
+        for preset, evaluations in groups.items():
+            figs = tuple(f for f, presets in figures.items() if preset in presets)
+            out.append(ShardSpec(preset, seed, tuple(evaluations), figs))
+        store = str(kitti.store) if kitti.store is not None else None
+        for row in kitti.rows:
+            out.append(ShardSpec(row.preset, seed, (("table5", row),), (), True,
+                                 dict(kitti.overrides), store))  # fmt: skip
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Making a shard
+
+
+def _columns(frame: pd.DataFrame) -> dict:
+    """A frame as ``{column: list}`` of plain Python values (floats round-trip in JSON)."""
+    return {c: frame[c].tolist() for c in frame.columns}
+
+
+def _spec_run(spec: ShardSpec, profile: str, runs_dir):
+    overrides = {"optim.seed": spec.seed, **(spec.overrides if spec.real else {})}
+    store = spec.store if spec.real else runs_dir
+    return experiments.run(spec.preset, profile, overrides=overrides, runs_dir=store,
+                           evaluate=False, progress=False, init_runs_dir=runs_dir)  # fmt: skip
+
+
+def figure_values(spec: ShardSpec, run, *, profile: str) -> dict:
+    """The per-pair values of the figure claims that ``spec``'s run feeds (its own model)."""
+    from smdnets.paper import figure_claims
+
+    out = {}
+    if not spec.figures:
+        return out
+    model = run.load_model()
+    if "fig1" in spec.figures:
+        params = dict(figure_claims.FIG1_PARAMS)
+        out["fig1"] = {"params": params,
+                       "flying": figure_claims.flying_counts(run, model, **params)}  # fmt: skip
+    if "fig3" in spec.figures:
+        params = dict(figure_claims.FIG3_PARAMS)
+        values = figure_claims.map_values(run, model, **params)
+        out["fig3"] = {"params": params, "values": values}
+    return out
+
+
+def make_shard(spec: ShardSpec, *, profile: str, runs_dir=None, weights: bool = False) -> dict:
+    """Train (if the store lacks it) and evaluate the run of ``spec``; its shard as a dict.
+
+    Args:
+        spec: the shard (:func:`plan_specs`).
+        profile: the profile of the plan.
+        runs_dir: the run store (the Table 5 fine-tunings use their plan's own store, with
+            their parents here).
+        weights: also return the trained model's weights (``state_dict``) under ``_weights``.
+    """
+    from smdnets.paper.realtables import evaluate_real_row
+
+    started = time.time()
+    run = _spec_run(spec, profile, runs_dir)
+    trained = time.time()
+    evaluations = {}
+    for table, row in spec.evaluations:
+        kw = dict(profile=profile, seed=spec.seed)
+        if row.dataset is None:
+            result = evaluate_row(row, runs_dir=runs_dir, reference=False, **kw)
+        else:
+            store = spec.store if spec.real else runs_dir
+            result = evaluate_real_row(row, runs_dir=store, init_runs_dir=runs_dir,
+                                       overrides=spec.overrides if spec.real else None,
+                                       reference=False, **kw)  # fmt: skip
+        key = portable_key(result[EVAL_KEY])
+        entry = evaluations.setdefault(key, {"tables": [], "metrics": None, "per_image": None})
+        entry["tables"] = sorted({*entry["tables"], table})
+        entry["metrics"] = {k: v for k, v in result.items() if not k.startswith("_")}
+        frame = result[PER_IMAGE].drop(columns=["eval"], errors="ignore")
+        entry["per_image"] = _columns(frame)
+    figures = figure_values(spec, run, profile=profile)
+    log = run.train_log
+    env = json.loads((run.dir / "env.json").read_text())
+    timings = json.loads(p.read_text()) if (p := run.dir / "timings.json").is_file() else {}
+    shard = {
+        "version": SHARD_VERSION, "name": spec.name, "preset": spec.preset,
+        "profile": profile, "seed": spec.seed, "real": spec.real,
+        "run": run.dir.name, "train_hash": config_hash(run.config, scope="train"),
+        "config": to_dict(run.config), "train_log": _columns(log),
+        "evaluations": evaluations, "figures": figures,
+        "environment": env, "path_hash": training_path_hash(),
+        "seconds": {"train": float(log["time"].max()) if "time" in log and len(log) else None,
+                    "job": round(time.time() - started, 1),
+                    "evaluations": {portable_key(k): v for k, v in timings.items()},
+                    "train_call": round(trained - started, 1)},
+        "made": {"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                 "commit": experiments.environment().get("git_sha")},
+    }  # fmt: skip
+    if weights:
+        shard["_weights"] = run.load_model().state_dict()
+    return shard
+
+
+def shard_bytes(shard: dict) -> bytes:
+    """The shard as gzip-compressed JSON, byte-identical for equal content (no time stamp)."""
+    text = json.dumps({k: v for k, v in shard.items() if not k.startswith("_")},
+                      sort_keys=True, separators=(",", ":"), allow_nan=True)  # fmt: skip
+    return gzip.compress(text.encode(), compresslevel=9, mtime=0)
+
+
+def read_shard(path: Path, *, sha256: str | None = None) -> dict:
+    """The shard in ``path``; :class:`ShardError` naming the file when it is missing, fails its
+    checksum (``sha256``, from the manifest) or is not a shard."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise ShardError(f"shard {path} cannot be read ({err.strerror or err}); restore it "
+                         f"from git (git checkout -- {path}) or retrain it with smdnets "
+                         "reproduce") from None  # fmt: skip
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+        raise ShardError(f"shard {path} fails its sha256 check in the manifest (changed or "
+                         f"corrupt); restore it from git (git checkout -- {path}) or retrain "
+                         "it with smdnets reproduce")  # fmt: skip
+    try:
+        shard = json.loads(gzip.decompress(data))
+    except (OSError, ValueError, EOFError) as err:
+        raise ShardError(f"shard {path} is not a gzip-compressed JSON shard ({err}); restore "
+                         "it from git or retrain it with smdnets reproduce") from None  # fmt: skip
+    if not isinstance(shard, dict) or shard.get("version") != SHARD_VERSION:
+        raise ShardError(f"shard {path} has version {shard.get('version')!r}, this smdnets "
+                         f"reads {SHARD_VERSION}; retrain it with smdnets reproduce")  # fmt: skip
+    return shard
+
+
+#: Train-log columns that measure time, not numbers (never compared).
+_TIMED = {"time"}
+
+
+def shard_numbers(shard: dict) -> dict[str, float]:
+    """Every number of a shard that a retrain must reproduce bit for bit, by a readable name:
+    the training curve (but its times), every metric and per-image value, the figure values."""
+    out = {}
+    for column, values in shard["train_log"].items():
+        if column not in _TIMED:
+            out.update({f"train_log/{column}/{i}": v for i, v in enumerate(values)})
+    for key, entry in shard["evaluations"].items():
+        out.update({f"{key}/{m}": v for m, v in entry["metrics"].items()})
+        names = entry["per_image"].get("name", [])
+        for column, values in entry["per_image"].items():
+            if column != "name":
+                out.update({f"{key}/{n}/{column}": v for n, v in zip(names, values)})
+    for fig, entry in shard.get("figures", {}).items():
+        for name, value in _flatten(entry, fig):
+            out[name] = value
+    return out
+
+
+def _flatten(value, prefix):
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _flatten(v, f"{prefix}/{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _flatten(v, f"{prefix}/{i}")
+    elif isinstance(value, int | float) and not isinstance(value, bool):
+        yield prefix, value
+
+
+@lru_cache(maxsize=8)
+def _cached_hash() -> str:
+    return training_path_hash()
