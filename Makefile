@@ -9,7 +9,7 @@ DATA_ROOT ?=
 PIP_C := $(if $(CONSTRAINTS),-c $(CONSTRAINTS),)
 STAMP := $(VENV)/.smdnets-installed
 
-.PHONY: book test lint format notebooks bench clean venv browser
+.PHONY: book test lint format notebooks bench clean venv browser reproduce
 
 venv: $(STAMP)
 
@@ -36,6 +36,15 @@ notebooks: $(STAMP)
 
 book: $(STAMP)
 	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build $(BOOK_ARGS)
+
+# Train the missing shards of the frozen reference plan (book/results/$(PROFILE)/plan.json) and
+# write them into book/results/$(PROFILE)/shards/ (commit them): SEEDS=0,1 PRESETS=a,b to
+# choose, WORKERS=N one-thread workers (default 2). `make book` reads the committed shards.
+PRESETS ?=
+reproduce: $(STAMP)
+	$(BOOK_ENV) $(PY) -m smdnets.paper.reproduce --profile $(PROFILE) \
+	  $(if $(SEEDS),--seeds $(SEEDS),) $(if $(PRESETS),--presets $(PRESETS),) \
+	  --workers $(if $(WORKERS),$(WORKERS),2)
 
 # nbval runs every notebook in the tiny profile; the stores are pinned to absolute paths because
 # notebooks execute in notebooks/. One thread per process: the suite runs on 2 shared cores.

@@ -329,6 +329,11 @@ def main(argv: list[str] | None = None) -> int:
     Args:
         argv: the arguments after ``smdnets``.
     """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["reproduce"]:  # its own parser (smdnets.paper.reproduce)
+        from smdnets.paper.reproduce import main as reproduce_main
+
+        return reproduce_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:  # plain ``smdnets``: the help, as with -h

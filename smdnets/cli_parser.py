@@ -205,6 +205,19 @@ def _add_plan(sub, common) -> None:
     p.set_defaults(handler="plan")
 
 
+def _add_reproduce(sub, common) -> None:
+    """The ``reproduce`` subcommand: its options are those of ``smdnets.paper.reproduce``
+    (:func:`smdnets.cli.main` hands them over whole)."""
+    p = sub.add_parser(
+        "reproduce",
+        parents=[common],
+        help="train the missing shards of the frozen reference plan (--status, --print, "
+        "--spot-check, --certify, --gather; smdnets reproduce -h)",
+        add_help=False,
+    )
+    p.set_defaults(handler="reproduce")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``smdnets`` argument parser (its subcommands set ``func``)."""
     parser = argparse.ArgumentParser(prog="smdnets", description=DESCRIPTION, epilog=EPILOG)
@@ -221,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors"
     )
     sub = parser.add_subparsers(dest="command", title="commands", metavar="COMMAND")
-    for add in (_add_train, _add_evaluate, _add_predict, _add_bench, _add_store, _add_plan):
+    for add in (_add_train, _add_evaluate, _add_predict, _add_bench, _add_store, _add_plan,
+                _add_reproduce):  # fmt: skip
         add(sub, common)
     return parser

@@ -2,9 +2,11 @@
 
 Every page of the book at 1300x900 and 800x900: the page never scrolls sideways (wide tables
 scroll in their own box), every image loaded, every formula typeset (no raw ``\\(`` outside
-code), no JavaScript error on the console; a full-page screenshot of each goes to
-``_build/screenshots/<page>-<width>.png`` (ignored by git). Playwright's own browser download is
-never used: chromium comes from apt (``make browser``).
+code), no JavaScript error on the console. Screenshots are optional artefacts, never a
+condition: with ``SMDNETS_SCREENSHOTS=1`` each page's first screen goes to
+``_build/screenshots/<page>-<width>.png`` (ignored by git), and a screenshot that times out on
+a loaded machine is skipped with a note. Playwright's own browser download is never used:
+chromium comes from apt (``make browser``).
 """
 
 import os
@@ -88,8 +90,12 @@ def check_page(browser, page_path: Path, width: int, shot: Path) -> list[str]:
     prose = page.evaluate(_PROSE_JS)
     if "\\(" in prose or "$$" in prose:
         problems.append("raw TeX on the page (MathJax did not typeset it)")
-    shot.parent.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(shot), full_page=True)
+    if os.environ.get("SMDNETS_SCREENSHOTS") == "1":  # an artefact for a reader, not a check
+        shot.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            page.screenshot(path=str(shot), full_page=False, timeout=60_000)
+        except Exception as err:  # a loaded machine: the page's checks above still count
+            print(f"screenshot of {shot.name} skipped: {type(err).__name__}")
     context.close()
     return problems
 

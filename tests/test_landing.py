@@ -36,9 +36,16 @@ def test_by_claim_counts_and_combines_checks_by_rule_step_5(tmp_path):
 
 
 def test_landing_markdown_this_build_and_the_reference(tmp_path, monkeypatch):
-    store = tmp_path / "runs" / "results-tiny"
+    """The reference's verdicts lead (bold); a preview build's stand in the last column."""
+    from smdnets.paper import reference
+
+    monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path / "no-plan"))  # no interim label
+    store = tmp_path / "runs" / "results-cpu"
     store.mkdir(parents=True)
     ids = {n: f"c{n}" for n in CLAIMS}
+    _checks({(n, ids[n]): ["held"] for n in CLAIMS}).to_csv(store / "checks.csv", index=False)
+    store = tmp_path / "runs" / "results-tiny"
+    store.mkdir(parents=True)
     _checks({(n, ids[n]): ["held"] for n in CLAIMS}).to_csv(store / "checks.csv", index=False)
     ref = tmp_path / "ref"
     ref.mkdir()
@@ -46,10 +53,24 @@ def test_landing_markdown_this_build_and_the_reference(tmp_path, monkeypatch):
     text = landing.landing_markdown("tiny", runs_dir=tmp_path / "runs", reference=ref)
     table = [line for line in text.splitlines() if line.startswith("| ")]
     assert len(table) == 1 + len(CLAIMS)
-    assert "reference `cpu` build" in table[0]
-    assert table[1].endswith("| not held |") and "**held**" in table[1]
-    assert table[2].endswith("| missing |")  # claim 2 absent from the reference
+    assert "reference `cpu`" in table[0] and table[0].endswith("preview (`tiny` build) |")
+    assert "**not held**" in table[1] and table[1].endswith("| held |")
+    assert "**missing**" in table[2]  # claim 2 absent from the reference
     assert "noise" in text and "notebooks/reproduction_status" in text
+    # a build of the reference's own profile is the reference (it read the shards): one column
+    text = landing.landing_markdown("cpu", runs_dir=tmp_path / "runs", reference=ref)
+    assert "preview" not in text and "| # | claim | reference `cpu` |" in text
+
+
+def test_landing_marks_interim_reference_verdicts(tmp_path, monkeypatch):
+    from smdnets.paper import reference
+
+    monkeypatch.setattr(reference, "progress", lambda profile: (24, 192))
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    _checks({(1, "c1"): ["held"]}).to_csv(ref / "checks.csv", index=False)
+    text = landing.landing_markdown("tiny", runs_dir=tmp_path / "none", reference=ref)
+    assert "**held, interim (24 of 192 shards)**" in text
 
 
 def test_landing_markdown_without_verdicts_says_so(tmp_path):

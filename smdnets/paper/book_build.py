@@ -125,6 +125,61 @@ def build_html(*, root: Path | None = None, builder: str = "html") -> Path:
     return root / "_build" / "html"
 
 
+#: The notebook that reports the build's spot-check (executed after it).
+STATUS_NOTEBOOK = "reproduction_status"
+
+
+class SpotCheck:
+    """The build's retrain of one committed shard from scratch, in a process beside the
+    notebooks (one thread), in an empty store ``<runs>/spot-check/``; its result goes to
+    ``<runs>/spot_check-<profile>.json``, which the status page reads."""
+
+    def __init__(self, profile: str, name: str, process, record: Path):
+        self.profile, self.name, self.process, self.record = profile, name, process, record
+
+    @staticmethod
+    def record_path(profile: str, runs: Path) -> Path:
+        return Path(runs) / f"spot_check-{profile}.json"
+
+    @classmethod
+    def start(cls, profile: str, runs: Path):
+        """Start the spot-check of the shard the commit chooses; None without shards."""
+        from smdnets.paper.reproduce import spot_check_choice
+
+        name = spot_check_choice(profile)
+        if name is None:
+            return None
+        store = Path(runs) / "spot-check"
+        shutil.rmtree(store, ignore_errors=True)  # from scratch, every build
+        record = cls.record_path(profile, runs)
+        record.unlink(missing_ok=True)
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        cmd = [sys.executable, "-m", "smdnets.paper.reproduce", "--profile", profile,
+               "--spot-check", name, "--runs-dir", str(store), "--record", str(record)]  # fmt: skip
+        print(f"[book] spot-check: retraining the committed shard {name} from scratch")
+        return cls(profile, name, subprocess.Popen(cmd, env=env), record)
+
+    def wait(self) -> dict:
+        """The result: the record's fields plus ``ok`` and the printed ``line``."""
+        import json
+
+        from smdnets.paper.reproduce import spot_check_line
+
+        code = self.process.wait()
+        try:
+            result = json.loads(self.record.read_text())
+        except (OSError, ValueError):
+            result = {"shard": self.name, "identical": 0, "total": 0,
+                      "differ": [f"the spot-check process failed (exit {code})"]}  # fmt: skip
+            from smdnets.files import atomic_write_json
+
+            atomic_write_json(self.record, result, indent=1)
+        line = spot_check_line(result)
+        ok = code == 0 and result["total"] > 0 and result["identical"] == result["total"]
+        print(f"[book] {line}")
+        return {**result, "ok": ok, "line": line}
+
+
 def default_workers() -> int:
     """One one-thread training per usable core (``os.sched_getaffinity``), at least 1."""
     try:
@@ -150,6 +205,7 @@ class BuildRecord:
         self.phases: dict[str, float] = {}
         self.jobs: list[dict] = []
         self.notebooks: dict[str, float] = {}
+        self.spot_check: dict | None = None
 
     @contextmanager
     def phase(self, name: str):
@@ -173,6 +229,8 @@ class BuildRecord:
             "wall_s": round(self.wall_s(), 1), "phases_s": self.phases,
             "notebooks_s": {k: round(v, 1) for k, v in self.notebooks.items()},
             "jobs": self.jobs, "environment": environment(),
+            "spot_check": None if self.spot_check is None else {
+                k: self.spot_check.get(k) for k in ("shard", "identical", "total", "seconds")},
             "cpu_count": os.cpu_count(),
             # `make book` passes the time it started (before the install step)
             "make_start": _make_start(),
@@ -238,22 +296,35 @@ def main(argv: list[str] | None = None) -> int:
     root = copy_sources(args.workdir.resolve()) if args.workdir else repo
     workers = args.workers or default_workers()
     record = BuildRecord(profile=args.profile, workers=workers)
+    runs = Path(os.environ["SMDNETS_RUNS"])
+    spot = None
     if not args.html_only:
         if not args.no_prefetch and not args.only:
+            from smdnets.paper.reference import hydrate
             from smdnets.paper.schedule import prefetch
 
             with record.phase("trainings and evaluations"):
+                hydrate(args.profile, runs_dir=runs)  # the figures' runs, from their shards
+                spot = SpotCheck.start(args.profile, runs)
                 jobs = prefetch(profile=args.profile, workers=workers)
             record.jobs = [{"preset": p, "seed": s, "s": round(t, 1)} for _, (p, s, t) in jobs]
         names = args.only or toc_notebooks(root / "book" / "_toc.yml")
+        # the status page reports the spot-check: it runs after it, last
+        last = [n for n in names if n == STATUS_NOTEBOOK and spot is not None]
         with record.phase("notebooks"):
-            record.notebooks = execute_notebooks(names, profile=args.profile, root=root)
+            first = [n for n in names if n not in last]
+            record.notebooks = execute_notebooks(first, profile=args.profile, root=root)
+            if spot is not None:
+                record.spot_check = spot.wait()
+            record.notebooks.update(execute_notebooks(last, profile=args.profile, root=root))
     if not args.execute_only:
         with record.phase("html"):
             build_html(root=root)
-    runs = Path(os.environ["SMDNETS_RUNS"])
     path = record.save(runs)
     print(f"[book] done in {record.wall_s():.0f} s (profile={args.profile}); times in {path}")
+    if record.spot_check is not None and not record.spot_check.get("ok"):
+        print(f"[book] FAILED: {record.spot_check.get('line')}", file=sys.stderr)
+        return 1
     if not (args.html_only or args.execute_only or args.only):
         # a full build: its results become book/results/<profile>/ (compared by the next one)
         from smdnets.paper.results import publish

@@ -139,13 +139,16 @@ def training_curves(presets, *, profile: str, seeds, runs_dir=None) -> pd.DataFr
         are left out.
     """
     from smdnets.engine import experiments
+    from smdnets.paper.reference import train_log
 
     frames = []
     for preset in dict.fromkeys(presets):
         for seed in seeds:
             config = experiments.resolve(preset, profile, {"optim.seed": seed})
-            run = experiments.Run(dir=experiments.run_dir_for(config, runs_dir), config=config)
-            log = run.train_log
+            log = train_log(preset, seed, profile=profile)  # a committed shard's curve first
+            if log is None:
+                run_dir = experiments.run_dir_for(config, runs_dir)
+                log = experiments.Run(dir=run_dir, config=config).train_log
             if not len(log):
                 continue
             frames.append(log[["step", "loss"]].assign(preset=preset, seed=seed,

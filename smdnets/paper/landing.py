@@ -56,37 +56,46 @@ def _cell(text) -> str:
 
 
 def landing_markdown(profile: str, *, runs_dir=None, reference: Path | None = None) -> str:
-    """The markdown that replaces :data:`MARKER`: this build's verdict per claim (and the
-    reference build's, when its ``checks.csv`` exists), with a link to the status page."""
+    """The markdown that replaces :data:`MARKER`: the committed reference's verdict per claim
+    first (the default build's, read from its shards; "interim (k of N shards)" while its plan
+    is incomplete), with its check counts, and a preview build's verdicts beside it, labelled
+    as a preview, when this build is of another profile."""
+    from smdnets.paper.reference import label
     from smdnets.paper.results import reference_dir, store_dir
 
     ours = by_claim(store_dir(profile, runs_dir) / "checks.csv")
     ref_dir = reference if reference is not None else reference_dir(DEFAULT_PROFILE)
     ref = by_claim(ref_dir / "checks.csv") if ref_dir is not None else None
+    if profile == DEFAULT_PROFILE and ours is not None:
+        ref, ours = ours, None  # this build is the reference: it read the committed shards
     link = f"{{doc}}`the reproduction status page <{_STATUS}>`"
-    if ours is None:
+    if ref is None and ours is None:
         return (
             f"*This build (profile `{profile}`) has not written its verdicts: the status page "
             f"was not executed.* See {link}."
         )
-    head = ["#", "claim", f"this build (`{profile}`)", "checks held / not held / inconclusive"]
-    if ref is not None:
-        head.append(f"reference `{DEFAULT_PROFILE}` build")
+    main = ref if ref is not None else ours
+    head = ["#", "claim", f"reference `{DEFAULT_PROFILE}`" if ref is not None
+            else f"this build (`{profile}`)", "checks held / not held / inconclusive"]  # fmt: skip
+    if ref is not None and ours is not None:
+        head.append(f"preview (`{profile}` build)")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for number, row in ours.iterrows():
+    for number, row in main.iterrows():
         counts = f"{row['held']} / {row['not held']} / {row['inconclusive']}"
         if row["missing"]:
             counts += f" ({row['missing']} missing)"
-        cells = [str(number), _cell(row["claim"]), f"**{row['verdict']}**", counts]
-        if ref is not None:
-            cells.append(ref.loc[number, "verdict"] if number in ref.index else "-")
+        verdict = label(row["verdict"], DEFAULT_PROFILE) if ref is not None else row["verdict"]
+        cells = [str(number), _cell(row["claim"]), f"**{verdict}**", counts]
+        if ref is not None and ours is not None:
+            cells.append(ours.loc[number, "verdict"] if number in ours.index else "-")
         lines.append("| " + " | ".join(cells) + " |")
     note = ""
-    if profile == "tiny":
-        note = " In the `tiny` profile the verdicts are noise (a few training steps)."
+    if ours is not None and ref is not None:
+        note = (f" The last column is this `{profile}` build's own preview: a few training "
+                "steps, its verdicts are noise.")  # fmt: skip
     return (
-        f"The verdict of each claim of the paper in this build, by the rule of {link} (a 90 % "
-        f"interval over training seeds and test pairs).{note}\n\n" + "\n".join(lines)
+        f"The verdict of each claim of the paper, by the rule of {link} (a 90 % interval over "
+        f"training seeds and test pairs).{note}\n\n" + "\n".join(lines)
     )
 
 

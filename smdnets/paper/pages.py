@@ -42,13 +42,21 @@ MAX_CELL = 200
 _KINDS = ("held", "not held", "inconclusive", "missing")
 
 
-def claims_summary(claims) -> pd.DataFrame:
+def _label(verdict: str, profile: str | None) -> str:
+    from smdnets.paper.reference import label
+
+    return verdict if profile is None else label(verdict, profile)
+
+
+def claims_summary(claims, *, profile: str | None = None) -> pd.DataFrame:
     """One row per claim: id, claim, verdict and how many of its checks held / were not held /
-    were inconclusive / missing (:class:`smdnets.paper.report.Claim` objects)."""
+    were inconclusive / missing (:class:`smdnets.paper.report.Claim` objects). ``profile``:
+    verdicts say "interim (k of N shards)" while that profile's plan is incomplete."""
     records = []
     for c in claims:
         counts = {k: sum(k == check.verdict for check in c.checks) for k in _KINDS}
-        records.append({"id": c.id, "claim": c.text, "verdict": c.verdict, **counts})
+        verdict = _label(c.verdict, profile)
+        records.append({"id": c.id, "claim": c.text, "verdict": verdict, **counts})
     return pd.DataFrame(records, columns=["id", "claim", "verdict", *_KINDS])
 
 
@@ -60,11 +68,12 @@ def _interval(check) -> str:
     return f"{100 * check.effect:+.1f} [{100 * check.lo:+.1f}, {100 * check.hi:+.1f}]"
 
 
-def checks_compact(claims) -> pd.DataFrame:
+def checks_compact(claims, *, profile: str | None = None) -> pd.DataFrame:
     """One row per check: claim id, check, verdict, effect [90 % interval] in %, seeds, pairs.
 
     The effect is the relative difference ``mean(A) / mean(B) - 1`` of
     :mod:`smdnets.paper.verdicts`; an "on par" check names its tolerance in the check column.
+    ``profile``: as for :func:`claims_summary`.
     """
     records = []
     for c in claims:
@@ -74,7 +83,7 @@ def checks_compact(claims) -> pd.DataFrame:
                 {
                     "id": c.id,
                     "check": label,
-                    "verdict": k.verdict,
+                    "verdict": _label(k.verdict, profile),
                     "effect % [90 %]": _interval(k),
                     "seeds": k.n_seeds,
                     "pairs": k.n_images,
@@ -85,12 +94,13 @@ def checks_compact(claims) -> pd.DataFrame:
 
 
 def verdict_markdown(claims, *, profile: str | None = None) -> str:
-    """Markdown for the top of a page: each claim with its verdict in bold."""
-    lines = [f"- **{c.verdict}**: {c.text} (`{c.id}`)" for c in claims]
+    """Markdown for the top of a page: each claim with its verdict in bold (with "interim (k of
+    N shards)" while the profile's reference plan is incomplete)."""
+    lines = [f"- **{_label(c.verdict, profile)}**: {c.text} (`{c.id}`)" for c in claims]
     head = "**Verdicts of this build**"
     if profile is not None:
         head += f" (profile `{profile}`"
-        head += ": noise, a few training steps)" if profile == "tiny" else ")"
+        head += ": a preview, noise from a few training steps)" if profile == "tiny" else ")"
     return head + "\n\n" + "\n".join(lines)
 
 

@@ -40,6 +40,7 @@ from smdnets.paper.shards import (
 
 __all__ = [
     "MANIFEST",
+    "RESULTS_ENV",
     "PLAN",
     "SHARDS",
     "acceptance",
@@ -48,9 +49,14 @@ __all__ = [
     "figure_entry",
     "manifest",
     "plan",
+    "plan_markdown",
     "progress",
     "reference_evaluation",
+    "hydrate",
+    "interim",
+    "label",
     "shard_for",
+    "weighted",
     "shards_dir",
     "train_log",
 ]
@@ -58,11 +64,20 @@ __all__ = [
 PLAN, SHARDS, MANIFEST = "plan.json", "shards", "manifest.json"
 
 
+#: A folder holding ``<profile>/plan.json`` and ``<profile>/shards/`` to read instead of the
+#: repository's ``book/results/`` (tests, or a plan kept elsewhere).
+RESULTS_ENV = "SMDNETS_RESULTS_ROOT"
+
+
 def results_dir(profile: str) -> Path | None:
-    """``book/results/<profile>/`` of the source repository (None outside one)."""
+    """``$SMDNETS_RESULTS_ROOT/<profile>/``, else ``book/results/<profile>/`` of the source
+    repository (None outside one)."""
+    import os
+
     from smdnets.paper.results import reference_dir
 
-    return reference_dir(profile)
+    root = os.environ.get(RESULTS_ENV, "").strip()
+    return Path(root) / profile if root else reference_dir(profile)
 
 
 def shards_dir(profile: str) -> Path | None:
@@ -161,9 +176,10 @@ def reference_evaluation(row, *, profile: str, seed: int, overrides=None) -> dic
     entry = shard["evaluations"].get(portable_key(key))
     if entry is None:
         return None
-    per_image = pd.DataFrame(entry["per_image"])
+    per_image = pd.DataFrame(entry["per_image"])  # JSON keeps no column order: name first
     if "name" in per_image:
         per_image["name"] = per_image["name"].astype(str)
+        per_image = per_image[["name", *[c for c in per_image.columns if c != "name"]]]
     per_image.insert(0, "eval", key)
     return {**entry["metrics"], PER_IMAGE: per_image, EVAL_KEY: key, SEED: seed}
 
@@ -317,6 +333,130 @@ def add_shard(profile: str, shard: dict, *, folder: Path | None = None, weights=
     current["shards"] = dict(sorted(current["shards"].items()))
     atomic_write_json(path_m, current, indent=1)
     return path
+
+
+def interim(profile: str = "cpu") -> str:
+    """``"interim (k of N shards)"`` while the plan of ``profile`` is incomplete, else ``""``
+    (also ``""`` without a plan: a preview profile has no reference to be partial of)."""
+    k, n = progress(profile)
+    return f"interim ({k} of {n} shards)" if n and k < n else ""
+
+
+def label(verdict: str, profile: str = "cpu") -> str:
+    """A verdict as the book prints it: ``"held, interim (12 of 192 shards)"`` while the plan
+    of ``profile`` is incomplete (no optional stopping: a partial plan's verdicts say so)."""
+    tag = interim(profile)
+    return f"{verdict}, {tag}" if tag and verdict else verdict
+
+
+def weighted(profile: str) -> list[dict]:
+    """The committed shards that carry their model's weights (the book's figure runs)."""
+    frozen = plan(profile) or {}
+    have = manifest(profile)
+    return [s for s in frozen.get("shards", [])
+            if "weights" in have.get(_file_of(s["name"]), {})]  # fmt: skip
+
+
+def hydrate(profile: str, *, runs_dir=None, data_root=None, log=print) -> list[Path]:
+    """Write the runs of the committed shards with weights into the run store, finished, so
+    that the figure notebooks find them trained: config, weights (as a checkpoint), training
+    curve, environment and summary of the shard; the weights are checked against the
+    manifest. A run already in the store is left as it is. Returns the run folders written.
+    """
+    from smdnets.engine import store
+    from smdnets.engine.checkpoint import save_checkpoint
+    from smdnets.engine.config import from_dict, to_dict
+    from smdnets.files import atomic_write_json, atomic_write_text
+
+    if not shards_enabled():
+        return []
+    written = []
+    have = manifest(profile)
+    for spec in weighted(profile):
+        shard = load(profile, spec["name"])
+        entry = have[_file_of(spec["name"])]["weights"]
+        path = shards_dir(profile) / entry["file"]
+        data = path.read_bytes() if path.is_file() else b""
+        if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+            raise ShardError(f"weights {path} are missing or fail their sha256 check in "
+                             "the manifest; restore them from git "
+                             f"(git checkout -- {path})")  # fmt: skip
+        config = from_dict(shard["config"])
+        overrides = {}
+        if shard.get("real"):
+            from smdnets.paper.realtables import table5_plan
+
+            kitti = table5_plan(profile=profile, data_root=data_root, runs_dir=runs_dir)
+            overrides, store_dir = kitti.overrides, kitti.store
+            config = experiments.resolve(shard["preset"], profile,
+                                         {"optim.seed": shard["seed"], **overrides})  # fmt: skip
+        else:
+            store_dir = runs_dir
+        run_dir = experiments.run_dir_for(config, store_dir)
+        if (run_dir / "checkpoint.pt").is_file():
+            continue
+        import io
+
+        import torch
+
+        weights = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        steps = int(config.optim.steps)
+        atomic_write_json(run_dir / "config.json", to_dict(config))
+        save_checkpoint(run_dir / "checkpoint.pt",
+                        {"model": weights, "config": to_dict(config), "step": steps})  # fmt: skip
+        atomic_write_text(run_dir / "train_log.csv",
+                          pd.DataFrame(shard["train_log"]).to_csv(index=False))  # fmt: skip
+        atomic_write_json(run_dir / "env.json", shard["environment"])
+        atomic_write_json(run_dir / "summary.json", {
+            "preset": config.preset, "profile": profile, "step": steps, "steps": steps,
+            "finished": True, "train_hash": config_hash(config, scope="train"),
+            "from_shard": spec["name"]})  # fmt: skip
+        store.write_manifest(run_dir, store.TRAINING_FILES)
+        written.append(run_dir)
+        log(f"[book] run {run_dir.name} from the committed shard {spec['name']} (weights, "
+            "no training)")  # fmt: skip
+    return written
+
+
+def plan_markdown(profile: str, *, runs_dir=None) -> str:
+    """Markdown for the status page: the frozen plan, how much of it is committed, the seeds a
+    build reads, this build's spot-check (``<runs>/spot_check-<profile>.json``) and the
+    certificates of later code."""
+    frozen = plan(profile)
+    if frozen is None:
+        return (f"Profile `{profile}` has no frozen reference plan "
+                f"(`book/results/{profile}/plan.json`): this build trained what it "
+                "shows.")  # fmt: skip
+    k, n = progress(profile)
+    done = complete_seeds(profile)
+    pairs = ", ".join(f"{v} {s}" for s, v in frozen.get("test_pairs", {}).items())
+    lines = [
+        f"**The reference plan** (`book/results/{profile}/plan.json`, frozen at "
+        f"`{frozen['frozen_at'][:10]}` on {frozen['date'][:10]} before any of its shards "
+        f"trained): seeds {frozen['seeds'][0]}-{frozen['seeds'][-1]}, {pairs} synthetic "
+        f"pairs, {n} shards. **{k} of {n} shards committed**"
+        + (f"; complete seeds {list(done)}, which this build reads." if done else ".")
+        + ("" if k == n else " Until every shard is committed, every verdict of the book is "
+           f"marked *interim ({k} of {n} shards)*."),
+    ]  # fmt: skip
+    record = experiments.runs_root(runs_dir) / f"spot_check-{profile}.json"
+    if record.is_file():
+        from smdnets.paper.reproduce import spot_check_line
+
+        result = json.loads(record.read_text())
+        lines.append(f"**This build's spot-check** (the shard this commit's hash chooses, "
+                     f"retrained from scratch in {result.get('seconds', 0):.0f} s): "
+                     f"{spot_check_line(result)}.")  # fmt: skip
+    else:
+        lines.append("This build retrained no shard (no spot-check record in its run store).")
+    certs = certificates(profile)
+    if certs:
+        items = [f"`{c['commit'][:10]}` ({c['shard']}, {c['identical']} of {c['total']} "
+                 "numbers)" for c in certs]  # fmt: skip
+        lines.append("Code after the freeze, certified by a shard retrained bit for bit: "
+                     + "; ".join(items) + ".")  # fmt: skip
+    return "\n\n".join(lines)
 
 
 def current_path_hash() -> str:

@@ -17,16 +17,38 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 from smdnets.paper import reference
 from smdnets.paper.shards import ShardError, ShardSpec, make_shard, plan_specs
 
-__all__ = ["check_plan", "freeze", "jobs_of", "main", "reproduce", "status_lines"]
+
+def _commit_env() -> dict:
+    from smdnets.engine.experiments import environment
+
+    return environment()
 
 
-def check_plan(profile: str, specs: list[ShardSpec]) -> dict:
+__all__ = [
+    "certify",
+    "check_plan",
+    "cluster_lines",
+    "freeze",
+    "gather",
+    "jobs_of",
+    "main",
+    "reproduce",
+    "spot_check",
+    "spot_check_choice",
+    "spot_check_line",
+    "status_lines",
+]
+
+
+def check_plan(profile: str, specs: list[ShardSpec], *, check_hash: bool = True) -> dict:
     """The frozen plan, after checking that ``specs`` (made now) are its shards; ShardError
-    naming what differs otherwise (the code no longer makes the frozen plan)."""
+    naming what differs otherwise (the code no longer makes the frozen plan). ``check_hash``:
+    also require this checkout's training path to be the freeze's or certified."""
     frozen = reference.plan(profile)
     if frozen is None:
         raise ShardError(f"book/results/{profile}/plan.json does not exist: the plan must be "
@@ -39,7 +61,7 @@ def check_plan(profile: str, specs: list[ShardSpec]) -> dict:
             raise ShardError(f"shard {name}: this code plans {a}, the frozen plan has {b}; "
                              "the plan cannot change after its freeze")  # fmt: skip
     path_hash = reference.current_path_hash()
-    if path_hash not in {frozen["path_hash"], *reference.certified_hashes(profile)}:
+    if check_hash and path_hash not in {frozen["path_hash"], *reference.certified_hashes(profile)}:
         raise ShardError(f"this checkout's training path (hash {path_hash}) is not the one the "
                          f"plan was frozen with ({frozen['path_hash']}) nor certified: its "
                          "shards would not be accepted. Certify it first (python -m "
@@ -166,7 +188,8 @@ def reproduce(*, profile: str = "cpu", seeds=None, presets=None, workers: int = 
     return written
 
 
-def freeze(*, profile: str, seeds, test_pairs: dict, sizing: dict, runs_dir=None) -> dict:
+def freeze(*, profile: str, seeds, test_pairs: dict, sizing: dict, runs_dir=None,
+           require_clean: bool = True) -> dict:  # fmt: skip
     """Write ``book/results/<profile>/plan.json``: the plan, before any of its shards trains.
 
     Args:
@@ -174,6 +197,7 @@ def freeze(*, profile: str, seeds, test_pairs: dict, sizing: dict, runs_dir=None
         seeds: every seed of the plan.
         test_pairs: ``{split: pairs}`` the synthetic evaluations must have (e.g. test, ood).
         sizing: where the sizes came from (the sizing output, its source), stored as given.
+        require_clean: refuse uncommitted changes under ``smdnets/`` (False: tests).
     Raises:
         ShardError: a plan exists already (a frozen plan is never rewritten), or the training
             path has uncommitted changes (the freeze names a commit).
@@ -185,12 +209,15 @@ def freeze(*, profile: str, seeds, test_pairs: dict, sizing: dict, runs_dir=None
     from smdnets.files import atomic_write_json
     from smdnets.paper.repository import require_source_root
 
-    root = require_source_root("freezing a plan")
     path = reference.results_dir(profile) / reference.PLAN
     if path.exists():
         raise ShardError(f"{path} exists: a frozen plan is never rewritten")
-    dirty = subprocess.run(["git", "status", "--porcelain", "--", "smdnets"], cwd=root,
-                           capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    dirty = ""
+    if require_clean:
+        root = require_source_root("freezing a plan")
+        cmd = ["git", "status", "--porcelain", "--", "smdnets"]
+        dirty = subprocess.run(cmd, cwd=root, capture_output=True, text=True, check=True)
+        dirty = dirty.stdout.strip()
     if dirty:
         raise ShardError(f"uncommitted changes under smdnets/ ({dirty.splitlines()[0]} "
                          "...): commit them first, the plan names the commit it was frozen "
@@ -206,6 +233,59 @@ def freeze(*, profile: str, seeds, test_pairs: dict, sizing: dict, runs_dir=None
     }  # fmt: skip
     atomic_write_json(path, plan, indent=1)
     return plan
+
+
+def spot_check_choice(profile: str, *, commit: str | None = None) -> str | None:
+    """The committed shard a build retrains from scratch: rotating with the commit (the
+    commit's hash, modulo the committed shards in plan order); None without shards."""
+    frozen = reference.plan(profile) or {}
+    have = reference.manifest(profile)
+    names = [s["name"] for s in frozen.get("shards", []) if f"{s['name']}.json.gz" in have]
+    if not names:
+        return None
+    commit = commit or _commit_env().get("git_sha") or "0"
+    return names[int(commit[:8], 16) % len(names)]
+
+
+def spot_check(profile: str, name: str, *, runs_dir, log=print) -> dict:
+    """Retrain the committed shard ``name`` from scratch in ``runs_dir`` (an empty store of its
+    own) and compare every number with it: ``{"shard", "identical", "total", "differ"
+    (up to 20 "name: here vs committed"), "seconds", "commit", "path_hash"}``."""
+    import time
+
+    from smdnets.paper.shards import shard_numbers
+
+    frozen = reference.plan(profile)
+    committed = reference.load(profile, name)
+    if committed is None:
+        raise ShardError(f"{name} is not a committed shard of the {profile} plan")
+    seed = int(committed["seed"])
+    specs = [s for s in plan_specs(profile=profile, seeds=[seed], runs_dir=runs_dir)
+             if s.name == name]  # fmt: skip
+    if not specs or frozen is None:
+        raise ShardError(f"{name} is not planned by this code")
+    start = time.time()
+    fresh = make_shard(specs[0], profile=profile, runs_dir=runs_dir)
+    a, b = shard_numbers(fresh), shard_numbers(committed)
+    same = [k for k in b if k in a and (a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]))]
+    differ = [f"{k}: {a.get(k)!r} vs {b[k]!r}" for k in b if k not in set(same)]
+    result = {"shard": name, "identical": len(same), "total": len(b), "differ": differ[:20],
+              "seconds": round(time.time() - start, 1),
+              "commit": _commit_env().get("git_sha"),
+              "path_hash": fresh["path_hash"], "environment": fresh["environment"]}  # fmt: skip
+    log(spot_check_line(result))
+    return result
+
+
+def spot_check_line(result: dict) -> str:
+    """``shard <preset> seed <k> retrained here: N of N numbers identical to the committed
+    shard`` (or which differ)."""
+    preset, seed = result["shard"].split("/seed")
+    line = (f"shard {preset} seed {seed} retrained here: {result['identical']} of "
+            f"{result['total']} numbers identical to the committed shard")  # fmt: skip
+    if result["identical"] != result["total"]:
+        line += "; DIFFERENT: " + "; ".join(result["differ"][:5])
+    return line
 
 
 def status_lines(profile: str = "cpu") -> list[str]:
@@ -225,28 +305,171 @@ def status_lines(profile: str = "cpu") -> list[str]:
     return lines
 
 
-def main(argv=None) -> int:
+def certify(profile: str, name: str, *, runs_dir, log=print) -> dict:
+    """Retrain the committed shard ``name`` with this checkout's code (:func:`spot_check`) and,
+    when every number is identical, append a certificate of this training-path hash to
+    ``shards/certificates.json``: shards trained with this code are then accepted as well.
+
+    Raises:
+        ShardError: a number differs (nothing is written; the differing numbers are named).
+    """
+    from smdnets.files import atomic_write_json
+
+    result = spot_check(profile, name, runs_dir=runs_dir, log=log)
+    if result["identical"] != result["total"]:
+        raise ShardError("not certified: " + spot_check_line(result))
+    path = reference.shards_dir(profile) / reference.CERTIFICATES
+    certificates = [*reference.certificates(profile), {
+        "path_hash": result["path_hash"], "commit": result["commit"], "shard": name,
+        "identical": result["identical"], "total": result["total"],
+        "seconds": result["seconds"],
+        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "cpu": result["environment"].get("cpu"),
+        "cpu_capability": result["environment"].get("cpu_capability"),
+        "threads": result["environment"].get("threads")}]  # fmt: skip
+    atomic_write_json(path, {"certificates": certificates}, indent=1)
+    return result
+
+
+def cluster_lines(profile: str, *, seeds=None, presets=None, runs_dir=None) -> list[str]:
+    """One command line per missing shard (lowest seed first; a fine-tuning after its parent's
+    line), for a cluster or GNU parallel: ``smdnets reproduce --presets P --seeds K``. Each line
+    writes its shard into ``book/results/<profile>/shards/`` of the checkout it runs in; gather
+    them with ``python -m smdnets.paper.reproduce gather OTHER_CHECKOUT``."""
+    import shlex
+
+    from smdnets.engine import experiments
+
+    frozen = reference.plan(profile) or check_plan(profile, [])
+    specs = plan_specs(profile=profile, seeds=frozen["seeds"], runs_dir=runs_dir)
+    check_plan(profile, specs)
+    todo = jobs_of(specs, seeds=seeds, presets=presets, have=reference.manifest(profile))
+    root = experiments.runs_root(runs_dir)
+    order = sorted(todo, key=lambda s: (s.seed, s.real))
+    return [" ".join(shlex.quote(str(p)) for p in (
+        "smdnets", "reproduce", "--profile", profile, "--presets", s.preset, "--seeds", s.seed,
+        "--workers", 1, "--runs-dir", root)) for s in order]  # fmt: skip
+
+
+def gather(profile: str, other: Path, *, log=print) -> list[str]:
+    """Copy the shards another checkout trained (its ``book/results/<profile>/shards/``) into
+    this one, each checked (its sha256 in that checkout's manifest, :func:`reference.acceptance`
+    here) and compared with a committed shard of the same name, if any; returns the names."""
+    from smdnets.paper.shards import read_shard
+
+    folder = Path(other) / "book" / "results" / profile / reference.SHARDS
+    path = folder / reference.MANIFEST
+    if not path.is_file():
+        raise ShardError(f"{path} does not exist: {other} has no shards of {profile}")
+    import json
+
+    theirs = json.loads(path.read_text())["shards"]
+    have = reference.manifest(profile)
+    added = []
+    for rel, entry in sorted(theirs.items()):
+        shard = read_shard(folder / rel, sha256=entry["sha256"])
+        weights = None
+        if "weights" in entry:
+            import io
+
+            import torch
+
+            data = (folder / entry["weights"]["file"]).read_bytes()
+            weights = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        if rel in have:
+            from smdnets.paper.shards import shard_numbers
+
+            ours = shard_numbers(reference.load(profile, rel.removesuffix(".json.gz")))
+            new = shard_numbers(shard)
+            same = sum(new.get(k) == v for k, v in ours.items())
+            log(f"[gather] {rel}: committed already; {same} of {len(ours)} numbers identical")
+            continue
+        reference.add_shard(profile, shard, weights=weights)
+        added.append(shard["name"])
+        log(f"[gather] {rel} added")
+    return added
+
+
+def _main(argv=None) -> int:
     from smdnets.engine.runtime import pin_cpu_isa
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="smdnets reproduce", description=__doc__.splitlines()[0])
     parser.add_argument("--profile", default="cpu")
     parser.add_argument("--seeds", default=None, help="comma-separated seeds (default: all)")
     parser.add_argument("--presets", default=None, help="comma-separated presets (default: all)")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--runs-dir", default=None)
-    parser.add_argument("--status", action="store_true", help="print the progress and exit")
+    parser.add_argument("--runs-dir", default=None, help="run store (default $SMDNETS_RUNS)")
+    what = parser.add_mutually_exclusive_group()
+    what.add_argument("--status", action="store_true", help="print the progress and exit")
+    what.add_argument(
+        "--print",
+        action="store_true",
+        dest="print_lines",
+        help="print one command line per missing shard (a cluster)",
+    )
+    what.add_argument(
+        "--spot-check",
+        metavar="NAME",
+        default=None,
+        help="retrain committed shard NAME (preset/seedK) and compare",
+    )
+    what.add_argument(
+        "--certify",
+        metavar="NAME",
+        default=None,
+        help="as --spot-check; on identity certify this training path",
+    )
+    what.add_argument(
+        "--gather", metavar="CHECKOUT", default=None, help="add the shards another checkout trained"
+    )
+    parser.add_argument("--record", default=None, help="--spot-check: write the result here")
     args = parser.parse_args(argv)
     pin_cpu_isa()
-    if args.status:
-        print("\n".join(status_lines(args.profile)))
-        return 0
     from smdnets.paper.tables import parse_seeds
 
     seeds = parse_seeds(args.seeds, source="--seeds") if args.seeds else None
     presets = [p for p in args.presets.split(",") if p] if args.presets else None
+    if args.status:
+        print("\n".join(status_lines(args.profile)))
+        return 0
+    if args.print_lines:
+        print("\n".join(cluster_lines(args.profile, seeds=seeds, presets=presets,
+                                      runs_dir=args.runs_dir)))  # fmt: skip
+        return 0
+    if args.gather:
+        gather(args.profile, Path(args.gather))
+        return 0
+    if args.spot_check or args.certify:
+        import torch
+
+        from smdnets.engine import experiments
+
+        torch.set_num_threads(1)
+        runs = experiments.runs_root(args.runs_dir)
+        if args.certify:
+            certify(args.profile, args.certify, runs_dir=runs)
+            return 0
+        result = spot_check(args.profile, args.spot_check, runs_dir=runs)
+        if args.record:
+            from smdnets.files import atomic_write_json
+
+            atomic_write_json(Path(args.record), result, indent=1)
+        return 0 if result["identical"] == result["total"] else 1
     reproduce(profile=args.profile, seeds=seeds, presets=presets, workers=args.workers,
               runs_dir=args.runs_dir)  # fmt: skip
     return 0
+
+
+def main(argv=None) -> int:
+    """``smdnets reproduce`` / ``python -m smdnets.paper.reproduce``: :func:`_main`, with a
+    one-line error (exit 1) for a plan or shard problem."""
+    import sys
+
+    try:
+        return _main(argv)
+    except (ShardError, FileNotFoundError) as err:
+        print(f"smdnets reproduce: error: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +49,10 @@ CHECK_COLUMNS = ["claim", "check_id", "label", "kind", "tolerance", "verdict", "
                  "var_images"]  # fmt: skip
 #: Results files of a build, in ``<runs>/results-<profile>/`` and ``book/results/<profile>/``.
 FILES = ("rows.csv", "checks.csv", "provenance.json")
+#: Checks on a quantity this machine measures (peak memory): checks.csv keeps their verdict
+#: but not their numbers, which differ from machine to machine and would make a reproducing
+#: build rewrite the committed files (the status page shows this build's measurement).
+MEASURED = frozenset({"fig5.memory"})
 #: Relative difference under which two numbers count as identical (bit-identical rebuilds give
 #: 0; the CSV round trip of a float64 is exact with ``repr`` formatting).
 IDENTICAL = 0.0
@@ -103,6 +108,9 @@ def checks_records(claims, *, paper=None, added=frozenset()) -> pd.DataFrame:
     for claim in claims:
         for check in claim.checks:
             p = paper.get((claim.id, check.label), float("nan"))
+            if claim.id in MEASURED:  # the verdict only: the numbers are this machine's
+                nan = float("nan")
+                check = replace(check, effect=nan, lo=nan, hi=nan, var_seed=nan, var_images=nan)
             records.append({"claim": CLAIM_NUMBER.get(claim.id, 0), "check_id": claim.id,
                             "label": check.label, "kind": check.kind,
                             "tolerance": check.tolerance, "verdict": check.verdict,

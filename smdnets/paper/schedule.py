@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 from smdnets.engine import experiments
 from smdnets.engine.config import config_hash
+from smdnets.paper.reference import reference_evaluation
 from smdnets.paper.tables import TABLE_ROWS, default_seeds, evaluate_row, rows
 
 
@@ -72,7 +73,9 @@ class PrefetchJob:
 
 
 def prefetch_jobs(tables_=None, *, profile: str, seeds=None, runs_dir=None, log=print):
-    """The jobs of :func:`prefetch` (unordered; :func:`run_jobs` orders them)."""
+    """The jobs of :func:`prefetch` (unordered; :func:`run_jobs` orders them); an evaluation
+    that a committed shard holds is no job
+    (:func:`smdnets.paper.reference.reference_evaluation`)."""
     seeds = default_seeds(profile) if seeds is None else seeds
     names = list(TABLE_ROWS) if tables_ is None else list(tables_)
     real = tables_ is None or "table5" in names
@@ -84,6 +87,8 @@ def prefetch_jobs(tables_=None, *, profile: str, seeds=None, runs_dir=None, log=
                 if key in seen:
                     continue
                 seen.add(key)
+                if reference_evaluation(row, profile=profile, seed=seed) is not None:
+                    continue  # read from its committed shard
                 config = experiments.resolve(row.preset, profile, {"optim.seed": seed})
                 h = config_hash(config, scope="train")
                 args = (row, profile, seed, runs_dir, 1)
@@ -105,6 +110,10 @@ def prefetch_jobs(tables_=None, *, profile: str, seeds=None, runs_dir=None, log=
             store, parents = _store(plan, runs_dir), runs_dir  # parents: the main store
         for row in real_rows:
             for seed in seeds:
+                found = reference_evaluation(row, profile=profile, seed=seed,
+                                             overrides=plan.overrides)  # fmt: skip
+                if found is not None:
+                    continue
                 config = experiments.resolve(
                     row.preset, profile, {"optim.seed": seed, **plan.overrides}
                 )

@@ -341,7 +341,13 @@ def status_summary(frame: pd.DataFrame, *, profile: str, seeds=None) -> str:
         int(counts.get(k, 0)) for k in ("held", "not held", "inconclusive", "missing")
     )
     seeds = resolve_seeds(seeds, profile)
-    return (
+    from smdnets.paper.reference import interim
+
+    tag = interim(profile)
+    lead = (f"**Interim: {tag.removeprefix('interim ')[1:-1]} of the frozen plan are "
+            "committed**; the reference verdicts are those of the complete plan, whatever they "
+            "say. " if tag else "")  # fmt: skip
+    return lead + (
         f"**Profile** `{profile}`, seeds {list(seeds)}: {held} of {len(frame)} checks held, "
         f"{not_held} did not hold, {unsure} were inconclusive (the 90 % interval straddles the "
         f"paper's side), {missing} could not be checked (numbers missing in this build).\n\n"

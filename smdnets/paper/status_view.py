@@ -51,10 +51,12 @@ def _short(text: str, limit: int) -> str:
     return text if len(text) <= limit else text[: limit - 1].rstrip() + "…"
 
 
-def claim_lines(claims) -> pd.DataFrame:
+def claim_lines(claims, *, profile: str | None = None) -> pd.DataFrame:
     """One row per claim of :data:`smdnets.paper.status.CLAIMS`: verdict, check counts and the
     strongest evidence (the decided check whose interval is farthest from its margin, else the
-    first check) in at most :data:`EVIDENCE_CHARS` characters."""
+    first check) in at most :data:`EVIDENCE_CHARS` characters. ``profile``: verdicts say
+    "interim (k of N shards)" while its reference plan is incomplete."""
+    from smdnets.paper.reference import label
     from smdnets.paper.status import CLAIM_NUMBER, CLAIMS
     from smdnets.paper.verdicts import combine
 
@@ -69,20 +71,28 @@ def claim_lines(claims) -> pd.DataFrame:
         evidence = "-"
         if best is not None:
             evidence = f"{best.label}: {_interval(best.lo, best.hi, best.effect)} {best.verdict}"
-        records.append({"claim": f"{number}. {text}", "verdict": combine(checks) if checks
-                        else "missing", **counts,
+        verdict = combine(checks) if checks else "missing"
+        records.append({"claim": f"{number}. {text}",
+                        "verdict": verdict if profile is None else label(verdict, profile),
+                        **counts,
                         "strongest evidence": _short(evidence, EVIDENCE_CHARS)})  # fmt: skip
     return pd.DataFrame(records)
 
 
-def check_lines(checks: pd.DataFrame, *, limit: int = 90) -> pd.DataFrame:
+def check_lines(
+    checks: pd.DataFrame, *, limit: int = 90, profile: str | None = None
+) -> pd.DataFrame:
     """The per-check details as short cells: claim, check, reproduced [lo, hi], paper, verdict,
     magnitude, seeds, pairs.
 
     Args:
         checks: :func:`smdnets.paper.results.checks_records`.
         limit: longest check label (longer labels are shortened with an ellipsis).
+        profile: verdicts say "interim (k of N shards)" while its reference plan is incomplete.
     """
+    from smdnets.paper.reference import label
+
+    verdict = [v if profile is None else label(v, profile) for v in checks["verdict"]]
     return pd.DataFrame(
         {
             "claim": checks["claim"].astype(int),
@@ -93,7 +103,7 @@ def check_lines(checks: pd.DataFrame, *, limit: int = 90) -> pd.DataFrame:
             "paper": [
                 f"{100 * p:+.1f} %" if math.isfinite(p) else "-" for p in checks["paper_effect"]
             ],  # fmt: skip
-            "verdict": checks["verdict"],
+            "verdict": verdict,
             "vs the paper's effect": checks["magnitude"],
             "seeds": checks["n_seeds"],
             "pairs": checks["n_images"],

@@ -270,29 +270,45 @@ def parse_seeds(text: str, *, source: str) -> tuple[int, ...]:
 
 
 def default_seeds(profile: str) -> tuple[int, ...]:
-    """The seeds a profile trains every row with: ``$SMDNETS_SEEDS`` (e.g. ``0,1,2,3,4,5``, what
-    ``make book SEEDS=...`` sets), else :data:`DEFAULT_SEEDS` (fixed before looking at results)."""
+    """The seeds a profile's book reads: ``$SMDNETS_SEEDS`` (e.g. ``0,1,2,3,4,5``, what ``make
+    book SEEDS=...`` sets), else the seeds of the profile's frozen plan whose shards are all
+    committed (:func:`smdnets.paper.reference.complete_seeds`; the cpu reference), else
+    :data:`DEFAULT_SEEDS` (fixed before looking at results)."""
     env = os.environ.get("SMDNETS_SEEDS", "").strip()
     if env:
         return parse_seeds(env, source="SMDNETS_SEEDS (unset it for the profile's seeds)")
-    return DEFAULT_SEEDS[profile]
+    from smdnets.paper.reference import complete_seeds
+
+    return complete_seeds(profile) or DEFAULT_SEEDS[profile]
 
 
 def provenance(table: str, *, profile: str, seeds=(0,), runs_dir=None) -> pd.DataFrame:
-    """The runs behind a reproduced table: preset, seed, run directory, steps, test images."""
+    """The runs behind a reproduced table: preset, seed, run directory (or committed shard),
+    steps, test images."""
+    from smdnets.paper.reference import load, shard_for
+
     records = []
     for preset in presets(table):
         for seed in seeds:
             config = experiments.resolve(preset, profile, {"optim.seed": seed})
-            run_dir = experiments.run_dir_for(config, runs_dir)
-            run = experiments.Run(dir=run_dir, config=config)
-            n_images = {k: int(v.get("n_images", 0)) for k, v in run.metrics.items()}
-            log = run.train_log
+            name = shard_for(config, profile)
+            shard = load(profile, name) if name else None
+            if shard is not None:  # the committed shard of the run
+                run_name = f"{shard['run']} (shard {name})"
+                n_images = {k: int(e["metrics"].get("n_images", 0))
+                            for k, e in shard["evaluations"].items()}  # fmt: skip
+                log = pd.DataFrame(shard["train_log"])
+            else:
+                run_dir = experiments.run_dir_for(config, runs_dir)
+                run = experiments.Run(dir=run_dir, config=config)
+                run_name = run_dir.name
+                n_images = {k: int(v.get("n_images", 0)) for k, v in run.metrics.items()}
+                log = run.train_log
             records.append(
                 {
                     "preset": preset,
                     "seed": seed,
-                    "run": run_dir.name,
+                    "run": run_name,
                     "steps": int(log["step"].max()) if len(log) else 0,
                     "dataset": config.data.dataset,
                     "test images": n_images,
