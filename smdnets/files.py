@@ -8,25 +8,76 @@ previous version unchanged. The new file gets the mode a plain ``open(path, "w")
 (``0o666`` less the umask).
 
 An :class:`OSError` (no folder, no permission, disk full) is raised again with a message that
-names the file and its folder.
+names the file and its folder; a writer that fails otherwise on a full disk (``torch.save``
+says "unexpected pos") is reported as "no space left" too (:func:`no_space_left`).
+
+Names that become paths (presets, profiles, splits, run names) are checked by
+:func:`check_name`, and a path that must stay inside a folder by :func:`check_inside`.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import re
 import secrets
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
 __all__ = [
+    "NAME_PATTERN",
     "atomic_write",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "check_inside",
+    "check_name",
     "fsync_dir",
+    "no_space_left",
 ]
+
+#: A name that may become one path component: letters, digits, ``._+-``, not starting with a
+#: dot or a dash (no ``/``, no ``..``, not hidden).
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
+
+
+def check_name(value: str, what: str) -> str:
+    """``value`` if it is a plain name (:data:`NAME_PATTERN`), else ValueError naming ``what``.
+
+    Args:
+        value: e.g. a preset, profile or split name.
+        what: how the message calls it, e.g. ``"preset"``.
+    """
+    if not isinstance(value, str) or not NAME_PATTERN.fullmatch(value) or ".." in value:
+        raise ValueError(f"{what} {value!r} is not a plain name (letters, digits and ._+-, "
+                         "no path separators or '..'): names become file names")  # fmt: skip
+    return value
+
+
+def check_inside(path: str | os.PathLike, root: str | os.PathLike, what: str) -> Path:
+    """``path`` resolved, if it lies inside ``root``; ValueError naming ``what`` otherwise."""
+    resolved, base = Path(path).resolve(), Path(root).resolve()
+    if resolved != base and base not in resolved.parents:
+        raise ValueError(f"{what} {path} resolves to {resolved}, outside {base}")
+    return resolved
+
+
+def no_space_left(folder: str | os.PathLike, need: int = 1 << 16) -> bool:
+    """Whether the file system of ``folder`` has less than ``need`` bytes free."""
+    try:
+        return shutil.disk_usage(folder).free < need
+    except OSError:
+        return False
+
+
+def _full_disk(path: Path, exc: BaseException) -> OSError:
+    return OSError(errno.ENOSPC, f"no space left on the device of {path.parent} while writing "
+                   f"{path.name} ({type(exc).__name__}: {str(exc).strip()[:120]}); free some "
+                   "space and run again: the previous version of the file, if any, is "
+                   "unchanged")  # fmt: skip
 
 
 def fsync_dir(folder: str | os.PathLike) -> None:
@@ -89,6 +140,9 @@ def atomic_write(
         os.replace(tmp, path)
     except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        full = isinstance(exc, OSError) and exc.errno == errno.ENOSPC
+        if full or (isinstance(exc, Exception) and no_space_left(path.parent)):
+            raise _full_disk(path, exc) from exc
         if isinstance(exc, OSError):
             raise OSError(
                 exc.errno,

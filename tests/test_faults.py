@@ -396,7 +396,7 @@ def test_disk_full_during_training_names_the_problem_and_resumes(
 
     monkeypatch.setattr(torch, "save", failing_second_save)
     with pytest.raises(
-        OSError, match=r"checkpoint\.pt failed: No space left on device \(disk full"
+        OSError, match=r"no space left on the device of .* while writing checkpoint\.pt"
     ):
         fit(cfg, tmp_path / "run", progress=False)
     monkeypatch.undo()

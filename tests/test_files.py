@@ -39,7 +39,7 @@ def test_failure_keeps_the_previous_file_and_names_the_folder(tmp_path, monkeypa
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(os, "replace", boom)
-    with pytest.raises(OSError, match=r"writing .*f\.txt failed: No space left on device \(disk"):
+    with pytest.raises(OSError, match=r"no space left on the device of .* while writing f\.txt"):
         files.atomic_write_text(tmp_path / "f.txt", "new")
     monkeypatch.undo()
     assert (tmp_path / "f.txt").read_text() == "old"

@@ -152,8 +152,10 @@ def test_tiny_plan_freeze_and_progress(tiny_plan):
 @pytest.mark.slow
 def test_book_reads_the_committed_shard_as_it_would_compute_it(tiny_plan):
     for row in [r for r in rows("table4") if r.preset.startswith("psm-original")]:
-        read = reference.reference_evaluation(row, profile="tiny", seed=0)
-        assert read is not None, row
+        raw = reference.reference_evaluation(row, profile="tiny", seed=0)
+        assert raw is not None, row
+        assert raw["per_image"].columns[:2].tolist() == ["eval", "name"]
+        read = evaluate_row(row, profile="tiny", seed=0, runs_dir="/nonexistent")  # from the shard
         direct = evaluate_row(row, profile="tiny", seed=0, runs_dir=tiny_plan["runs"],
                               reference=False)  # fmt: skip
         for metric in ("SEE3_avg", "EPE_avg", "n_images"):
@@ -225,7 +227,7 @@ def test_a_changed_shard_fails_its_check_when_read(tiny_plan, tmp_path):
 
 @pytest.mark.slow
 def test_hydrate_writes_finished_runs_with_the_shards_weights(tiny_plan, tmp_path):
-    written = reference.hydrate("tiny", runs_dir=tmp_path, log=lambda *_: None)
+    written = shards.hydrate("tiny", runs_dir=tmp_path, log=lambda *_: None)
     names = sorted(p.name.rsplit("-tiny-", 1)[0] for p in written)
     assert names == ["psm-bimodal-dda10", "psm-original"]  # seed 0 of the figure presets
     run = experiments.run("psm-original", "tiny", runs_dir=tmp_path, evaluate=False,
@@ -235,7 +237,7 @@ def test_hydrate_writes_finished_runs_with_the_shards_weights(tiny_plan, tmp_pat
                               evaluate=False, progress=False)  # fmt: skip
     a, b = run.load_model().state_dict(), trained.load_model().state_dict()
     assert all(torch.equal(a[k], b[k]) for k in b)
-    assert reference.hydrate("tiny", runs_dir=tmp_path, log=lambda *_: None) == []  # idempotent
+    assert shards.hydrate("tiny", runs_dir=tmp_path, log=lambda *_: None) == []  # idempotent
 
 
 @pytest.mark.slow

@@ -152,7 +152,10 @@ def test_per_image_csv_with_missing_columns_or_rows_is_recomputed(copy, pristine
     rows = pd.read_csv(run_dir / "per_image.csv")
     rows = rows.drop(columns="SEE3_avg") if damage == "column" else rows.iloc[:3]
     rows.to_csv(run_dir / "per_image.csv", index=False)
-    (run_dir / "manifest.json").unlink()  # the column/row check alone, without checksums
+    # the column/row check alone: the manifest vouches for the damaged file
+    from smdnets.engine.store import write_manifest
+
+    write_manifest(run_dir, ["per_image.csv"])
     said = f"lacks the columns SEE3_avg of evaluation {KEY}" if damage == "column" else (
         f"holds 3 of the 4 rows of evaluation {KEY}")  # fmt: skip
     with pytest.warns(StoreWarning) as record:
@@ -252,18 +255,44 @@ def test_cli_evaluate_with_broken_config_json_names_the_file_and_the_fix(copy, c
 # A store written before the manifest existed
 
 
-def test_a_store_without_manifest_loads_and_gets_one(copy, pristine):
+def test_a_store_without_manifest_recomputes_its_results_and_gets_one(copy, pristine):
+    """Without a manifest nothing vouches for the results: they are recomputed from the
+    checkpoint (a changed number is not served), and the run gets a manifest again."""
     run_dir, overrides = copy
     (run_dir / "manifest.json").unlink()
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    metrics[KEY]["EPE_avg"] = 0.5  # a plausible, valid, wrong number
+    (run_dir / "metrics.json").write_text(json.dumps(metrics))
     with warnings.catch_warnings(record=True) as record:
         warnings.simplefilter("always")
         again = rerun(run_dir, overrides)
-    assert store_warnings(record) == []
+    said = store_warnings(record)
+    assert said and all("not recorded in manifest.json" in m for m in said)
     assert again.metrics == results(pristine[0])[0]
     files = json.loads((run_dir / "manifest.json").read_text())["files"]
-    assert sorted(files) == ["checkpoint.pt", "config.json", "env.json", "summary.json",
+    assert sorted(files) == ["checkpoint.pt", "config.json", "env.json", "metrics.json",
+                             "per_image.csv", "summary.json", "timings.json",
                              "train_log.csv"]  # fmt: skip
     assert main(["store", "verify", str(run_dir.parent)]) == 0
+
+
+def test_store_verify_calls_a_run_without_manifest_unverified_and_repair_blesses_nothing(
+    copy, pristine, capsys
+):
+    run_dir, overrides = copy
+    (run_dir / "manifest.json").unlink()
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    metrics[KEY]["EPE_avg"] = 0.5
+    (run_dir / "metrics.json").write_text(json.dumps(metrics))
+    assert main(["store", "verify", str(run_dir.parent)]) == 1
+    out = capsys.readouterr().out
+    assert "manifest.json is missing: the run is unverified" in out
+    assert "metrics.json is not recorded in manifest.json" in out
+    assert main(["store", "verify", "--repair", str(run_dir.parent)]) == 0
+    assert not (run_dir / "metrics.json").exists()  # deleted, not blessed
+    files = json.loads((run_dir / "manifest.json").read_text())["files"]
+    assert sorted(files) == ["checkpoint.pt", "config.json", "env.json", "train_log.csv"]
+    assert rerun(run_dir, overrides).metrics == results(pristine[0])[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -326,7 +355,9 @@ def test_store_verify_finds_a_size_mismatch_and_a_run_key_mismatch(copy, capsys)
     assert lines[1].endswith("restore the file from a copy (only retraining remakes it)")
     (run_dir / "manifest.json").unlink()  # without checksums: the run key still tells
     assert main(["store", "verify", str(run_dir.parent)]) == 1
-    (line, _) = capsys.readouterr().out.splitlines()
+    lines = capsys.readouterr().out.splitlines()
+    assert "manifest.json is missing: the run is unverified" in lines[0]
+    line = next(x for x in lines if x.startswith("primary: "))
     assert line.startswith(f"primary: {run_dir.name}/config.json trains run key ")
     assert line.endswith(f"the directory's is {run_dir.name[-10:]}; restore the file from a copy, "
                          "or delete the run directory to retrain")  # fmt: skip

@@ -272,6 +272,39 @@ def is_complete(root, cfg: dict) -> bool:
                                      for p, (n, _) in files.items())  # fmt: skip
 
 
+#: The file that marks a folder as a synthetic benchmark smdnets writes (and may write into).
+MARKER = ".smdnets-data"
+
+
+def _own_meta(root: Path) -> dict | None:
+    """``meta.json`` of ``root`` when it is a synthetic benchmark's (None otherwise)."""
+    try:
+        meta = json.loads((root / "meta.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) and meta.get("units") == UNITS else None
+
+
+def check_owned(root: Path) -> None:
+    """Refuse to generate into ``root`` unless it is new, empty or already ours.
+
+    A folder that is not empty and holds neither :data:`MARKER` nor a synthetic benchmark's
+    ``meta.json`` belongs to someone else (``--set data.root=DIR`` pointed at it): writing the
+    benchmark there would mix 1000s of files into it and overwrite a ``manifest.json``.
+    """
+    root = Path(root)
+    if not root.exists():
+        return
+    if not root.is_dir():
+        raise ValueError(f"data root {root} is a file, not a folder")
+    if (root / MARKER).is_file() or _own_meta(root) is not None or not any(root.iterdir()):
+        return
+    raise ValueError(f"refusing to write the synthetic benchmark into {root}: the folder is not "
+                     f"empty and smdnets did not create it (no {MARKER} or meta.json of a "
+                     "benchmark); give data.root a new or empty folder, or leave it unset "
+                     "for the default store")  # fmt: skip
+
+
 def generate_benchmark(
     root, profile="cpu", mode="binocular", seed=0, workers=None, progress=True, **overrides
 ) -> Path:
@@ -292,8 +325,10 @@ def generate_benchmark(
     cfg = resolve_config(profile, mode, seed, **overrides)
     if is_complete(root, cfg):
         return root
+    check_owned(root)
+    atomic_write_text(root / MARKER, "a synthetic benchmark written by smdnets\n")
     meta_path = root / "meta.json"
-    old = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+    old = _own_meta(root)
     # frames are seeded by (seed, split, index): other counts only add or drop frames
     if old is not None and {**old, "counts": None} != {**cfg, "counts": None}:
         raise ValueError(f"{root} holds a synthetic benchmark with another config (see "

@@ -37,6 +37,8 @@ from pathlib import Path
 import numpy as np
 from torch.utils.data import Dataset
 
+from smdnets.files import check_name
+
 from . import register_dataset
 from .io import read_disparity, read_image
 from .sample import StereoSample, make_sample, require_paths
@@ -63,6 +65,9 @@ def read_split_file(path: str | os.PathLike) -> list[tuple[str, str]]:
                 f"{path}:{n}: expected '<scene>/<frame>' or an official list line "
                 f"('<scene>/Image0/<frame>.png ...'), got {line!r}"
             )
+        if token.is_absolute() or ".." in parts:  # a frame outside the dataset's root
+            raise ValueError(f"{path}:{n}: {line!r} leaves the dataset folder (an absolute "
+                             "path or '..'); list frames as '<scene>/<frame>'")  # fmt: skip
     if not items:
         raise ValueError(f"{path}: split file lists no frames")
     return items
@@ -122,6 +127,7 @@ class UnrealStereo4K(Dataset):
         self.transform = transform
         split_path = Path(split)
         if not (split_path.suffix == ".txt" and split_path.is_file()):
+            check_name(str(split), "split")  # a name under <root>/splits/, not a path
             split_path = self.root / "splits" / f"{split}.txt"
         require_paths("UnrealStereo4K", self.root, {"root folder": self.root})
         if not split_path.is_file():

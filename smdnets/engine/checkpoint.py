@@ -119,7 +119,11 @@ def load_checkpoint(
         FileNotFoundError: no file. CheckpointError (a ValueError): truncated, corrupt,
         not an smdnets checkpoint, or trained with another architecture.
     """
+    from smdnets.engine.runtime import check_device
+
     path = Path(path)
+    if not isinstance(map_location, dict | type(None)) and not callable(map_location):
+        check_device(map_location)  # a missing device is not a corrupt checkpoint
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     size = path.stat().st_size

@@ -23,6 +23,7 @@ import dataclasses
 import difflib
 import hashlib
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ from typing import Any
 
 from smdnets.backbones.base import MODES, WIDTHS
 from smdnets.engine.presets import KITTI_FT, PRESETS, PROFILES
+from smdnets.files import check_name
 from smdnets.head import OUTPUT_DIMS
 
 # fmt: off
@@ -60,8 +62,18 @@ class _Section:
     _nonneg: typing.ClassVar[tuple[str, ...]] = ()  # numbers >= 0
     _ints: typing.ClassVar[tuple[str, ...]] = ()  # must be int (not bool)
 
+    _names: typing.ClassVar[tuple[str, ...]] = ()  # strings that become path components
+
     def __post_init__(self) -> None:
         where = type(self).__name__.replace("Config", "").lower()
+        for f in dataclasses.fields(self):  # NaN / inf pass every bound below unnoticed
+            value = getattr(self, f.name)
+            values = value if isinstance(value, tuple) else (value,)
+            if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+                raise ValueError(f"{where}.{f.name} must be finite, got {value!r}")
+        for name in self._names:
+            if getattr(self, name) is not None:
+                check_name(getattr(self, name), f"{where}.{name}")
         for name, choices in self._choices.items():
             if getattr(self, name) not in choices:
                 raise ValueError(
@@ -159,6 +171,7 @@ class DataConfig(_Section):
 
     _choices = {"gt_resolution": GT_RESOLUTIONS}
     _positive = ("input_scale",)
+    _names = ("dataset", "train_split", "test_split")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -241,6 +254,7 @@ class EvalConfig(_Section):
 
     _choices = {"postprocess": POSTPROCESS}
     _positive, _ints = ("max_images", "chunk"), ("chunk",)
+    _names = ("split",)
 
 
 @dataclass(frozen=True)
@@ -256,6 +270,11 @@ class ExperimentConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def __post_init__(self) -> None:
+        # both become path components (run folders, data folders): names, known profiles
+        if self.preset is not None:
+            check_name(self.preset, "preset")
+        if self.profile not in PROFILES:
+            raise ValueError(f"unknown profile {self.profile!r}; valid: {list(PROFILES)}")
         if self.model.mode != "binocular" and self.data.flip:
             # A left-right swap turns a monocular/active sample into a different input.
             raise ValueError(

@@ -142,6 +142,27 @@ def environment() -> dict:
     }
 
 
+#: ``{evaluation key: what it read}`` (:func:`data_source`): another dataset under the same key
+#: is a cache miss, not the old numbers.
+SOURCES = "eval_sources.json"
+
+
+def data_source(config: ExperimentConfig, split, dataset=None, dataset_kw=None) -> dict:
+    """What an evaluation reads: the data root (resolved), the split, and the identity of its
+    ground truth (the sha256 of the benchmark's ``manifest.json``, else of the split file)."""
+    from smdnets.engine.builders import data_root
+
+    root = Path((dataset_kw or {}).get("root") or data_root(config)) if dataset else None
+    root = (root or data_root(config)).resolve()
+    identity = None
+    for name in ("manifest.json", f"splits/{split}.txt"):
+        path = root / name
+        if path.is_file():
+            identity = f"{name}:{hashlib.sha256(path.read_bytes()).hexdigest()[:16]}"
+            break
+    return {"root": str(root), "split": str(split), "identity": identity}
+
+
 def eval_key(split: str, postprocess: str, resolution: str) -> str:
     """Name of one evaluation of a run, e.g. ``test/none/gt``."""
     return f"{split}/{postprocess}/{resolution}"
@@ -257,12 +278,13 @@ class Run:
         cfg = self.config
         split, postprocess = self.eval_defaults(split, postprocess, dataset)
         key = self.evaluation_key(split, postprocess, resolution, dataset, dataset_kw)
+        source = data_source(cfg, split, dataset, dataset_kw)
         cached = store.read_metrics(self.dir, warn=False)  # a first look, without the lock
-        if not force and key in cached:
+        if not force and key in cached and self._same_source(key, source):
             return cached[key]
         with store.locked(self.dir):
             cached = self.metrics
-            if not force and key in cached:
+            if not force and key in cached and self._same_source(key, source):
                 return cached[key]
             model = self.load_model(device)
             if dataset is None:
@@ -293,8 +315,16 @@ class Run:
             frames = [previous, rows] if len(previous) else [rows]  # no columns of no rows
             _write_csv(self.dir / "per_image.csv", pd.concat(frames, ignore_index=True))
             atomic_write_json(self.dir / "metrics.json", metrics, remove_stale=True)
+            sources = {**store.read_json(self.dir, SOURCES), key: source}
+            atomic_write_json(self.dir / SOURCES, sources, remove_stale=True)
             store.write_manifest(self.dir, store.EVALUATION_FILES)
         return summary
+
+    def _same_source(self, key: str, source: dict) -> bool:
+        """The cached evaluation ``key`` read the data ``source`` describes (an evaluation
+        recorded before sources were kept counts as the same)."""
+        recorded = store.read_json(self.dir, SOURCES).get(key)
+        return recorded is None or recorded == source
 
 
 def init_checkpoint(

@@ -73,6 +73,104 @@ def _load_pair(left_path, right_path, in_channels: int):
     return to_tensor(left)[None], to_tensor(right)[None]
 
 
+#: The file that marks a folder as the output of :func:`predict_files` (it may replace it).
+OUTPUT_MARKER = ".smdnets-predict"
+
+
+def check_output_dir(out_dir: Path) -> None:
+    """Refuse an output folder that holds files :func:`predict_files` did not write: a run
+    replaces the whole folder, and must not delete anything else."""
+    out_dir = Path(out_dir)
+    if not out_dir.exists():
+        return
+    if not out_dir.is_dir():
+        raise ValueError(f"--out {out_dir} is a file, not a folder")
+    if (out_dir / OUTPUT_MARKER).is_file() or not any(out_dir.iterdir()):
+        return
+    raise ValueError(f"--out {out_dir} holds files smdnets predict did not write (no "
+                     f"{OUTPUT_MARKER}); a run replaces its output folder whole: choose a new "
+                     "or empty folder")  # fmt: skip
+
+
+def check_predict_options(*, left, right, scale, out_size, calib, focal, baseline, chunk,
+                          chunk_bytes, precision) -> None:  # fmt: skip
+    """Every option of :func:`predict_files`, checked before any work (ValueError, or
+    FileNotFoundError for a missing file, naming the option)."""
+    import math
+
+    for name, path in (("left", left), ("right", right), ("--calib", calib)):
+        if path is not None and not Path(path).is_file():
+            raise FileNotFoundError(f"{name} image/file not found: {path}")
+    if out_size is None and not (scale is not None and math.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be a positive number, got {scale!r}")
+    if out_size is not None and not (len(out_size) == 2 and all(
+            isinstance(v, int) and v > 0 for v in out_size)):  # fmt: skip
+        raise ValueError(f"out_size must be two positive ints (H, W), got {out_size!r}")
+    if (focal is None) != (baseline is None):
+        raise ValueError("focal and baseline go together (or give calib)")
+    for name, value in (("focal", focal), ("baseline", baseline)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
+    if calib is not None:
+        from smdnets.data.io import read_calib
+
+        cal = read_calib(calib)  # a calib.txt that does not parse fails here, not at the end
+        if "cam0" not in cal or "baseline" not in cal:
+            raise ValueError(f"--calib {calib} has no cam0 / baseline entries")
+    for name, value in (("chunk", chunk), ("chunk_bytes", chunk_bytes)):
+        if value is not None and not (isinstance(value, int) and value > 0):
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+    if precision not in ("float32", "bfloat16"):
+        raise ValueError(f"precision must be float32 or bfloat16, got {precision!r}")
+
+
+def _preallocate(path: Path) -> None:
+    """Reserve a memory-mapped file's blocks now: on a full disk this fails with ENOSPC here,
+    instead of a SIGBUS ("Bus error") when a page of the map is first written."""
+    import os
+
+    with open(path, "r+b") as f:
+        size = os.fstat(f.fileno()).st_size
+        if hasattr(os, "posix_fallocate") and size:
+            os.posix_fallocate(f.fileno(), 0, size)
+
+
+def _remove_dead_stages(out_dir: Path) -> None:
+    """Delete the temporary folders of earlier runs into ``out_dir`` that were killed (their
+    process is gone): what a SIGKILL left is never mistaken for, nor kept beside, an output."""
+    import os
+    import shutil
+
+    for stage in out_dir.parent.glob(f".{out_dir.name}.partial-*"):
+        try:
+            pid = int(stage.name.rsplit(".partial-", 1)[1].split("-")[0])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(stage, ignore_errors=True)
+        except (ValueError, IndexError, PermissionError):
+            continue
+
+
+def _replace_dir(stage: Path, out_dir: Path) -> None:
+    """Put the finished ``stage`` folder where ``out_dir`` is (the old one goes whole)."""
+    import os
+    import shutil
+
+    from smdnets.files import fsync_dir
+
+    for path in stage.iterdir():
+        with open(path, "rb") as f:
+            os.fsync(f.fileno())
+    old = None
+    if out_dir.exists():
+        old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
+        os.rename(out_dir, old)
+    os.rename(stage, out_dir)
+    fsync_dir(out_dir.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
 def predict_files(
     left,
     right,
@@ -93,12 +191,16 @@ def predict_files(
 
     Writes ``disparity.npy`` (float32, input px, memory-mapped), ``disparity.pfm``,
     ``disparity.png`` (colour preview), ``entropy.npy`` / ``entropy.png`` for probabilistic
-    heads and, with ``calib`` or ``focal`` + ``baseline``, ``points.ply``.
+    heads and, with ``calib`` or ``focal`` + ``baseline``, ``points.ply``. Every option is
+    checked before any work; the files are written into a temporary folder beside ``out_dir``
+    that replaces it once complete, so ``out_dir`` holds all of one run's files or none of
+    them (a failed or killed run leaves an earlier output as it was). A folder holding other
+    files is refused (:func:`check_output_dir`).
 
     Args:
         left, right: image paths of one rectified pair (same size).
         checkpoint: ``checkpoint.pt`` of a run (default: the shipped model).
-        out_dir: output directory (created).
+        out_dir: output directory (created or replaced).
         scale: output / input size factor (non-integer allowed); or
         out_size: explicit (H, W) output size in output px.
         calib: Middlebury / ETH3D ``calib.txt`` (focal, principal point, baseline, doffs).
@@ -110,51 +212,73 @@ def predict_files(
         precision: ``"float32"`` or ``"bfloat16"`` (:mod:`smdnets.precision`).
 
     Returns:
-        The paths written.
+        The paths written (inside ``out_dir``).
     """
+    import errno
+    import os
+    import secrets
+    import shutil
+
     from smdnets.data.io import write_pfm
+    from smdnets.engine.runtime import check_device
     from smdnets.plotting import colorize, save_png
 
+    check_predict_options(left=left, right=right, scale=scale, out_size=out_size, calib=calib,
+                          focal=focal, baseline=baseline, chunk=chunk, chunk_bytes=chunk_bytes,
+                          precision=precision)  # fmt: skip
+    device = check_device(device)
+    out_dir = Path(out_dir)
+    check_output_dir(out_dir)
     model, config = load_model_from_checkpoint(checkpoint, device)
     left_t, right_t = _load_pair(left, right, model.backbone.in_channels)
     right_t = None if config.model.mode == "monocular" else right_t
     h, w = left_t.shape[-2:]
     size = model.output_size((h, w), out_size, None if out_size else scale)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    keys = ["disparity"] + (["entropy"] if config.model.output != "disparity" else [])
-    arrays = {
-        k: np.lib.format.open_memmap(out_dir / f"{k}.npy", mode="w+", dtype=np.float32, shape=size)
-        for k in keys
-    }
-    model.predict(
-        left_t.to(device),
-        None if right_t is None else right_t.to(device),
-        out_size=size,
-        chunk=chunk,
-        chunk_bytes=chunk_bytes,
-        outputs=arrays,
-        precision=precision,
-    )
-    written = []
-    for k, arr in arrays.items():
-        arr.flush()
-        written.append(out_dir / f"{k}.npy")
-        step = max(1, int(np.ceil(np.sqrt(arr.size / PREVIEW_PIXELS))))
-        preview = np.asarray(arr[::step, ::step])
-        written.append(
-            save_png(
-                out_dir / f"{k}.png",
-                colorize(preview, cmap="magma" if k == "disparity" else "viridis"),
-            )
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    _remove_dead_stages(out_dir)
+    stage = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}-{secrets.token_hex(3)}")
+    try:
+        stage.mkdir()
+        keys = ["disparity"] + (["entropy"] if config.model.output != "disparity" else [])
+        arrays = {}
+        for k in keys:
+            path = stage / f"{k}.npy"
+            arrays[k] = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=size)
+            _preallocate(path)
+        model.predict(
+            left_t.to(device),
+            None if right_t is None else right_t.to(device),
+            out_size=size,
+            chunk=chunk,
+            chunk_bytes=chunk_bytes,
+            outputs=arrays,
+            precision=precision,
         )
-    write_pfm(out_dir / "disparity.pfm", arrays["disparity"])
-    written.append(out_dir / "disparity.pfm")
-    if calib is not None or focal is not None:
-        written.append(
-            _point_cloud(out_dir, arrays["disparity"], left, size, (h, w), calib, focal, baseline)
-        )
-    return written
+        names = []
+        for k, arr in arrays.items():
+            arr.flush()
+            names.append(f"{k}.npy")
+            step = max(1, int(np.ceil(np.sqrt(arr.size / PREVIEW_PIXELS))))
+            preview = np.asarray(arr[::step, ::step])
+            cmap = "magma" if k == "disparity" else "viridis"
+            names.append(save_png(stage / f"{k}.png", colorize(preview, cmap=cmap)).name)
+        write_pfm(stage / "disparity.pfm", arrays["disparity"])
+        names.append("disparity.pfm")
+        if calib is not None or focal is not None:
+            ply = _point_cloud(stage, arrays["disparity"], left, size, (h, w), calib, focal,
+                               baseline)  # fmt: skip
+            names.append(ply.name)
+        del arrays  # close the maps before the folder moves
+        (stage / OUTPUT_MARKER).write_text(f"written by smdnets predict: {', '.join(names)}\n")
+        _replace_dir(stage, out_dir)
+    except BaseException as exc:
+        shutil.rmtree(stage, ignore_errors=True)
+        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+            raise OSError(errno.ENOSPC, f"no space left on the device of {out_dir.parent} "
+                          f"while writing the prediction ({exc.filename or exc}); nothing was "
+                          f"written, {out_dir} is as it was") from exc  # fmt: skip
+        raise
+    return [out_dir / name for name in names]
 
 
 def _point_cloud(out_dir, disp, left_path, size, input_size, calib, focal, baseline) -> Path:

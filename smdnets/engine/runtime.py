@@ -21,6 +21,7 @@ __all__ = [
     "DETERMINISTIC_ENV",
     "PINNED_CPU_ISA",
     "autocast_context",
+    "check_device",
     "configure_cuda",
     "fp32_head",
     "numerics_tag",
@@ -183,6 +184,27 @@ def configure_cuda(*, deterministic: bool = False) -> None:
     else:
         torch.backends.cudnn.benchmark = True
         torch.backends.cudnn.deterministic = False
+
+
+def check_device(device) -> torch.device:
+    """``device`` as a :class:`torch.device`, if this machine has it; ValueError saying which
+    device is missing otherwise (not a later, misleading load error)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"device {device!r} is not a device name (e.g. cpu, cuda, cuda:1): "
+                         f"{err}") from None  # fmt: skip
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            build = "a CPU-only build" if torch.version.cuda is None else "no CUDA device found"
+            raise ValueError(f"device {device!r}: CUDA is not available on this machine "
+                             f"(torch {torch.__version__}, {build}); use --device cpu")  # fmt: skip
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r}: this machine has "
+                             f"{torch.cuda.device_count()} CUDA device(s)")  # fmt: skip
+    elif dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device {device!r}: MPS is not available on this machine")
+    return dev
 
 
 def train_device() -> torch.device:

@@ -57,6 +57,7 @@ __all__ = [
     "load_checked",
     "locked",
     "read_config",
+    "UNVERIFIED_MISS",
     "read_json",
     "read_manifest",
     "read_metrics",
@@ -68,12 +69,16 @@ __all__ = [
 ]
 
 PRIMARY = ("config.json", "checkpoint.pt")
-DERIVED = ("summary.json", "metrics.json", "per_image.csv", "timings.json", "real_evals.json")
+DERIVED = ("summary.json", "metrics.json", "per_image.csv", "timings.json", "real_evals.json",
+           "eval_sources.json")  # fmt: skip
 RECORDS = ("env.json", "train_log.csv")
 MANIFEST = "manifest.json"
 #: Files whose size and checksum the manifest records: those the engine writes
 #: (``real_evals.json`` is written by the paper layer after the evaluation it describes).
 LISTED = PRIMARY + RECORDS + DERIVED[:4]
+#: Derived files that count only when the manifest records them: one that it does not (the
+#: manifest deleted, the file copied in) is a cache miss, recomputed from the checkpoint.
+UNVERIFIED_MISS = DERIVED[:4]
 #: Files written by training (their manifest entries are updated at the end of a training).
 TRAINING_FILES = ("config.json", "checkpoint.pt", "env.json", "train_log.csv", "summary.json")
 #: Files written by an evaluation.
@@ -294,6 +299,10 @@ def load_checked(run_dir: Path, name: str, manifest: dict | None):
         return None, (f"{path} is missing (manifest.json lists it)" if listed else None)
     except Exception as err:  # noqa: BLE001 - any parse failure is the file's problem
         return None, f"{path} is unreadable ({_reason(err)})"
+    if entry is None and name in UNVERIFIED_MISS:
+        # a result the manifest does not vouch for may have been changed behind the store's back
+        return None, (f"{path} is not recorded in manifest.json (written outside the store, or "
+                      "the manifest was lost): unverified")  # fmt: skip
     if entry is not None:
         found = digest(path, data)
         if found["size"] != entry["size"]:

@@ -50,6 +50,10 @@ class Problem:
             return "restore the file from a copy, or delete the run directory to retrain"
         if self.kind == "record":
             return "restore the file from a copy (only retraining remakes it)"
+        if repaired and self.name == MANIFEST:
+            return ("rewritten for the primary files and the records (the records, env.json "
+                    "and train_log.csv, unverified); every result deleted, recomputed on next "
+                    "use")  # fmt: skip
         if repaired:
             return "deleted: recomputed on next use"
         return "a cache miss, recomputed on next use (--repair deletes it)"
@@ -72,6 +76,9 @@ def check_run(run_dir: Path) -> list[Problem]:
     """Every problem of one run directory (all files, the manifest, the config's key)."""
     run_dir = Path(run_dir)
     manifest, problem = read_manifest(run_dir)
+    if problem is None and manifest is None:
+        problem = (f"{run_dir / MANIFEST} is missing: the run is unverified (its results are "
+                   "recomputed from the checkpoint when next used)")  # fmt: skip
     problems = [Problem(run_dir, MANIFEST, problem)] if problem else []
     content = {}
     for name in (*PRIMARY, *RECORDS, *DERIVED):
@@ -101,14 +108,27 @@ def check_run(run_dir: Path) -> list[Problem]:
 
 def _repair(run_dir: Path, problems: list[Problem]) -> set[str]:
     """Delete the failing derived files of a run (metrics.json and per_image.csv go together:
-    they are one cache); returns the names deleted."""
+    they are one cache); returns the names deleted.
+
+    A run without a manifest loses every derived file (its results are recomputed from the
+    checkpoint: nothing unverified is blessed); a new manifest then lists its primary files
+    once their own checks pass (``config.json`` trains the directory's run key, the checkpoint
+    opens) and its records, which it cannot verify (the repair's line says so).
+    """
     names = {p.name for p in problems if p.kind == "derived"}
+    lost = any(p.name == MANIFEST for p in problems)  # missing or unreadable
+    if lost:
+        names |= {n for n in DERIVED if (run_dir / n).exists()} | {MANIFEST}
     if names & {"metrics.json", "per_image.csv"}:
         names |= {"metrics.json", "per_image.csv"}
     for name in names:
         (run_dir / name).unlink(missing_ok=True)
-    if MANIFEST not in names:
+    if not lost:
         write_manifest(run_dir, sorted(names & set(LISTED)))
+    elif not any(p.kind == "primary" for p in problems):
+        write_manifest(run_dir, [n for n in (*PRIMARY, *RECORDS) if (run_dir / n).is_file()])
+    else:  # a failing primary file: no manifest vouches for the run until it is restored
+        names.discard(MANIFEST)
     return names
 
 

@@ -300,8 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     spot = None
     if not args.html_only:
         if not args.no_prefetch and not args.only:
-            from smdnets.paper.reference import hydrate
             from smdnets.paper.schedule import prefetch
+            from smdnets.paper.shards import hydrate
 
             with record.phase("trainings and evaluations"):
                 hydrate(args.profile, runs_dir=runs)  # the figures' runs, from their shards

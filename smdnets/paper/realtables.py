@@ -261,7 +261,8 @@ def evaluate_real_row(
 
         found = reference_evaluation(row, profile=profile, seed=seed, overrides=overrides)
         if found is not None:
-            return found
+            return {**found["metrics"], PER_IMAGE: found["per_image"], EVAL_KEY: found["key"],
+                    SEED: seed}  # fmt: skip
 
     run = experiments.run(
         row.preset,

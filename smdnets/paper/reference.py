@@ -30,8 +30,9 @@ import pandas as pd
 
 from smdnets.engine import experiments
 from smdnets.engine.config import config_hash
-from smdnets.paper.shards import (
+from smdnets.paper.shard_format import (
     ShardError,
+    portable_key,
     read_shard,
     shard_bytes,
     shards_enabled,
@@ -52,10 +53,10 @@ __all__ = [
     "plan_markdown",
     "progress",
     "reference_evaluation",
-    "hydrate",
     "interim",
     "label",
     "shard_for",
+    "spot_check_line",
     "weighted",
     "shards_dir",
     "train_log",
@@ -74,10 +75,13 @@ def results_dir(profile: str) -> Path | None:
     repository (None outside one)."""
     import os
 
-    from smdnets.paper.results import reference_dir
+    from smdnets.paper.repository import source_root
 
     root = os.environ.get(RESULTS_ENV, "").strip()
-    return Path(root) / profile if root else reference_dir(profile)
+    if root:
+        return Path(root) / profile
+    repo = source_root()
+    return None if repo is None else repo / "book" / "results" / profile
 
 
 def shards_dir(profile: str) -> Path | None:
@@ -152,13 +156,11 @@ def shard_for(config, profile: str) -> str | None:
 
 
 def reference_evaluation(row, *, profile: str, seed: int, overrides=None) -> dict | None:
-    """What :func:`smdnets.paper.tables.evaluate_row` returns for ``row``, read from the
-    committed shard of its run; None when that shard or evaluation is not committed (then
-    the caller trains). Only the plan's own configs qualify: ``overrides`` other than the
-    fine-tuning plan's data keys make it None."""
-    from smdnets.paper.results import portable_key
-    from smdnets.paper.tables import EVAL_KEY, PER_IMAGE, SEED
-
+    """A table row's evaluation for one seed, read from the committed shard of its run:
+    ``{"metrics": {...}, "per_image": frame (column ``eval`` first, then ``name``), "key":
+    the evaluation key}``; None when that shard or evaluation is not committed (then the caller
+    trains). Only the plan's own configs qualify: ``overrides`` other than the fine-tuning
+    plan's data keys make it None."""
     if not shards_enabled() or plan(profile) is None:
         return None
     extra = {k: v for k, v in (overrides or {}).items() if not k.startswith("data.")}
@@ -181,7 +183,7 @@ def reference_evaluation(row, *, profile: str, seed: int, overrides=None) -> dic
         per_image["name"] = per_image["name"].astype(str)
         per_image = per_image[["name", *[c for c in per_image.columns if c != "name"]]]
     per_image.insert(0, "eval", key)
-    return {**entry["metrics"], PER_IMAGE: per_image, EVAL_KEY: key, SEED: seed}
+    return {"metrics": dict(entry["metrics"]), "per_image": per_image, "key": key}
 
 
 def figure_entry(fig: str, preset: str, seed: int, *, profile: str, params: dict) -> dict | None:
@@ -357,68 +359,6 @@ def weighted(profile: str) -> list[dict]:
             if "weights" in have.get(_file_of(s["name"]), {})]  # fmt: skip
 
 
-def hydrate(profile: str, *, runs_dir=None, data_root=None, log=print) -> list[Path]:
-    """Write the runs of the committed shards with weights into the run store, finished, so
-    that the figure notebooks find them trained: config, weights (as a checkpoint), training
-    curve, environment and summary of the shard; the weights are checked against the
-    manifest. A run already in the store is left as it is. Returns the run folders written.
-    """
-    from smdnets.engine import store
-    from smdnets.engine.checkpoint import save_checkpoint
-    from smdnets.engine.config import from_dict, to_dict
-    from smdnets.files import atomic_write_json, atomic_write_text
-
-    if not shards_enabled():
-        return []
-    written = []
-    have = manifest(profile)
-    for spec in weighted(profile):
-        shard = load(profile, spec["name"])
-        entry = have[_file_of(spec["name"])]["weights"]
-        path = shards_dir(profile) / entry["file"]
-        data = path.read_bytes() if path.is_file() else b""
-        if hashlib.sha256(data).hexdigest() != entry["sha256"]:
-            raise ShardError(f"weights {path} are missing or fail their sha256 check in "
-                             "the manifest; restore them from git "
-                             f"(git checkout -- {path})")  # fmt: skip
-        config = from_dict(shard["config"])
-        overrides = {}
-        if shard.get("real"):
-            from smdnets.paper.realtables import table5_plan
-
-            kitti = table5_plan(profile=profile, data_root=data_root, runs_dir=runs_dir)
-            overrides, store_dir = kitti.overrides, kitti.store
-            config = experiments.resolve(shard["preset"], profile,
-                                         {"optim.seed": shard["seed"], **overrides})  # fmt: skip
-        else:
-            store_dir = runs_dir
-        run_dir = experiments.run_dir_for(config, store_dir)
-        if (run_dir / "checkpoint.pt").is_file():
-            continue
-        import io
-
-        import torch
-
-        weights = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        steps = int(config.optim.steps)
-        atomic_write_json(run_dir / "config.json", to_dict(config))
-        save_checkpoint(run_dir / "checkpoint.pt",
-                        {"model": weights, "config": to_dict(config), "step": steps})  # fmt: skip
-        atomic_write_text(run_dir / "train_log.csv",
-                          pd.DataFrame(shard["train_log"]).to_csv(index=False))  # fmt: skip
-        atomic_write_json(run_dir / "env.json", shard["environment"])
-        atomic_write_json(run_dir / "summary.json", {
-            "preset": config.preset, "profile": profile, "step": steps, "steps": steps,
-            "finished": True, "train_hash": config_hash(config, scope="train"),
-            "from_shard": spec["name"]})  # fmt: skip
-        store.write_manifest(run_dir, store.TRAINING_FILES)
-        written.append(run_dir)
-        log(f"[book] run {run_dir.name} from the committed shard {spec['name']} (weights, "
-            "no training)")  # fmt: skip
-    return written
-
-
 def plan_markdown(profile: str, *, runs_dir=None) -> str:
     """Markdown for the status page: the frozen plan, how much of it is committed, the seeds a
     build reads, this build's spot-check (``<runs>/spot_check-<profile>.json``) and the
@@ -442,8 +382,6 @@ def plan_markdown(profile: str, *, runs_dir=None) -> str:
     ]  # fmt: skip
     record = experiments.runs_root(runs_dir) / f"spot_check-{profile}.json"
     if record.is_file():
-        from smdnets.paper.reproduce import spot_check_line
-
         result = json.loads(record.read_text())
         lines.append(f"**This build's spot-check** (the shard this commit's hash chooses, "
                      f"retrained from scratch in {result.get('seconds', 0):.0f} s): "
@@ -459,8 +397,20 @@ def plan_markdown(profile: str, *, runs_dir=None) -> str:
     return "\n\n".join(lines)
 
 
+def spot_check_line(result: dict) -> str:
+    """``shard <preset> seed <k> retrained here: N of N numbers identical to the committed
+    shard`` (or which differ), from a spot-check's result
+    (:func:`smdnets.paper.reproduce.spot_check`)."""
+    preset, seed = result["shard"].split("/seed")
+    line = (f"shard {preset} seed {seed} retrained here: {result['identical']} of "
+            f"{result['total']} numbers identical to the committed shard")  # fmt: skip
+    if result["identical"] != result["total"]:
+        line += "; DIFFERENT: " + "; ".join(result["differ"][:5])
+    return line
+
+
 def current_path_hash() -> str:
-    """:func:`smdnets.paper.shards.training_path_hash` of this checkout."""
+    """:func:`smdnets.paper.shard_format.training_path_hash` of this checkout."""
     return training_path_hash()
 
 

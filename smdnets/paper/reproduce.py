@@ -10,7 +10,7 @@ for a cluster: ``smdnets reproduce --print`` (each line one shard).
 
 The plan is checked before anything trains: the shards :func:`smdnets.paper.shards.plan_specs`
 makes now must be the frozen ones, and this checkout's training path must be the freeze's
-(:func:`smdnets.paper.shards.training_path_hash`) or certified by a bit-identical retrain.
+(:func:`smdnets.paper.shard_format.training_path_hash`) or certified by a bit-identical retrain.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from smdnets.paper import reference
+from smdnets.paper.reference import spot_check_line
 from smdnets.paper.shards import ShardError, ShardSpec, make_shard, plan_specs
 
 
@@ -275,17 +276,6 @@ def spot_check(profile: str, name: str, *, runs_dir, log=print) -> dict:
               "path_hash": fresh["path_hash"], "environment": fresh["environment"]}  # fmt: skip
     log(spot_check_line(result))
     return result
-
-
-def spot_check_line(result: dict) -> str:
-    """``shard <preset> seed <k> retrained here: N of N numbers identical to the committed
-    shard`` (or which differ)."""
-    preset, seed = result["shard"].split("/seed")
-    line = (f"shard {preset} seed {seed} retrained here: {result['identical']} of "
-            f"{result['total']} numbers identical to the committed shard")  # fmt: skip
-    if result["identical"] != result["total"]:
-        line += "; DIFFERENT: " + "; ".join(result["differ"][:5])
-    return line
 
 
 def status_lines(profile: str = "cpu") -> list[str]:

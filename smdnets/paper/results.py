@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from smdnets.engine import experiments
+from smdnets.paper.shard_format import portable_key
 
 __all__ = [
     "CHECK_COLUMNS",
@@ -56,17 +56,6 @@ MEASURED = frozenset({"fig5.memory"})
 #: Relative difference under which two numbers count as identical (bit-identical rebuilds give
 #: 0; the CSV round trip of a float64 is exact with ``repr`` formatting).
 IDENTICAL = 0.0
-
-
-#: ``<dataset>:<split>:<hash of the dataset options>/...``: the options hold absolute paths.
-_OPTIONS_HASH = re.compile(r"^([^:/]+:[^:/]+):[0-9a-f]{8}/")
-
-
-def portable_key(key) -> str:
-    """An evaluation key without its dataset-options hash (``kitti2015:val:9846e0b7/none/gt`` ->
-    ``kitti2015:val/none/gt``): that hash covers the data root's absolute path, so the same
-    evaluation in another clone has another one, and the reference must compare across clones."""
-    return _OPTIONS_HASH.sub(r"\1/", str(key))
 
 
 def rows_records(frames: dict) -> pd.DataFrame:

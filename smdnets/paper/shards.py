@@ -19,21 +19,27 @@ Training them is :mod:`smdnets.paper.reproduce`.
 
 from __future__ import annotations
 
-import ast
-import gzip
-import hashlib
 import json
-import os
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 
 import pandas as pd
 
 from smdnets.engine import experiments
 from smdnets.engine.config import config_hash, to_dict
-from smdnets.paper.results import portable_key
+from smdnets.paper.shard_format import (
+    SHARD_VERSION,
+    SHARDS_ENV,
+    TRAINING_PATH,
+    ShardError,
+    portable_key,
+    read_shard,
+    shard_bytes,
+    shard_numbers,
+    shards_enabled,
+    training_path_hash,
+)
 from smdnets.paper.tables import EVAL_KEY, PER_IMAGE, TABLE_ROWS, Row, evaluate_row, rows
 
 __all__ = [
@@ -42,6 +48,9 @@ __all__ = [
     "TRAINING_PATH",
     "ShardError",
     "ShardSpec",
+    "figure_values",
+    "figure_weight_presets",
+    "hydrate",
     "make_shard",
     "plan_specs",
     "read_shard",
@@ -50,63 +59,6 @@ __all__ = [
     "shards_enabled",
     "training_path_hash",
 ]
-
-SHARD_VERSION = 1
-#: ``off``: the book trains what it needs instead of reading the committed shards.
-SHARDS_ENV = "SMDNETS_SHARDS"
-#: The package files whose code decides a shard's numbers (training, evaluation, data, the
-#: figure values), relative to the package folder; :func:`training_path_hash` covers them.
-TRAINING_PATH = (
-    "*.py",
-    "backbones/*.py",
-    "data/*.py",
-    "engine/*.py",
-    "resources/splits/*.txt",
-    "paper/real_data.py",
-    "paper/fig1_point_clouds.py",
-    "paper/fig3_maps.py",
-    "paper/figure_runs.py",
-)
-#: Modules of :data:`TRAINING_PATH` that never run in a training or an evaluation.
-_NOT_TRAINING = {"cli.py", "cli_parser.py", "__main__.py", "engine/convert.py",
-                 "engine/official_arch.py", "engine/verify.py", "plotting.py"}  # fmt: skip
-
-
-class ShardError(ValueError):
-    """A shard file that is missing, fails its checksum or does not belong to the plan."""
-
-
-def shards_enabled() -> bool:
-    """False when ``$SMDNETS_SHARDS`` is ``off`` (train instead of reading the shards)."""
-    return os.environ.get(SHARDS_ENV, "").strip().lower() != "off"
-
-
-def _code_digest(path: Path) -> bytes:
-    """The file's code without docstrings, comments or formatting (its AST), or its bytes."""
-    if path.suffix != ".py":
-        return path.read_bytes()
-    tree = ast.parse(path.read_text())
-    for node in ast.walk(tree):
-        body = getattr(node, "body", None)
-        if isinstance(body, list) and body and isinstance(body[0], ast.Expr):
-            if isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
-                node.body = body[1:] or [ast.Pass()]
-    return ast.dump(tree, include_attributes=False).encode()
-
-
-def training_path_hash(package: Path | None = None) -> str:
-    """sha256 (16 hex digits) of the code of :data:`TRAINING_PATH` (docstrings, comments and
-    formatting do not count): two commits with the same hash train and evaluate the same."""
-    package = package or Path(__file__).resolve().parents[1]
-    files = sorted({p for pattern in TRAINING_PATH for p in package.glob(pattern)})
-    h = hashlib.sha256()
-    for path in files:
-        rel = path.relative_to(package).as_posix()
-        if rel in _NOT_TRAINING:
-            continue
-        h.update(rel.encode() + b"\0" + hashlib.sha256(_code_digest(path)).digest())
-    return h.hexdigest()[:16]
-
 
 # ---------------------------------------------------------------------------------------------
 # Which shards a plan has
@@ -310,72 +262,66 @@ def make_shard(spec: ShardSpec, *, profile: str, runs_dir=None, weights: bool = 
     return shard
 
 
-def shard_bytes(shard: dict) -> bytes:
-    """The shard as gzip-compressed JSON, byte-identical for equal content (no time stamp)."""
-    text = json.dumps({k: v for k, v in shard.items() if not k.startswith("_")},
-                      sort_keys=True, separators=(",", ":"), allow_nan=True)  # fmt: skip
-    return gzip.compress(text.encode(), compresslevel=9, mtime=0)
+def hydrate(profile: str, *, runs_dir=None, data_root=None, log=print) -> list[Path]:
+    """Write the runs of the committed shards with weights into the run store, finished, so
+    that the figure notebooks find them trained: config, weights (as a checkpoint), training
+    curve, environment and summary of the shard; the weights are checked against the
+    manifest. A run already in the store is left as it is. Returns the run folders written.
+    """
+    import hashlib
 
+    from smdnets.engine import store
+    from smdnets.engine.checkpoint import save_checkpoint
+    from smdnets.engine.config import from_dict
+    from smdnets.files import atomic_write_json, atomic_write_text
+    from smdnets.paper import reference
 
-def read_shard(path: Path, *, sha256: str | None = None) -> dict:
-    """The shard in ``path``; :class:`ShardError` naming the file when it is missing, fails its
-    checksum (``sha256``, from the manifest) or is not a shard."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as err:
-        raise ShardError(f"shard {path} cannot be read ({err.strerror or err}); restore it "
-                         f"from git (git checkout -- {path}) or retrain it with smdnets "
-                         "reproduce") from None  # fmt: skip
-    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
-        raise ShardError(f"shard {path} fails its sha256 check in the manifest (changed or "
-                         f"corrupt); restore it from git (git checkout -- {path}) or retrain "
-                         "it with smdnets reproduce")  # fmt: skip
-    try:
-        shard = json.loads(gzip.decompress(data))
-    except (OSError, ValueError, EOFError) as err:
-        raise ShardError(f"shard {path} is not a gzip-compressed JSON shard ({err}); restore "
-                         "it from git or retrain it with smdnets reproduce") from None  # fmt: skip
-    if not isinstance(shard, dict) or shard.get("version") != SHARD_VERSION:
-        raise ShardError(f"shard {path} has version {shard.get('version')!r}, this smdnets "
-                         f"reads {SHARD_VERSION}; retrain it with smdnets reproduce")  # fmt: skip
-    return shard
+    if not shards_enabled():
+        return []
+    written = []
+    have = reference.manifest(profile)
+    for spec in reference.weighted(profile):
+        shard = reference.load(profile, spec["name"])
+        entry = have[f"{spec['name']}.json.gz"]["weights"]
+        path = reference.shards_dir(profile) / entry["file"]
+        data = path.read_bytes() if path.is_file() else b""
+        if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+            raise ShardError(f"weights {path} are missing or fail their sha256 check in "
+                             "the manifest; restore them from git "
+                             f"(git checkout -- {path})")  # fmt: skip
+        config = from_dict(shard["config"])
+        overrides = {}
+        if shard.get("real"):
+            from smdnets.paper.realtables import table5_plan
 
+            kitti = table5_plan(profile=profile, data_root=data_root, runs_dir=runs_dir)
+            overrides, store_dir = kitti.overrides, kitti.store
+            config = experiments.resolve(shard["preset"], profile,
+                                         {"optim.seed": shard["seed"], **overrides})  # fmt: skip
+        else:
+            store_dir = runs_dir
+        run_dir = experiments.run_dir_for(config, store_dir)
+        if (run_dir / "checkpoint.pt").is_file():
+            continue
+        import io
 
-#: Train-log columns that measure time, not numbers (never compared).
-_TIMED = {"time"}
+        import torch
 
-
-def shard_numbers(shard: dict) -> dict[str, float]:
-    """Every number of a shard that a retrain must reproduce bit for bit, by a readable name:
-    the training curve (but its times), every metric and per-image value, the figure values."""
-    out = {}
-    for column, values in shard["train_log"].items():
-        if column not in _TIMED:
-            out.update({f"train_log/{column}/{i}": v for i, v in enumerate(values)})
-    for key, entry in shard["evaluations"].items():
-        out.update({f"{key}/{m}": v for m, v in entry["metrics"].items()})
-        names = entry["per_image"].get("name", [])
-        for column, values in entry["per_image"].items():
-            if column != "name":
-                out.update({f"{key}/{n}/{column}": v for n, v in zip(names, values)})
-    for fig, entry in shard.get("figures", {}).items():
-        for name, value in _flatten(entry, fig):
-            out[name] = value
-    return out
-
-
-def _flatten(value, prefix):
-    if isinstance(value, dict):
-        for k, v in value.items():
-            yield from _flatten(v, f"{prefix}/{k}")
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            yield from _flatten(v, f"{prefix}/{i}")
-    elif isinstance(value, int | float) and not isinstance(value, bool):
-        yield prefix, value
-
-
-@lru_cache(maxsize=8)
-def _cached_hash() -> str:
-    return training_path_hash()
+        weights = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        steps = int(config.optim.steps)
+        atomic_write_json(run_dir / "config.json", to_dict(config))
+        save_checkpoint(run_dir / "checkpoint.pt",
+                        {"model": weights, "config": to_dict(config), "step": steps})  # fmt: skip
+        atomic_write_text(run_dir / "train_log.csv",
+                          pd.DataFrame(shard["train_log"]).to_csv(index=False))  # fmt: skip
+        atomic_write_json(run_dir / "env.json", shard["environment"])
+        atomic_write_json(run_dir / "summary.json", {
+            "preset": config.preset, "profile": profile, "step": steps, "steps": steps,
+            "finished": True, "train_hash": config_hash(config, scope="train"),
+            "from_shard": spec["name"]})  # fmt: skip
+        store.write_manifest(run_dir, store.TRAINING_FILES)
+        written.append(run_dir)
+        log(f"[book] run {run_dir.name} from the committed shard {spec['name']} (weights, "
+            "no training)")  # fmt: skip
+    return written

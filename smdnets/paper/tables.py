@@ -123,7 +123,8 @@ def evaluate_row(
 
         found = reference_evaluation(row, profile=profile, seed=seed, overrides=overrides)
         if found is not None:
-            return found
+            return {**found["metrics"], PER_IMAGE: found["per_image"], EVAL_KEY: found["key"],
+                    SEED: seed}  # fmt: skip
     changes = {"optim.seed": seed, **(overrides or {})}
     run = experiments.run(
         row.preset, profile, overrides=changes, runs_dir=runs_dir, evaluate=False, progress=progress
