@@ -27,3 +27,11 @@ parts:
       - file: book/notebooks/performance
       - file: book/gpu
       - file: book/api
+        sections:
+          - file: book/api/core
+          - file: book/api/backbones_data
+          - file: book/api/engine
+          - file: book/api/paper_tables
+          - file: book/api/paper_reference
+          - file: book/api/paper_figures
+          - file: book/api/bench_cli

@@ -6,4 +6,6 @@ The package is organised one concept per module: :mod:`smdnets.mixture` (the bim
 :mod:`smdnets.postprocess`, :mod:`smdnets.backbones`, :mod:`smdnets.model`, :mod:`smdnets.data`.
 """
 
+__all__ = ["__version__"]
+
 __version__ = "0.1.0"

@@ -197,7 +197,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    from smdnets.engine.predict import predict_files
+    from smdnets.engine.predict import predict_files, shipped_checkpoint
 
     if args.scale is not None and args.out_size is not None:
         raise CLIError("--scale and --out-size conflict: give exactly one")
@@ -209,6 +209,11 @@ def cmd_predict(args) -> int:
         raise CLIError("--focal and --baseline go together (or use --calib)")
     if args.calib and args.focal is not None:
         raise CLIError("--calib conflicts with --focal/--baseline: give one of them")
+    if not args.checkpoint:
+        shipped = shipped_checkpoint()
+        print(f"smdnets predict: no --checkpoint given, using the shipped model {shipped.name} "
+              "(psm-bimodal-dda10, cpu profile), trained on the synthetic benchmark only, not "
+              "on real images", file=sys.stderr)  # fmt: skip
     written = predict_files(
         args.left,
         args.right,
@@ -223,6 +228,7 @@ def cmd_predict(args) -> int:
         chunk_bytes=args.chunk_bytes,
         device=args.device,
         precision=args.precision,
+        formats=tuple(f.strip() for f in args.format.split(",") if f.strip()),
     )
     for path in written:
         print(path)
@@ -298,6 +304,11 @@ def cmd_plan(args) -> int:
     return 0
 
 
+#: Commands whose numbers must agree bit for bit across machines (they train, evaluate or
+#: check stored runs): PyTorch's CPU kernels are pinned to AVX2 for them. ``predict`` and
+#: ``bench`` use the machine's own kernels (``SMDNETS_CPU_ISA=avx2`` pins them too).
+PINNED_COMMANDS = frozenset({"train", "evaluate", "store", "plan", "reproduce"})
+
 #: ``handler`` (set by each subcommand of :func:`smdnets.cli_parser.build_parser`) -> its function
 HANDLERS = {
     "train": cmd_train,
@@ -339,9 +350,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:  # plain ``smdnets``: the help, as with -h
         parser.print_help()
         return 0
-    from smdnets.engine.runtime import pin_cpu_isa
+    from smdnets.engine.runtime import CPU_ISA_ENV, pin_cpu_isa
 
-    pin_cpu_isa()  # before any tensor op: the reference numbers' CPU kernels
+    if args.command in PINNED_COMMANDS or os.environ.get(CPU_ISA_ENV, "").lower() == "avx2":
+        pin_cpu_isa()  # before any tensor op: the reference numbers' CPU kernels
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _one_line_warning(args.command, warnings.showwarning)

@@ -120,6 +120,13 @@ def _add_predict(sub, common) -> None:
         help="activation memory per head call in bytes (default: smdnets.query."
         "DEFAULT_CHUNK_BYTES = 64 MiB); the points per call follow from the head's widest layer",
     )
+    p.add_argument(
+        "--format",
+        default="pfm,png",
+        help="comma-separated extra formats beside disparity.npy: pfm (float, input px), png "
+        "(colour preview), kitti (disparity_kitti.png: uint16 = 256 x disparity in px of the "
+        "output grid, KITTI's format); default pfm,png",
+    )
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument(
         "--precision",

@@ -16,6 +16,8 @@ from torch import Tensor
 from smdnets.arrays import _as_tensor as _tensor
 from smdnets.arrays import _cpu_view
 
+__all__ = []
+
 _REDUCTIONS = ("mean", "none", "sum")
 
 

@@ -15,6 +15,17 @@ import numpy as np
 from smdnets.arrays import to_numpy
 from smdnets.files import atomic_write_bytes
 
+__all__ = [
+    "colorize",
+    "compare_scene",
+    "fill_sparse",
+    "save_png",
+    "seed_dots",
+    "show_maps",
+    "style_memory_time_axes",
+    "zoom",
+]
+
 
 def colorize(values, *, cmap: str = "magma", vmin=None, vmax=None, invalid=None) -> np.ndarray:
     """Map an (H, W) array to an (H, W, 3) uint8 RGB image.
@@ -89,7 +100,9 @@ def show_maps(panels: dict, *, ncols: int = 3, cmaps: dict | None = None, ranges
             fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)
 
 
 def zoom(arr, center, size: int):
@@ -114,9 +127,11 @@ def style_memory_time_axes(ax_memory, ax_time, *, memory_title: str, time_title:
         ax.legend(fontsize=7)
 
 
-def seed_dots(ax, labels, per_seed, *, lo=None, hi=None, paper=None, xlabel="", paper_label=""):
+def seed_dots(ax, labels, per_seed, *, lo=None, hi=None, paper=None, xlabel="", paper_label="",
+              same_axis: bool = False):  # fmt: skip
     """One line per row: its seeds as dots, their mean with an interval bar (``lo``, ``hi``;
-    NaN: no bar) and, when given, the paper's value as a diamond on a second (top) axis.
+    NaN: no bar) and, when given, the paper's value as a diamond: on the same axis
+    (``same_axis``, values already on one scale) or on a second (top) axis.
 
     Args:
         ax: the matplotlib Axes.
@@ -124,7 +139,9 @@ def seed_dots(ax, labels, per_seed, *, lo=None, hi=None, paper=None, xlabel="", 
         per_seed: per row, a 1D array of the seeds' values.
         lo, hi: per row, the interval around the mean (None or NaN: none).
         paper: per row, the paper's value (None or NaN: none).
-        xlabel, paper_label: the bottom and top axis labels.
+        xlabel, paper_label: the bottom and top axis labels (with ``same_axis``: the
+            legend entry of the diamonds).
+        same_axis: draw the paper's values on ``ax`` itself.
     """
     labels = list(labels)
     y = np.arange(len(labels))[::-1].astype(float)
@@ -140,7 +157,11 @@ def seed_dots(ax, labels, per_seed, *, lo=None, hi=None, paper=None, xlabel="", 
     ax.set_yticks(y, labels, fontsize=8)
     ax.set_xlabel(xlabel, fontsize=8, color="C0")
     ax.grid(axis="x", alpha=0.3)
-    if paper is not None and np.isfinite(np.asarray(paper, dtype=float)).any():
+    if paper is not None and same_axis and np.isfinite(np.asarray(paper, dtype=float)).any():
+        ax.plot(np.asarray(paper, dtype=float), y, "D", mfc="none", color="C3", ms=6,
+                label=paper_label or "paper")  # fmt: skip
+        ax.legend(fontsize=8, loc="best", frameon=False)
+    elif paper is not None and np.isfinite(np.asarray(paper, dtype=float)).any():
         top = ax.twiny()
         top.plot(np.asarray(paper, dtype=float), y, "D", mfc="none", color="C3", ms=6)
         top.set_xlabel(paper_label, fontsize=8, color="C3")
@@ -238,4 +259,6 @@ def compare_scene(image, gt, disparity: dict, error: dict, *, center, patch: int
     if sparse > 1:
         note += f"; sparse GT and errors drawn dilated by {sparse} px"
     fig.suptitle(f"{title}: {note}" if title else note, fontsize=9)
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)

@@ -23,6 +23,14 @@ from smdnets.files import atomic_write_bytes
 
 from .sampling import boundary_mask, dilate
 
+__all__ = [
+    "depth_to_points",
+    "disparity_to_depth",
+    "flying_pixels",
+    "read_ply",
+    "write_ply",
+]
+
 
 def disparity_to_depth(disp, *, focal: float, baseline: float, doffs: float = 0.0, min_disp=1e-3):
     """Depth from disparity, ``Z = focal * baseline / (disp + doffs)``.

@@ -15,6 +15,11 @@ import numpy as np
 
 from smdnets.arrays import to_numpy
 
+__all__ = [
+    "ause",
+    "sparsification_curve",
+]
+
 
 def sparsification_curve(error, uncertainty, *, steps: int = 20, valid=None):
     """Mean remaining error after removing the most uncertain fractions of the pixels.

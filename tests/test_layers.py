@@ -136,12 +136,13 @@ def test_a_planted_violation_is_caught(tmp_path, monkeypatch):
 
 
 def test_every_module_is_in_the_api_reference():
-    """book/api.md documents every module of every layer (a new module must be added there)."""
-    text = (PACKAGE.parent / "book" / "api.md").read_text()
+    """book/api/*.md documents every module of every layer (a new module must be added to one
+    of its pages)."""
+    text = "".join(p.read_text() for p in sorted((PACKAGE.parent / "book" / "api").glob("*.md")))
     skip = {"smdnets", "smdnets.resources"}
     modules = [m for m in sorted(graph()) if m not in skip and not m.endswith("__main__")]
     missing = [m for m in modules if f"automodule:: {m}\n" not in text]
-    assert not missing, f"add to book/api.md: {missing}"
+    assert not missing, f"add to a page of book/api/: {missing}"
 
 
 def _imported_names(path: Path):
@@ -165,3 +166,34 @@ def test_every_imported_name_exists():
             if name != "*" and not hasattr(mod, name) and not _is_module(f"{module}.{name}"):
                 missing.append(f"{path.relative_to(PACKAGE.parent)}:{line}: {module}.{name}")
     assert not missing, "imports of names that do not exist:\n" + "\n".join(missing)
+
+
+def _all_of(tree: ast.Module) -> list[str] | None:
+    for node in tree.body:
+        targets = node.targets if isinstance(node, ast.Assign) else []
+        if any(isinstance(t, ast.Name) and t.id == "__all__" for t in targets):
+            return [e.value for e in node.value.elts]
+    return None
+
+
+def test_every_module_says_what_it_exports():
+    """Every module has ``__all__``, and it lists only names the module has (defined there or
+    imported into it): a reader knows its public surface without opening its functions."""
+    problems = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        names = _all_of(tree)
+        if names is None:
+            problems.append(f"{path.relative_to(PACKAGE.parent)}: no __all__")
+            continue
+        have = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+                have.add(node.name)
+            elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+                have.add(node.id)
+            elif isinstance(node, ast.alias):
+                have.add((node.asname or node.name).split(".")[0])
+        problems += [f"{path.relative_to(PACKAGE.parent)}: __all__ names {n!r}, which it lacks"
+                     for n in names if n not in have]  # fmt: skip
+    assert not problems, "\n".join(problems)

@@ -89,16 +89,23 @@ def test_seed_points_one_seed_has_no_interval():
     assert points["lo"].isna().all() and (points["seeds"].map(len) == 1).all()
 
 
-def test_plot_seeds_draws_dots_bars_and_paper_markers():
+def test_plot_seeds_draws_dots_bars_and_paper_markers_on_one_axis():
+    from smdnets.figure_style import MIN_PT, smallest_text_pt
+
     fig = pages.plot_seeds(_results(), "table1", title="Table 1")
     axes = fig.axes
-    assert len(axes) == 4  # two panels, each with its paper axis on top
+    assert len(axes) == 2  # two panels; the paper's values on the same axis, no twin
     dots = [line for line in axes[0].lines if line.get_marker() == "o"]
     assert len(dots) == 12 and all(len(d.get_xdata()) == 3 for d in dots)
     assert len(axes[0].collections) == 12  # one seed-interval bar per row
     paper = [line for ax in axes for line in ax.lines if line.get_marker() == "D"]
     assert len(paper) == 2 and len(paper[0].get_xdata()) == 12
+    # both sides relative to their mean row: the means of both average to 1
+    means = [np.mean(d.get_xdata()) for d in dots]
+    assert np.mean(means) == pytest.approx(1.0)
+    assert np.nanmean(paper[0].get_xdata()) == pytest.approx(1.0)
     assert "90 % seed interval" in fig._suptitle.get_text()
+    assert smallest_text_pt(fig) >= MIN_PT
     plt.close(fig)
 
 
@@ -255,3 +262,22 @@ def test_a_page_shows_the_parameters_and_at_most_one_call(name):
     assert len(cells) <= 2, f"{name}: {len(cells)} visible code cells"
     long = [line for c in cells for line in c.source.splitlines() if len(line) > 88]
     assert not long, f"{name}: visible lines over 88 characters: {long}"
+
+
+def test_cell_text_shows_no_repr_no_nan_and_sensible_digits():
+    assert pages.cell_text(float("nan")) == "–" and pages.cell_text(None) == "–"
+    assert pages.cell_text({"test/none/gt/first4": 4}) == "test/none/gt/first4: 4"
+    assert pages.cell_text([1.0, 2.5]) == "1, 2.5"
+    assert pages.cell_text(889.0) == "889" and pages.cell_text(0.000123456) == "0.0001235"
+    assert pages.cell_text(1.23456789, digits=3) == "1.23"
+    assert pages.cell_text(np.bool_(True)) == "yes" and pages.cell_text("x" * 500) == "x" * 500
+
+
+def test_show_hides_a_range_index_and_wraps_long_cells():
+    frame = pd.DataFrame({"a": [1.5, np.nan], "b": ["short", "long " * 80]})
+    html = pages.show(frame).to_html()
+    assert "white-space: normal" in html and "–" in html and "long long" in html
+    assert "...)" not in html and "nan" not in html.lower().replace("nan-", "")
+    assert 'class="row_heading' not in html  # no 0..N column
+    keyed = pages.show(frame.set_index("b"), caption="Data").to_html()
+    assert 'class="row_heading' in keyed and "<caption>Data</caption>" in keyed

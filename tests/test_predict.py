@@ -103,3 +103,19 @@ def test_predict_bfloat16_recovers_the_known_disparity(pair, tmp_path):
     assert np.median(np.abs(low - ref)) < 0.05
     with pytest.raises(SystemExit):  # argparse: not a precision
         main([*args, "--out", str(tmp_path / "h"), "--precision", "float16"])
+
+
+def test_predict_writes_kitti_pngs_in_output_px(pair, tmp_path, capsys):
+    """--format kitti: uint16 = 256 x the disparity in px of the OUTPUT grid (KITTI's format),
+    read back by the KITTI reader to 1/256 px; without --checkpoint the model is named."""
+    out = tmp_path / "k"
+    args = ["predict", str(pair / "left.png"), str(pair / "right.png"), "--scale", "2"]
+    assert main([*args, "--format", "kitti", "--out", str(out)]) == 0
+    assert "shipped model" in capsys.readouterr().err
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [".smdnets-predict", "disparity.npy", "disparity_kitti.png", "entropy.npy"]
+    disp = np.load(out / "disparity.npy")
+    kitti = read_disparity(out / "disparity_kitti.png")[0]
+    np.testing.assert_allclose(kitti, disp * 2, atol=0.5 / 256 + 1e-6)
+    assert main([*args, "--format", "jpeg", "--out", str(tmp_path / "j")]) == 1
+    assert "unknown output format" in capsys.readouterr().err

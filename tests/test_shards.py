@@ -14,13 +14,13 @@ import torch
 
 from smdnets.engine import experiments
 from smdnets.engine.runtime import REFERENCE_NUMERICS, numerics_tag
-from smdnets.paper import reference, reproduce, shards
+from smdnets.paper import reference, reproduce, shard_format, shards
 from smdnets.paper.tables import PER_IMAGE, evaluate_row, rows
 
 
 def _shard(**kw) -> dict:
     base = {
-        "version": shards.SHARD_VERSION, "name": "p/seed0", "preset": "p", "seed": 0,
+        "version": shard_format.SHARD_VERSION, "name": "p/seed0", "preset": "p", "seed": 0,
         "train_log": {"step": [10, 20], "loss": [2.5, 1.25], "time": [1.0, 2.0]},
         "evaluations": {"test/none/gt": {"tables": ["table1"],
                                          "metrics": {"EPE_avg": 1.5, "n_images": 2},
@@ -33,37 +33,40 @@ def _shard(**kw) -> dict:
 
 def test_shard_bytes_are_deterministic_and_round_trip(tmp_path):
     shard = _shard()
-    a, b = shards.shard_bytes(shard), shards.shard_bytes(dict(reversed(list(shard.items()))))
+    a, b = (
+        shard_format.shard_bytes(shard),
+        shard_format.shard_bytes(dict(reversed(list(shard.items())))),
+    )
     assert a == b  # key order and time of writing do not matter (gzip mtime 0)
     assert gzip.decompress(a)[:1] == b"{"
     path = tmp_path / "s.json.gz"
     path.write_bytes(a)
-    back = shards.read_shard(path, sha256=__import__("hashlib").sha256(a).hexdigest())
+    back = shard_format.read_shard(path, sha256=__import__("hashlib").sha256(a).hexdigest())
     assert back["train_log"] == shard["train_log"]
     assert math.isnan(back["evaluations"]["test/none/gt"]["per_image"]["EPE"][1])
     assert "_weights" not in json.loads(
-        gzip.decompress(shards.shard_bytes({**shard, "_weights": 1}))
+        gzip.decompress(shard_format.shard_bytes({**shard, "_weights": 1}))
     )
 
 
 def test_read_shard_names_the_file_and_the_fix(tmp_path):
     path = tmp_path / "p" / "seed0.json.gz"
-    with pytest.raises(shards.ShardError, match="seed0.json.gz cannot be read"):
-        shards.read_shard(path)
+    with pytest.raises(shard_format.ShardError, match="seed0.json.gz cannot be read"):
+        shard_format.read_shard(path)
     path.parent.mkdir()
-    path.write_bytes(shards.shard_bytes(_shard()))
-    with pytest.raises(shards.ShardError, match="fails its sha256 check.*git checkout"):
-        shards.read_shard(path, sha256="0" * 64)
+    path.write_bytes(shard_format.shard_bytes(_shard()))
+    with pytest.raises(shard_format.ShardError, match="fails its sha256 check.*git checkout"):
+        shard_format.read_shard(path, sha256="0" * 64)
     path.write_bytes(b"not gzip")
-    with pytest.raises(shards.ShardError, match="not a gzip-compressed JSON shard"):
-        shards.read_shard(path)
-    path.write_bytes(shards.shard_bytes(_shard(version=99)))
-    with pytest.raises(shards.ShardError, match="version 99"):
-        shards.read_shard(path)
+    with pytest.raises(shard_format.ShardError, match="not a gzip-compressed JSON shard"):
+        shard_format.read_shard(path)
+    path.write_bytes(shard_format.shard_bytes(_shard(version=99)))
+    with pytest.raises(shard_format.ShardError, match="version 99"):
+        shard_format.read_shard(path)
 
 
 def test_shard_numbers_leave_times_out_and_name_every_value():
-    numbers = shards.shard_numbers(_shard())
+    numbers = shard_format.shard_numbers(_shard())
     assert numbers["train_log/loss/1"] == 1.25
     assert not any(k.startswith("train_log/time") for k in numbers)
     assert numbers["test/none/gt/EPE_avg"] == 1.5
@@ -77,14 +80,14 @@ def test_training_path_hash_ignores_docstrings_comments_and_layout(tmp_path):
     (pkg / "engine").mkdir(parents=True)
     (pkg / "mod.py").write_text('"""Doc."""\n\ndef f(x):\n    """Say."""\n    return x + 1\n')
     (pkg / "engine" / "train.py").write_text("STEPS = 1000\n")
-    h = shards.training_path_hash(pkg)
+    h = shard_format.training_path_hash(pkg)
     (pkg / "mod.py").write_text('"""Other doc."""\n# a comment\ndef f(x):\n    return (x +\n 1)\n')
-    assert shards.training_path_hash(pkg) == h
+    assert shard_format.training_path_hash(pkg) == h
     (pkg / "mod.py").write_text("def f(x):\n    return x + 2\n")
-    assert shards.training_path_hash(pkg) != h
+    assert shard_format.training_path_hash(pkg) != h
     (pkg / "mod.py").write_text('"""Doc."""\n\ndef f(x):\n    """Say."""\n    return x + 1\n')
     (pkg / "cli.py").write_text("print('not a training module')\n")  # not in the path
-    assert shards.training_path_hash(pkg) == h
+    assert shard_format.training_path_hash(pkg) == h
 
 
 def test_numerics_tag_and_run_keys_of_other_numerics(tmp_path):
@@ -133,14 +136,14 @@ def tiny_plan(tmp_path_factory):
 @pytest.mark.slow
 def test_tiny_plan_freeze_and_progress(tiny_plan):
     plan = tiny_plan["plan"]
-    assert plan["seeds"] == [0] and plan["path_hash"] == shards.training_path_hash()
+    assert plan["seeds"] == [0] and plan["path_hash"] == shard_format.training_path_hash()
     assert len(plan["shards"]) == 24  # 21 trainings of Tables 1-4 (+7) and 3 fine-tunings
     assert sorted(tiny_plan["written"]) == ["psm-bimodal-dda10/seed0", "psm-original/seed0"]
     assert reference.progress("tiny") == (2, 24)
     assert reference.interim("tiny") == "interim (2 of 24 shards)"
     assert reference.label("held", "tiny") == "held, interim (2 of 24 shards)"
     assert reference.complete_seeds("tiny") == ()
-    with pytest.raises(shards.ShardError, match="never rewritten"):
+    with pytest.raises(shard_format.ShardError, match="never rewritten"):
         reproduce.freeze(profile="tiny", seeds=[0], test_pairs={}, sizing={},
                          require_clean=False)  # fmt: skip
     original = next(s for s in plan["shards"] if s["name"] == "psm-original/seed0")
@@ -203,7 +206,7 @@ def test_acceptance_refuses_shards_from_elsewhere(tiny_plan):
     assert reference.acceptance({**good, "name": "x/seed9"}, profile="tiny") == [
         "x/seed9 is not a shard of the plan"
     ]
-    with pytest.raises(shards.ShardError, match="not accepted"):
+    with pytest.raises(shard_format.ShardError, match="not accepted"):
         reference.add_shard("tiny", {**good, "path_hash": "f" * 16})
 
 
@@ -214,11 +217,11 @@ def test_a_changed_shard_fails_its_check_when_read(tiny_plan, tmp_path):
     keep = tmp_path / "keep.gz"
     shutil.copy2(path, keep)
     try:
-        shard = shards.read_shard(path)
+        shard = shard_format.read_shard(path)
         shard["evaluations"]["test/none/gt/first4"]["metrics"]["EPE_avg"] = 0.0
-        path.write_bytes(shards.shard_bytes(shard))
+        path.write_bytes(shard_format.shard_bytes(shard))
         reference._load.cache_clear()
-        with pytest.raises(shards.ShardError, match=r"seed0.json.gz fails its sha256"):
+        with pytest.raises(shard_format.ShardError, match=r"seed0.json.gz fails its sha256"):
             reference.load("tiny", "psm-original/seed0")
     finally:
         shutil.copy2(keep, path)
@@ -244,7 +247,7 @@ def test_hydrate_writes_finished_runs_with_the_shards_weights(tiny_plan, tmp_pat
 def test_the_plan_cannot_change_after_its_freeze(tiny_plan):
     specs = shards.plan_specs(profile="tiny", seeds=[0], runs_dir=tiny_plan["runs"])
     assert reproduce.check_plan("tiny", specs)["seeds"] == [0]
-    with pytest.raises(shards.ShardError, match="cannot change after its freeze"):
+    with pytest.raises(shard_format.ShardError, match="cannot change after its freeze"):
         reproduce.check_plan("tiny", specs[:-1])
     lines = reproduce.cluster_lines("tiny", runs_dir=tiny_plan["runs"])
     assert len(lines) == 22 and all(
@@ -258,8 +261,8 @@ def test_no_plan_means_no_reference(monkeypatch, tmp_path):
     assert reference.plan("tiny") is None and reference.progress("tiny") == (0, 0)
     assert reference.interim("tiny") == "" and reference.label("held", "tiny") == "held"
     assert "no frozen reference plan" in reference.plan_markdown("tiny")
-    monkeypatch.setenv(shards.SHARDS_ENV, "off")
-    assert not shards.shards_enabled()
+    monkeypatch.setenv(shard_format.SHARDS_ENV, "off")
+    assert not shard_format.shards_enabled()
 
 
 def test_the_committed_cpu_plan_is_what_the_code_plans(monkeypatch):
@@ -272,3 +275,22 @@ def test_the_committed_cpu_plan_is_what_the_code_plans(monkeypatch):
     assert len(frozen["shards"]) == 192
     specs = shards.plan_specs(profile="cpu", seeds=frozen["seeds"])
     reproduce.check_plan("cpu", specs, check_hash=False)
+
+
+#: The cheapest shards of the cpu plan (U-Net trainings, about 3 min on one thread).
+CHEAP = ("unet-bimodal-random/seed0", "unet-disparity-random/seed0", "unet-unimodal-random/seed0")
+
+
+@pytest.mark.slow
+def test_a_committed_cpu_shard_retrains_bit_for_bit_with_this_code(tmp_path, monkeypatch):
+    """After the freeze, a change that moves a committed number is a defect: the cheapest
+    committed cpu shard, retrained from scratch here with this checkout's code (in an empty run
+    store, on the reference numerics), has every number of the committed one."""
+    monkeypatch.delenv(reference.RESULTS_ENV, raising=False)
+    if numerics_tag():
+        pytest.skip(f"this machine cannot run the reference numerics ({numerics_tag()})")
+    have = reference.manifest("cpu")
+    name = next((n for n in CHEAP if f"{n}.json.gz" in have), None)
+    assert name is not None, f"none of {CHEAP} is committed in book/results/cpu/shards/"
+    result = reproduce.spot_check("cpu", name, runs_dir=tmp_path / "runs", log=print)
+    assert result["identical"] == result["total"] > 0, reference.spot_check_line(result)

@@ -32,6 +32,20 @@ from torch import Tensor, nn
 
 from smdnets.arrays import isfinite
 
+__all__ = [
+    "Backbone",
+    "BackboneOutput",
+    "DEFAULT_IN_CHANNELS",
+    "MODES",
+    "WIDTHS",
+    "check_choice",
+    "count_parameters",
+    "create_backbone",
+    "get_backbone_class",
+    "list_backbones",
+    "register_backbone",
+]
+
 MODES = ("binocular", "monocular", "active")
 WIDTHS = ("full", "tiny")
 # Channels of ONE view per mode: RGB for passive stereo and monocular, grey (or IR) for active,

@@ -34,6 +34,11 @@ from .psm_blocks import (
     upsample_logits,
 )
 
+__all__ = [
+    "PSMNet",
+    "PSM_WIDTHS",
+]
+
 # Width presets. "full" is the published network; "tiny" keeps every stage (so the code path is
 # the same) with fewer channels and one block per residual stage, for CPU tests.
 PSM_WIDTHS = {

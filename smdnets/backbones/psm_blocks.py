@@ -16,6 +16,22 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+__all__ = [
+    "BasicBlock",
+    "FeatureExtraction",
+    "Hourglass",
+    "SPPBranch",
+    "classifier",
+    "concat_cost_volume",
+    "conv_bn",
+    "conv_bn_3d",
+    "correlation_of_concat",
+    "groupwise_correlation_volume",
+    "linear_resample_matrix",
+    "soft_argmin",
+    "upsample_logits",
+]
+
 
 def conv_bn(
     cin: int, cout: int, kernel: int, stride: int, pad: int, dilation: int

@@ -23,6 +23,16 @@ from torch import Tensor, nn
 
 from .base import WIDTHS, Backbone, BackboneOutput, check_choice, register_backbone
 
+__all__ = [
+    "ConvBlock",
+    "DepthDecoder",
+    "FEATURE_SCALES",
+    "ResBlock",
+    "ResNetEncoder",
+    "UNET_WIDTHS",
+    "UNet",
+]
+
 UNET_WIDTHS = {
     # ResNet-18 encoder (num_ch_enc of monodepth2) and the monodepth2 decoder (num_ch_dec).
     "full": dict(enc=(64, 64, 128, 256, 512), blocks=(2, 2, 2, 2), dec=(16, 32, 64, 128, 256)),

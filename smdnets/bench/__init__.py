@@ -5,3 +5,5 @@ tables; each benchmark is one function of :mod:`~smdnets.bench.model`,
 :mod:`~smdnets.bench.predict`, :mod:`~smdnets.bench.data` or :mod:`~smdnets.bench.backbones`.
 This layer imports the core and the engine, never :mod:`smdnets.paper`.
 """
+
+__all__ = []

@@ -2,4 +2,6 @@
 
 from smdnets.bench.runner import main
 
+__all__ = []
+
 raise SystemExit(main())

@@ -32,6 +32,12 @@ import torch
 
 from smdnets.backbones import count_parameters, create_backbone, list_backbones
 
+__all__ = [
+    "bench_backbones",
+    "bench_one",
+    "main",
+]
+
 
 def _size(text: str) -> tuple[int, int]:
     h, w = (int(v) for v in text.lower().split("x"))

@@ -19,6 +19,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+__all__ = [
+    "DISPLAY",
+    "cleanup",
+    "close_outputs",
+    "piecewise_disparity",
+    "random_mixture",
+]
+
 #: Columns printed per benchmark (the CSV files hold all columns).
 DISPLAY = {
     "head": ["impl", "pass", "points", "median_s", "points_per_s", "gflops",

@@ -20,6 +20,13 @@ import torch
 from smdnets.bench.common import _med, _scratch, piecewise_disparity, random_mixture
 from smdnets.bench.runner import interleave
 
+__all__ = [
+    "bench_config",
+    "bench_data",
+    "bench_sampling",
+    "profile_data",
+]
+
 # =============================================================================================
 # 4. sampling and metrics at 4K vs per-pixel reference implementations
 

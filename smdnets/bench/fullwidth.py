@@ -21,6 +21,17 @@ import torch
 from smdnets.bench.common import _PAPER_HIDDEN, _med, _scratch, close_outputs, piecewise_disparity
 from smdnets.engine.measure import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child
 
+__all__ = [
+    "BF16_LABEL",
+    "OFFICIAL_PREDICT",
+    "OFFICIAL_TRAIN_S",
+    "PREVIOUS_CHUNK",
+    "bench_full_predict",
+    "bench_full_train",
+    "child_full_predict",
+    "child_full_train",
+]
+
 #: Official code, dense predict of a 256x512 input, 1 thread: scale -> (seconds, peak RSS GiB).
 OFFICIAL_PREDICT = {1: (10.9, 2.04), 2: (24.8, 2.81), 4: (103.0, 2.91), 8: (470.0, 3.19)}
 #: Official code, one training step: 256x512 input, GT 1024x2048, N = 50,000, batch 1 (s).

@@ -25,6 +25,18 @@ import tempfile
 import time
 from pathlib import Path
 
+__all__ = [
+    "CUDA_LOSS_RTOL",
+    "CUDA_WEIGHT_RTOL",
+    "GPU_CHUNK_BYTES",
+    "NO_CUDA_STATUS",
+    "main",
+    "no_cuda_reason",
+    "predict_4k",
+    "run_to_run",
+    "train_rate",
+]
+
 #: Exit status of ``smdnets bench --gpu`` on a machine without CUDA (nothing was measured).
 NO_CUDA_STATUS = 3
 #: Run-to-run tolerance of two deterministic-mode CUDA trainings (tiny profile, 30 steps):

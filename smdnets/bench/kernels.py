@@ -34,6 +34,10 @@ from smdnets.bench import reference_entropy as ref_h
 from smdnets.bench.common import _med, piecewise_disparity, random_mixture
 from smdnets.bench.runner import interleave
 
+__all__ = [
+    "bench_kernels",
+]
+
 #: maxdisp of the normalised units the official entropy works in (d / maxdisp)
 _MAXDISP = 192.0
 

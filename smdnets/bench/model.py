@@ -18,6 +18,13 @@ from smdnets.bench.common import _CPU_HIDDEN, _PAPER_HIDDEN, _med, _scratch
 from smdnets.bench.data import _hand_step, bench_config
 from smdnets.bench.runner import interleave
 
+__all__ = [
+    "ConvCatReference",
+    "bench_e2e",
+    "bench_head",
+    "bench_train_gt",
+]
+
 # =============================================================================================
 # 1. head
 

@@ -14,6 +14,15 @@ import math
 
 import numpy as np
 
+__all__ = [
+    "fine_entropy",
+    "official_boundaries",
+    "official_dda",
+    "official_entropy",
+    "official_eval_disp",
+    "official_soft_edge_error",
+]
+
 # =============================================================================================
 # official: re-implementations of the approach of the official SMD-Nets code (numpy / OpenCV)
 

@@ -22,8 +22,10 @@ from smdnets.plotting import style_memory_time_axes
 
 __all__ = [
     "BenchResult",
+    "commits_since",
     "load",
     "machine_table",
+    "measured_line",
     "plot_full_predict",
     "plot_full_train",
     "plot_head",
@@ -127,6 +129,43 @@ def provenance_table(results: dict[str, BenchResult]) -> pd.DataFrame:
             "command": p.get("command", "unknown"),
         })  # fmt: skip
     return pd.DataFrame(rows)
+
+
+def commits_since(commit: str | None) -> int | None:
+    """How many commits the checkout's HEAD is ahead of ``commit`` (None without git, or when
+    ``commit`` is not in its history)."""
+    import subprocess
+    from pathlib import Path
+
+    if not commit:
+        return None
+    try:
+        done = subprocess.run(["git", "rev-list", "--count", f"{commit}..HEAD"],
+                              cwd=Path(__file__).resolve().parent, capture_output=True,
+                              text=True, timeout=30)  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return int(done.stdout.strip()) if done.returncode == 0 and done.stdout.strip() else None
+
+
+def measured_line(result: BenchResult) -> str:
+    """Markdown for the line above a benchmark's table: when, at which commit and on which
+    machine it was measured, and whether the code has changed since (then its figures may be
+    stale: ``make bench`` measures again)."""
+    prov = result.provenance
+    git, machine = prov.get("git") or {}, prov.get("machine") or {}
+    commit = git.get("commit")
+    where = machine.get("cpu") or "an unrecorded CPU"
+    line = (f"Measured {prov.get('started', '?')} at commit `{(commit or '?')[:10]}`"
+            f"{' (with uncommitted changes)' if git.get('dirty') else ''} on {where}, "
+            f"{prov.get('threads', '?')} thread(s), {prov.get('mode', '?')} mode.")  # fmt: skip
+    behind = commits_since(commit)
+    if behind:
+        line += (f" **The code is {behind} commit(s) newer**: these figures are of the older "
+                 "code (`make bench` measures again).")  # fmt: skip
+    elif behind == 0:
+        line += " The code is that commit's."
+    return line
 
 
 def shown(result: BenchResult) -> pd.DataFrame:
@@ -236,7 +275,9 @@ def plot_full_predict(result: BenchResult):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)
 
 
 def plot_full_train(result: BenchResult):
@@ -261,7 +302,9 @@ def plot_full_train(result: BenchResult):
     ax.invert_yaxis()
     ax.legend(fontsize=7)
     fig.tight_layout()
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)
 
 
 def plot_predict(result: BenchResult):
@@ -279,7 +322,9 @@ def plot_predict(result: BenchResult):
         ax1, ax2, memory_title="peak anonymous RSS (fresh process)", time_title="time (median)"
     )
     fig.tight_layout()
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)
 
 
 def plot_head(result: BenchResult):
@@ -294,4 +339,6 @@ def plot_head(result: BenchResult):
     ax.set(xlabel="GFLOP/s (1 thread)", title="SMD head throughput")
     ax.invert_yaxis()
     fig.tight_layout()
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)

@@ -20,6 +20,10 @@ import torch
 
 from smdnets.bench.data import profile_data
 
+__all__ = [
+    "bench_precision",
+]
+
 _METRICS = ("EPE_avg", "EPE_s1", "EPE_s3", "SEE3_avg", "SEE5_avg")
 
 

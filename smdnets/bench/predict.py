@@ -19,6 +19,11 @@ from smdnets.bench.common import _CPU_HIDDEN, _med, _mib, _scratch, close_output
 from smdnets.bench.runner import interleave
 from smdnets.engine.measure import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child
 
+__all__ = [
+    "bench_predict",
+    "child_predict",
+]
+
 # =============================================================================================
 # 2. dense prediction vs output size (children run in fresh processes)
 

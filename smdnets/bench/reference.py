@@ -27,6 +27,17 @@ from smdnets.boundaries import _window_or
 from smdnets.masked import _check_reduction, _reduce
 from smdnets.sampling import _check_n, _points_from_pixels
 
+__all__ = [
+    "bad",
+    "boundary_mask",
+    "d1_kitti",
+    "dda_points",
+    "dilate",
+    "epe",
+    "paper_metrics",
+    "soft_edge_error",
+]
+
 _tensor = _as_tensor
 # entropy constants of the previous implementation (copied: the package may retune them)
 

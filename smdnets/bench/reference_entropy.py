@@ -9,6 +9,10 @@ from torch import Tensor
 
 from smdnets.mixture import MixtureParams, _log_weights
 
+__all__ = [
+    "entropy",
+]
+
 _CUTS = (0.0, 1.0, 3.0, 7.0, 16.0)
 _TAIL = _CUTS[-1]
 _SKIP_HW = 2e-5

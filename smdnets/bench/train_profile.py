@@ -43,6 +43,16 @@ import sys
 import tempfile
 from pathlib import Path
 
+__all__ = [
+    "BASELINE_ENV",
+    "COMPONENTS",
+    "PRESETS",
+    "QUICK_PRESETS",
+    "bench_train_profile",
+    "main",
+    "profile_trees",
+]
+
 #: Backbone label -> preset (the cpu profile's SMD rows, then PSMNet's baselines).
 PRESETS = {
     "psm": "psm-bimodal-dda10",

@@ -27,6 +27,14 @@ from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels withou
 
 from smdnets.files import atomic_write_text
 
+__all__ = [
+    "CHUNK",
+    "download",
+    "extract",
+    "fetch",
+    "sha256sum",
+]
+
 CHUNK = 1 << 20
 
 

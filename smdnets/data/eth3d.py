@@ -24,6 +24,11 @@ from .io import read_disparity
 from .middlebury import scene_sample
 from .sample import StereoSample, require_paths
 
+__all__ = [
+    "ETH3D",
+    "GT_NAMES",
+]
+
 GT_NAMES = ("disp0GT.pfm", "disp0.pfm")
 
 

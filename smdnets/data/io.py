@@ -32,6 +32,16 @@ import numpy as np
 
 from smdnets.files import atomic_write_bytes
 
+__all__ = [
+    "KITTI_MAX_DISP",
+    "read_calib",
+    "read_disparity",
+    "read_image",
+    "read_pfm",
+    "write_kitti_png",
+    "write_pfm",
+]
+
 KITTI_MAX_DISP = 65535 / 256.0  # largest disparity a KITTI uint16 PNG can store (px)
 
 

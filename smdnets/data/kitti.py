@@ -34,6 +34,15 @@ from . import register_dataset
 from .io import read_disparity, read_image
 from .sample import StereoSample, make_sample, require_paths
 
+__all__ = [
+    "KITTI",
+    "instance_edges",
+    "kitti2012",
+    "kitti2015",
+    "read_instance_map",
+    "shipped_split",
+]
+
 _LAYOUT = {
     2015: {"left": "image_2", "right": "image_3", "occ": "disp_occ_0", "noc": "disp_noc_0"},
     2012: {"left": "colored_0", "right": "colored_1", "occ": "disp_occ", "noc": "disp_noc"},

@@ -26,6 +26,13 @@ from . import register_dataset
 from .io import read_calib, read_disparity, read_image
 from .sample import StereoSample, make_sample, require_paths
 
+__all__ = [
+    "Middlebury",
+    "SPLITS",
+    "read_nocc_mask",
+    "scene_sample",
+]
+
 SPLITS = ("trainingQ", "trainingH", "trainingF")
 
 

@@ -53,6 +53,25 @@ from .sample import StereoSample
 from .textures import dot_pattern, sample_scene, shape_inside, texture_rgb
 from .unrealstereo4k import UnrealStereo4K
 
+__all__ = [
+    "FORMAT_VERSION",
+    "MARKER",
+    "SPLIT_CODES",
+    "SYNTHETIC_PROFILES",
+    "SyntheticStereo",
+    "UNITS",
+    "box_downsample",
+    "check_owned",
+    "composite",
+    "generate_benchmark",
+    "is_complete",
+    "left_right_check",
+    "make_frame",
+    "render_scene",
+    "resolve_config",
+    "shade",
+]
+
 SPLIT_CODES = {"train": 0, "val": 1, "test": 2, "ood": 3}
 
 

@@ -18,6 +18,21 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = [
+    "IN_DOMAIN_SHAPES",
+    "IN_DOMAIN_TEXTURES",
+    "OOD_SHAPES",
+    "OOD_TEXTURES",
+    "dot_pattern",
+    "fbm",
+    "hash2",
+    "sample_scene",
+    "shape_inside",
+    "texture_rgb",
+    "texture_value",
+    "value_noise",
+]
+
 IN_DOMAIN_TEXTURES = ("noise", "stripes", "blobs", "checker", "weak")
 OOD_TEXTURES = ("dots", "rings", "wood", "cells")
 IN_DOMAIN_SHAPES = ("polygon", "ellipse", "bar", "ring", "frame")

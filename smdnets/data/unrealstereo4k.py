@@ -43,6 +43,12 @@ from . import register_dataset
 from .io import read_disparity, read_image
 from .sample import StereoSample, make_sample, require_paths
 
+__all__ = [
+    "IMAGE_FORMATS",
+    "UnrealStereo4K",
+    "read_split_file",
+]
+
 IMAGE_FORMATS = ("npy", "png", "raw")
 
 

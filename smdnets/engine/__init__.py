@@ -4,3 +4,5 @@ Imports the core (``smdnets.mixture``, ``head``, ``query``, ``sampling``, ``loss
 ``metrics``, ``backbones``, ``data``, ...) and nothing above it. :mod:`smdnets.engine.experiments`
 is the run store: ``run(preset, profile=...)`` trains once and caches.
 """
+
+__all__ = []

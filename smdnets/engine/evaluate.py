@@ -28,6 +28,16 @@ from smdnets import metrics, postprocess, uncertainty
 from smdnets.engine.config import PREDICT_METHOD
 from smdnets.precision import check_precision
 
+__all__ = [
+    "BF_LABELS",
+    "METHODS",
+    "POSTPROCESS",
+    "RESOLUTIONS",
+    "evaluate",
+    "predict_sample",
+    "resize_nearest",
+]
+
 #: the prediction methods: what :func:`smdnets.engine.config.predict_method` maps each
 #: ``model.method`` (:data:`smdnets.engine.config.METHODS`) to.
 METHODS = tuple(dict.fromkeys(PREDICT_METHOD.values()))

@@ -49,6 +49,19 @@ from smdnets.engine.config import (
 )
 from smdnets.files import atomic_write_json, atomic_write_text
 
+__all__ = [
+    "Run",
+    "SOURCES",
+    "data_source",
+    "environment",
+    "eval_key",
+    "init_checkpoint",
+    "resolve",
+    "run",
+    "run_dir_for",
+    "runs_root",
+]
+
 
 def runs_root(runs_dir: str | Path | None = None) -> Path:
     """The run store: ``runs_dir``, else ``$SMDNETS_RUNS``, else ``./runs``."""

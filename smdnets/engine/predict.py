@@ -16,6 +16,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
+__all__ = [
+    "DEFAULT_CHECKPOINT",
+    "FORMATS",
+    "OUTPUT_MARKER",
+    "PREVIEW_PIXELS",
+    "check_output_dir",
+    "check_predict_options",
+    "load_model_from_checkpoint",
+    "predict_files",
+    "shipped_checkpoint",
+]
+
 #: The small model shipped with the package (cpu profile, synthetic data): see its JSON sidecar.
 DEFAULT_CHECKPOINT = "psm-bimodal-dda10-cpu.pt"
 PREVIEW_PIXELS = 4_000_000  # colour previews above this size are downsampled
@@ -73,6 +85,8 @@ def _load_pair(left_path, right_path, in_channels: int):
     return to_tensor(left)[None], to_tensor(right)[None]
 
 
+#: Output formats of :func:`predict_files` besides the ``.npy`` maps.
+FORMATS = ("pfm", "png", "kitti")
 #: The file that marks a folder as the output of :func:`predict_files` (it may replace it).
 OUTPUT_MARKER = ".smdnets-predict"
 
@@ -186,6 +200,7 @@ def predict_files(
     chunk_bytes: int | None = None,
     device: str = "cpu",
     precision: str = "float32",
+    formats=("pfm", "png"),
 ) -> list[Path]:
     """Predict the disparity of one pair and write it to ``out_dir``.
 
@@ -210,6 +225,10 @@ def predict_files(
             :data:`smdnets.query.DEFAULT_CHUNK_BYTES`); give chunk or chunk_bytes, not both.
         device: ``cpu`` or ``cuda``.
         precision: ``"float32"`` or ``"bfloat16"`` (:mod:`smdnets.precision`).
+        formats: besides the ``.npy`` maps: ``pfm`` (``disparity.pfm``), ``png`` (colour
+            previews), ``kitti`` (``disparity_kitti.png``, KITTI's uint16 format, 256 x the
+            disparity in px of the OUTPUT grid, i.e. the input-px disparity times the
+            output / input width).
 
     Returns:
         The paths written (inside ``out_dir``).
@@ -226,6 +245,10 @@ def predict_files(
     check_predict_options(left=left, right=right, scale=scale, out_size=out_size, calib=calib,
                           focal=focal, baseline=baseline, chunk=chunk, chunk_bytes=chunk_bytes,
                           precision=precision)  # fmt: skip
+    formats = tuple(formats)
+    unknown = sorted(set(formats) - set(FORMATS))
+    if unknown:
+        raise ValueError(f"unknown output format(s) {unknown}; valid: {list(FORMATS)}")
     device = check_device(device)
     out_dir = Path(out_dir)
     check_output_dir(out_dir)
@@ -258,12 +281,20 @@ def predict_files(
         for k, arr in arrays.items():
             arr.flush()
             names.append(f"{k}.npy")
-            step = max(1, int(np.ceil(np.sqrt(arr.size / PREVIEW_PIXELS))))
-            preview = np.asarray(arr[::step, ::step])
-            cmap = "magma" if k == "disparity" else "viridis"
-            names.append(save_png(stage / f"{k}.png", colorize(preview, cmap=cmap)).name)
-        write_pfm(stage / "disparity.pfm", arrays["disparity"])
-        names.append("disparity.pfm")
+            if "png" in formats:
+                step = max(1, int(np.ceil(np.sqrt(arr.size / PREVIEW_PIXELS))))
+                preview = np.asarray(arr[::step, ::step])
+                cmap = "magma" if k == "disparity" else "viridis"
+                names.append(save_png(stage / f"{k}.png", colorize(preview, cmap=cmap)).name)
+        if "pfm" in formats:
+            write_pfm(stage / "disparity.pfm", arrays["disparity"])
+            names.append("disparity.pfm")
+        if "kitti" in formats:
+            from smdnets.data.io import write_kitti_png
+
+            factor = size[1] / w  # input px -> output-grid px
+            write_kitti_png(stage / "disparity_kitti.png", np.asarray(arrays["disparity"]) * factor)
+            names.append("disparity_kitti.png")
         if calib is not None or focal is not None:
             ply = _point_cloud(stage, arrays["disparity"], left, size, (h, w), calib, focal,
                                baseline)  # fmt: skip

@@ -105,9 +105,12 @@ def pin_cpu_isa() -> str:
     order of float additions. The first logged loss of a ``cpu`` PSMNet training then differs
     in the 5th digit, and 1000 steps later a seed may have left the regression plateau on one
     machine and not on the other. Pinned, an AVX-512 machine reproduces the numbers of an
-    AVX2-only one to the last bit (about 15-20 % slower per step). The book build, the
-    ``smdnets`` commands and the test suite call this first; ``SMDNETS_CPU_ISA=native`` opts
-    out. Variables the caller set already are kept. Not x86 (e.g. aarch64): nothing is pinned.
+    AVX2-only one to the last bit (about 15-20 % slower per step). The book build, ``make
+    reproduce``, the rebuilds, the ``smdnets`` commands that train or evaluate
+    (:data:`smdnets.cli.PINNED_COMMANDS`) and the test suite call this first; ``predict`` and
+    ``bench`` keep the machine's own kernels unless ``SMDNETS_CPU_ISA=avx2`` (bfloat16 on an
+    AVX-512 machine is 12x slower pinned). ``SMDNETS_CPU_ISA=native`` opts out everywhere.
+    Variables the caller set already are kept. Not x86 (e.g. aarch64): nothing is pinned.
 
     Returns:
         The CPU capability PyTorch uses (``torch.backends.cpu.get_cpu_capability()``).

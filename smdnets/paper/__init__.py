@@ -4,3 +4,5 @@ page and the book build.
 Imports the engine and the core. Nothing in the package imports it but the CLI; notebooks and
 tests do.
 """
+
+__all__ = []

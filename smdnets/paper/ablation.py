@@ -16,6 +16,15 @@ import pandas as pd
 from smdnets.paper.report import TABLES
 from smdnets.paper.tables import METRICS, PROFILE_NOTES, Row, rows
 
+__all__ = [
+    "PaperRow",
+    "ablation_config",
+    "ablation_results",
+    "closest_row",
+    "describe_ablation",
+    "get_default_steps",
+]
+
 
 @dataclass(frozen=True)
 class PaperRow:

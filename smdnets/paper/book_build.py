@@ -19,6 +19,20 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+__all__ = [
+    "BuildRecord",
+    "STATUS_NOTEBOOK",
+    "SpotCheck",
+    "build_history",
+    "build_html",
+    "copy_sources",
+    "default_workers",
+    "execute_notebooks",
+    "hide_injected_parameters",
+    "main",
+    "toc_notebooks",
+]
+
 
 def _repo() -> Path:
     from smdnets.paper.repository import require_source_root

@@ -189,14 +189,18 @@ def convergence_report(curves: pd.DataFrame, rows: pd.DataFrame, *, metric="EPE_
     return pd.DataFrame(per_row), per_seed
 
 
-def plot_training_curves(curves: pd.DataFrame, per_row: pd.DataFrame | None = None, *, ncols=4):
-    """Small multiples: one panel per row, every seed's training loss overlaid (log scale),
-    the tail window shaded and the criterion's values in the panel title. Returns the figure."""
+def plot_training_curves(curves: pd.DataFrame, per_row: pd.DataFrame | None = None, *, ncols=3):
+    """Small multiples: one panel per row, every seed's training loss overlaid (log scale,
+    plain tick labels), the tail window shaded and the criterion's values in the panel title,
+    red only for a row the criterion judged and failed. Returns the figure (7 in wide: the
+    page's width, every text at least 9 pt as shown)."""
     import matplotlib.pyplot as plt
+
+    from smdnets.figure_style import legible, plain_log_ticks
 
     presets = list(dict.fromkeys(curves["preset"]))
     nrows = max(1, -(-len(presets) // ncols))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(3.2 * ncols, 2.4 * nrows), squeeze=False)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(7.0, 2.2 * nrows), squeeze=False)
     verdicts = {} if per_row is None else per_row.set_index("preset").to_dict("index")
     for ax, preset in zip(axes.flat, presets):
         sel = curves[curves["preset"] == preset]
@@ -205,6 +209,7 @@ def plot_training_curves(curves: pd.DataFrame, per_row: pd.DataFrame | None = No
         total = int(sel["total_steps"].max())
         ax.axvspan(total * (1 - TAIL), total, color="0.9", zorder=0)
         ax.set_yscale("log")
+        plain_log_ticks(ax, "y")
         v = verdicts.get(preset, {})
         cv = v.get("epe_cv")
         title = (
@@ -215,16 +220,16 @@ def plot_training_curves(curves: pd.DataFrame, per_row: pd.DataFrame | None = No
                 f"{'-' if cv is None or cv != cv else f'{100 * cv:.0f} %'}"
             )
         )
-        ax.set_title(title, fontsize=8, color="black" if v.get("converged") else "firebrick")
-        ax.tick_params(labelsize=7)
+        failed = v.get("converged") is False  # None: not judged (one seed)
+        ax.set_title(title, fontsize=9, color="firebrick" if failed else "black")
+        ax.tick_params(labelsize=9)
     for ax in list(axes.flat)[len(presets) :]:
-        ax.axis("off")
+        fig.delaxes(ax)
     if presets:
-        axes.flat[0].legend(fontsize=7)
+        axes.flat[0].legend(fontsize=9)
     fig.supxlabel("step", fontsize=9)
     fig.supylabel("training loss (log)", fontsize=9)
-    fig.tight_layout()
-    return fig
+    return legible(fig)
 
 
 def summary(per_row: pd.DataFrame) -> str:

@@ -208,4 +208,6 @@ def plot_point_clouds(clouds: dict, *, max_points: int = 20000, seed: int = 0, t
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)

@@ -79,7 +79,9 @@ def plot_fig3(sample, maps: dict[str, np.ndarray], *, title: str = ""):
     if title:
         fig.suptitle(title, fontsize=10)
         fig.tight_layout()
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)
 
 
 def map_statistics(maps: dict[str, np.ndarray], sample, *, band: int = 3) -> pd.DataFrame:

@@ -176,7 +176,9 @@ def plot_zoom_levels(panels, *, vmin=None, vmax=None, title: str = ""):
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)
 
 
 def plot_scales(preds: dict[float, np.ndarray], original: np.ndarray, *, vmin=None, vmax=None):
@@ -192,7 +194,9 @@ def plot_scales(preds: dict[float, np.ndarray], original: np.ndarray, *, vmin=No
         ax.set_title(name, fontsize=8)
         ax.axis("off")
     fig.tight_layout()
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -383,4 +387,6 @@ def plot_memory(df: pd.DataFrame, *, title: str = ""):
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)

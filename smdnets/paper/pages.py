@@ -24,11 +24,14 @@ __all__ = [
     "MAX_CELL",
     "checks_compact",
     "claims_summary",
+    "cell_text",
     "clip_text",
     "labelled",
+    "normalised_points",
     "plot_seeds",
     "row_label",
     "seed_points",
+    "show",
     "split_columns",
     "verdict_markdown",
 ]
@@ -154,32 +157,61 @@ def seed_points(results: pd.DataFrame, table: str, metric: str, *, level: float 
     return pd.DataFrame(records, columns=["label", "seeds", "mean", "lo", "hi", "paper"])
 
 
+def normalised_points(frame: pd.DataFrame) -> pd.DataFrame:
+    """:func:`seed_points` on one scale for both sides: the reproduced values divided by the
+    mean of the reproduced row means, the paper's by the mean of the paper's values, each over
+    the rows of the same split (in-domain / out-of-domain), so 1.2 means "20 % above the
+    table's average row" for the reproduction and for the paper alike (their pixels are of
+    other images: only relative positions compare)."""
+    out = frame.copy()
+    split = out["label"].str.startswith("out-of-domain")
+    for group in (split, ~split):
+        if not group.any():
+            continue
+        ours = float(np.nanmean(out.loc[group, "mean"]))
+        paper = out.loc[group, "paper"].astype(float)
+        theirs = float(np.nanmean(paper)) if np.isfinite(paper).any() else np.nan
+        for column in ("mean", "lo", "hi"):
+            out.loc[group, column] = out.loc[group, column] / ours
+        out.loc[group, "seeds"] = pd.Series(
+            [np.asarray(s, dtype=float) / ours for s in out.loc[group, "seeds"]],
+            index=out.index[group], dtype=object,
+        )  # fmt: skip
+        out.loc[group, "paper"] = paper / theirs
+    return out
+
+
 def plot_seeds(results: pd.DataFrame, table: str, metrics=("SEE3_avg", "EPE_avg"), *, title=""):
     """Tables 1-4: one panel per metric, one line per row: the seeds (dots), their mean with
-    the 90 % seed interval (bar) and the paper's value (diamond, on its own top axis: the
-    paper's numbers are on UnrealStereo4K at full size, so only the ordering compares)."""
-    from smdnets.plotting import seed_dots
-
-    frames = [seed_points(results, table, m) for m in metrics]
-    n = len(frames[0]) if frames else 0
+    the 90 % seed interval (bar) and the paper's value (diamond), all on ONE axis that means
+    the same for both: each row relative to the mean row of its split
+    (:func:`normalised_points`; the paper's numbers are on UnrealStereo4K at full size, so
+    only relative positions compare). 7 in wide, every text at least 9 pt as shown."""
     import matplotlib.pyplot as plt
 
+    from smdnets.figure_style import legible, short_label
+    from smdnets.plotting import seed_dots
+
+    frames = [normalised_points(seed_points(results, table, m)) for m in metrics]
+    n = len(frames[0]) if frames else 0
     fig, axes = plt.subplots(
-        1, len(metrics), figsize=(4.6 * len(metrics), 0.9 + 0.32 * max(n, 2)), squeeze=False,
+        1, len(metrics), figsize=(7.0, 1.3 + 0.34 * max(n, 2)), squeeze=False,
         sharey=True, layout="constrained",
     )  # fmt: skip
     for ax, metric, frame in zip(axes[0], metrics, frames):
-        seed_dots(ax, frame["label"], list(frame["seeds"]), lo=frame["lo"], hi=frame["hi"],
-                  paper=frame["paper"], xlabel=f"{metric} (reproduced, px)",
-                  paper_label=f"{metric} (paper)")  # fmt: skip
+        labels = [short_label(s, 28) for s in frame["label"]]
+        seed_dots(ax, labels, list(frame["seeds"]), lo=frame["lo"], hi=frame["hi"],
+                  paper=frame["paper"], xlabel=f"{metric} / mean row of its split",
+                  paper_label="paper", same_axis=True)  # fmt: skip
+        ax.axvline(1.0, color="0.6", lw=0.8, zorder=0)
     n_seeds = max((len(s) for f in frames for s in f["seeds"]), default=0)
     note = (
-        f"{n_seeds} seeds, bar = {100 * LEVEL:.0f} % seed interval"
+        f"{n_seeds} seeds, bar = {100 * LEVEL:.0f} % seed interval; diamond = the paper"
         if n_seeds > 1
-        else "one seed: no seed interval"
+        else "one seed: no seed interval; diamond = the paper"
     )
     fig.suptitle(f"{title} ({note})" if title else note, fontsize=9)
-    return fig
+    return legible(fig)
 
 
 def split_columns(frame: pd.DataFrame, max_columns: int = MAX_COLUMNS) -> list[pd.DataFrame]:
@@ -240,3 +272,46 @@ def clip_text(frame, limit: int = MAX_CELL):
 def _is_text(column: pd.Series) -> bool:
     """An object column (text, lists, dicts) or a text column (pandas >= 3: ``str``)."""
     return column.dtype == object or pd.api.types.is_string_dtype(column)
+
+
+def cell_text(value, *, digits: int = 4) -> str:
+    """One table cell as a reader should see it: NaN / None as a dash, floats to ``digits``
+    significant digits (whole numbers as integers), dicts as ``key: value; ...`` and lists as
+    ``a, b``, never a Python repr; text whole (the table wraps it)."""
+    if value is None or (isinstance(value, float) and not np.isfinite(value) and value != value):
+        return "–"
+    if isinstance(value, dict):
+        return "; ".join(f"{k}: {cell_text(v, digits=digits)}" for k, v in value.items()) or "–"
+    if isinstance(value, list | tuple | set | np.ndarray):
+        return ", ".join(cell_text(v, digits=digits) for v in value) or "–"
+    if isinstance(value, bool | np.bool_):
+        return "yes" if value else "no"
+    if isinstance(value, float | np.floating):
+        v = float(value)
+        if not np.isfinite(v):
+            return "–" if v != v else ("∞" if v > 0 else "-∞")
+        return str(int(v)) if v.is_integer() and abs(v) < 1e15 else f"{v:.{digits}g}"
+    return str(value)
+
+
+#: The styles of :func:`show`: text wraps inside its cell (no cut, no sideways overflow).
+_WRAP = [{"selector": "td, th",
+          "props": [("white-space", "normal"), ("word-break", "break-word"),
+                    ("max-width", "28em"), ("text-align", "left")]}]  # fmt: skip
+
+
+def show(frame, *, index: bool | None = None, digits: int = 4, caption: str | None = None):
+    """A table for a book page (a pandas Styler): no 0..N index column (``index`` None: hidden
+    when it is a RangeIndex), every cell through :func:`cell_text` (a dash for NaN, no reprs,
+    no cut text: long cells wrap), an optional caption above it."""
+    frame = frame.to_frame() if isinstance(frame, pd.Series) else frame
+    if index is None:
+        index = not isinstance(frame.index, pd.RangeIndex)
+    styler = frame.style.format(lambda v: cell_text(v, digits=digits))
+    styler = styler.format_index(lambda v: cell_text(v, digits=digits), axis=0)
+    styler = styler.set_table_styles(_WRAP)
+    if not index:
+        styler = styler.hide(axis="index")
+    if caption:
+        styler = styler.set_caption(caption)
+    return styler

@@ -23,6 +23,14 @@ from smdnets.boundaries import boundary_mask
 from smdnets.engine import experiments
 from smdnets.engine.config import predict_method
 
+__all__ = [
+    "Qualitative",
+    "discontinuity_center",
+    "error_range",
+    "fig6_maps",
+    "plot_fig6",
+]
+
 
 @dataclass
 class Qualitative:
@@ -236,4 +244,6 @@ def plot_fig6(q: Qualitative, *, max_error: float | None = None, size: float = 2
         f"px (range {lo:.1f}-{hi:.1f}), error clipped at {emax:.2f} px",
         fontsize=9,
     )
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)

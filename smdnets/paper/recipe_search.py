@@ -297,11 +297,15 @@ def load(folder: Path) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
 def plot_search(curves: pd.DataFrame, verdicts: pd.DataFrame):
     """One panel per case (row, seed), every candidate's training loss overlaid (log scale)
     against the fraction of its run, the two windows of :func:`escaped` shaded; the legend says
-    which candidates escaped."""
+    which candidates escaped. Two panels a row, 7 in wide (every text at least 9 pt shown)."""
     import matplotlib.pyplot as plt
 
+    from smdnets.figure_style import legible, plain_log_ticks
+
     cases = list(dict.fromkeys(zip(curves["preset"], curves["seed"])))
-    fig, axes = plt.subplots(1, len(cases), figsize=(3.6 * len(cases), 2.8), squeeze=False)
+    ncols = min(2, max(1, len(cases)))
+    nrows = -(-len(cases) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(7.0, 3.0 * nrows), squeeze=False)
     ok = verdicts.set_index(["candidate", "preset", "seed"])["escaped"]
     for ax, (preset, seed) in zip(axes.flat, cases):
         sel = curves[(curves["preset"] == preset) & (curves["seed"] == seed)]
@@ -314,13 +318,16 @@ def plot_search(curves: pd.DataFrame, verdicts: pd.DataFrame):
         ax.axvspan(1 / 6, 1 / 3, color="0.92", zorder=0)
         ax.axvspan(5 / 6, 1.0, color="0.85", zorder=0)
         ax.set_yscale("log")
+        plain_log_ticks(ax, "y")
         ax.set_title(f"{preset}, seed {seed}", fontsize=9)
-        ax.set_xlabel("fraction of the run", fontsize=8)
-        ax.legend(fontsize=7)
-        ax.tick_params(labelsize=7)
-    axes.flat[0].set_ylabel("training loss (50-step mean)", fontsize=8)
-    fig.tight_layout()
-    return fig
+        ax.set_xlabel("fraction of the run", fontsize=9)
+        ax.legend(fontsize=9)
+        ax.tick_params(labelsize=9)
+    for ax in list(axes.flat)[len(cases) :]:
+        fig.delaxes(ax)
+    for row in axes:
+        row[0].set_ylabel("training loss (50-step mean)", fontsize=9)
+    return legible(fig)
 
 
 if __name__ == "__main__":

@@ -50,6 +50,7 @@ __all__ = [
     "figure_entry",
     "manifest",
     "plan",
+    "pilot_agreement",
     "plan_markdown",
     "progress",
     "reference_evaluation",
@@ -388,6 +389,19 @@ def plan_markdown(profile: str, *, runs_dir=None) -> str:
                      f"{spot_check_line(result)}.")  # fmt: skip
     else:
         lines.append("This build retrained no shard (no spot-check record in its run store).")
+    pilot_csv = results_dir(profile) / "pilot" / "rows.csv"
+    if pilot_csv.is_file():
+        agree = pilot_agreement(profile, pd.read_csv(pilot_csv))
+        if agree["total"]:
+            seeds = sorted({int(n.rsplit("seed", 1)[1]) for n in agree["shards"]})
+            line = (f"**The pilot's numbers recomputed from the shards** (the pilot build, "
+                    f"`pilot/`, trained seeds 0-2 on 40 test pairs at another time on another "
+                    f"machine; the committed shards of seeds {seeds} hold those pairs as their "
+                    f"first 40): **{agree['identical']} of {agree['total']} numbers identical**, "
+                    f"from {len(agree['shards'])} shards.")  # fmt: skip
+            if agree["differ"]:
+                line += " Different: " + "; ".join(agree["differ"][:5]) + "."
+            lines.append(line)
     certs = certificates(profile)
     if certs:
         items = [f"`{c['commit'][:10]}` ({c['shard']}, {c['identical']} of {c['total']} "
@@ -395,6 +409,54 @@ def plan_markdown(profile: str, *, runs_dir=None) -> str:
         lines.append("Code after the freeze, certified by a shard retrained bit for bit: "
                      + "; ".join(items) + ".")  # fmt: skip
     return "\n\n".join(lines)
+
+
+def pilot_agreement(profile: str, pilot_rows: pd.DataFrame, *, pairs: int = 40) -> dict:
+    """Every number of the pilot build recomputed from the committed shards: the shards of
+    the pilot's seeds hold its test pairs as their first ``pairs`` (frames are seeded per
+    index), so aggregating their first ``pairs`` per-image rows must give the pilot's numbers
+    to the last bit, a retrain at another time on another machine. Real-data evaluations
+    (the same shipped pairs) compare as they are.
+
+    Args:
+        profile: the plan's profile.
+        pilot_rows: the pilot's ``rows.csv`` (:data:`smdnets.paper.results.ROW_COLUMNS`).
+        pairs: the pilot's synthetic test pairs per split.
+    Returns:
+        ``{"identical", "total", "differ" (up to 20 lines), "shards"}``: the numbers whose
+        shard is committed, how many are identical, and the shards they came from.
+    """
+    from smdnets.metrics import aggregate
+
+    same, total, differ, used = 0, 0, [], set()
+    cache: dict = {}
+    for rec in pilot_rows.to_dict("records"):
+        config = experiments.resolve(rec["preset"], profile, {"optim.seed": int(rec["seed"])})
+        name = shard_for(config, profile)
+        shard = load(profile, name) if name else None
+        if shard is None:
+            continue
+        key = rec["evaluation_key"]
+        entry = shard["evaluations"].get(key)
+        if entry is None:
+            continue
+        split = key.split("/")[0]
+        if ":" in split:  # real data: the same pairs
+            value = entry["metrics"].get(rec["metric"])
+        else:
+            if (name, key) not in cache:
+                frame = pd.DataFrame(entry["per_image"])
+                first = frame[frame["name"].astype(str) < f"{split}/{pairs:05d}"]
+                cache[name, key] = aggregate(first.drop(columns=["name"]).to_dict("records"))
+            value = cache[name, key].get(rec["metric"])
+        total += 1
+        used.add(name)
+        ok = value == rec["value"] or (value != value and rec["value"] != rec["value"])
+        same += bool(ok)
+        if not ok and len(differ) < 20:
+            differ.append(f"{rec['preset']} seed {rec['seed']} {key} {rec['metric']}: "
+                          f"{value!r} vs {rec['value']!r}")  # fmt: skip
+    return {"identical": same, "total": total, "differ": differ, "shards": sorted(used)}
 
 
 def spot_check_line(result: dict) -> str:
@@ -416,7 +478,6 @@ def current_path_hash() -> str:
 
 __all__ += [
     "CERTIFICATES",
-    "ShardError",
     "certificates",
     "certified_hashes",
     "current_path_hash",

@@ -18,6 +18,27 @@ import pandas as pd
 
 from smdnets.paper.verdicts import HELD, NOT_HELD, Check, combine, compare
 
+__all__ = [
+    "Claim",
+    "KEYS",
+    "METRIC_FAMILIES",
+    "TABLES",
+    "checks_frame",
+    "claim_constant_memory",
+    "claims_for",
+    "claims_frame",
+    "claims_real",
+    "claims_table1",
+    "claims_table2",
+    "claims_table3",
+    "claims_table4",
+    "load_reported",
+    "metric_groups",
+    "missing_claim",
+    "paper_rows",
+    "side_by_side",
+]
+
 KEYS = ["table", "split", "mode", "backbone", "variant"]
 
 #: Tables of the paper by short name (as used in notebooks) -> table id in reported.csv.

@@ -21,7 +21,8 @@ from pathlib import Path
 
 from smdnets.paper import reference
 from smdnets.paper.reference import spot_check_line
-from smdnets.paper.shards import ShardError, ShardSpec, make_shard, plan_specs
+from smdnets.paper.shard_format import ShardError
+from smdnets.paper.shards import ShardSpec, make_shard, plan_specs
 
 
 def _commit_env() -> dict:
@@ -254,7 +255,7 @@ def spot_check(profile: str, name: str, *, runs_dir, log=print) -> dict:
     (up to 20 "name: here vs committed"), "seconds", "commit", "path_hash"}``."""
     import time
 
-    from smdnets.paper.shards import shard_numbers
+    from smdnets.paper.shard_format import shard_numbers
 
     frozen = reference.plan(profile)
     committed = reference.load(profile, name)
@@ -343,9 +344,10 @@ def cluster_lines(profile: str, *, seeds=None, presets=None, runs_dir=None) -> l
 
 def gather(profile: str, other: Path, *, log=print) -> list[str]:
     """Copy the shards another checkout trained (its ``book/results/<profile>/shards/``) into
-    this one, each checked (its sha256 in that checkout's manifest, :func:`reference.acceptance`
-    here) and compared with a committed shard of the same name, if any; returns the names."""
-    from smdnets.paper.shards import read_shard
+    this one, each checked (its sha256 in that checkout's manifest,
+    :func:`smdnets.paper.reference.acceptance` here) and compared with a committed shard of
+    the same name, if any; returns the names."""
+    from smdnets.paper.shard_format import read_shard
 
     folder = Path(other) / "book" / "results" / profile / reference.SHARDS
     path = folder / reference.MANIFEST
@@ -367,7 +369,7 @@ def gather(profile: str, other: Path, *, log=print) -> list[str]:
             data = (folder / entry["weights"]["file"]).read_bytes()
             weights = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
         if rel in have:
-            from smdnets.paper.shards import shard_numbers
+            from smdnets.paper.shard_format import shard_numbers
 
             ours = shard_numbers(reference.load(profile, rel.removesuffix(".json.gz")))
             new = shard_numbers(shard)
@@ -451,7 +453,7 @@ def _main(argv=None) -> int:
 
 
 def main(argv=None) -> int:
-    """``smdnets reproduce`` / ``python -m smdnets.paper.reproduce``: :func:`_main`, with a
+    """``smdnets reproduce`` / ``python -m smdnets.paper.reproduce``: the command line, with a
     one-line error (exit 1) for a plan or shard problem."""
     import sys
 

@@ -28,6 +28,7 @@ from smdnets.paper.shard_format import portable_key
 
 __all__ = [
     "CHECK_COLUMNS",
+    "MEASURED",
     "ROW_COLUMNS",
     "checks_records",
     "compare_rows",

@@ -16,6 +16,17 @@ from smdnets.engine.config import config_hash
 from smdnets.paper.reference import reference_evaluation
 from smdnets.paper.tables import TABLE_ROWS, default_seeds, evaluate_row, rows
 
+__all__ = [
+    "PrefetchJob",
+    "STEP_COST",
+    "job_label",
+    "plan_commands",
+    "prefetch",
+    "prefetch_jobs",
+    "run_jobs",
+    "train_cost",
+]
+
 
 def _prefetch_one(args) -> tuple[str, int, float]:
     import time

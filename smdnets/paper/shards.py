@@ -2,19 +2,21 @@
 
 The ``cpu`` reference is the plan of ``book/results/cpu/plan.json`` (seeds, test pairs, the
 trainings and their evaluations), frozen before its trainings ran. Each training of it is a
-**shard**, committed as ``book/results/<profile>/shards/<preset>/seed<k>.json.gz``: the
-config and run key, the training curve, the environment it ran in (commit, CPU model and
-capability, threads, torch, wall times), the hash of the training path's code
-(:func:`training_path_hash`), every evaluation the book's tables, verdicts and real-data pages
-read (aggregated metrics and every per-image row) and the per-pair values of the figure claims
-(Figs. 1, 3). ``shards/manifest.json`` holds the sha256 and size of every shard file; a shard
-is checked against it whenever it is read (:class:`ShardError` names the file and the fix).
+**shard**, committed as ``book/results/<profile>/shards/<preset>/seed<k>.json.gz``: the config
+and run key, the training curve, the environment it ran in (commit, CPU model and capability,
+threads, torch, wall times), the hash of the training path's code
+(:func:`~smdnets.paper.shard_format.training_path_hash`), every evaluation the book's tables,
+verdicts and real-data pages read (aggregated metrics and every per-image row) and the per-pair
+values of the figure claims (Figs. 1, 3). ``shards/manifest.json`` holds the sha256 and size of
+every shard file; a shard is checked against it whenever it is read (:class:`ShardError` names
+the file and the fix).
 
 A shard is :func:`make_shard` (train, evaluate, collect) in a run store; which shards a plan
-has is :func:`plan_specs`. The book reads committed shards through :func:`reference_evaluation`
-and the figure helpers (:mod:`smdnets.paper.figure_claims`) instead of training:
-``SMDNETS_SHARDS=off`` turns that off (a from-scratch build, or the rebuild of a shard).
-Training them is :mod:`smdnets.paper.reproduce`.
+has is :func:`plan_specs`. The book reads committed shards through
+:func:`smdnets.paper.reference.reference_evaluation` and the figure helpers
+(:mod:`smdnets.paper.figure_claims`) instead of training: ``SMDNETS_SHARDS=off`` turns that
+off (a from-scratch build, or the rebuild of a shard). Training them is
+:mod:`smdnets.paper.reproduce`.
 """
 
 from __future__ import annotations
@@ -30,34 +32,20 @@ from smdnets.engine import experiments
 from smdnets.engine.config import config_hash, to_dict
 from smdnets.paper.shard_format import (
     SHARD_VERSION,
-    SHARDS_ENV,
-    TRAINING_PATH,
     ShardError,
     portable_key,
-    read_shard,
-    shard_bytes,
-    shard_numbers,
     shards_enabled,
     training_path_hash,
 )
 from smdnets.paper.tables import EVAL_KEY, PER_IMAGE, TABLE_ROWS, Row, evaluate_row, rows
 
 __all__ = [
-    "SHARDS_ENV",
-    "SHARD_VERSION",
-    "TRAINING_PATH",
-    "ShardError",
     "ShardSpec",
     "figure_values",
     "figure_weight_presets",
     "hydrate",
     "make_shard",
     "plan_specs",
-    "read_shard",
-    "shard_bytes",
-    "shard_numbers",
-    "shards_enabled",
-    "training_path_hash",
 ]
 
 # ---------------------------------------------------------------------------------------------

@@ -14,6 +14,24 @@ import pandas as pd
 from smdnets.engine import experiments
 from smdnets.paper.tables import PROFILE_NOTES, TABLE_ROWS, reproduce, resolve_seeds
 
+__all__ = [
+    "CLAIMS",
+    "CLAIM_NUMBER",
+    "FIG5_BENCH_CSV",
+    "checks_table",
+    "claim_checks",
+    "claims_table",
+    "fig5_claim",
+    "fig5_csv_candidates",
+    "paper_claims",
+    "paper_effects",
+    "reproduced_frames",
+    "status",
+    "status_by_claim",
+    "status_claims",
+    "status_summary",
+]
+
 #: The number (in :data:`CLAIMS`) of the claim each check id belongs to.
 CLAIM_NUMBER = {
     "table1.see": 1,

@@ -95,6 +95,7 @@ def check_lines(
     verdict = [v if profile is None else label(v, profile) for v in checks["verdict"]]
     return pd.DataFrame(
         {
+            "#": np.arange(1, len(checks) + 1),  # the forest plot's row numbers
             "claim": checks["claim"].astype(int),
             "check": [_short(str(s), limit) for s in checks["label"]],
             "reproduced [90 % interval]": [
@@ -126,9 +127,11 @@ def plot_forest(checks: pd.DataFrame, *, clip: float = 1.0):
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
+    from smdnets.figure_style import abbreviate, legible, short_label
+
     frame = checks.reset_index(drop=True)
     n = len(frame)
-    fig, ax = plt.subplots(figsize=(7.5, max(2.5, 0.16 * n + 1.2)))
+    fig, ax = plt.subplots(figsize=(7.0, max(2.5, 0.24 * n + 1.4)))
     y = np.arange(n)[::-1]
     claims = frame["claim"].to_numpy()
     for i, number in enumerate(dict.fromkeys(claims)):
@@ -136,7 +139,7 @@ def plot_forest(checks: pd.DataFrame, *, clip: float = 1.0):
         if i % 2 == 0:
             ax.axhspan(rows.min() - 0.5, rows.max() + 0.5, color="0.95", zorder=0)
         ax.text(1.01, rows.mean(), f"claim {number}", transform=ax.get_yaxis_transform(),
-                va="center", fontsize=7)  # fmt: skip
+                va="center", fontsize=9)  # fmt: skip
 
     def c(v):
         return float(np.clip(100 * v, -100 * clip, 100 * clip)) if math.isfinite(v) else np.nan
@@ -152,16 +155,19 @@ def plot_forest(checks: pd.DataFrame, *, clip: float = 1.0):
             ax.plot([c(r.tolerance)] * 2, [yi - 0.45, yi + 0.45], color="#0072B2", lw=1.0)
     ax.axvline(0, color="black", lw=0.8)
     ax.set_yticks(y)
-    ax.set_yticklabels([_short(str(s), 48) for s in frame["label"]], fontsize=6)
+    # short labels numbered as in the table of every check below (check_lines: its "#")
+    labels = [
+        f"{i + 1}. {short_label(abbreviate(str(s)), 40)}" for i, s in enumerate(frame["label"])
+    ]
+    ax.set_yticklabels(labels, fontsize=9)
     ax.set_ylim(-0.7, n - 0.3)
     ax.set_xlim(-100 * clip * 1.05, 100 * clip * 1.05)
-    ax.set_xlabel("relative effect mean(A) / mean(B) - 1 (%), 90 % interval")
+    ax.set_xlabel("relative effect mean(A) / mean(B) - 1 (%), 90 % interval", fontsize=9)
     handles = [Line2D([], [], color=col, marker=_MARKERS[k], lw=1.4, label=k)
                for k, col in VERDICT_COLORS.items() if k in set(frame["verdict"])]  # fmt: skip
     handles.append(Line2D([], [], color="black", marker="|", lw=0, ms=7, label="paper's effect"))
     if (frame["kind"] == "par").any():
         handles.append(Line2D([], [], color="#0072B2", lw=1.0, label="on-par tolerance"))
-    ax.legend(handles=handles, fontsize=7, loc="lower left", bbox_to_anchor=(0, 1.0), ncol=3,
+    ax.legend(handles=handles, fontsize=9, loc="lower left", bbox_to_anchor=(0, 1.0), ncol=2,
               frameon=False)  # fmt: skip
-    fig.tight_layout()
-    return fig
+    return legible(fig)

@@ -23,6 +23,33 @@ from smdnets.engine import experiments
 from smdnets.engine.presets import TABLE2_RHOS
 from smdnets.paper.report import TABLES
 
+__all__ = [
+    "DEFAULT_SEEDS",
+    "METRICS",
+    "METRICS_TABLE4",
+    "PROFILE_NOTES",
+    "ROW_KEYS",
+    "Row",
+    "TABLE_ROWS",
+    "data_description",
+    "default_seeds",
+    "describe",
+    "evaluate_row",
+    "parse_seeds",
+    "per_seed_samples",
+    "plot_comparison",
+    "presets",
+    "problems",
+    "provenance",
+    "reproduce",
+    "resolution_note",
+    "resolve_seeds",
+    "rows",
+    "seed_records",
+    "seed_table",
+    "table_metrics",
+]
+
 METRICS = ["SEE3_avg", "SEE3_s1", "SEE3_s2", "SEE5_avg", "SEE5_s1", "SEE5_s2", "EPE_avg", "EPE_s3"]
 METRICS_TABLE4 = METRICS[:-1] + ["EPE_s1", "EPE_s2", "EPE_s3"]
 
@@ -342,7 +369,9 @@ def plot_comparison(results: pd.DataFrame, table: str, *, metric: str = "SEE3_av
     ax.set_ylabel(metric)
     ax.legend()
     ax.figure.tight_layout()
-    return ax.figure
+    from smdnets.figure_style import legible
+
+    return legible(ax.figure)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -394,7 +394,9 @@ def plot_toy(l1_result: ToyResult, bimodal_result: ToyResult, *, tol: float = 1.
     ax.legend(loc="center left", fontsize=8)
     for a in axes.flat:
         a.set_xlim(0, 1)
-    return fig
+    from smdnets.figure_style import legible
+
+    return legible(fig)
 
 
 def bleeding_table(results, tol: float = 1.0):
