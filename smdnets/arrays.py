@@ -1,4 +1,8 @@
-"""Tensor-or-array conversions: inputs as tensors (with checks) and as zero-copy numpy views."""
+"""Tensor-or-array conversions: inputs as tensors (with checks) and as zero-copy numpy views.
+
+Internal helpers shared by the core modules (sampling, boundaries, metrics, the bench's
+references); ``to_numpy`` is the one meant for users too.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["isfinite", "to_numpy"]
+__all__ = [
+    "as_mask",
+    "as_tensor",
+    "check_2d",
+    "cpu_view",
+    "isfinite",
+    "to_numpy",
+    "valid_map",
+]
 
 
 def to_numpy(a, dtype=None) -> np.ndarray:
@@ -21,7 +33,7 @@ def to_numpy(a, dtype=None) -> np.ndarray:
     return np.asarray(a, dtype=dtype)
 
 
-def _as_tensor(x, name: str) -> Tensor:
+def as_tensor(x, name: str) -> Tensor:
     """Convert a numpy array (or tensor) to a tensor without copying where possible."""
     if isinstance(x, Tensor):
         return x
@@ -30,11 +42,11 @@ def _as_tensor(x, name: str) -> Tensor:
     raise TypeError(f"{name} must be a torch.Tensor or numpy.ndarray, got {type(x).__name__}")
 
 
-#: dtypes whose CPU maps are processed through numpy views (see ``_cpu_view``)
+#: dtypes whose CPU maps are processed through numpy views (see ``cpu_view``)
 _NUMPY_DTYPES = (torch.float32, torch.float64, torch.bool, torch.uint8)
 
 
-def _cpu_view(t: Tensor) -> np.ndarray | None:
+def cpu_view(t: Tensor) -> np.ndarray | None:
     """Zero-copy numpy view of a CPU tensor that autograd does not track, else None.
 
     Why: at one thread, numpy's comparison / ``isfinite`` / masked-reduction loops run 3-9x
@@ -50,33 +62,33 @@ def _cpu_view(t: Tensor) -> np.ndarray | None:
 
 
 def isfinite(x: Tensor) -> Tensor:
-    """``torch.isfinite(x)``, through a numpy view where ``_cpu_view`` allows one (~20x
+    """``torch.isfinite(x)``, through a numpy view where ``cpu_view`` allows one (~20x
     faster for a 256x512 float32 map on one CPU thread): sample validation, backbone inputs."""
-    a = _cpu_view(x)
+    a = cpu_view(x)
     return torch.isfinite(x) if a is None else torch.from_numpy(np.isfinite(a))
 
 
-def _valid_map(disp: Tensor, valid, name: str = "disp") -> Tensor:
+def valid_map(disp: Tensor, valid, name: str = "disp") -> Tensor:
     """Validity = finite GT AND the optional ``valid`` mask (same shape, bool)."""
     if not disp.is_floating_point():
         disp = disp.float()
-    valid = _as_mask(valid, disp, name)
+    valid = as_mask(valid, disp, name)
     ok = isfinite(disp)
     return ok if valid is None else ok & valid
 
 
-def _check_2d(disp, name: str = "disp") -> Tensor:
-    disp = _as_tensor(disp, name)
+def check_2d(disp, name: str = "disp") -> Tensor:
+    disp = as_tensor(disp, name)
     if disp.dim() != 2:
         raise ValueError(f"{name} must be a single (H, W) map, got shape {tuple(disp.shape)}")
     return disp
 
 
-def _as_mask(valid, like: Tensor, name: str = "disp") -> Tensor | None:
+def as_mask(valid, like: Tensor, name: str = "disp") -> Tensor | None:
     """``valid`` as a bool tensor on ``like``'s device with its shape (None stays None)."""
     if valid is None:
         return None
-    valid = _as_tensor(valid, "valid").to(device=like.device)
+    valid = as_tensor(valid, "valid").to(device=like.device)
     if valid.shape != like.shape:
         raise ValueError(
             f"valid must have the same shape as {name}, got {tuple(valid.shape)} "

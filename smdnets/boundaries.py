@@ -12,9 +12,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from smdnets.arrays import _as_mask, _as_tensor, _cpu_view
+from smdnets.arrays import as_mask, as_tensor, cpu_view
 
-__all__ = ["boundary_mask", "dilate"]
+__all__ = [
+    "boundary_mask",
+    "dilate",
+    "jump_maps",
+    "window_or",
+]
 
 
 def boundary_mask(disp, threshold: float = 1.0, valid=None) -> Tensor:
@@ -33,30 +38,30 @@ def boundary_mask(disp, threshold: float = 1.0, valid=None) -> Tensor:
     Returns:
         bool tensor (..., H, W), True on both sides of each jump.
 
-    Non-finite values need no separate test (see ``_jumps``); the one difference to a
+    Non-finite values need no separate test (see ``jump_maps``); the one difference to a
     finiteness test is that two finite values whose difference overflows the dtype (beyond
     1.7e38 in float32) are not a jump. CPU maps are processed in cache-sized row blocks of
     numpy views (no copy).
     """
-    disp = _as_tensor(disp, "disp")
+    disp = as_tensor(disp, "disp")
     if disp.dim() < 2:
         raise ValueError(f"disp must be (..., H, W), got shape {tuple(disp.shape)}")
     d = disp if disp.is_floating_point() else disp.float()
-    valid = _as_mask(valid, d)
-    a = _cpu_view(d)
-    v = None if valid is None else _cpu_view(valid)
+    valid = as_mask(valid, d)
+    a = cpu_view(d)
+    v = None if valid is None else cpu_view(valid)
     if a is not None and (valid is None or v is not None):
-        return torch.from_numpy(_jumps(a, threshold, v, np))
-    return _jumps(d, threshold, valid, torch)
+        return torch.from_numpy(jump_maps(a, threshold, v, np))
+    return jump_maps(d, threshold, valid, torch)
 
 
-def _jumps(d, threshold: float, valid, xp, *, finite: bool = False):
+def jump_maps(d, threshold: float, valid, xp, *, finite: bool = False):
     """Both-sides mask of 4-connected jumps > threshold; ``xp`` is numpy or torch.
 
     Non-finite GT needs no separate ``isfinite`` pass (the slowest op here): a pair with an
     inf has ``|diff|`` inf (or NaN for inf - inf) and a NaN gives NaN, so ``thr < |diff| < inf``
     holds exactly for finite jumps. Only finite values whose difference overflows the dtype
-    (|d| > 1.7e38 in float32) are not counted, unlike a finiteness test. ``finite=True``
+    (``|d| > 1.7e38`` in float32) are not counted, unlike a finiteness test. ``finite=True``
     (the caller knows every value is finite) skips the ``< inf`` test.
     """
     if xp is np and d.ndim == 2:
@@ -94,7 +99,7 @@ _JUMP_ROWS = 32  # rows per block: temporaries of 32 x W stay in cache (measured
 
 
 def _jumps_np2d(d: np.ndarray, threshold: float, valid, finite: bool) -> np.ndarray:
-    """``_jumps`` for one numpy (H, W) map, in row blocks with reused buffers."""
+    """``jump_maps`` for one numpy (H, W) map, in row blocks with reused buffers."""
     h, w = d.shape
     mask = np.zeros((h, w), bool)
     buf = np.empty((_JUMP_ROWS, w), d.dtype)
@@ -149,13 +154,13 @@ def dilate(mask, rho: int) -> Tensor:
     Returns:
         bool tensor of the same shape.
     """
-    mask = _as_tensor(mask, "mask").bool()
+    mask = as_tensor(mask, "mask").bool()
     if int(rho) != rho or rho < 0:
         raise ValueError(f"rho must be a non-negative integer (kernel size in px), got {rho}")
     rho = int(rho)
     if rho <= 1:
         return mask.clone()
-    m = _cpu_view(mask)
+    m = cpu_view(mask)
     if m is not None and mask.dim() >= 2 and mask.numel() > 0:
         # OpenCV's box dilation: one SIMD pass per axis, 3-5x the log-doubling below on CPU;
         # its default anchor (rho // 2) is the documented convention; zero-padded border.
@@ -173,7 +178,7 @@ def dilate(mask, rho: int) -> Tensor:
 def _dilate_torch(mask: Tensor, rho: int) -> Tensor:
     """:func:`dilate` in torch ops (CUDA, or CPU where OpenCV does not apply); rho >= 2."""
     lo = rho // 2
-    return _window_or(_window_or(mask, rho, lo, dim=-1), rho, lo, dim=-2)
+    return window_or(window_or(mask, rho, lo, dim=-1), rho, lo, dim=-2)
 
 
 def _shift_or(x: Tensor, s: int, dim: int) -> Tensor:
@@ -188,7 +193,7 @@ def _shift_or(x: Tensor, s: int, dim: int) -> Tensor:
     return out
 
 
-def _window_or(x: Tensor, rho: int, lo: int, dim: int) -> Tensor:
+def window_or(x: Tensor, rho: int, lo: int, dim: int) -> Tensor:
     """1D max filter of a bool map: ``out[i] = any(x[i - lo : i - lo + rho])`` along ``dim``.
 
     Built by log-doubling of shifted ORs (O(log rho) passes over bool memory), which on CPU is

@@ -4,7 +4,8 @@ The metrics never gather the valid pixels with a boolean index (10x the cost of 
 reduction on CPU): means are ``sum(err with invalid := 0) / count(valid)`` and rates are
 ``count(err > D & valid) / count(valid)``. CPU tensors that need no gradient go through
 zero-copy numpy views; ``epe``/``bad`` share one fused pass over cache-sized blocks
-(``_fused_stats``). Private to the package: the public API is :mod:`smdnets.metrics`.
+(``fused_stats``). Internal: these helpers are shared by the package's modules (metrics, the
+bench's references); a user's API is :mod:`smdnets.metrics`.
 """
 
 from __future__ import annotations
@@ -13,15 +14,27 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from smdnets.arrays import _as_tensor as _tensor
-from smdnets.arrays import _cpu_view
+from smdnets.arrays import as_tensor as _tensor
+from smdnets.arrays import cpu_view
 
-__all__ = []
+__all__ = [
+    "abs_error",
+    "as_percent",
+    "check_reduction",
+    "count_above",
+    "count_valid",
+    "fused_stats",
+    "masked_mean",
+    "prepare",
+    "prepare_inputs",
+    "reduce_values",
+    "zero_invalid",
+]
 
 _REDUCTIONS = ("mean", "none", "sum")
 
 
-def _prepare_inputs(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor | None]:
+def prepare_inputs(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor | None]:
     """Checks (same shape, (H, W) or (B, H, W)) and float dtype; returns (pred, gt, mask)."""
     pred, gt = _tensor(pred, "pred"), _tensor(gt, "gt")
     if pred.shape != gt.shape:
@@ -48,10 +61,10 @@ def _prepare_inputs(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor | None
     return pred, gt, valid_mask
 
 
-def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
-    """:func:`_prepare_inputs`, then validity = finite GT & ``valid_mask``: (pred, gt, valid)."""
-    pred, gt, valid_mask = _prepare_inputs(pred, gt, valid_mask)
-    g = _cpu_view(gt)
+def prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`prepare_inputs`, then validity = finite GT & ``valid_mask``: (pred, gt, valid)."""
+    pred, gt, valid_mask = prepare_inputs(pred, gt, valid_mask)
+    g = cpu_view(gt)
     valid = torch.isfinite(gt) if g is None else torch.from_numpy(np.isfinite(g))
     if valid_mask is not None:
         valid &= valid_mask
@@ -61,7 +74,7 @@ def _prepare(pred, gt, valid_mask) -> tuple[Tensor, Tensor, Tensor]:
 _BLOCK = 1 << 16  # pixels per block of the fused CPU pass: its temporaries stay in cache
 
 
-def _fused_stats(pred: Tensor, gt: Tensor, valid_mask, thresholds=(), want_sum: bool = True):
+def fused_stats(pred: Tensor, gt: Tensor, valid_mask, thresholds=(), want_sum: bool = True):
     """One blocked pass on CPU: ``(n_valid, sum |pred - gt| over valid, [count > t])``.
 
     Why: op-by-op, a 8.3 Mpx map streams through memory ~8 times (isfinite, subtract, abs,
@@ -74,8 +87,8 @@ def _fused_stats(pred: Tensor, gt: Tensor, valid_mask, thresholds=(), want_sum: 
     Returns:
         None when the fast path does not apply (non-CPU, autograd, other dtype).
     """
-    p, g = _cpu_view(pred), _cpu_view(gt)
-    v = None if valid_mask is None else _cpu_view(valid_mask)
+    p, g = cpu_view(pred), cpu_view(gt)
+    v = None if valid_mask is None else cpu_view(valid_mask)
     if p is None or g is None or (valid_mask is not None and v is None):
         return None
     pf, gf = p.reshape(-1), g.reshape(-1)
@@ -108,7 +121,7 @@ def _fused_stats(pred: Tensor, gt: Tensor, valid_mask, thresholds=(), want_sum: 
     return n_valid, total, counts
 
 
-def _reduce(values: Tensor, reduction: str) -> Tensor:
+def reduce_values(values: Tensor, reduction: str) -> Tensor:
     if reduction == "none":
         return values
     if reduction == "sum":
@@ -118,14 +131,14 @@ def _reduce(values: Tensor, reduction: str) -> Tensor:
     return values.mean()
 
 
-def _check_reduction(reduction: str) -> None:
+def check_reduction(reduction: str) -> None:
     if reduction not in _REDUCTIONS:
         raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
 
 
-def _abs_error(pred: Tensor, gt: Tensor) -> Tensor:
+def abs_error(pred: Tensor, gt: Tensor) -> Tensor:
     """Full-map ``|pred - gt|`` (a fresh tensor the caller may modify in place)."""
-    p, g = _cpu_view(pred), _cpu_view(gt)
+    p, g = cpu_view(pred), cpu_view(gt)
     if p is None or g is None:
         return (pred - gt).abs()
     with np.errstate(invalid="ignore", over="ignore"):  # inf - inf at invalid pixels
@@ -134,25 +147,25 @@ def _abs_error(pred: Tensor, gt: Tensor) -> Tensor:
     return torch.from_numpy(out)
 
 
-def _count(mask: Tensor) -> int:
+def count_valid(mask: Tensor) -> int:
     """Number of True pixels (exact integer)."""
-    m = _cpu_view(mask)
+    m = cpu_view(mask)
     return int(np.count_nonzero(m)) if m is not None else int(torch.count_nonzero(mask))
 
 
-def _zero_invalid(err: Tensor, valid: Tensor) -> Tensor:
+def zero_invalid(err: Tensor, valid: Tensor) -> Tensor:
     """``err`` with invalid pixels set to 0 (in place where ``err`` is a fresh numpy map)."""
-    e, v = _cpu_view(err), _cpu_view(valid)
+    e, v = cpu_view(err), cpu_view(valid)
     if e is None or v is None:
         return torch.where(valid, err, torch.zeros((), dtype=err.dtype, device=err.device))
     np.copyto(e, 0, where=~v)
     return err
 
 
-def _count_above(x: Tensor, threshold: float, valid: Tensor | None = None) -> int:
+def count_above(x: Tensor, threshold: float, valid: Tensor | None = None) -> int:
     """Number of pixels with ``x > threshold`` (and ``valid``); NaN is never above."""
-    a = _cpu_view(x)
-    v = None if valid is None else _cpu_view(valid)
+    a = cpu_view(x)
+    v = None if valid is None else cpu_view(valid)
     if a is None or (valid is not None and v is None):
         above = x > threshold
         return int(torch.count_nonzero(above if valid is None else above & valid))
@@ -163,14 +176,14 @@ def _count_above(x: Tensor, threshold: float, valid: Tensor | None = None) -> in
     return int(np.count_nonzero(above))
 
 
-def _mean(total: Tensor, n: int) -> Tensor:
+def masked_mean(total: Tensor, n: int) -> Tensor:
     """``total / n`` in total's dtype; NaN when ``n`` is 0 (the documented empty rule)."""
     if n == 0:
         return torch.full((), float("nan"), dtype=total.dtype, device=total.device)
     return total / n
 
 
-def _percent(count: int, n: int, like: Tensor) -> Tensor:
+def as_percent(count: int, n: int, like: Tensor) -> Tensor:
     """``100 * count / n`` as a 0-dim tensor of ``like``'s dtype/device (NaN if ``n`` is 0).
 
     Rounded like the previous ``bool.to(dtype).mean() * 100``: the quotient of two exactly

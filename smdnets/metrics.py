@@ -32,21 +32,21 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from smdnets.arrays import _as_tensor as _tensor  # one numpy/tensor conversion
-from smdnets.arrays import _cpu_view
-from smdnets.boundaries import _jumps
+from smdnets.arrays import as_tensor as _tensor  # one numpy/tensor conversion
+from smdnets.arrays import cpu_view
+from smdnets.boundaries import jump_maps
 from smdnets.masked import (  # noqa: F401  (the masked reductions the metrics share)
-    _abs_error,
-    _check_reduction,
-    _count,
-    _count_above,
-    _fused_stats,
-    _mean,
-    _percent,
-    _prepare,
-    _prepare_inputs,
-    _reduce,
-    _zero_invalid,
+    abs_error,
+    as_percent,
+    check_reduction,
+    count_above,
+    count_valid,
+    fused_stats,
+    masked_mean,
+    prepare,
+    prepare_inputs,
+    reduce_values,
+    zero_invalid,
 )
 
 __all__ = ["epe", "bad", "epe_and_bad", "soft_edge_error", "d1_kitti", "paper_metrics", "aggregate"]
@@ -58,7 +58,7 @@ __all__ = ["epe", "bad", "epe_and_bad", "soft_edge_error", "d1_kitti", "paper_me
 #   count(valid)`` and rates are ``count(err > D & valid) / count(valid)``; only
 #   ``reduction="none"`` gathers, because it returns the valid pixels themselves;
 # - CPU tensors that autograd does not track go through zero-copy numpy views
-#   (``arrays._cpu_view``): numpy's isfinite/compare/count loops are 3-9x faster than
+#   (``arrays.cpu_view``): numpy's isfinite/compare/count loops are 3-9x faster than
 #   torch's at one thread. CUDA tensors and a ``pred`` that requires grad stay in torch, so
 #   ``epe`` / ``soft_edge_error`` keep their gradients there;
 # - the float32 sum over the zero-filled error map is pairwise (numpy) or cascaded (torch),
@@ -81,21 +81,21 @@ def epe(pred, gt, valid_mask=None, reduction: str = "mean") -> Tensor:
         0-dim tensor (px) for "mean"/"sum", 1D tensor for "none"; differentiable w.r.t.
         ``pred`` when it requires grad (torch path).
     """
-    _check_reduction(reduction)
+    check_reduction(reduction)
     if reduction != "none":
-        pred, gt, mask = _prepare_inputs(pred, gt, valid_mask)
-        stats = _fused_stats(pred, gt, mask)
+        pred, gt, mask = prepare_inputs(pred, gt, valid_mask)
+        stats = fused_stats(pred, gt, mask)
         if stats is not None:
             n_valid, total, _ = stats
             if reduction == "sum":
                 return torch.tensor(total, dtype=gt.dtype)
             return torch.tensor(total / n_valid if n_valid else math.nan, dtype=gt.dtype)
-    pred, gt, valid = _prepare(pred, gt, valid_mask)
-    err = _abs_error(pred, gt)
+    pred, gt, valid = prepare(pred, gt, valid_mask)
+    err = abs_error(pred, gt)
     if reduction == "none":
         return err[valid]
-    total = _zero_invalid(err, valid).sum()
-    return total if reduction == "sum" else _mean(total, _count(valid))
+    total = zero_invalid(err, valid).sum()
+    return total if reduction == "sum" else masked_mean(total, count_valid(valid))
 
 
 def bad(pred, gt, threshold: float, valid_mask=None, reduction: str = "mean") -> Tensor:
@@ -113,23 +113,23 @@ def bad(pred, gt, threshold: float, valid_mask=None, reduction: str = "mean") ->
     Returns:
         0-dim tensor (percent, or int64 count for "sum"), or 1D bool for "none".
     """
-    _check_reduction(reduction)
+    check_reduction(reduction)
     if reduction != "none":
-        pred, gt, mask = _prepare_inputs(pred, gt, valid_mask)
-        stats = _fused_stats(pred, gt, mask, (threshold,), want_sum=False)
+        pred, gt, mask = prepare_inputs(pred, gt, valid_mask)
+        stats = fused_stats(pred, gt, mask, (threshold,), want_sum=False)
         if stats is not None:
             n_valid, _, (count,) = stats
             if reduction == "sum":
                 return torch.tensor(count)
-            return _percent(count, n_valid, gt)
-    pred, gt, valid = _prepare(pred, gt, valid_mask)
-    err = _abs_error(pred, gt)
+            return as_percent(count, n_valid, gt)
+    pred, gt, valid = prepare(pred, gt, valid_mask)
+    err = abs_error(pred, gt)
     if reduction == "none":
         return err[valid] > threshold
-    count = _count_above(err, threshold, valid)
+    count = count_above(err, threshold, valid)
     if reduction == "sum":
         return torch.tensor(count, device=gt.device)
-    return _percent(count, _count(valid), gt)
+    return as_percent(count, count_valid(valid), gt)
 
 
 def epe_and_bad(pred, gt, thresholds=(1.0, 2.0, 3.0), valid_mask=None) -> tuple[Tensor, Tensor]:
@@ -151,17 +151,17 @@ def epe_and_bad(pred, gt, thresholds=(1.0, 2.0, 3.0), valid_mask=None) -> tuple[
     thresholds = tuple(float(t) for t in thresholds)
     if not thresholds:
         raise ValueError("thresholds must hold at least one D (px), e.g. (1.0, 2.0, 3.0)")
-    pred, gt, mask = _prepare_inputs(pred, gt, valid_mask)
-    stats = _fused_stats(pred.detach(), gt, mask, thresholds)
+    pred, gt, mask = prepare_inputs(pred, gt, valid_mask)
+    stats = fused_stats(pred.detach(), gt, mask, thresholds)
     if stats is not None:
         n_valid, total, counts = stats
         mean = torch.tensor(total / n_valid if n_valid else math.nan, dtype=gt.dtype)
-        return mean, torch.stack([_percent(c, n_valid, gt) for c in counts])
-    pred, gt, valid = _prepare(pred.detach(), gt, mask)
-    err = _zero_invalid(_abs_error(pred, gt), valid)
-    n_valid = _count(valid)
-    rates = [_percent(_count_above(err, t, valid), n_valid, gt) for t in thresholds]
-    return _mean(err.sum(), n_valid), torch.stack(rates)
+        return mean, torch.stack([as_percent(c, n_valid, gt) for c in counts])
+    pred, gt, valid = prepare(pred.detach(), gt, mask)
+    err = zero_invalid(abs_error(pred, gt), valid)
+    n_valid = count_valid(valid)
+    rates = [as_percent(count_above(err, t, valid), n_valid, gt) for t in thresholds]
+    return masked_mean(err.sum(), n_valid), torch.stack(rates)
 
 
 def d1_kitti(pred, gt, valid_mask=None) -> Tensor:
@@ -173,30 +173,30 @@ def d1_kitti(pred, gt, valid_mask=None) -> Tensor:
         pred, gt: (H, W) or (B, H, W) disparities in px of the evaluated image.
         valid_mask: optional bool mask (KITTI: GT != 0).
     """
-    pred, gt, valid = _prepare(pred, gt, valid_mask)
-    return _d1(_abs_error(pred, gt), gt, valid)
+    pred, gt, valid = prepare(pred, gt, valid_mask)
+    return _d1(abs_error(pred, gt), gt, valid)
 
 
 def _d1(err: Tensor, gt: Tensor, valid: Tensor) -> Tensor:
-    e, g, v = _cpu_view(err), _cpu_view(gt), _cpu_view(valid)
+    e, g, v = cpu_view(err), cpu_view(gt), cpu_view(valid)
     if e is None or g is None or v is None:
         out = (err > 3.0) & (err > 0.05 * gt.abs()) & valid
-        return _percent(int(torch.count_nonzero(out)), _count(valid), gt)
+        return as_percent(int(torch.count_nonzero(out)), count_valid(valid), gt)
     with np.errstate(invalid="ignore", over="ignore"):
         rel = np.abs(g) * g.dtype.type(0.05)  # 0.05 in the map's dtype, as torch computed it
         out = np.greater(e, rel)
         out &= e > 3.0
     out &= v
-    return _percent(int(np.count_nonzero(out)), int(np.count_nonzero(v)), gt)
+    return as_percent(int(np.count_nonzero(out)), int(np.count_nonzero(v)), gt)
 
 
 def _edge_mask(gt: Tensor, valid: Tensor, edges, threshold: float) -> Tensor:
     """Edge pixels: given ``edges`` (checked) or GT jumps > threshold between valid pixels."""
     if edges is None:
-        g, v = _cpu_view(gt), _cpu_view(valid)
+        g, v = cpu_view(gt), cpu_view(valid)
         if g is not None and v is not None:
-            return torch.from_numpy(_jumps(g, threshold, v, np))
-        return _jumps(gt, threshold, valid, torch)
+            return torch.from_numpy(jump_maps(g, threshold, v, np))
+        return jump_maps(gt, threshold, valid, torch)
     edges = _tensor(edges, "edges").to(gt.device)
     if edges.shape != gt.shape:
         raise ValueError(
@@ -220,7 +220,7 @@ def _see_minima(pred, gt, valid, sel, ks, require_valid_center=True) -> dict[int
     """
     h, w = gt.shape[-2:]
     rmax = max(ks) // 2
-    sv, gv, vv, pv = (_cpu_view(t) for t in (sel, gt, valid, pred))
+    sv, gv, vv, pv = (cpu_view(t) for t in (sel, gt, valid, pred))
     use_np = all(x is not None for x in (sv, gv, vv, pv))
     xp = np if use_np else torch
     if use_np:
@@ -291,16 +291,16 @@ def soft_edge_error(
     Memory and cost: one pass over the map for the edge mask, then k^2 gathers of the E edge
     pixels only (no padded copy), so a 3840x2160 map needs no row chunking.
     """
-    _check_reduction(reduction)
+    check_reduction(reduction)
     if int(k) != k or k < 1 or k % 2 == 0:
         raise ValueError(f"k must be an odd positive window size (3 or 5 in the paper), got {k}")
     k = int(k)
-    pred, gt, valid = _prepare(pred, gt, valid_mask)
+    pred, gt, valid = prepare(pred, gt, valid_mask)
     sel = _edge_mask(gt, valid, edges, threshold)
     if require_valid_center:
         sel = sel & valid
     err = _see_minima(pred, gt, valid, sel, (k,), require_valid_center)[k]
-    return _reduce(err, reduction)
+    return reduce_values(err, reduction)
 
 
 def paper_metrics(pred, gt, valid_mask=None, edges=None, *, threshold: float = 1.0, d1=False):
@@ -323,7 +323,7 @@ def paper_metrics(pred, gt, valid_mask=None, edges=None, *, threshold: float = 1
     Returns:
         dict of floats (or a list of dicts for a batch).
     """
-    pred, gt, valid = _prepare(pred, gt, valid_mask)
+    pred, gt, valid = prepare(pred, gt, valid_mask)
     if gt.dim() == 3:
         e = None if edges is None else _tensor(edges, "edges")
         return [
@@ -336,18 +336,18 @@ def paper_metrics(pred, gt, valid_mask=None, edges=None, *, threshold: float = 1
     sel = _edge_mask(gt, valid, edges, threshold) & valid
     see = _see_minima(pred, gt, valid, sel, (3, 5))
     for k in (3, 5):
-        row[f"SEE{k}_avg"] = _reduce(see[k], "mean").item()
+        row[f"SEE{k}_avg"] = reduce_values(see[k], "mean").item()
         n_e = int(see[k].numel())
         for s in (1, 2):
-            row[f"SEE{k}_s{s}"] = _percent(_count_above(see[k], s), n_e, gt).item()
+            row[f"SEE{k}_s{s}"] = as_percent(count_above(see[k], s), n_e, gt).item()
         row["n_edges"] = n_e
     mean, rates = epe_and_bad(pred, gt, (1.0, 2.0, 3.0), valid)
     row["EPE_avg"] = mean.item()
     for s, rate in zip((1, 2, 3), rates.tolist()):
         row[f"EPE_s{s}"] = rate
     if d1:
-        row["D1"] = _d1(_abs_error(pred, gt), gt, valid).item()
-    row["n_valid"] = _count(valid)
+        row["D1"] = _d1(abs_error(pred, gt), gt, valid).item()
+    row["n_valid"] = count_valid(valid)
     return row
 
 

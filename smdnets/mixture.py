@@ -115,7 +115,7 @@ def laplace_log_prob(d: Tensor, mu: Tensor, b: Tensor) -> Tensor:
     return -torch.log(2.0 * b) - (d - mu).abs() / b
 
 
-def _log_weights(pi: Tensor) -> tuple[Tensor, Tensor]:
+def log_weights(pi: Tensor) -> tuple[Tensor, Tensor]:
     """log(pi), log(1 - pi) with pi clamped to [PI_EPS, 1 - PI_EPS] (log1p keeps small pi exact)."""
     pi = pi.clamp(PI_EPS, 1.0 - PI_EPS)
     return torch.log(pi), torch.log1p(-pi)
@@ -132,7 +132,7 @@ def bimodal_log_prob(d: Tensor, params: MixtureParams) -> Tensor:
         ``|d - mu| <= 1e3`` in float32 and float64 (gradients too).
     """
     _require(params, "bimodal", "bimodal_log_prob")
-    lw1, lw2 = _log_weights(params.pi)
+    lw1, lw2 = log_weights(params.pi)
     a1 = lw1 + laplace_log_prob(d, params.mu1, params.b1)
     a2 = lw2 + laplace_log_prob(d, params.mu2, params.b2)
     return torch.logaddexp(a1, a2)
@@ -167,7 +167,7 @@ def mode(params: MixtureParams, rule: str = "density") -> Tensor:
     if rule == "density":
         pick1 = bimodal_log_prob(params.mu1, params) >= bimodal_log_prob(params.mu2, params)
     else:
-        lw1, lw2 = _log_weights(params.pi)
+        lw1, lw2 = log_weights(params.pi)
         pick1 = lw1 - torch.log(params.b1) > lw2 - torch.log(params.b2)
     return torch.where(pick1, params.mu1, params.mu2)
 
@@ -292,7 +292,7 @@ def entropy(
     if direct:
         flat = [t.double() for t in flat]
     mu1, b1, mu2, b2, pi = flat
-    lw1, lw2 = _log_weights(pi)
+    lw1, lw2 = log_weights(pi)
     delta = mu2 - mu1
     if direct:
         out = torch.zeros_like(mu1)
@@ -326,5 +326,6 @@ __all__ = [
     "entropy",
     "laplace_log_prob",
     "log_prob",
+    "log_weights",
     "mode",
 ]

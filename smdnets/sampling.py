@@ -18,10 +18,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from smdnets.arrays import _as_tensor, _check_2d, _cpu_view, _valid_map
-from smdnets.boundaries import _jumps, boundary_mask, dilate
+from smdnets.arrays import as_tensor, check_2d, cpu_view, valid_map
+from smdnets.boundaries import boundary_mask, dilate, jump_maps
 
-__all__ = ["random_points", "dda_points", "lookup_nearest"]
+__all__ = [
+    "check_n",
+    "dda_points",
+    "lookup_nearest",
+    "points_from_pixels",
+    "random_points",
+]
 
 
 def _draw(region: Tensor, n: int, generator, replacement: bool, count: int | None = None) -> Tensor:
@@ -52,7 +58,7 @@ def _draw(region: Tensor, n: int, generator, replacement: bool, count: int | Non
 def _draw_rejection(region: Tensor, n: int, generator, count: int) -> Tensor:
     """``n`` uniform draws (with replacement) from the True pixels of ``region`` by rejection."""
     flat = region.reshape(-1)
-    flat_np = _cpu_view(flat)
+    flat_np = cpu_view(flat)
     total = flat.numel()
     gen_device = generator.device if generator is not None else region.device
     picks, got = [], 0
@@ -71,7 +77,7 @@ def _draw_rejection(region: Tensor, n: int, generator, count: int) -> Tensor:
     return torch.cat(picks)[:n]
 
 
-def _points_from_pixels(disp: Tensor, flat: Tensor, generator) -> tuple[Tensor, Tensor]:
+def points_from_pixels(disp: Tensor, flat: Tensor, generator) -> tuple[Tensor, Tensor]:
     """Pixel flat indices -> (coords (n, 2) float32 (x, y) = pixel + U[0,1), values (n,))."""
     w = disp.shape[1]
     gen_device = generator.device if generator is not None else disp.device
@@ -104,13 +110,13 @@ def random_points(
         coords (n, 2) float32 (x, y) in pixels of disp's grid, values (n,) = GT at the points
         (nearest: the pixel each point falls in), dtype of ``disp``.
     """
-    disp = _check_2d(disp)
-    _check_n(n)
-    ok = _valid_map(disp, valid)
+    disp = check_2d(disp)
+    check_n(n)
+    ok = valid_map(disp, valid)
     if not bool(ok.any()):
         raise ValueError("disp has no valid pixel (all masked, NaN or inf): nothing to sample")
     flat = _draw(ok, int(n), generator, replacement)
-    return _points_from_pixels(disp, flat, generator)
+    return points_from_pixels(disp, flat, generator)
 
 
 def dda_points(
@@ -149,19 +155,19 @@ def dda_points(
         first ``n // 2`` rows are the band points, the rest the off-band points (when both
         regions are non-empty).
     """
-    disp = _check_2d(disp)
-    _check_n(n)
+    disp = check_2d(disp)
+    check_n(n)
     if int(rho) != rho or rho < 0:
         raise ValueError(f"rho must be a non-negative integer (kernel size in px), got {rho}")
-    ok = _valid_map(disp, valid)
+    ok = valid_map(disp, valid)
     c_ok = _count(ok)
     if c_ok == 0:
         raise ValueError("disp has no valid pixel (all masked, NaN or inf): nothing to sample")
-    a = _cpu_view(disp if disp.is_floating_point() else disp.float())
+    a = cpu_view(disp if disp.is_floating_point() else disp.float())
     if a is not None:
         # ok already excludes non-finite GT, so no inf test; no validity ands if all is valid
         v = None if c_ok == ok.numel() else ok.numpy()
-        edges = torch.from_numpy(_jumps(a, threshold, v, np, finite=True))
+        edges = torch.from_numpy(jump_maps(a, threshold, v, np, finite=True))
     else:
         edges = boundary_mask(disp, threshold, ok)
     band = dilate(edges, rho)
@@ -181,7 +187,7 @@ def dda_points(
         parts.append(_draw(band, n_band, generator, replacement, c_band))
     if n - n_band > 0:
         parts.append(_draw(rest, n - n_band, generator, replacement, c_rest))
-    return _points_from_pixels(disp, torch.cat(parts), generator)
+    return points_from_pixels(disp, torch.cat(parts), generator)
 
 
 def lookup_nearest(disp, coords) -> Tensor:
@@ -195,8 +201,8 @@ def lookup_nearest(disp, coords) -> Tensor:
     Returns:
         values of shape ``coords.shape[:-1]``, dtype of ``disp``.
     """
-    disp = _as_tensor(disp, "disp")
-    coords = _as_tensor(coords, "coords").to(disp.device)
+    disp = as_tensor(disp, "disp")
+    coords = as_tensor(coords, "coords").to(disp.device)
     if coords.shape[-1] != 2:
         raise ValueError(f"coords must be (..., 2) (x, y), got shape {tuple(coords.shape)}")
     if disp.dim() not in (2, 3):
@@ -223,10 +229,10 @@ def lookup_nearest(disp, coords) -> Tensor:
 
 def _count(mask: Tensor) -> int:
     """Number of True entries (numpy's count on CPU: ~4x torch's at one thread)."""
-    m = _cpu_view(mask)
+    m = cpu_view(mask)
     return int(np.count_nonzero(m)) if m is not None else int(torch.count_nonzero(mask))
 
 
-def _check_n(n) -> None:
+def check_n(n) -> None:
     if int(n) != n or n <= 0:
         raise ValueError(f"n (number of points) must be a positive integer, got {n}")

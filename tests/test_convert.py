@@ -117,9 +117,9 @@ def sd256() -> OrderedDict:
 def converted_model(sd, **kw):
     """Our model built like load_official_checkpoint, ``sd`` converted and loaded strictly."""
     from smdnets.engine.convert import _build
-    from smdnets.engine.official_arch import _resolve
+    from smdnets.engine.official_arch import resolve_arch
 
-    arch = _resolve(inspect_official(sd), kw.get("max_disp"), kw.get("output"))
+    arch = resolve_arch(inspect_official(sd), kw.get("max_disp"), kw.get("output"))
     state = official_to_smdnet(sd, **kw)
     model = _build(arch)
     model.load_state_dict(state, strict=True)

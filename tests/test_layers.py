@@ -197,3 +197,17 @@ def test_every_module_says_what_it_exports():
         problems += [f"{path.relative_to(PACKAGE.parent)}: __all__ names {n!r}, which it lacks"
                      for n in names if n not in have]  # fmt: skip
     assert not problems, "\n".join(problems)
+
+
+def test_no_module_imports_a_private_name_of_another():
+    """A leading underscore means "only this module uses it": helpers shared between modules
+    are public names (of a module that says it holds helpers), never imported privates."""
+    found = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and ((node.module or "").startswith("smdnets")
+                                                     or node.level):  # fmt: skip
+                found += [f"{path.relative_to(PACKAGE.parent)}: {node.module}.{a.name}"
+                          for a in node.names
+                          if a.name.startswith("_") and not a.name.startswith("__")]  # fmt: skip
+    assert not found, "\n".join(found)

@@ -332,15 +332,15 @@ def test_torch_code_path_matches_numpy_path(monkeypatch):
 
     # every module that calls the helper holds its own binding of it: patch each of them
     users = [m for name, m in sorted(sys.modules.items()) if name.startswith("smdnets.")
-             and getattr(m, "_cpu_view", None) is arrays._cpu_view]  # fmt: skip
+             and getattr(m, "cpu_view", None) is arrays.cpu_view]  # fmt: skip
     names = {m.__name__ for m in users}
     assert {"smdnets.boundaries", "smdnets.masked", "smdnets.metrics", "smdnets.sampling"} <= names
     calls = []
     for module in users:
-        monkeypatch.setattr(module, "_cpu_view", lambda t: calls.append(1))
+        monkeypatch.setattr(module, "cpu_view", lambda t: calls.append(1))
     import smdnets.masked as masked
 
-    assert masked._fused_stats(p, g, v) is None  # the torch path is the one under test
+    assert masked.fused_stats(p, g, v) is None  # the torch path is the one under test
     assert paper_metrics(p, g, v, d1=True) == pytest.approx(fast["row"], rel=1e-6, nan_ok=True)
     assert paper_metrics(p, g, v, edges) == pytest.approx(fast["row_e"], rel=1e-6, nan_ok=True)
     for a, b in zip([epe(p, g, v, reduction=r) for r in ("mean", "sum", "none")], fast["epe"]):

@@ -40,7 +40,7 @@ def test_prefetch_trains_the_kitti_fine_tunings_after_their_parents(tmp_path, mo
     assert len(order) == 6, lines
     for row in plan.rows:
         config = experiments.resolve(row.preset, "tiny", {"optim.seed": 0, **plan.overrides})
-        run_dir = experiments.run_dir_for(config, realtables._store(plan, runs))
+        run_dir = experiments.run_dir_for(config, realtables.plan_store(plan, runs))
         assert json.loads((run_dir / "summary.json").read_text())["finished"], run_dir
         parent = next(r for r in parents if r.preset == config.optim.init_from)
         ft = next(i for i, k in enumerate(order) if k[0] == "table5" and k[1].preset == row.preset)

@@ -327,6 +327,6 @@ def test_realtables_re_exports_only_what_the_kitti_notebook_reaches():
     }  # fmt: skip
     assert set(realtables.__all__) == {
         "KITTI_SPLIT_LABEL", "MIDDLEBURY_SPLIT_LABEL", "RealPlan", "TABLE5_PRESETS",
-        "TABLE7_PRESETS", "evaluate_real_row", "plan_runs", "provenance_real", "reproduce_real",
-        "table5_plan", "table7_plan",
+        "TABLE7_PRESETS", "evaluate_real_row", "plan_runs", "plan_store", "profile_note",
+        "provenance_real", "reproduce_real", "table5_plan", "table7_plan",
     }  # fmt: skip

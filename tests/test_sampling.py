@@ -222,7 +222,7 @@ def _random_gt(shape, seed):
 @pytest.mark.parametrize("shape", [(1, 1), (1, 7), (7, 1), (33, 47), (2, 19, 23)])
 def test_boundary_mask_matches_previous_and_torch_path(shape):
     from smdnets.bench import reference as ref
-    from smdnets.boundaries import _jumps
+    from smdnets.boundaries import jump_maps
 
     d, valid = _random_gt(shape, sum(shape))
     for v in (None, valid):
@@ -231,7 +231,7 @@ def test_boundary_mask_matches_previous_and_torch_path(shape):
         got = boundary_mask(d, 1.0, v)
         assert torch.equal(got, want)
         # the torch code path (CUDA / autograd inputs) gives the same mask
-        tor = _jumps(torch.from_numpy(d), 1.0, vt, torch)
+        tor = jump_maps(torch.from_numpy(d), 1.0, vt, torch)
         assert torch.equal(tor, want)
     # float64 and an integer map
     assert torch.equal(boundary_mask(d.astype(np.float64)), ref.boundary_mask(torch.from_numpy(d)))

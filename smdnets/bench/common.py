@@ -20,11 +20,16 @@ import numpy as np
 import torch
 
 __all__ = [
+    "CPU_HIDDEN",
     "DISPLAY",
+    "PAPER_HIDDEN",
     "cleanup",
     "close_outputs",
+    "median_of",
     "piecewise_disparity",
     "random_mixture",
+    "scratch_dir",
+    "to_mib",
 ]
 
 #: Columns printed per benchmark (the CSV files hold all columns).
@@ -54,24 +59,24 @@ DISPLAY = {
                   "max_abs_diff_per_image", "pixels_over_1px_pct", "images"],
 }  # fmt: skip
 
-_PAPER_HIDDEN = (1024, 512, 256, 128)
-_CPU_HIDDEN = (256, 128, 64)
+PAPER_HIDDEN = (1024, 512, 256, 128)
+CPU_HIDDEN = (256, 128, 64)
 
 
-def _mib(b: float) -> float:
+def to_mib(b: float) -> float:
     return b / 2**20
 
 
-def _med(ts) -> float:
+def median_of(ts) -> float:
     return statistics.median(ts)
 
 
-def _scratch(ctx, name: str) -> Path:
+def scratch_dir(ctx, name: str) -> Path:
     """A per-run temporary folder (removed by the runner)."""
-    root = getattr(ctx, "_scratch", None)
+    root = getattr(ctx, "scratch_dir", None)
     if root is None:
         root = Path(tempfile.mkdtemp(prefix="smdnets-bench-"))
-        ctx._scratch = root
+        ctx.scratch_dir = root
     path = root / name
     path.mkdir(parents=True, exist_ok=True)
     return path
@@ -94,10 +99,10 @@ def close_outputs(mm: dict, folder: Path, pattern: str) -> bool:
 
 def cleanup(ctx) -> None:
     """Remove the temporary folder of a run."""
-    root = getattr(ctx, "_scratch", None)
+    root = getattr(ctx, "scratch_dir", None)
     if root is not None:
         shutil.rmtree(root, ignore_errors=True)
-        ctx._scratch = None
+        ctx.scratch_dir = None
 
 
 def piecewise_disparity(h: int, w: int, *, objects: int = 24, seed: int = 0) -> np.ndarray:

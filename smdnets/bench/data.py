@@ -17,13 +17,14 @@ import numpy as np
 import pandas as pd
 import torch
 
-from smdnets.bench.common import _med, _scratch, piecewise_disparity, random_mixture
+from smdnets.bench.common import median_of, piecewise_disparity, random_mixture, scratch_dir
 from smdnets.bench.runner import interleave
 
 __all__ = [
     "bench_config",
     "bench_data",
     "bench_sampling",
+    "hand_step",
     "profile_data",
 ]
 
@@ -162,9 +163,9 @@ def _bench_dda(ctx, rng: random.Random, repeats: int) -> dict:
     agree = all(bool(band[i, j]) == r for (i, j), r in zip(pix, ref))
     ref_total = t_px * dh * dw + t_draw
     return {"op": f"dda_points N={n} rho=10", "size": f"{dw}x{dh}", "impl": "vectorized",
-            "median_s": _med(t_dda), "ref_s": ref_total,
+            "median_s": median_of(t_dda), "ref_s": ref_total,
             "ref_measured_on": f"{m} px, extrapolated x{dh * dw / m:.0f} (+ Python draw)",
-            "speedup": ref_total / _med(t_dda), "max_abs_diff": 0.0 if agree else 1.0,
+            "speedup": ref_total / median_of(t_dda), "max_abs_diff": 0.0 if agree else 1.0,
             "agree": f"band test equal on {m} px: {agree}; band fraction {frac:.3f} "
             "(target 0.5)"}  # fmt: skip
 
@@ -200,9 +201,9 @@ def _bench_see(ctx, rng: random.Random, repeats: int) -> dict:
     edge_ok = all(bool(edges[i, j]) == e for (i, j), e in zip(pix, ref_edges))
     ref_total = t_edge_px * sh * sw + t_see_px * len(edge_idx)
     return {"op": "soft_edge_error k=3", "size": f"{sw}x{sh}", "impl": "vectorized",
-            "median_s": _med(t_see), "ref_s": ref_total,
+            "median_s": median_of(t_see), "ref_s": ref_total,
             "ref_measured_on": f"edge test {m_px} px + window {m_e} of {len(edge_idx)} "
-            "edge px, extrapolated", "speedup": ref_total / _med(t_see),
+            "edge px, extrapolated", "speedup": ref_total / median_of(t_see),
             "max_abs_diff": diff, "agree": f"edge test equal: {edge_ok}; SEE values "
             f"max diff {diff:.1e}"}  # fmt: skip
 
@@ -231,9 +232,9 @@ def _bench_entropy(ctx, rng: random.Random) -> dict:
     diff = float(np.max(np.abs(np.asarray(ref_h) - ours)))
     ref_total = t_ent_px * eh * ew
     return {"op": "mixture.entropy (bimodal)", "size": f"{ew}x{eh}", "impl": "vectorized",
-            "median_s": _med(t_ent), "ref_s": ref_total,
+            "median_s": median_of(t_ent), "ref_s": ref_total,
             "ref_measured_on": f"{m_ent} px, extrapolated x{eh * ew / m_ent:.0f}",
-            "speedup": ref_total / _med(t_ent), "max_abs_diff": diff,
+            "speedup": ref_total / median_of(t_ent), "max_abs_diff": diff,
             "agree": f"max |h - h_ref| {diff:.1e} nats on {m_ent} px"}  # fmt: skip
 
 
@@ -286,7 +287,7 @@ def profile_data(ctx, profile: str, train: int = 8, test: int = 2) -> Path:
     from smdnets.data.synthetic import generate_benchmark
 
     # the counts are part of the benchmark's config: one folder per (profile, counts)
-    root = _scratch(ctx, f"synthetic-{profile}-{train}-{test}")
+    root = scratch_dir(ctx, f"synthetic-{profile}-{train}-{test}")
     counts = {"train": train, "val": 0, "test": test, "ood": 0}
     return generate_benchmark(root, profile=profile, counts=counts, workers=1, progress=False)
 
@@ -301,7 +302,7 @@ def bench_config(ctx, preset: str, profile: str, **changes):
         **changes})  # fmt: skip
 
 
-def _hand_step(model, batch, optimizer):
+def hand_step(model, batch, optimizer):
     from smdnets.mixture import log_prob
 
     params = model(batch["left"], batch.get("right"), batch["coords"])
@@ -329,9 +330,9 @@ def _data_vs_step(ctx, profile: str) -> dict:
         return collate([items[(i % len(items), next(draw))] for i in range(bs)])
 
     batch = get_batch()
-    t = interleave({"data": get_batch, "step": lambda: _hand_step(model, batch, opt)},
+    t = interleave({"data": get_batch, "step": lambda: hand_step(model, batch, opt)},
                    ctx.pick(5, 3, 1))  # fmt: skip
-    td, ts = _med(t["data"]), _med(t["step"])
+    td, ts = median_of(t["data"]), median_of(t["step"])
     return {"what": f"training batch (B={bs}, N={config.sampling.n_points})",
             "format": "png", "profile": profile,
             "shape": f"crop {config.data.crop[0]}x{config.data.crop[1]}, GT x4",
@@ -346,7 +347,7 @@ def bench_data(ctx):
     repeats = ctx.pick(3, 2, 1)
     count = ctx.pick(4, 2, 1)
     size = ctx.pick((2160, 3840), (2160, 3840), (216, 384))
-    root = _scratch(ctx, "paper-size")
+    root = scratch_dir(ctx, "paper-size")
     _write_paper_pairs(root, count, size)
     convert = _convert_one()
     for png in sorted(root.glob("*/Image*/*.png")):
@@ -363,10 +364,11 @@ def bench_data(ctx):
     shape = f"img {s0.left.shape[-1]}x{s0.left.shape[-2]}, "
     shape += f"GT {s0.disp.shape[-1]}x{s0.disp.shape[-2]}"
     for fmt in loaders:
-        t = _med(times[fmt]) / count
+        t = median_of(times[fmt]) / count
         rows.append({"what": "UnrealStereo4K loader, paper size", "format": fmt,
                      "profile": "paper", "shape": shape, "median_s": t, "pairs_per_s": 1 / t,
-                     "speedup_vs_png": _med(times["png"]) / _med(times[fmt])})  # fmt: skip
+                     "speedup_vs_png": median_of(times["png"])
+                     / median_of(times[fmt])})  # fmt: skip
     # tiny / cpu: training items (crop, augment, flips, point sampling) vs one training step
     for profile in ctx.pick(("tiny", "cpu"), ("tiny", "cpu"), ("tiny",)):
         rows.append(_data_vs_step(ctx, profile))

@@ -18,7 +18,13 @@ import numpy as np
 import pandas as pd
 import torch
 
-from smdnets.bench.common import _PAPER_HIDDEN, _med, _scratch, close_outputs, piecewise_disparity
+from smdnets.bench.common import (
+    PAPER_HIDDEN,
+    close_outputs,
+    median_of,
+    piecewise_disparity,
+    scratch_dir,
+)
 from smdnets.engine.measure import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child
 
 __all__ = [
@@ -137,8 +143,8 @@ def bench_full_predict(ctx):
     scales = ctx.pick((1, 2, 4, 8), (1, 2), (1,))
     # the previous code's fixed chunk at the small scales (x4/x8 take minutes each)
     previous_scales = ctx.pick((1, 2), (1, 2), ())
-    hidden = ctx.pick(_PAPER_HIDDEN, _PAPER_HIDDEN, (64, 32))
-    folder = _scratch(ctx, "full_predict")
+    hidden = ctx.pick(PAPER_HIDDEN, PAPER_HIDDEN, (64, 32))
+    folder = scratch_dir(ctx, "full_predict")
     series = [
         ("SMDNet.predict (chunk_bytes default)", None, DEFAULT_CHUNK_BYTES, scales, "float32"),
         (f"previous: chunk={PREVIOUS_CHUNK} points", PREVIOUS_CHUNK, None, previous_scales,
@@ -165,9 +171,9 @@ def _full_predict_row(ctx, label, chunk, chunk_bytes, precision, s, in_size, hid
         "hidden": list(hidden), "chunk": chunk, "chunk_bytes": chunk_bytes,
         "repeats": reps, "folder": str(folder), "precision": precision},
         threads=ctx.threads)  # fmt: skip
-    same = tuple(in_size) == _IN_SIZE and tuple(hidden) == _PAPER_HIDDEN
+    same = tuple(in_size) == _IN_SIZE and tuple(hidden) == PAPER_HIDDEN
     off_s, off_gib = OFFICIAL_PREDICT.get(s, (math.nan,) * 2) if same else (math.nan,) * 2
-    t = _med(res["times"])
+    t = median_of(res["times"])
     return {
         "impl": label, "scale": float(s), "input": f"{in_size[0]}x{in_size[1]}",
         "out_size": f"{ho}x{wo}", "out_mpx": ho * wo / 1e6,
@@ -306,10 +312,10 @@ def bench_full_train(ctx):
     """One full-width training step (256x512 input, GT 1024x2048, N = 50,000, batch 1)."""
     in_size = ctx.pick(_IN_SIZE, _IN_SIZE, (64, 128))
     n_points = ctx.pick(50_000, 50_000, 2048)
-    hidden = ctx.pick(_PAPER_HIDDEN, _PAPER_HIDDEN, (64, 32))
+    hidden = ctx.pick(PAPER_HIDDEN, PAPER_HIDDEN, (64, 32))
     repeats = ctx.pick(3, 1, 1)
     gt_scale = 4
-    full = tuple(in_size) == _IN_SIZE and n_points == 50_000 and tuple(hidden) == _PAPER_HIDDEN
+    full = tuple(in_size) == _IN_SIZE and n_points == 50_000 and tuple(hidden) == PAPER_HIDDEN
     official = OFFICIAL_TRAIN_S if full else math.nan
     rows = []
     for impl, cpu_amp in (
@@ -320,7 +326,7 @@ def bench_full_train(ctx):
             "in_size": list(in_size), "gt_scale": gt_scale, "n_points": n_points,
             "max_disp": _MAX_DISP, "hidden": list(hidden), "repeats": repeats, "cpu_amp": cpu_amp},
             threads=ctx.threads)  # fmt: skip
-        t = _med(res["times"])
+        t = median_of(res["times"])
         rows.append({
             "impl": impl, "input": f"{in_size[0]}x{in_size[1]}",
             "gt_size": f"{in_size[0] * gt_scale}x{in_size[1] * gt_scale}", "points": n_points,

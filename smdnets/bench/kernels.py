@@ -31,7 +31,7 @@ import torch
 from smdnets.bench import official as off
 from smdnets.bench import reference as ref
 from smdnets.bench import reference_entropy as ref_h
-from smdnets.bench.common import _med, piecewise_disparity, random_mixture
+from smdnets.bench.common import median_of, piecewise_disparity, random_mixture
 from smdnets.bench.runner import interleave
 
 __all__ = [
@@ -44,7 +44,7 @@ _MAXDISP = 192.0
 
 def _rows(name, size, times, targets, checks, kind="ratio"):
     """Table rows of one kernel from ``{variant: [seconds]}``; ``targets``: new-row goal."""
-    med = {k: _med(v) for k, v in times.items()}
+    med = {k: median_of(v) for k, v in times.items()}
     rows = []
     for variant, sec in med.items():
         row = {

@@ -14,8 +14,8 @@ import pandas as pd
 import torch
 from torch import nn
 
-from smdnets.bench.common import _CPU_HIDDEN, _PAPER_HIDDEN, _med, _scratch
-from smdnets.bench.data import _hand_step, bench_config
+from smdnets.bench.common import CPU_HIDDEN, PAPER_HIDDEN, median_of, scratch_dir
+from smdnets.bench.data import bench_config, hand_step
 from smdnets.bench.runner import interleave
 
 __all__ = [
@@ -66,7 +66,7 @@ def bench_head(ctx):
 
     n = ctx.pick(50_000, 10_000, 1_000)
     in_dim = 96  # PSMNet features: max_disp/4 = 64 cost logits + 32 image features
-    hidden = ctx.pick(_PAPER_HIDDEN, _PAPER_HIDDEN, (64, 32))
+    hidden = ctx.pick(PAPER_HIDDEN, PAPER_HIDDEN, (64, 32))
     repeats = ctx.pick(5, 3, 1)
     torch.manual_seed(0)
     head = SMDHead(in_dim, hidden=hidden, max_disp=256.0)
@@ -108,19 +108,19 @@ def bench_head(ctx):
     fb_ref()
     g_smd, g_ref = head.layers[0].weight.grad, ref.convs[0].weight.grad.squeeze(-1)
     diff_grad = float((g_smd - g_ref).abs().max() / g_ref.abs().max().clamp_min(1e-30))
-    mm_rate = mm_flops / _med(times["matmul"])
+    mm_rate = mm_flops / median_of(times["matmul"])
     rows = [{
         "impl": "torch.matmul", "pass": f"({n}x{big.in_features})@({big.in_features}x"
-        f"{big.out_features})", "points": n, "median_s": _med(times["matmul"]),
+        f"{big.out_features})", "points": n, "median_s": median_of(times["matmul"]),
         "min_s": min(times["matmul"]), "points_per_s": math.nan, "gflops": mm_rate / 1e9,
         "frac_of_matmul": 1.0, "ratio_ref_over_smd": math.nan, "max_abs_diff": math.nan,
     }]  # fmt: skip
     for pas, factor in (("fwd", 1.0), ("fwd+bwd", 3.0)):
         key = "fwd" if pas == "fwd" else "fb"
-        t_smd = _med(times[f"{key}_smd"])
+        t_smd = median_of(times[f"{key}_smd"])
         for impl, k in (("SMDHead (Linear, rows)", f"{key}_smd"),
                         ("reference (Conv1d + cat)", f"{key}_ref")):  # fmt: skip
-            t = _med(times[k])
+            t = median_of(times[k])
             rate = factor * fpp * n / t
             rows.append({
                 "impl": impl, "pass": pas, "points": n, "median_s": t, "min_s": min(times[k]),
@@ -191,9 +191,9 @@ def _train_gt_rows(left, right, gts, in_size, n, hidden, repeats) -> list[dict]:
         rows.append({
             "gt_scale": s, "gt_size": f"{disp.shape[0]}x{disp.shape[1]}",
             "input": f"{in_size[0]}x{in_size[1]}", "points": n, "hidden": str(hidden),
-            "step_median_s": _med(times[f"step{s}"]), "step_min_s": min(times[f"step{s}"]),
-            "sampling_median_s": _med(times[f"sample{s}"]),
-            "ratio_vs_x1": _med(times[f"step{s}"]) / _med(times["step1"]),
+            "step_median_s": median_of(times[f"step{s}"]), "step_min_s": min(times[f"step{s}"]),
+            "sampling_median_s": median_of(times[f"sample{s}"]),
+            "ratio_vs_x1": median_of(times[f"step{s}"]) / median_of(times["step1"]),
         })  # fmt: skip
     return rows
 
@@ -203,7 +203,7 @@ def bench_train_gt(ctx):
     from smdnets.engine.builders import gt_at_input
 
     in_size = ctx.pick((128, 256), (64, 128), (32, 64))
-    configs = ctx.pick([(2048, _CPU_HIDDEN), (50_000, _PAPER_HIDDEN)], [(2048, _CPU_HIDDEN)],
+    configs = ctx.pick([(2048, CPU_HIDDEN), (50_000, PAPER_HIDDEN)], [(2048, CPU_HIDDEN)],
                        [(256, (32, 16))])  # fmt: skip
     repeats = ctx.pick(7, 5, 1)
     left, right, disp4, f = _cpu_frame(in_size)
@@ -251,11 +251,11 @@ def _e2e_row(ctx, config, run_dir, warm: int, steps: int, reps: int) -> dict:
 
         def one_step():
             b = collate([items[(i % len(items), next(draw))] for i in range(bs)])
-            _hand_step(model, b, opt)
+            hand_step(model, b, opt)
 
         t = interleave({"s": one_step}, steps, warmup=warm)["s"]
         row.update(via=f"hand loop (fit: {type(exc).__name__}: {str(exc)[:60]})",
-                   it_per_s=1 / _med(t), s_per_it=_med(t))  # fmt: skip
+                   it_per_s=1 / median_of(t), s_per_it=median_of(t))  # fmt: skip
     # inference at the profile's input size (one pair), x1 and x4 (GT resolution)
     torch.manual_seed(0)
     model = build_model(config).eval()
@@ -267,8 +267,8 @@ def _e2e_row(ctx, config, run_dir, warm: int, steps: int, reps: int) -> dict:
         "orig": lambda: model.predict_original(left, right),
     }, reps)  # fmt: skip
     row.update(input=f"{left.shape[-2]}x{left.shape[-1]}",
-               infer_ms_x1=1e3 * _med(t["x1"]), infer_ms_x4=1e3 * _med(t["x4"]),
-               infer_ms_original=1e3 * _med(t["orig"]))  # fmt: skip
+               infer_ms_x1=1e3 * median_of(t["x1"]), infer_ms_x4=1e3 * median_of(t["x4"]),
+               infer_ms_original=1e3 * median_of(t["orig"]))  # fmt: skip
     return row
 
 
@@ -286,7 +286,7 @@ def bench_e2e(ctx):
                 continue
             config = bench_config(ctx, preset, profile, **{"optim.ckpt_every": 10**6,
                                                            "optim.log_every": 10**6})  # fmt: skip
-            run_dir = _scratch(ctx, f"run-{preset}-{profile}")
+            run_dir = scratch_dir(ctx, f"run-{preset}-{profile}")
             row = {"backbone": name, "profile": profile, "preset": preset,
                    "batch": config.optim.batch_size, "points": config.sampling.n_points,
                    "crop": f"{config.data.crop[0]}x{config.data.crop[1]}"}  # fmt: skip

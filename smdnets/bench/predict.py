@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from smdnets.bench.common import _CPU_HIDDEN, _med, _mib, _scratch, close_outputs
+from smdnets.bench.common import CPU_HIDDEN, close_outputs, median_of, scratch_dir, to_mib
 from smdnets.bench.runner import interleave
 from smdnets.engine.measure import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child
 
@@ -142,8 +142,9 @@ def _plot_memory_time(df: pd.DataFrame, path: Path, title: str) -> None:
         ax.legend(fontsize=7)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    from smdnets.files import atomic_write
+
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))  # whole or not at all
     plt.close(fig)
 
 
@@ -164,16 +165,17 @@ def _chunk_sweep(ctx, in_size, max_disp, hidden) -> list[dict]:
     times = interleave(fns, ctx.pick(3, 3, 1))
     ho, wo = 4 * in_size[0], 4 * in_size[1]
     default = f"chunk_bytes={DEFAULT_CHUNK_BYTES // mib} MiB"
-    ref = _med(times[default]) if default in times else math.nan
+    ref = median_of(times[default]) if default in times else math.nan
     rows = []
     for k, t in times.items():
         kw = configs[k]
+        med = median_of(t)
         rows.append({"method": f"sweep {k}", "chunk": model.chunk_size(**kw),
                      "chunk_bytes": kw.get("chunk_bytes", math.nan), "scale": 4.0,
-                     "out_size": f"{ho}x{wo}", "out_mpx": ho * wo / 1e6, "median_s": _med(t),
-                     "min_s": min(t), "repeats": len(t), "s_per_mpx": _med(t) / (ho * wo / 1e6),
-                     "vs_default": _med(t) / ref,
-                     "note": f"time / time({default}) = {_med(t) / ref:.2f}"})  # fmt: skip
+                     "out_size": f"{ho}x{wo}", "out_mpx": ho * wo / 1e6, "median_s": med,
+                     "min_s": min(t), "repeats": len(t), "s_per_mpx": med / (ho * wo / 1e6),
+                     "vs_default": med / ref,
+                     "note": f"time / time({default}) = {med / ref:.2f}"})  # fmt: skip
     return rows
 
 
@@ -183,9 +185,9 @@ def bench_predict(ctx):
     in_size = ctx.pick((540, 960), (128, 256), (32, 64))
     scales = ctx.pick((1, 2, 2.5, 4, 8, 16), (1, 2, 2.5, 4, 8), (1, 2))
     max_disp = 64
-    hidden = ctx.pick(_CPU_HIDDEN, _CPU_HIDDEN, (32, 16))
+    hidden = ctx.pick(CPU_HIDDEN, CPU_HIDDEN, (32, 16))
     budget = ctx.pick(8, 3, 0.5) * 2**30  # largest estimated original volume to run (bytes)
-    folder = _scratch(ctx, "predict")
+    folder = scratch_dir(ctx, "predict")
     # "smd": chunks sized by the default byte budget (what SMDNet.predict does); second series:
     # a fixed chunk that the x1 output fills (16384 or the x1 size), full chunks at every scale
     small = min(16384, in_size[0] * in_size[1])
@@ -229,13 +231,13 @@ def _predict_row(ctx, method, ck, s, in_size, max_disp, hidden, budget, folder) 
         "hidden": list(hidden), "chunk": ck, "repeats": reps, "folder": str(folder),
         "method": method.split()[0], "chunk_bytes": None},
         threads=ctx.threads)  # fmt: skip
-    t = _med(res["times"])
+    t = median_of(res["times"])
     row.update(
         median_s=t, min_s=min(res["times"]), repeats=len(res["times"]),
-        s_per_mpx=t / (px / 1e6), peak_anon_mib=_mib(res["peak_anon"]),
-        base_anon_mib=_mib(res["base_anon"]),
-        delta_anon_mib=_mib(res["peak_anon"] - res["base_anon"]),
-        ru_maxrss_mib=_mib(res["ru_maxrss"]), finite=res["finite"],
+        s_per_mpx=t / (px / 1e6), peak_anon_mib=to_mib(res["peak_anon"]),
+        base_anon_mib=to_mib(res["base_anon"]),
+        delta_anon_mib=to_mib(res["peak_anon"] - res["base_anon"]),
+        ru_maxrss_mib=to_mib(res["ru_maxrss"]), finite=res["finite"],
         chunk=res["chunk_points"] if method != "original" else math.nan,
         outputs="+".join(res["keys"]), note="",
     )  # fmt: skip

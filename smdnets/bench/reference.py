@@ -7,8 +7,8 @@ Kept OUT of the package's code paths (the official-approach references are in
   "metrics at memory speed" rewrite (``smdnets.metrics`` epe/bad/d1_kitti/soft_edge_error/
   paper_metrics, ``smdnets.sampling`` boundary_mask/dilate/dda_points, ``smdnets.mixture``
   entropy). They keep their original names (``epe``, ``dda_points``, ``entropy`` ...), so the
-  copied code calls its own copies; the helpers the rewrite left unchanged (``_window_or``,
-  ``_points_from_pixels``, ``_reduce``, ``_check_reduction``) are imported from the current
+  copied code calls its own copies; the helpers the rewrite left unchanged (``window_or``,
+  ``points_from_pixels``, ``reduce_values``, ``check_reduction``) are imported from the current
   modules instead of copied; the previous entropy is in :mod:`smdnets.bench.reference_entropy`.
   The bench checks the new code against them.
 """
@@ -20,12 +20,12 @@ import math
 import torch
 from torch import Tensor
 
-from smdnets.arrays import _as_tensor, _check_2d
+from smdnets.arrays import as_tensor, check_2d
 
 # Helpers the rewrite left unchanged are the current ones, not copies of them.
-from smdnets.boundaries import _window_or
-from smdnets.masked import _check_reduction, _reduce
-from smdnets.sampling import _check_n, _points_from_pixels
+from smdnets.boundaries import window_or
+from smdnets.masked import check_reduction, reduce_values
+from smdnets.sampling import check_n, points_from_pixels
 
 __all__ = [
     "bad",
@@ -38,7 +38,7 @@ __all__ = [
     "soft_edge_error",
 ]
 
-_tensor = _as_tensor
+_tensor = as_tensor
 # entropy constants of the previous implementation (copied: the package may retune them)
 
 # =============================================================================================
@@ -51,7 +51,7 @@ def _valid_map(disp: Tensor, valid, name: str = "disp") -> Tensor:
         disp = disp.float()
     ok = torch.isfinite(disp)
     if valid is not None:
-        valid = _as_tensor(valid, "valid").to(device=disp.device)
+        valid = as_tensor(valid, "valid").to(device=disp.device)
         if valid.shape != disp.shape:
             raise ValueError(
                 f"valid must have the same shape as {name}, got {tuple(valid.shape)} "
@@ -77,7 +77,7 @@ def boundary_mask(disp, threshold: float = 1.0, valid=None) -> Tensor:
     Returns:
         bool tensor (..., H, W), True on both sides of each jump.
     """
-    disp = _as_tensor(disp, "disp")
+    disp = as_tensor(disp, "disp")
     if disp.dim() < 2:
         raise ValueError(f"disp must be (..., H, W), got shape {tuple(disp.shape)}")
     ok = _valid_map(disp, valid)
@@ -107,14 +107,14 @@ def dilate(mask, rho: int) -> Tensor:
     Returns:
         bool tensor of the same shape.
     """
-    mask = _as_tensor(mask, "mask").bool()
+    mask = as_tensor(mask, "mask").bool()
     if int(rho) != rho or rho < 0:
         raise ValueError(f"rho must be a non-negative integer (kernel size in px), got {rho}")
     rho = int(rho)
     if rho <= 1:
         return mask.clone()
     lo = rho // 2
-    return _window_or(_window_or(mask, rho, lo, dim=-1), rho, lo, dim=-2)
+    return window_or(window_or(mask, rho, lo, dim=-1), rho, lo, dim=-2)
 
 
 def _draw(region: Tensor, n: int, generator, replacement: bool) -> Tensor:
@@ -166,8 +166,8 @@ def dda_points(
         first ``n // 2`` rows are the band points, the rest the off-band points (when both
         regions are non-empty).
     """
-    disp = _check_2d(disp)
-    _check_n(n)
+    disp = check_2d(disp)
+    check_n(n)
     if int(rho) != rho or rho < 0:
         raise ValueError(f"rho must be a non-negative integer (kernel size in px), got {rho}")
     ok = _valid_map(disp, valid)
@@ -186,7 +186,7 @@ def dda_points(
         parts.append(_draw(band, n_band, generator, replacement))
     if n - n_band > 0:
         parts.append(_draw(rest, n - n_band, generator, replacement))
-    return _points_from_pixels(disp, torch.cat(parts), generator)
+    return points_from_pixels(disp, torch.cat(parts), generator)
 
 
 # =============================================================================================
@@ -230,9 +230,9 @@ def epe(pred, gt, valid_mask=None, reduction: str = "mean") -> Tensor:
         reduction: "mean" (NaN if no valid pixel), "sum", or "none" (1D errors of the valid
             pixels in row-major, batch-major order).
     """
-    _check_reduction(reduction)
+    check_reduction(reduction)
     pred, gt, valid = _prepare(pred, gt, valid_mask)
-    return _reduce((pred[valid] - gt[valid]).abs(), reduction)
+    return reduce_values((pred[valid] - gt[valid]).abs(), reduction)
 
 
 def bad(pred, gt, threshold: float, valid_mask=None, reduction: str = "mean") -> Tensor:
@@ -244,14 +244,14 @@ def bad(pred, gt, threshold: float, valid_mask=None, reduction: str = "mean") ->
         reduction: "mean" -> percent in [0, 100] (NaN if no valid pixel); "sum" -> count of bad
             pixels; "none" -> 1D bool per valid pixel.
     """
-    _check_reduction(reduction)
+    check_reduction(reduction)
     pred, gt, valid = _prepare(pred, gt, valid_mask)
     is_bad = (pred[valid] - gt[valid]).abs() > threshold
     if reduction == "none":
         return is_bad
     if reduction == "sum":
         return is_bad.sum()
-    return _reduce(is_bad.to(gt.dtype), "mean") * 100.0
+    return reduce_values(is_bad.to(gt.dtype), "mean") * 100.0
 
 
 def d1_kitti(pred, gt, valid_mask=None) -> Tensor:
@@ -264,7 +264,7 @@ def d1_kitti(pred, gt, valid_mask=None) -> Tensor:
     pred, gt, valid = _prepare(pred, gt, valid_mask)
     err = (pred[valid] - gt[valid]).abs()
     outlier = (err > 3.0) & (err > 0.05 * gt[valid].abs())
-    return _reduce(outlier.to(gt.dtype), "mean") * 100.0
+    return reduce_values(outlier.to(gt.dtype), "mean") * 100.0
 
 
 def soft_edge_error(
@@ -299,7 +299,7 @@ def soft_edge_error(
     Memory: only the E edge pixels are gathered, once per window offset (k^2 passes over E
     values plus one +inf-padded copy of gt), so a 3840x2160 map needs no row chunking.
     """
-    _check_reduction(reduction)
+    check_reduction(reduction)
     if int(k) != k or k < 1 or k % 2 == 0:
         raise ValueError(f"k must be an odd positive window size (3 or 5 in the paper), got {k}")
     k = int(k)
@@ -338,7 +338,7 @@ def soft_edge_error(
                 seen |= torch.isfinite(q_val)
     if not require_valid_center:
         err = err[seen]  # edge pixels without any valid GT in their window are not scored
-    return _reduce(err, reduction)
+    return reduce_values(err, reduction)
 
 
 def paper_metrics(pred, gt, valid_mask=None, edges=None, *, threshold: float = 1.0, d1=False):
@@ -372,14 +372,14 @@ def paper_metrics(pred, gt, valid_mask=None, edges=None, *, threshold: float = 1
         edges = boundary_mask(gt, threshold, valid)
     for k in (3, 5):
         see = soft_edge_error(pred, gt, k, valid, edges, threshold, reduction="none")
-        row[f"SEE{k}_avg"] = _reduce(see, "mean").item()
+        row[f"SEE{k}_avg"] = reduce_values(see, "mean").item()
         for s in (1, 2):
-            row[f"SEE{k}_s{s}"] = (_reduce((see > s).to(gt.dtype), "mean") * 100.0).item()
+            row[f"SEE{k}_s{s}"] = (reduce_values((see > s).to(gt.dtype), "mean") * 100.0).item()
         row["n_edges"] = int(see.numel())
     err = epe(pred, gt, valid, reduction="none")
-    row["EPE_avg"] = _reduce(err, "mean").item()
+    row["EPE_avg"] = reduce_values(err, "mean").item()
     for s in (1, 2, 3):
-        row[f"EPE_s{s}"] = (_reduce((err > s).to(gt.dtype), "mean") * 100.0).item()
+        row[f"EPE_s{s}"] = (reduce_values((err > s).to(gt.dtype), "mean") * 100.0).item()
     if d1:
         row["D1"] = d1_kitti(pred, gt, valid).item()
     row["n_valid"] = int(err.numel())

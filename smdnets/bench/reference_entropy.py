@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from smdnets.mixture import MixtureParams, _log_weights
+from smdnets.mixture import MixtureParams, log_weights
 
 __all__ = [
     "entropy",
@@ -115,7 +115,7 @@ def entropy(
     if direct:
         flat = [t.double() for t in flat]
     mu1, b1, mu2, b2, pi = flat
-    lw1, lw2 = _log_weights(pi)
+    lw1, lw2 = log_weights(pi)
     delta = mu2 - mu1
     if direct:
         out = torch.zeros_like(mu1)

@@ -318,7 +318,7 @@ def bench_train_profile(ctx):
     """Benchmark ``train_profile`` of :mod:`smdnets.bench.runner` (see the module docstring)."""
     import pandas as pd
 
-    from smdnets.bench.common import _scratch
+    from smdnets.bench.common import scratch_dir
 
     presets = ctx.pick(tuple(PRESETS.values()), QUICK_PRESETS, ("psm-bimodal-dda10",))
     rounds, steps = ctx.pick(6, 3, 1), ctx.pick(3, 2, 1)
@@ -327,7 +327,7 @@ def bench_train_profile(ctx):
                          profile_steps=ctx.pick(2, 2, 1), profile_rounds=ctx.pick(3, 2, 1),
                          check_steps=ctx.pick(3, 2, 1),
                          threads=ctx.threads,
-                         data_root=_scratch(ctx, "train-profile-data"))  # fmt: skip
+                         data_root=scratch_dir(ctx, "train-profile-data"))  # fmt: skip
     notes = [
         f"implementations: {', '.join(f'{k} = {v}' for k, v in trees.items())}"
         + ("" if "base" in trees else f" (set ${BASELINE_ENV} to compare with a baseline)"),
@@ -362,7 +362,9 @@ def main(argv=None) -> int:
 
     print(format_table(df.drop(columns=["losses"])))
     if a.out:
-        df.to_csv(a.out, index=False)
+        from smdnets.files import atomic_write_text
+
+        atomic_write_text(a.out, df.to_csv(index=False))
     return 0
 
 

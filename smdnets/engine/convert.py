@@ -88,13 +88,13 @@ import torch
 from torch import Tensor
 
 from smdnets.engine.official_arch import (
-    _FIRST_CONV,
-    _INPUT_FORMATS,
+    FIRST_CONV,
+    INPUT_FORMATS,
     OfficialArch,
-    _resolve,
-    _unwrap,
     inspect_official,
     map_name,
+    resolve_arch,
+    unwrap_state,
 )
 
 __all__ = ["load_official_checkpoint", "main", "official_to_smdnet"]
@@ -166,14 +166,14 @@ def official_to_smdnet(
         ValueError: naming the first official parameter without a counterpart, mapped twice,
             of another shape, or the first of our parameters left unfilled.
     """
-    if input_format not in _INPUT_FORMATS:
-        raise ValueError(f"input_format must be one of {_INPUT_FORMATS}, got {input_format!r}")
-    sd = _unwrap(state_dict)
-    arch = _resolve(inspect_official(sd), max_disp, output)
-    first = sd[_FIRST_CONV]
+    if input_format not in INPUT_FORMATS:
+        raise ValueError(f"input_format must be one of {INPUT_FORMATS}, got {input_format!r}")
+    sd = unwrap_state(state_dict)
+    arch = resolve_arch(inspect_official(sd), max_disp, output)
+    first = sd[FIRST_CONV]
     if first.ndim != 4 or first.shape[1] != 3:
         raise ValueError(
-            f"official parameter {_FIRST_CONV!r} has shape {tuple(first.shape)}; the official "
+            f"official parameter {FIRST_CONV!r} has shape {tuple(first.shape)}; the official "
             "PSMNet takes 3-channel images (expected (32, 3, 3, 3))"
         )
     target = _target_layout(arch)
@@ -259,7 +259,7 @@ def load_official_checkpoint(
 
     raw = _read_official(path, trust=trust)
     state = official_to_smdnet(raw, max_disp=max_disp, output=output, input_format=input_format)
-    arch = _resolve(inspect_official(raw), max_disp, output)
+    arch = resolve_arch(inspect_official(raw), max_disp, output)
     model = _build(arch, activation=activation, scale_map="clamp")
     load_model_state(model, state)
     return model.to(device).eval()
@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         raw = _read_official(args.official, trust=args.trust)
-        arch = _resolve(inspect_official(raw), args.max_disp, None)
+        arch = resolve_arch(inspect_official(raw), args.max_disp, None)
         state = official_to_smdnet(raw, max_disp=arch.max_disp, output=arch.output)
         config = override(
             get_preset(_PRESETS[arch.output], "paper"),

@@ -15,15 +15,25 @@ from typing import Any
 
 from torch import Tensor
 
-__all__ = ["RULES", "OfficialArch", "Rule", "inspect_official", "map_name"]
+__all__ = [
+    "FIRST_CONV",
+    "INPUT_FORMATS",
+    "RULES",
+    "OfficialArch",
+    "Rule",
+    "inspect_official",
+    "map_name",
+    "resolve_arch",
+    "unwrap_state",
+]
 
 #: Official ``output_representation`` -> number of MLP outputs, and our name for it.
 _OUT_BY_DIM = {1: "disparity", 2: "unimodal", 5: "bimodal"}
 _OFFICIAL_OUT_NAME = {"disparity": "standard", "unimodal": "unimodal", "bimodal": "bimodal"}
 #: Channels of the official left features (``feature_extraction.lastconv``): init_dim = 32 + D/4.
 _FEATURE_CHANNELS = 32
-_FIRST_CONV = "stereo_network.feature_extraction.firstconv.0.0.weight"
-_INPUT_FORMATS = ("rgb01", "bgr255")
+FIRST_CONV = "stereo_network.feature_extraction.firstconv.0.0.weight"
+INPUT_FORMATS = ("rgb01", "bgr255")
 #: Unimodal: the official sigma = sigmoid has no floor; ours must be positive.
 _UNIMODAL_FLOOR = 1e-6
 
@@ -41,7 +51,7 @@ class Rule:
 #: The mapping table (see the module docstring), first match wins.
 RULES: tuple[Rule, ...] = (
     Rule(
-        re.escape(_FIRST_CONV),
+        re.escape(FIRST_CONV),
         "backbone.feature_extraction.firstconv.0.0.weight",
         "fold_input",
         "first conv: official BGR [0, 255] input folded into the weights (rgb01)",
@@ -104,7 +114,7 @@ class OfficialArch:
         return _UNIMODAL_FLOOR * self.max_disp if self.output == "unimodal" else None
 
 
-def _unwrap(state_dict: Any) -> OrderedDict[str, Tensor]:
+def unwrap_state(state_dict: Any) -> OrderedDict[str, Tensor]:
     """The flat tensor dict, names without ``module.``, from a checkpoint or a state dict."""
     if not isinstance(state_dict, Mapping):
         raise TypeError(
@@ -135,13 +145,13 @@ def inspect_official(state_dict: Any) -> OfficialArch:
     Raises:
         ValueError: not a PSMNet + SMD head state dict, or a head our SMDHead cannot represent.
     """
-    sd = _unwrap(state_dict)
+    sd = unwrap_state(state_dict)
     if "mlp.conv0.weight" not in sd:
         raise ValueError(
             "no SMD head in this state dict (official 'mlp.conv0.weight' missing); the converter "
             f"needs an official SMD-Nets checkpoint (first keys: {list(sd)[:3]})"
         )
-    if not ("stereo_network.dres0.0.0.weight" in sd and _FIRST_CONV in sd):
+    if not ("stereo_network.dres0.0.0.weight" in sd and FIRST_CONV in sd):
         other = [k for k in sd if k.startswith("stereo_network.")][:3]
         raise ValueError(
             "the backbone is not the official PSMNet (stereo_network.dres0 / feature_extraction."
@@ -187,7 +197,7 @@ def inspect_official(state_dict: Any) -> OfficialArch:
     )
 
 
-def _resolve(arch: OfficialArch, max_disp: int | None, output: str | None) -> OfficialArch:
+def resolve_arch(arch: OfficialArch, max_disp: int | None, output: str | None) -> OfficialArch:
     """Check the caller's max_disp / output against the shapes; return the architecture used."""
     if output is not None and output != arch.output:
         raise ValueError(

@@ -87,11 +87,13 @@ from smdnets.paper.tables import (
 __all__ = [
     "KITTI_SPLIT_LABEL",
     "MIDDLEBURY_SPLIT_LABEL",
-    "RealPlan",
     "TABLE5_PRESETS",
     "TABLE7_PRESETS",
+    "RealPlan",
     "evaluate_real_row",
     "plan_runs",
+    "plan_store",
+    "profile_note",
     "provenance_real",
     "reproduce_real",
     "table5_plan",
@@ -295,7 +297,7 @@ def evaluate_real_row(
     return {**metrics, PER_IMAGE: run.per_image_rows(key), EVAL_KEY: key, SEED: seed}
 
 
-def _store(plan: RealPlan, runs_dir):
+def plan_store(plan: RealPlan, runs_dir):
     """The store of the plan's runs (its own, e.g. the KITTI store, else ``runs_dir``)."""
     return plan.store if plan.store is not None else runs_dir
 
@@ -308,7 +310,7 @@ def reproduce_real(
     Columns as :func:`smdnets.paper.tables.reproduce`, plus ``n_images`` (evaluated pairs).
     """
     records = []
-    store = _store(plan, runs_dir)
+    store = plan_store(plan, runs_dir)
     for row in plan.rows:
         per_seed = [
             evaluate_real_row(
@@ -328,7 +330,7 @@ def reproduce_real(
 
 def plan_runs(plan: RealPlan, *, profile: str, seed: int = 0, runs_dir=None) -> dict:
     """{variant: Run} of a plan (trained if needed), e.g. for the submission writer."""
-    store = _store(plan, runs_dir)
+    store = plan_store(plan, runs_dir)
     return {
         row.variant: experiments.run(
             row.preset,

@@ -109,7 +109,7 @@ def prefetch_jobs(tables_=None, *, profile: str, seeds=None, runs_dir=None, log=
                     owner[h] = key
                     jobs.append(PrefetchJob(key, _prefetch_one, args, train_cost(config)))
     if real:
-        from smdnets.paper.realtables import _store, table5_plan
+        from smdnets.paper.realtables import plan_store, table5_plan
 
         try:
             plan = table5_plan(profile=profile, runs_dir=runs_dir)
@@ -118,7 +118,7 @@ def prefetch_jobs(tables_=None, *, profile: str, seeds=None, runs_dir=None, log=
             plan = None
         real_rows = plan.rows if plan else ()
         if real_rows:
-            store, parents = _store(plan, runs_dir), runs_dir  # parents: the main store
+            store, parents = plan_store(plan, runs_dir), runs_dir  # parents: the main store
         for row in real_rows:
             for seed in seeds:
                 found = reference_evaluation(row, profile=profile, seed=seed,
