@@ -28,10 +28,19 @@ parts:
       - file: book/gpu
       - file: book/api
         sections:
-          - file: book/api/core
-          - file: book/api/backbones_data
-          - file: book/api/engine
+          - file: book/api/core_head
+          - file: book/api/core_metrics
+          - file: book/api/core_output
+          - file: book/api/backbones
+          - file: book/api/backbone_blocks
+          - file: book/api/data
+          - file: book/api/datasets
+          - file: book/api/engine_training
+          - file: book/api/engine_runs
           - file: book/api/paper_tables
-          - file: book/api/paper_reference
+          - file: book/api/paper_real
+          - file: book/api/paper_results
+          - file: book/api/paper_build
           - file: book/api/paper_figures
-          - file: book/api/bench_cli
+          - file: book/api/bench
+          - file: book/api/cli

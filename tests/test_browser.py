@@ -10,6 +10,7 @@ chromium comes from apt (``make browser``).
 """
 
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -36,6 +37,26 @@ _MATHJAX_JS = """async () => {
   }
   return document.querySelectorAll('mjx-container').length;
 }"""
+
+
+#: What the tables of a page show: every cell's text, and each table's width against the
+#: width of the page's article (a table wider than it overflows sideways).
+_TABLES_JS = """() => {
+  const article = document.querySelector('main') || document.body;
+  const limit = article.getBoundingClientRect().width;
+  return {
+    cells: Array.from(document.querySelectorAll('table td, table th'))
+      .map(c => c.innerText.trim()),
+    wide: Array.from(document.querySelectorAll('table'))
+      .filter(t => t.getBoundingClientRect().width > limit + 2)
+      .map(t => Math.round(t.getBoundingClientRect().width) + ' px > ' + Math.round(limit)),
+    height: document.documentElement.scrollHeight,
+  };
+}"""
+#: Tallest page allowed (px); the API pages are one per part of the package.
+MAX_HEIGHT = {"api": 30_000}
+DEFAULT_MAX_HEIGHT = 80_000
+_REPR = re.compile(r"^\{'[^']*': ")
 
 
 def _chromium() -> str | None:
@@ -90,6 +111,20 @@ def check_page(browser, page_path: Path, width: int, shot: Path) -> list[str]:
     prose = page.evaluate(_PROSE_JS)
     if "\\(" in prose or "$$" in prose:
         problems.append("raw TeX on the page (MathJax did not typeset it)")
+    tables = page.evaluate(_TABLES_JS)
+    cut = [c for c in tables["cells"] if c.endswith("...") or c.endswith("…")]
+    if cut:
+        problems.append(f"{len(cut)} table cell(s) cut short: {cut[:2]}")
+    reprs = [c for c in tables["cells"] if _REPR.match(c)]
+    if reprs:
+        problems.append(f"{len(reprs)} table cell(s) show a Python dict: {reprs[:2]}")
+    if tables["wide"]:
+        problems.append(f"table(s) wider than the page: {tables['wide'][:3]}")
+    name = page_path.stem
+    limit = next((v for k, v in MAX_HEIGHT.items() if k in page_path.parts or name == k),
+                 DEFAULT_MAX_HEIGHT)  # fmt: skip
+    if tables["height"] > limit:
+        problems.append(f"page is {tables['height']} px tall (at most {limit})")
     if os.environ.get("SMDNETS_SCREENSHOTS") == "1":  # an artefact for a reader, not a check
         shot.parent.mkdir(parents=True, exist_ok=True)
         try:
