@@ -294,3 +294,14 @@ def test_a_committed_cpu_shard_retrains_bit_for_bit_with_this_code(tmp_path, mon
     assert name is not None, f"none of {CHEAP} is committed in book/results/cpu/shards/"
     result = reproduce.spot_check("cpu", name, runs_dir=tmp_path / "runs", log=print)
     assert result["identical"] == result["total"] > 0, reference.spot_check_line(result)
+
+
+def test_the_committed_shards_reproduce_the_pilot_build(monkeypatch):
+    """The pilot build (another machine, two days before the shards) trained seeds 0-2 on 40
+    test pairs; the committed shards of those seeds hold the same pairs first, so every pilot
+    number their shards cover is reproduced to the last bit (the status page shows the count)."""
+    monkeypatch.delenv(reference.RESULTS_ENV, raising=False)
+    pilot = Path(__file__).resolve().parents[1] / "book" / "results" / "cpu" / "pilot" / "rows.csv"
+    result = reference.pilot_agreement("cpu", pd.read_csv(pilot))
+    assert result["total"] >= 408  # seed 0 is complete: every one of its 408 numbers
+    assert result["identical"] == result["total"], result["differ"]

@@ -430,9 +430,12 @@ def pilot_agreement(profile: str, pilot_rows: pd.DataFrame, *, pairs: int = 40) 
 
     same, total, differ, used = 0, 0, [], set()
     cache: dict = {}
+    planned = {s["name"] for s in (plan(profile) or {}).get("shards", [])}
     for rec in pilot_rows.to_dict("records"):
-        config = experiments.resolve(rec["preset"], profile, {"optim.seed": int(rec["seed"])})
-        name = shard_for(config, profile)
+        name = f"{rec['preset']}/seed{int(rec['seed'])}"  # a training of its own (KITTI)
+        if name not in planned:  # an evaluation of another preset's training (BF, SM, ...)
+            config = experiments.resolve(rec["preset"], profile, {"optim.seed": int(rec["seed"])})
+            name = shard_for(config, profile)
         shard = load(profile, name) if name else None
         if shard is None:
             continue
