@@ -82,21 +82,25 @@ def resolve(preset_or_config, profile: str | None = None, overrides: dict | None
     return override(config, overrides) if overrides else config
 
 
-def run_dir_for(config: ExperimentConfig, runs_dir: str | Path | None = None) -> Path:
+def run_dir_for(
+    config: ExperimentConfig, runs_dir: str | Path | None = None, *, tag: str | None = None
+) -> Path:
     """The directory of the run that trains ``config``'s weights (existing one reused).
 
     The key is ``<profile>-<train hash>``, plus :func:`~smdnets.engine.runtime.numerics_tag`
     when this process would train on other CPU kernels or thread counts than the reference
     (e.g. ``psm-bimodal-dda10-cpu-9f9bf22927-avx512-t2``). A finished reference run is
     reused by any process (reading it is safe); a process with other numerics never resumes
-    or overwrites it, it trains under its own key.
+    or overwrites it, it trains under its own key. ``tag``: the numerics the run was or will
+    be trained on (``""``: the reference's, e.g. a run written from a committed shard),
+    default this process's.
     """
     from smdnets.engine.runtime import numerics_tag
 
     root = runs_root(runs_dir)
     key = f"{config.profile}-{config_hash(config, scope='train')}"
     name = f"{config.preset or 'custom'}-{key}"
-    tag = numerics_tag()
+    tag = numerics_tag() if tag is None else tag
     existing = sorted(root.glob(f"*-{key}")) if root.is_dir() else []
     if existing and (not tag or _finished(existing[0])):
         return existing[0]

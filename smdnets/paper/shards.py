@@ -288,7 +288,7 @@ def hydrate(profile: str, *, runs_dir=None, data_root=None, log=print) -> list[P
                                          {"optim.seed": shard["seed"], **overrides})  # fmt: skip
         else:
             store_dir = runs_dir
-        run_dir = experiments.run_dir_for(config, store_dir)
+        run_dir = experiments.run_dir_for(config, store_dir, tag="")  # reference numerics
         if (run_dir / "checkpoint.pt").is_file():
             continue
         import io

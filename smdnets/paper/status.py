@@ -365,6 +365,9 @@ def status_summary(frame: pd.DataFrame, *, profile: str, seeds=None) -> str:
     lead = (f"**Interim: {tag.removeprefix('interim ')[1:-1]} of the frozen plan are "
             "committed**; the reference verdicts are those of the complete plan, whatever they "
             "say. " if tag else "")  # fmt: skip
+    if len(seeds) == 1:
+        lead += ("With one seed the intervals cover the test pairs only, not the spread over "
+                 "trainings: a decided check may change as seeds are added. ")  # fmt: skip
     return lead + (
         f"**Profile** `{profile}`, seeds {list(seeds)}: {held} of {len(frame)} checks held, "
         f"{not_held} did not hold, {unsure} were inconclusive (the 90 % interval straddles the "
