@@ -30,6 +30,17 @@ def test_committed_files_load_with_provenance():
     assert list(prov["benchmark"]) == list(results) and not (prov["commit"] == "unknown").any()
     assert len(page.machine_table(results)) >= 1
     assert {"cpu", "mode", "git"} <= set(page.machine())
+    assert "command" not in prov  # long commands are code blocks, not table cells
+    commands = page.commands_markdown(results)
+    assert commands.count("```console") >= 1 and "smdnets bench" in commands
+    line = page.measured_line(results["predict"])
+    commit = results["predict"].provenance["git"]["commit"][:10]
+    assert line.startswith("Measured ") and f"`{commit}`" in line
+    behind = page.commits_since(results["predict"].provenance["git"]["commit"])
+    if behind:
+        assert f"The code is {behind} commit(s) newer" in line
+    elif behind == 0:
+        assert line.endswith("The code is that commit's.")
 
 
 def test_full_width_rows_carry_the_official_figures():

@@ -22,6 +22,7 @@ from smdnets.plotting import style_memory_time_axes
 
 __all__ = [
     "BenchResult",
+    "commands_markdown",
     "commits_since",
     "load",
     "machine_table",
@@ -113,7 +114,8 @@ def provenance_table(results: dict[str, BenchResult]) -> pd.DataFrame:
     """One row per benchmark: when, on which commit, in which mode, with which command.
 
     Columns: benchmark, mode, measured (UTC start), commit (12 hex digits), dirty, threads,
-    load (1-min load average at start and end on the machine), wall (s), command.
+    load (1-min load average at start and end on the machine), wall (s). The commands are
+    long: :func:`commands_markdown` lists them as code, not in a table cell.
     """
     rows = []
     for name, r in results.items():
@@ -126,9 +128,17 @@ def provenance_table(results: dict[str, BenchResult]) -> pd.DataFrame:
             "commit": (git.get("commit") or "unknown")[:12],
             "dirty": git.get("dirty"), "threads": p.get("threads"),
             "load start/end": f"{load[0]} / {load[1]}", "wall (s)": p.get("wall_s"),
-            "command": p.get("command", "unknown"),
         })  # fmt: skip
     return pd.DataFrame(rows)
+
+
+def commands_markdown(results: dict[str, BenchResult]) -> str:
+    """Markdown: the command that measured each benchmark, one code block per distinct one."""
+    by_command: dict[str, list[str]] = {}
+    for name, r in results.items():
+        by_command.setdefault(r.provenance.get("command", "unknown"), []).append(name)
+    return "\n\n".join(f"{', '.join(f'`{n}`' for n in names)}:\n\n```console\n{command}\n```"
+                         for command, names in by_command.items())  # fmt: skip
 
 
 def commits_since(commit: str | None) -> int | None:
