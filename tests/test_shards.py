@@ -305,3 +305,33 @@ def test_the_committed_shards_reproduce_the_pilot_build(monkeypatch):
     result = reference.pilot_agreement("cpu", pd.read_csv(pilot))
     assert result["total"] >= 408  # seed 0 is complete: every one of its 408 numbers
     assert result["identical"] == result["total"], result["differ"]
+
+
+@pytest.mark.slow
+def test_the_plan_runs_as_a_dask_graph_with_its_dependencies(tmp_path, monkeypatch):
+    """The missing shards as a Dask graph on the local processes scheduler: each task writes
+    its shard (the manifest serialized across processes), a KITTI fine-tuning runs after its
+    parent, and the shards are those the project's own pool makes."""
+    from smdnets.paper import cluster
+
+    monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path / "results"))
+    runs = tmp_path / "runs"
+    reproduce.freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
+                     sizing={"note": "test"}, runs_dir=runs, require_clean=False)  # fmt: skip
+    presets = ["psm-original", "psm-original-kitti-ft", "unet-bimodal-random"]
+    tasks = cluster.shard_graph(profile="tiny", presets=presets, runs_dir=runs)
+    assert sorted(tasks) == sorted(f"{p}/seed0" for p in presets)
+    deps = tasks["psm-original-kitti-ft/seed0"].dask.dependencies
+    parent_key = tasks["psm-original/seed0"].key
+    assert any(parent_key in d for d in deps.values())  # the fine-tuning waits for its parent
+    written = cluster.run_graph(tasks, scheduler="processes", workers=2)
+    assert sorted(written) == sorted(tasks)
+    assert reference.progress("tiny") == (3, 24)
+    made = {n: reference.load("tiny", n)["made"]["date"] for n in written}
+    assert made["psm-original-kitti-ft/seed0"] >= made["psm-original/seed0"]
+    assert cluster.shard_graph(profile="tiny", presets=presets, runs_dir=runs) == {}  # all done
+    # the same shard from the project's own pool, in a store of its own: the same numbers
+    pool = tmp_path / "pool"
+    result = reproduce.spot_check("tiny", "unet-bimodal-random/seed0", runs_dir=pool,
+                                  log=lambda *_: None)  # fmt: skip
+    assert result["identical"] == result["total"] > 0

@@ -305,6 +305,9 @@ def acceptance(shard: dict, *, profile: str) -> list[str]:
 def add_shard(profile: str, shard: dict, *, folder: Path | None = None, weights=None) -> Path:
     """Write ``shard`` (and, given, its model ``weights``) and its manifest entry.
 
+    Writers in several processes (the Dask graph of :mod:`smdnets.paper.cluster`) take turns
+    on the manifest under a lock file (``shards/.manifest.lock``).
+
     Raises:
         ShardError: when :func:`acceptance` finds a problem (each one named).
     """
@@ -317,8 +320,6 @@ def add_shard(profile: str, shard: dict, *, folder: Path | None = None, weights=
     data = shard_bytes(shard)
     rel = _file_of(shard["name"])
     path = atomic_write_bytes(folder / rel, data)
-    path_m = folder / MANIFEST
-    current = json.loads(path_m.read_text()) if path_m.is_file() else {"shards": {}}
     entry = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
              "commit": shard["made"]["commit"], "path_hash": shard["path_hash"],
              "date": shard["made"]["date"], "job_s": shard["seconds"]["job"]}  # fmt: skip
@@ -332,9 +333,15 @@ def add_shard(profile: str, shard: dict, *, folder: Path | None = None, weights=
         wrel = f"{shard['name']}.weights.pt"
         atomic_write_bytes(folder / wrel, buf.getvalue())
         entry["weights"] = {"file": wrel, "sha256": hashlib.sha256(buf.getvalue()).hexdigest()}
-    current["shards"][rel] = entry
-    current["shards"] = dict(sorted(current["shards"].items()))
-    atomic_write_json(path_m, current, indent=1)
+    import fcntl
+
+    path_m = folder / MANIFEST
+    with open(folder / ".manifest.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # read, change and write the manifest as one step
+        current = json.loads(path_m.read_text()) if path_m.is_file() else {"shards": {}}
+        current["shards"][rel] = entry
+        current["shards"] = dict(sorted(current["shards"].items()))
+        atomic_write_json(path_m, current, indent=1)
     return path
 
 

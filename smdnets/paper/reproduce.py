@@ -415,6 +415,10 @@ def _main(argv=None) -> int:
         "--gather", metavar="CHECKOUT", default=None, help="add the shards another checkout trained"
     )
     parser.add_argument("--record", default=None, help="--spot-check: write the result here")
+    parser.add_argument("--engine", choices=("pool", "dask"), default="pool",
+                        help="pool: this machine's worker processes (default); dask: the shards "
+                        "as a Dask task graph on the local processes scheduler "
+                        "(smdnets.paper.cluster; pip install dask)")  # fmt: skip
     args = parser.parse_args(argv)
     pin_cpu_isa()
     from smdnets.paper.tables import parse_seeds
@@ -447,6 +451,15 @@ def _main(argv=None) -> int:
 
             atomic_write_json(Path(args.record), result, indent=1)
         return 0 if result["identical"] == result["total"] else 1
+    if args.engine == "dask":
+        from smdnets.paper.cluster import run_graph, shard_graph
+
+        tasks = shard_graph(profile=args.profile, seeds=seeds, presets=presets,
+                            runs_dir=args.runs_dir)  # fmt: skip
+        print(f"[reproduce] dask graph: {len(tasks)} shards on {args.workers} processes")
+        for name in run_graph(tasks, workers=args.workers):
+            print(f"[reproduce] {name} written")
+        return 0
     reproduce(profile=args.profile, seeds=seeds, presets=presets, workers=args.workers,
               runs_dir=args.runs_dir)  # fmt: skip
     return 0
