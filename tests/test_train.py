@@ -230,3 +230,36 @@ def test_run_state_is_the_one_finished_run_check(tmp_path):
         summary = {"finished": finished, "train_hash": train_hash}
         (tmp_path / "summary.json").write_text(json.dumps(summary))
         assert run_state(tmp_path, "abc") == (state, summary)
+
+
+def test_tensorboard_logs_the_training_curve_and_changes_no_result(tmp_path):
+    """optim.tensorboard=true writes loss, lr, gradient norm and step time per logging
+    interval (read back from the event file), the same losses as train_log.csv; the run key
+    and every number stay those of the run without it."""
+    pytest.importorskip("tensorboard", reason="the optional tensorboard package")
+    import numpy as np
+    import pandas as pd
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from smdnets.engine import experiments
+    from smdnets.engine.config import config_hash
+
+    changes = {"optim.steps": 6, "optim.log_every": 2, "optim.ckpt_every": 3}
+    plain = experiments.resolve("unet-bimodal-random", "tiny", changes)
+    board = experiments.resolve(
+        "unet-bimodal-random", "tiny", {**changes, "optim.tensorboard": True}
+    )
+    assert config_hash(board, scope="train") == config_hash(plain, scope="train")
+    a = experiments.run(plain, runs_dir=tmp_path / "a", evaluate=False, progress=False)
+    b = experiments.run(board, runs_dir=tmp_path / "b", evaluate=False, progress=False)
+    events = EventAccumulator(str(b.dir / "tensorboard"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"train/loss", "train/lr", "train/grad_norm", "train/seconds_per_step"} <= tags
+    losses = [(e.step, e.value) for e in events.Scalars("train/loss")]
+    log = b.train_log
+    assert [s for s, _ in losses] == list(log["step"]) == [2, 4, 6]
+    np.testing.assert_allclose([v for _, v in losses], log["loss"], rtol=1e-6)  # float32 events
+    assert all(e.value > 0 for e in events.Scalars("train/seconds_per_step"))
+    pd.testing.assert_series_equal(a.train_log["loss"], log["loss"])  # nothing else changed
+    assert not (a.dir / "tensorboard").exists()

@@ -213,6 +213,8 @@ class OptimConfig(_Section):
     it is not the paper's recipe (:func:`smdnets.precision.native_bf16` says whether a CPU has
     native bfloat16).
     ``num_workers`` does not change results (every item is seeded by its draw index).
+    ``tensorboard``: also log loss, lr, gradient norm and seconds per step to
+    ``<run>/tensorboard`` (needs the optional ``tensorboard`` package; results unchanged).
     """
 
     lr: float = 1e-4
@@ -230,6 +232,7 @@ class OptimConfig(_Section):
     log_every: int = 10
     ckpt_every: int = 250
     init_from: str | None = None
+    tensorboard: bool = False
 
     _positive = ("lr", "batch_size", "steps", "gamma", "log_every", "ckpt_every")
     _nonneg = ("grad_clip", "weight_decay", "num_workers", "seed", "warmup")
@@ -443,7 +446,8 @@ def parse_set(items: list[str] | tuple[str, ...]) -> dict[str, str]:
 
 
 #: Fields that do not change what a run computes (excluded from ``config_hash(scope="train")``).
-NON_RESULT_KEYS = ("optim.num_workers", "optim.log_every", "optim.ckpt_every", "data.root")
+NON_RESULT_KEYS = ("optim.num_workers", "optim.log_every", "optim.ckpt_every", "data.root",
+                   "optim.tensorboard")  # fmt: skip
 
 #: Keys added after runs were stored, with the value that reproduces the older behaviour: at
 #: that value they are left out of :func:`config_hash`, so the existing run keys stay valid.
@@ -451,6 +455,7 @@ HASH_NEUTRAL_DEFAULTS = {
     "optim.cpu_amp": False,
     "optim.warmup": 0.0,
     "model.correlation_groups": 0,
+    "optim.tensorboard": False,
 }
 
 
@@ -471,7 +476,7 @@ def config_hash(config: ExperimentConfig, *, scope: str = "all", length: int = 1
         del data["eval"], data["preset"]
         for key in NON_RESULT_KEYS:
             section, name = key.split(".")
-            del data[section][name]
+            data[section].pop(name, None)  # a hash-neutral default is gone already
     elif scope != "all":
         raise ValueError(f"scope must be 'all' or 'train', got {scope!r}")
     text = json.dumps(data, sort_keys=True, separators=(",", ":"))

@@ -71,7 +71,7 @@ from smdnets.engine.runtime import (
 )
 from smdnets.files import atomic_write_json, atomic_write_text
 
-__all__ = ["LOG_FIELDS", "fit", "run_state"]
+__all__ = ["LOG_FIELDS", "fit", "run_state", "tensorboard_writer"]
 
 LOG_FIELDS = ("step", "loss", "lr", "grad_norm", "time")
 
@@ -225,6 +225,8 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
     start_time, start_step = time.perf_counter(), step
     net.train()
     log_file = open(log_path, "a", newline="") if is_main else None
+    board = tensorboard_writer(run_dir) if o.tensorboard and is_main else None
+    last_log = time.perf_counter()
     try:
         writer = csv.DictWriter(log_file, fieldnames=LOG_FIELDS) if log_file else None
         if writer and log_path.stat().st_size == 0:
@@ -242,8 +244,16 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
             acc[1] += 1
             bar.update()
             if step % o.log_every == 0 or step == end:
-                _log_interval(writer, log_file, bar, acc, step=step, lr=lr, grad_norm=grad_norm,
-                              world=world, elapsed=elapsed, start_time=start_time)  # fmt: skip
+                mean = _log_interval(writer, log_file, bar, acc, step=step, lr=lr,
+                                     grad_norm=grad_norm, world=world, elapsed=elapsed,
+                                     start_time=start_time)  # fmt: skip
+                if board is not None:  # the same interval, for TensorBoard
+                    now = time.perf_counter()
+                    board.add_scalar("train/loss", mean, step)
+                    board.add_scalar("train/lr", lr, step)
+                    board.add_scalar("train/grad_norm", float(grad_norm), step)
+                    board.add_scalar("train/seconds_per_step", (now - last_log) / acc[1], step)
+                    last_log = now
                 acc = [0.0, 0]
             _maybe_checkpoint(
                 ckpt_path, config, model, optimizer, scheduler,
@@ -255,6 +265,8 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
         del batches  # shuts the loader's worker processes down, also on errors
         if log_file:
             log_file.close()
+        if board is not None:
+            board.close()
     session = time.perf_counter() - start_time
     summary = _summary(
         config,
@@ -392,6 +404,20 @@ def _log_interval(writer, log_file, bar, acc, *, step, lr, grad_norm, world, ela
         writer.writerow(row)
         log_file.flush()
         bar.set_postfix(loss=f"{mean.item():.4g}")
+    return float(mean.item())
+
+
+def tensorboard_writer(run_dir: Path):
+    """A TensorBoard ``SummaryWriter`` on ``<run_dir>/tensorboard`` (``optim.tensorboard``);
+    ImportError naming the fix when the optional ``tensorboard`` package is missing."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as err:
+        raise ImportError(
+            "optim.tensorboard=true logs to TensorBoard, which is not installed: pip install "
+            "tensorboard (or leave optim.tensorboard off; train_log.csv is always written)"
+        ) from err
+    return SummaryWriter(log_dir=str(Path(run_dir) / "tensorboard"))
 
 
 def _maybe_checkpoint(
@@ -419,8 +445,10 @@ def _maybe_checkpoint(
 
 def _train_keys(config: ExperimentConfig) -> tuple[str, ...]:
     """Config keys a resumed checkpoint must share with the requested config."""
+    from smdnets.engine.config import NON_RESULT_KEYS
+
     d = to_dict(config)
-    skip = {"optim.num_workers", "optim.log_every", "optim.ckpt_every", "data.root"}
+    skip = set(NON_RESULT_KEYS)  # the keys that change nothing a training computes
     return tuple(
         f"{s}.{k}" for s in ("model", "data", "sampling", "optim") for k in d[s]
         if f"{s}.{k}" not in skip
