@@ -197,7 +197,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    from smdnets.engine.predict import predict_files, shipped_checkpoint
+    from smdnets.engine.predict import find_pairs, predict_files, predict_pairs, shipped_checkpoint
 
     if args.scale is not None and args.out_size is not None:
         raise CLIError("--scale and --out-size conflict: give exactly one")
@@ -214,11 +214,7 @@ def cmd_predict(args) -> int:
         print(f"smdnets predict: no --checkpoint given, using the shipped model {shipped.name} "
               "(psm-bimodal-dda10, cpu profile), trained on the synthetic benchmark only, not "
               "on real images", file=sys.stderr)  # fmt: skip
-    written = predict_files(
-        args.left,
-        args.right,
-        checkpoint=args.checkpoint,
-        out_dir=args.out,
+    options = dict(
         scale=args.scale,
         out_size=_parse_size(args.out_size) if args.out_size else None,
         calib=args.calib,
@@ -226,10 +222,17 @@ def cmd_predict(args) -> int:
         baseline=args.baseline,
         chunk=args.chunk,
         chunk_bytes=args.chunk_bytes,
-        device=args.device,
         precision=args.precision,
         formats=tuple(f.strip() for f in args.format.split(",") if f.strip()),
     )
+    if Path(args.left).is_file() and Path(args.right).is_file():
+        written = predict_files(args.left, args.right, checkpoint=args.checkpoint,
+                                out_dir=args.out, device=args.device, **options)  # fmt: skip
+    else:  # folders or globs: one output folder per pair
+        pairs = find_pairs(args.left, args.right)
+        print(f"smdnets predict: {len(pairs)} pairs -> {args.out}/<name>/", file=sys.stderr)
+        written = predict_pairs(pairs, out_dir=args.out, checkpoint=args.checkpoint,
+                                device=args.device, progress=not args.quiet, **options)  # fmt: skip
     for path in written:
         print(path)
     return 0

@@ -96,8 +96,9 @@ def _add_predict(sub, common) -> None:
         parents=[common],
         help="predict a disparity map for your own stereo pair at any resolution",
     )
-    p.add_argument("left", help="left image (PNG/JPEG)")
-    p.add_argument("right", help="right image (same size)")
+    p.add_argument("left", help="left image (PNG/JPEG), or a folder / a quoted glob of them")
+    p.add_argument("right", help="right image (same size), or the matching folder / glob: "
+                   "pairs by file name, each written to OUT/<name>/")  # fmt: skip
     p.add_argument(
         "--checkpoint", help="checkpoint.pt of a run (default: the shipped cpu-profile model)"
     )
@@ -128,6 +129,7 @@ def _add_predict(sub, common) -> None:
         "output grid, KITTI's format); default pfm,png",
     )
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--quiet", action="store_true", help="no progress bar over many pairs")
     p.add_argument(
         "--precision",
         default="float32",

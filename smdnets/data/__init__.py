@@ -60,8 +60,9 @@ def create_dataset(name: str, root, split: str | None = None, **kwargs) -> Datas
 
 # The loaders register themselves on import; they need the registry defined above.
 # synthetic.py (issue 3, synthetic benchmark) registers "synthetic" as an UnrealStereo4K subclass.
-from . import eth3d, kitti, middlebury, synthetic, unrealstereo4k  # noqa: E402
+from . import eth3d, folder, kitti, middlebury, synthetic, unrealstereo4k  # noqa: E402
 from .eth3d import ETH3D  # noqa: E402
+from .folder import FolderStereo  # noqa: E402
 from .io import (  # noqa: E402
     read_calib,
     read_disparity,
@@ -77,6 +78,7 @@ from .unrealstereo4k import UnrealStereo4K, read_split_file  # noqa: E402
 
 __all__ = [
     "ETH3D",
+    "FolderStereo",
     "KITTI",
     "Middlebury",
     "StereoSample",
@@ -85,6 +87,7 @@ __all__ = [
     "collate",
     "create_dataset",
     "eth3d",
+    "folder",
     "instance_edges",
     "kitti",
     "list_datasets",

@@ -215,7 +215,8 @@ class HorizontalFlipSwap:
                 f"HorizontalFlipSwap needs the right image and the right-view GT (disp_right, "
                 f"valid_right); sample {sample.name!r} has "
                 f"{'no right image' if sample.right is None else 'no right GT'}: load a dataset "
-                "with right disparities (e.g. right_disparity=True) or use VerticalFlip"
+                "with right disparities (e.g. right_disparity=True) or use VerticalFlip (a "
+                "training: --set data.flip=false)"
             )
 
         def flip(t):

@@ -16,15 +16,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from smdnets.files import check_name
+
 __all__ = [
     "DEFAULT_CHECKPOINT",
     "FORMATS",
     "OUTPUT_MARKER",
     "PREVIEW_PIXELS",
     "check_output_dir",
+    "IMAGE_SUFFIXES",
     "check_predict_options",
+    "find_pairs",
     "load_model_from_checkpoint",
     "predict_files",
+    "predict_pairs",
     "shipped_checkpoint",
 ]
 
@@ -201,6 +206,8 @@ def predict_files(
     device: str = "cpu",
     precision: str = "float32",
     formats=("pfm", "png"),
+    model=None,
+    config=None,
 ) -> list[Path]:
     """Predict the disparity of one pair and write it to ``out_dir``.
 
@@ -229,6 +236,8 @@ def predict_files(
             previews), ``kitti`` (``disparity_kitti.png``, KITTI's uint16 format, 256 x the
             disparity in px of the OUTPUT grid, i.e. the input-px disparity times the
             output / input width).
+        model, config: an already loaded model and its config (:func:`predict_pairs` loads
+            it once for many pairs); default: loaded from ``checkpoint``.
 
     Returns:
         The paths written (inside ``out_dir``).
@@ -252,7 +261,8 @@ def predict_files(
     device = check_device(device)
     out_dir = Path(out_dir)
     check_output_dir(out_dir)
-    model, config = load_model_from_checkpoint(checkpoint, device)
+    if model is None:
+        model, config = load_model_from_checkpoint(checkpoint, device)
     left_t, right_t = _load_pair(left, right, model.backbone.in_channels)
     right_t = None if config.model.mode == "monocular" else right_t
     h, w = left_t.shape[-2:]
@@ -310,6 +320,71 @@ def predict_files(
                           f"written, {out_dir} is as it was") from exc  # fmt: skip
         raise
     return [out_dir / name for name in names]
+
+
+def find_pairs(left, right) -> list[tuple[str, Path, Path]]:
+    """``(name, left, right)`` of every pair that two paths name: two files (one pair), two
+    folders (the images of the same file name in both), or two glob patterns (matched by file
+    name); ValueError naming what does not match."""
+    import glob
+
+    left, right = str(left), str(right)
+
+    def images(spec: str) -> dict[str, Path]:
+        path = Path(spec)
+        if path.is_dir():
+            found = [p for p in sorted(path.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES]
+        elif any(c in spec for c in "*?["):
+            found = [Path(p) for p in sorted(glob.glob(spec))]
+        else:
+            return {}
+        return {p.stem: p for p in found if p.is_file()}
+
+    if Path(left).is_file() and Path(right).is_file():
+        return [(Path(left).stem, Path(left), Path(right))]
+    a, b = images(left), images(right)
+    if not a or not b:
+        raise ValueError(f"no stereo pairs in {left!r} and {right!r}: give two image files, two "
+                         "folders of images with the same names, or two glob patterns")  # fmt: skip
+    only = sorted(set(a) ^ set(b))
+    if only:
+        raise ValueError(f"{len(only)} image(s) have no partner of the same name in the other "
+                         f"view: {only[:5]}")  # fmt: skip
+    return [(name, a[name], b[name]) for name in sorted(a)]
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
+
+
+def predict_pairs(pairs, *, out_dir, checkpoint=None, device: str = "cpu", progress: bool = True,
+                  **options) -> list[Path]:  # fmt: skip
+    """:func:`predict_files` for many pairs with one loaded model: pair ``name`` goes to
+    ``out_dir/<name>/`` (each folder written whole, as :func:`predict_files` does).
+
+    Args:
+        pairs: ``(name, left, right)`` of :func:`find_pairs`.
+        out_dir: the folder of the per-pair folders (created).
+        checkpoint, device: as for :func:`predict_files`.
+        progress: a progress bar over the pairs.
+        options: the other options of :func:`predict_files` (scale, formats, ...).
+    Returns:
+        Every path written.
+    """
+    from tqdm import tqdm
+
+    from smdnets.engine.runtime import check_device
+
+    names = [name for name, _, _ in pairs]
+    for name in names:
+        check_name(name, "pair name")  # each becomes a folder
+    for name in names:
+        check_output_dir(Path(out_dir) / name)  # all refused before any work
+    model, config = load_model_from_checkpoint(checkpoint, check_device(device))
+    written = []
+    for name, left, right in tqdm(pairs, disable=not progress, desc="pairs", unit="pair"):
+        written += predict_files(left, right, out_dir=Path(out_dir) / name, device=device,
+                                 model=model, config=config, **options)  # fmt: skip
+    return written
 
 
 def _point_cloud(out_dir, disp, left_path, size, input_size, calib, focal, baseline) -> Path:
