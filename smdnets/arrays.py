@@ -58,6 +58,8 @@ def cpu_view(t: Tensor) -> np.ndarray | None:
         return None
     if t.requires_grad and torch.is_grad_enabled():
         return None
+    if type(t) not in (Tensor, torch.nn.Parameter):  # traced (torch.export, ONNX) or a subclass
+        return None
     return t.detach().numpy()
 
 

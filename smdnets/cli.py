@@ -238,6 +238,51 @@ def cmd_predict(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    """``smdnets export``: the dense predictor of a checkpoint as ONNX or a torch.export
+    program, checked against eager PyTorch on a random pair before it is reported.
+
+    Args:
+        args: the parsed ``export`` options.
+    """
+    import torch
+
+    from smdnets.engine.config import predict_method
+    from smdnets.engine.export import DensePredictor, export_onnx, export_program, load_program
+    from smdnets.engine.predict import load_model_from_checkpoint
+
+    if (args.scale is None) == (args.out_size is None):
+        raise CLIError("give exactly one of --scale and --out-size")
+    in_size = _parse_size(args.in_size)
+    model, config = load_model_from_checkpoint(args.checkpoint, "cpu")
+    out_size = model.output_size(in_size, _parse_size(args.out_size) if args.out_size else None,
+                                 args.scale)  # fmt: skip
+    method = predict_method(config)
+    write = export_onnx if args.format == "onnx" else export_program
+    path = write(model, args.out, in_size=in_size, out_size=out_size, method=method)
+    # the file against eager PyTorch on a random pair of the exported size
+    c = model.backbone.in_channels
+    views = [torch.rand(1, c, *in_size) for _ in range(1 if model.backbone.mode == "monocular"
+                                                       else 2)]  # fmt: skip
+    with torch.no_grad():
+        eager = DensePredictor(model, in_size=in_size, out_size=out_size)(*views)[0]
+    if args.format == "onnx":
+        import onnxruntime
+
+        session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        feeds = {i.name: v.numpy() for i, v in zip(session.get_inputs(), views)}
+        got = torch.from_numpy(session.run(None, feeds)[0])
+    else:
+        with torch.no_grad():
+            got = load_program(path)(*views)[0]
+    diff = float((got - eager).abs().max())
+    print(
+        f"{path}: {args.format}, input {in_size[0]}x{in_size[1]}, output "
+        f"{out_size[0]}x{out_size[1]}; max |disparity - eager| on a random pair: {diff:.3g} px"
+    )
+    return 0
+
+
 def cmd_bench(args) -> int:
     """``smdnets bench``: run the benchmarks (``--only`` names accumulate).
 
@@ -317,6 +362,7 @@ HANDLERS = {
     "train": cmd_train,
     "evaluate": cmd_evaluate,
     "predict": cmd_predict,
+    "export": cmd_export,
     "bench": cmd_bench,
     "store_verify": cmd_store_verify,
     "plan": cmd_plan,

@@ -214,6 +214,26 @@ def _add_plan(sub, common) -> None:
     p.set_defaults(handler="plan")
 
 
+def _add_export(sub, common) -> None:
+    """The ``export`` subcommand's options."""
+    p = sub.add_parser(
+        "export",
+        parents=[common],
+        help="export the dense predictor at one input size and output grid (ONNX, torch.export)",
+    )
+    p.add_argument(
+        "--checkpoint", help="checkpoint.pt of a run (default: the shipped cpu-profile model)"
+    )
+    p.add_argument("--in-size", required=True, help="input size HxW (input px), e.g. 384x1248")
+    p.add_argument("--scale", type=float, help="output / input size factor")
+    p.add_argument("--out-size", help="explicit output size HxW")
+    p.add_argument("--format", choices=["onnx", "torch"], default="onnx",
+                   help="onnx (onnxruntime; pip install onnx onnxscript) or torch "
+                   "(torch.export program, .pt2)")  # fmt: skip
+    p.add_argument("--out", required=True, help="the file to write (.onnx or .pt2)")
+    p.set_defaults(handler="export")
+
+
 def _add_reproduce(sub, common) -> None:
     """The ``reproduce`` subcommand: its options are those of ``smdnets.paper.reproduce``
     (:func:`smdnets.cli.main` hands them over whole)."""
@@ -243,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors"
     )
     sub = parser.add_subparsers(dest="command", title="commands", metavar="COMMAND")
-    for add in (_add_train, _add_evaluate, _add_predict, _add_bench, _add_store, _add_plan,
-                _add_reproduce):  # fmt: skip
+    for add in (_add_train, _add_evaluate, _add_predict, _add_export, _add_bench, _add_store,
+                _add_plan, _add_reproduce):  # fmt: skip
         add(sub, common)
     return parser

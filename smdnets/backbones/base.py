@@ -28,6 +28,7 @@ import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import torch
 from torch import Tensor, nn
 
 from smdnets.arrays import isfinite
@@ -230,8 +231,11 @@ class Backbone(nn.Module, abc.ABC):
                     f"left and right must share dtype and device, got {left.dtype}/{left.device} "
                     f"and {right.dtype}/{right.device}"
                 )
+        # a traced graph (torch.export, ONNX) has no data to look at: the exported predictor
+        # checks nothing at run time (smdnets.engine.export says so)
+        traced = torch.compiler.is_exporting() or torch.compiler.is_compiling()
         for what, img in (("left", left), ("right", right)):
-            if img is not None and not bool(isfinite(img).all()):
+            if not traced and img is not None and not bool(isfinite(img).all()):
                 raise ValueError(f"{what} image contains NaN or inf values; clean the input")
         c = left.shape[1]
         if c != self.in_channels:
