@@ -105,3 +105,13 @@ def test_full_train_verdict_by_hand():
     assert "no verdict" in other
     two = _result("full_train", [{**row, "median_s": 43.0}, row])
     assert page.full_train_verdict(two, row=1).endswith("**met**.")
+
+
+def test_a_process_wide_peak_column_is_not_shown_per_row():
+    """ru_maxrss is the peak of the process that measured every row: one value repeated is
+    left out of the shown table (the per-row peak is peak_anon)."""
+    results = page.load()
+    table = results["predict"].table
+    if "ru_maxrss_mib" in table and table["ru_maxrss_mib"].dropna().nunique() < 3:
+        assert "ru_maxrss_mib" not in page.shown(results["predict"]).columns
+    assert "peak_anon_mib" in page.shown(results["predict"]).columns

@@ -180,9 +180,15 @@ def measured_line(result: BenchResult) -> str:
 
 def shown(result: BenchResult) -> pd.DataFrame:
     """The benchmark's table with its displayed columns (``DISPLAY``), fractional numbers
-    rounded to 3 significant digits."""
+    rounded to 3 significant digits. A ``ru_maxrss`` column with one value for most rows is
+    left out: it is the peak of the process that ran them all, not of each row (the row's own
+    peak is ``peak_anon``)."""
     df = result.table
     cols = [c for c in DISPLAY.get(result.name, df.columns) if c in df.columns]
+    for c in [c for c in cols if c.startswith("ru_maxrss")]:
+        values = df[c].dropna()
+        if len(values) > 2 and values.value_counts().iloc[0] > len(values) / 2:
+            cols.remove(c)
     view = df[cols].copy()
     for c in view.columns:
         if pd.api.types.is_float_dtype(view[c]):
