@@ -96,3 +96,23 @@ def test_convergence_panels_are_legible_and_red_only_when_failed():
     assert colors == ["black", "firebrick", "black", "black"]  # "c" was not judged
     assert len(fig.axes) == 4  # no empty panel left
     plt.close(fig)
+
+
+def test_the_comparison_bars_put_both_sides_on_one_relative_scale():
+    from smdnets.paper import tables
+
+    records = []
+    for i, row in enumerate(tables.rows("table2")):
+        records.append({"split": row.split, "mode": row.mode, "backbone": row.backbone,
+                        "variant": row.variant, "metric": "SEE3_avg", "value": 10.0 + i,
+                        "std": 0.5})  # fmt: skip
+    fig = tables.plot_comparison(pd.DataFrame(records), "table2", metric="SEE3_avg")
+    from matplotlib.container import BarContainer
+
+    ax = fig.axes[0]
+    ours, theirs = [c for c in ax.containers if isinstance(c, BarContainer)]
+    widths = [[bar.get_width() for bar in c] for c in (ours, theirs)]
+    assert np.mean(widths[0]) == pytest.approx(1.0) and np.mean(widths[1]) == pytest.approx(1.0)
+    assert all(t.get_rotation() == 0 for t in ax.get_yticklabels())
+    assert fs.smallest_text_pt(fig) >= fs.MIN_PT and fig.get_figwidth() <= 7.0 + 1e-9
+    plt.close(fig)

@@ -346,9 +346,13 @@ def provenance(table: str, *, profile: str, seeds=(0,), runs_dir=None) -> pd.Dat
 
 
 def plot_comparison(results: pd.DataFrame, table: str, *, metric: str = "SEE3_avg", ax=None):
-    """Grouped bars of one metric: reproduced (with seed spread) beside the paper's value."""
+    """Grouped horizontal bars of one metric, reproduced (with its seed spread) beside the
+    paper's, both on ONE scale: each row relative to the mean row of its split (in- or
+    out-of-domain), since the two sides' pixels are of other images and only the rows'
+    relative positions compare. 7 in wide, every text at least 9 pt as shown."""
     import matplotlib.pyplot as plt
 
+    from smdnets.figure_style import legible, short_label
     from smdnets.paper.report import paper_rows
 
     sel = results[results["metric"] == metric].reset_index(drop=True)
@@ -356,21 +360,27 @@ def plot_comparison(results: pd.DataFrame, table: str, *, metric: str = "SEE3_av
     paper = paper[paper["metric"] == metric]
     keys = ["split", "mode", "backbone", "variant"]
     merged = sel.merge(paper[keys + ["value"]], on=keys, how="left", suffixes=("", "_paper"))
+    ours = merged["value"].to_numpy(float).copy()
+    spread = merged["std"].fillna(0).to_numpy(float).copy()
+    theirs = merged["value_paper"].to_numpy(float).copy()
+    for split in merged["split"].unique():
+        rows = (merged["split"] == split).to_numpy()
+        ours_mean, theirs_mean = np.nanmean(ours[rows]), np.nanmean(theirs[rows])
+        ours[rows], spread[rows] = ours[rows] / ours_mean, spread[rows] / ours_mean
+        theirs[rows] = theirs[rows] / theirs_mean if np.isfinite(theirs_mean) else np.nan
     labels = [
         " ".join(v for v in (r.split if r.split != _IN else "", r.mode, r.backbone, r.variant) if v)
         for r in merged.itertuples()
     ]
     if ax is None:
-        _, ax = plt.subplots(figsize=(max(6, 0.55 * len(labels)), 3.6))
-    x = np.arange(len(labels))
-    ax.bar(x - 0.2, merged["value"], 0.4, yerr=merged["std"].fillna(0), label="reproduced")
-    ax.bar(x + 0.2, merged["value_paper"], 0.4, label="paper", alpha=0.7)
-    ax.set_xticks(x, labels, rotation=60, ha="right", fontsize=8)
-    ax.set_ylabel(metric)
-    ax.legend()
-    ax.figure.tight_layout()
-    from smdnets.figure_style import legible
-
+        _, ax = plt.subplots(figsize=(7.0, 1.2 + 0.36 * len(labels)))
+    y = np.arange(len(labels))[::-1]
+    ax.barh(y + 0.2, ours, 0.4, xerr=spread, label="reproduced (seed std)")
+    ax.barh(y - 0.2, theirs, 0.4, label="paper", alpha=0.7)
+    ax.axvline(1.0, color="0.5", lw=0.8)
+    ax.set_yticks(y, [short_label(t, 34) for t in labels], fontsize=9)
+    ax.set_xlabel(f"{metric} / mean row of its split (1 = the table's average row)", fontsize=9)
+    ax.legend(fontsize=9)
     return legible(ax.figure)
 
 
