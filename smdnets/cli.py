@@ -225,7 +225,8 @@ def cmd_predict(args) -> int:
         precision=args.precision,
         formats=tuple(f.strip() for f in args.format.split(",") if f.strip()),
     )
-    if Path(args.left).is_file() and Path(args.right).is_file():
+    many = any(Path(p).is_dir() or any(c in p for c in "*?[") for p in (args.left, args.right))
+    if not many:  # one pair (a missing file is named by predict_files)
         written = predict_files(args.left, args.right, checkpoint=args.checkpoint,
                                 out_dir=args.out, device=args.device, **options)  # fmt: skip
     else:  # folders or globs: one output folder per pair
