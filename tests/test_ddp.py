@@ -54,8 +54,10 @@ def test_two_gloo_ranks_match_one_process(tmp_path):
         assert float(rb["loss"]) == pytest.approx(float(ra["loss"]), rel=1e-3)
         assert float(rb["grad_norm"]) == pytest.approx(float(ra["grad_norm"]), rel=1e-2)
         assert rb["lr"] == ra["lr"]
-    # the same run-store key: a torchrun run is found by `smdnets train` and the book build
-    assert _run_dir(tmp_path / "ddp").name == _run_dir(tmp_path / "single").name
+    # the same training (train hash); on CPU two ranks add floats in another order than one
+    # process, so the run is marked as not the reference's (numerics_tag "w2"): it is never
+    # taken for a reference run (on CUDA, with no CPU reference, the key is the same)
+    assert _run_dir(tmp_path / "ddp").name == _run_dir(tmp_path / "single").name + "-w2"
     wa = ck.load_checkpoint(_run_dir(tmp_path / "single") / "checkpoint.pt")
     wb = ck.load_checkpoint(_run_dir(tmp_path / "ddp") / "checkpoint.pt")
     assert wb["step"] == 4 and len(wb["rng"]) == 2  # one RNG state per rank

@@ -340,9 +340,8 @@ def test_checkpoint_write_interrupted_mid_file_keeps_the_previous_one(tmp_path, 
         ck.save_checkpoint(path, {"step": 2, "w": torch.zeros(1000)})
     if isinstance(exc, OSError):
         assert info.value.errno == errno.ENOSPC
-        assert re.search(r"writing .*checkpoint\.pt failed: No space left on device \(disk full "
-                         r"or no permission\?\); the previous version .* is unchanged",
-                         str(info.value))  # fmt: skip
+        assert re.search(r"no space left on the device of .* while writing checkpoint\.pt "
+                         r".*the previous version .* is unchanged", str(info.value))  # fmt: skip
     monkeypatch.undo()
     state = ck.load_checkpoint(path)
     assert state["step"] == 1 and torch.equal(state["w"], torch.arange(1000.0))

@@ -246,9 +246,9 @@ def test_hydrate_writes_finished_runs_with_the_shards_weights(tiny_plan, tmp_pat
 @pytest.mark.slow
 def test_the_plan_cannot_change_after_its_freeze(tiny_plan):
     specs = shards.plan_specs(profile="tiny", seeds=[0], runs_dir=tiny_plan["runs"])
-    assert reproduce.check_plan("tiny", specs)["seeds"] == [0]
+    assert shards.check_plan("tiny", specs)["seeds"] == [0]
     with pytest.raises(shard_format.ShardError, match="cannot change after its freeze"):
-        reproduce.check_plan("tiny", specs[:-1])
+        shards.check_plan("tiny", specs[:-1])
     lines = reproduce.cluster_lines("tiny", runs_dir=tiny_plan["runs"])
     assert len(lines) == 22 and all(
         line.startswith("smdnets reproduce --profile tiny") for line in lines
@@ -274,7 +274,7 @@ def test_the_committed_cpu_plan_is_what_the_code_plans(monkeypatch):
     assert frozen["seeds"] == list(range(8)) and frozen["test_pairs"] == {"test": 190, "ood": 190}
     assert len(frozen["shards"]) == 192
     specs = shards.plan_specs(profile="cpu", seeds=frozen["seeds"])
-    reproduce.check_plan("cpu", specs, check_hash=False)
+    shards.check_plan("cpu", specs, check_hash=False)
 
 
 #: The cheapest shards of the cpu plan (U-Net trainings, about 3 min on one thread).

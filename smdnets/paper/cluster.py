@@ -41,14 +41,13 @@ def shard_graph(*, profile: str = "cpu", seeds=None, presets=None, runs_dir=None
     """``{shard name: dask.delayed task}`` of the plan's missing shards (filtered by
     ``seeds`` / ``presets``); a fine-tuning's task takes its parent's task as an argument
     when the parent is in the graph. The plan is checked first
-    (:func:`smdnets.paper.reproduce.check_plan`)."""
+    (:func:`smdnets.paper.shards.check_plan`)."""
     import dask
 
     from smdnets.engine import experiments
     from smdnets.engine.config import get_preset
     from smdnets.paper import reference
-    from smdnets.paper.reproduce import check_plan, jobs_of
-    from smdnets.paper.shards import figure_weight_presets, plan_specs
+    from smdnets.paper.shards import check_plan, figure_weight_presets, jobs_of, plan_specs
 
     runs_dir = str(experiments.runs_root(runs_dir))
     frozen = reference.plan(profile) or check_plan(profile, [])

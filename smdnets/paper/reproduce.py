@@ -22,7 +22,7 @@ from pathlib import Path
 from smdnets.paper import reference
 from smdnets.paper.reference import spot_check_line
 from smdnets.paper.shard_format import ShardError
-from smdnets.paper.shards import ShardSpec, make_shard, plan_specs
+from smdnets.paper.shards import ShardSpec, check_plan, jobs_of, make_shard, plan_specs
 
 
 def _commit_env() -> dict:
@@ -33,11 +33,9 @@ def _commit_env() -> dict:
 
 __all__ = [
     "certify",
-    "check_plan",
     "cluster_lines",
     "freeze",
     "gather",
-    "jobs_of",
     "main",
     "reproduce",
     "spot_check",
@@ -45,38 +43,6 @@ __all__ = [
     "spot_check_line",
     "status_lines",
 ]
-
-
-def check_plan(profile: str, specs: list[ShardSpec], *, check_hash: bool = True) -> dict:
-    """The frozen plan, after checking that ``specs`` (made now) are its shards; ShardError
-    naming what differs otherwise (the code no longer makes the frozen plan). ``check_hash``:
-    also require this checkout's training path to be the freeze's or certified."""
-    frozen = reference.plan(profile)
-    if frozen is None:
-        raise ShardError(f"book/results/{profile}/plan.json does not exist: the plan must be "
-                         "frozen before its shards are trained")  # fmt: skip
-    now = {s.name: s.describe(profile) for s in specs}
-    was = {s["name"]: s for s in frozen["shards"]}
-    for name in sorted(set(now) | set(was)):
-        a, b = now.get(name), was.get(name)
-        if a is None or b is None or any(a[k] != b.get(k) for k in a):
-            raise ShardError(f"shard {name}: this code plans {a}, the frozen plan has {b}; "
-                             "the plan cannot change after its freeze")  # fmt: skip
-    path_hash = reference.current_path_hash()
-    if check_hash and path_hash not in {frozen["path_hash"], *reference.certified_hashes(profile)}:
-        raise ShardError(f"this checkout's training path (hash {path_hash}) is not the one the "
-                         f"plan was frozen with ({frozen['path_hash']}) nor certified: its "
-                         "shards would not be accepted. Certify it first (python -m "
-                         "smdnets.paper.reproduce --certify NAME retrains a committed shard "
-                         "and compares it bit for bit)")  # fmt: skip
-    return frozen
-
-
-def jobs_of(specs: list[ShardSpec], *, seeds=None, presets=None, have=()) -> list[ShardSpec]:
-    """The shards still to train: of ``seeds`` / ``presets`` (None: all), not in ``have``."""
-    return [s for s in specs if (seeds is None or s.seed in seeds)
-            and (presets is None or s.preset in presets)
-            and f"{s.name}.json.gz" not in have]  # fmt: skip
 
 
 def _cost(spec: ShardSpec, profile: str) -> float:

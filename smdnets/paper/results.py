@@ -228,7 +228,9 @@ def publish(profile: str, *, runs_dir=None, history=(), root=None) -> Path | Non
     if results_unchanged(src, dst):  # the reference keeps the provenance of the build that made it
         return dst
     rows = pd.read_csv(src / "rows.csv")
-    history = list(history)
+    # full builds only: an --html-only or --only build trained nothing and timed no notebook
+    full = {"trainings and evaluations", "notebooks", "html"}
+    history = [b for b in history if full <= set(b.get("phases_s") or {})] or list(history)
     first, last = (history[0], history[-1]) if history else ({}, {})
     env = last.get("environment", {})
     provenance = {

@@ -41,9 +41,11 @@ from smdnets.paper.tables import EVAL_KEY, PER_IMAGE, TABLE_ROWS, Row, evaluate_
 
 __all__ = [
     "ShardSpec",
+    "check_plan",
     "figure_values",
     "figure_weight_presets",
     "hydrate",
+    "jobs_of",
     "make_shard",
     "plan_specs",
 ]
@@ -159,6 +161,40 @@ def plan_specs(*, profile: str, seeds, runs_dir=None, data_root=None) -> list[Sh
             out.append(ShardSpec(row.preset, seed, (("table5", row),), (), True,
                                  dict(kitti.overrides), store))  # fmt: skip
     return out
+
+
+def check_plan(profile: str, specs: list[ShardSpec], *, check_hash: bool = True) -> dict:
+    """The frozen plan, after checking that ``specs`` (made now) are its shards; ShardError
+    naming what differs otherwise (the code no longer makes the frozen plan). ``check_hash``:
+    also require this checkout's training path to be the freeze's or certified."""
+    from smdnets.paper import reference
+
+    frozen = reference.plan(profile)
+    if frozen is None:
+        raise ShardError(f"book/results/{profile}/plan.json does not exist: the plan must be "
+                         "frozen before its shards are trained")  # fmt: skip
+    now = {s.name: s.describe(profile) for s in specs}
+    was = {s["name"]: s for s in frozen["shards"]}
+    for name in sorted(set(now) | set(was)):
+        a, b = now.get(name), was.get(name)
+        if a is None or b is None or any(a[k] != b.get(k) for k in a):
+            raise ShardError(f"shard {name}: this code plans {a}, the frozen plan has {b}; "
+                             "the plan cannot change after its freeze")  # fmt: skip
+    path_hash = reference.current_path_hash()
+    if check_hash and path_hash not in {frozen["path_hash"], *reference.certified_hashes(profile)}:
+        raise ShardError(f"this checkout's training path (hash {path_hash}) is not the one the "
+                         f"plan was frozen with ({frozen['path_hash']}) nor certified: its "
+                         "shards would not be accepted. Certify it first (python -m "
+                         "smdnets.paper.reproduce --certify NAME retrains a committed shard "
+                         "and compares it bit for bit)")  # fmt: skip
+    return frozen
+
+
+def jobs_of(specs: list[ShardSpec], *, seeds=None, presets=None, have=()) -> list[ShardSpec]:
+    """The shards still to train: of ``seeds`` / ``presets`` (None: all), not in ``have``."""
+    return [s for s in specs if (seeds is None or s.seed in seeds)
+            and (presets is None or s.preset in presets)
+            and f"{s.name}.json.gz" not in have]  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
