@@ -132,7 +132,20 @@ def cmd_train(args) -> int:
 
     overrides = parse_overrides(args.set)
     with _stores(args):
-        config = resolve(args.preset, args.profile, overrides or None)
+        if args.config:  # a stored run's config, as it trained
+            from smdnets.engine.config import from_dict
+
+            try:
+                stored = from_dict(json.loads(Path(args.config).read_text()))
+            except (OSError, ValueError, TypeError) as err:
+                raise CLIError(f"--config {args.config}: not a readable config.json "
+                               f"({err})") from None  # fmt: skip
+            if args.profile is not None and args.profile != stored.profile:
+                raise CLIError(f"--profile {args.profile} conflicts with the config's profile "
+                               f"{stored.profile!r}")  # fmt: skip
+            config = resolve(stored, None, overrides or None)
+        else:
+            config = resolve(args.preset, args.profile, overrides or None)
         run_dir = run_dir_for(config)
         state = _stored_state(run_dir, config_hash(config, scope="train"))
         requested = to_dict(config)

@@ -50,7 +50,10 @@ def _add_train(sub, common) -> None:
         help="train (if needed) and evaluate a preset; cached in the run store",
         description=TRAIN_DESCRIPTION,
     )
-    p.add_argument("--preset", required=True, help="a paper row, e.g. psm-bimodal-dda10")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--preset", help="a paper row, e.g. psm-bimodal-dda10")
+    source.add_argument("--config", help="a stored run's config.json: train that config again "
+                        "(e.g. in another store); --set still applies")  # fmt: skip
     p.add_argument(
         "--profile", default=None, help="tiny | cpu | paper (default $SMDNETS_PROFILE or cpu)"
     )

@@ -276,3 +276,25 @@ def test_plan_prints_the_commands_and_its_first_line_runs(tmp_path):
     run_dir = Path(lines[0]["run_dir"])
     assert json.loads((run_dir / "summary.json").read_text())["finished"]
     assert list(json.loads((run_dir / "metrics.json").read_text())) == ["test/none/gt/first4"]
+
+
+def test_train_config_reruns_a_stored_run_to_the_same_numbers(tmp_path, capsys):
+    """smdnets train --config RUN/config.json trains that stored config again (same run key,
+    same numbers in another store); --preset and --config exclude each other."""
+    from smdnets.cli import main
+
+    args = ["--set", "optim.steps=3", "--quiet"]
+    assert main(["train", "--preset", "unet-bimodal-random", "--profile", "tiny", *args,
+                 "--runs-dir", str(tmp_path / "a")]) == 0  # fmt: skip
+    (first,) = (tmp_path / "a").iterdir()
+    first_out = capsys.readouterr().out
+    assert main(["train", "--config", str(first / "config.json"), "--quiet",
+                 "--runs-dir", str(tmp_path / "b")]) == 0  # fmt: skip
+    (again,) = (tmp_path / "b").iterdir()
+    assert again.name == first.name
+    assert json.loads((again / "metrics.json").read_text()) == json.loads(
+        (first / "metrics.json").read_text())  # fmt: skip
+    assert first_out.splitlines()[-1] == capsys.readouterr().out.splitlines()[-1]
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--preset", "x", "--config", "y"])
+    assert main(["train", "--config", str(tmp_path / "none.json")]) == 2
