@@ -32,17 +32,17 @@ MAKE_START := $(shell date +%s)
 BOOK_ENV := SMDNETS_MAKE_START=$(MAKE_START) SMDNETS_PROFILE=$(PROFILE) SMDNETS_RUNS=$(CURDIR)/runs SMDNETS_DATA=$(if $(DATA_ROOT),$(DATA_ROOT),$(CURDIR)/data) $(if $(SEEDS),SMDNETS_SEEDS=$(SEEDS),)
 
 notebooks: $(STAMP)
-	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build $(BOOK_ARGS) --execute-only
+	$(BOOK_ENV) $(PY) -m smdnets.paper.book.build $(BOOK_ARGS) --execute-only
 
 book: $(STAMP)
-	$(BOOK_ENV) $(PY) -m smdnets.paper.book_build $(BOOK_ARGS)
+	$(BOOK_ENV) $(PY) -m smdnets.paper.book.build $(BOOK_ARGS)
 
 # Train the missing shards of the frozen reference plan (book/results/$(PROFILE)/plan.json) and
 # write them into book/results/$(PROFILE)/shards/ (commit them): SEEDS=0,1 PRESETS=a,b to
 # choose, WORKERS=N one-thread workers (default 2). `make book` reads the committed shards.
 PRESETS ?=
 reproduce: $(STAMP)
-	$(BOOK_ENV) $(PY) -m smdnets.paper.reproduce --profile $(PROFILE) \
+	$(BOOK_ENV) $(PY) -m smdnets.paper.reference.reproduce --profile $(PROFILE) \
 	  $(if $(SEEDS),--seeds $(SEEDS),) $(if $(PRESETS),--presets $(PRESETS),) \
 	  --workers $(if $(WORKERS),$(WORKERS),2)
 

@@ -17,7 +17,7 @@ exclude_patterns:
   - tests
   - README.md
 execute:
-  # Notebooks are executed by papermill (smdnets.paper.book_build) before the build; the book renders
+  # Notebooks are executed by papermill (smdnets.paper.book.build) before the build; the book renders
   # those executed copies as they are and never re-executes or caches them itself.
   execute_notebooks: "off"
 parse:
@@ -38,7 +38,7 @@ sphinx:
     - sphinx.ext.napoleon
     - sphinx.ext.viewcode
     # the landing page's verdict table, written at build time from the status page's checks
-    - smdnets.paper.landing
+    - smdnets.paper.book.landing
   config:
     html_context:
       # the theme's mode when the reader has chosen none: without it pydata-sphinx-theme logs

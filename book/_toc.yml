@@ -1,6 +1,6 @@
 # Table of contents of the companion book (Jupyter Book 1.x, built from the repository root).
 # Pages under book/notebooks/ are the notebooks of notebooks/, executed by papermill in the
-# chosen profile by `python -m smdnets.paper.book_build` (what `make book` runs).
+# chosen profile by `python -m smdnets.paper.book.build` (what `make book` runs).
 format: jb-book
 root: book/intro
 parts:
@@ -38,9 +38,9 @@ parts:
           - file: book/api/engine_training
           - file: book/api/engine_runs
           - file: book/api/paper_tables
-          - file: book/api/paper_real
-          - file: book/api/paper_results
-          - file: book/api/paper_build
           - file: book/api/paper_figures
+          - file: book/api/paper_stats
+          - file: book/api/paper_reference
+          - file: book/api/paper_book
           - file: book/api/bench
           - file: book/api/cli

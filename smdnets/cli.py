@@ -333,7 +333,7 @@ def _parse_seeds(text: str | None) -> tuple[int, ...] | None:
     Args:
         text: e.g. ``0,1,2``.
     """
-    from smdnets.paper.tables import parse_seeds
+    from smdnets.paper.tables.synthetic import parse_seeds
 
     if text is None:
         return None
@@ -350,7 +350,7 @@ def cmd_plan(args) -> int:
         args: the parsed ``plan`` options.
     """
     from smdnets.engine.config import resolve_profile
-    from smdnets.paper.schedule import plan_commands
+    from smdnets.paper.reference.schedule import plan_commands
 
     def log(line: str) -> None:  # stdout is the plan
         print(line, file=sys.stderr)
@@ -404,8 +404,8 @@ def main(argv: list[str] | None = None) -> int:
         argv: the arguments after ``smdnets``.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["reproduce"]:  # its own parser (smdnets.paper.reproduce)
-        from smdnets.paper.reproduce import main as reproduce_main
+    if argv[:1] == ["reproduce"]:  # its own parser (smdnets.paper.reference.reproduce)
+        from smdnets.paper.reference.reproduce import main as reproduce_main
 
         return reproduce_main(argv[1:])
     parser = build_parser()

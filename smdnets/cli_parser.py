@@ -34,8 +34,8 @@ STORE_VERIFY_DESCRIPTION = (
     "retrain."
 )
 PLAN_DESCRIPTION = (
-    "Print every training and evaluation the book build would run (smdnets.paper.schedule."
-    "plan_commands), one smdnets command per line in dependency order (KITTI fine-tunings "
+    "Print every training and evaluation the book build would run (smdnets.paper.reference."
+    "schedule.plan_commands), one smdnets command per line in dependency order (KITTI fine-tunings "
     "after their parents), to run elsewhere (a SLURM array, GNU parallel) into one run store "
     "that the book build then reads without retraining. Table 5's KITTI evaluations are left "
     "to the book build."
@@ -238,7 +238,7 @@ def _add_export(sub, common) -> None:
 
 
 def _add_reproduce(sub, common) -> None:
-    """The ``reproduce`` subcommand: its options are those of ``smdnets.paper.reproduce``
+    """The ``reproduce`` subcommand: its options are those of ``smdnets.paper.reference.reproduce``
     (:func:`smdnets.cli.main` hands them over whole)."""
     p = sub.add_parser(
         "reproduce",

@@ -41,7 +41,7 @@ def tiny_book(tmp_path_factory) -> Path:
     env.setdefault("SMDNETS_RUNS", str(repo / "runs"))
     env.setdefault("SMDNETS_DATA", str(repo / "data"))
     work = tmp_path_factory.mktemp("book")
-    cmd = [sys.executable, "-m", "smdnets.paper.book_build", "--profile", "tiny",
+    cmd = [sys.executable, "-m", "smdnets.paper.book.build", "--profile", "tiny",
            "--workdir", str(work)]  # fmt: skip
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=3000)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]

@@ -5,7 +5,9 @@ import pytest
 
 from smdnets.engine import experiments
 from smdnets.engine.config import config_hash, get_preset
-from smdnets.paper import ablation, report, tables
+from smdnets.paper.tables import ablation
+from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import synthetic as tables
 
 
 def test_ablation_default_is_the_table2_rho10_run():

@@ -9,7 +9,7 @@ from urllib.parse import unquote, urlparse
 
 import pytest
 
-from smdnets.paper.book_build import toc_notebooks
+from smdnets.paper.book.build import toc_notebooks
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -91,7 +91,7 @@ def test_book_cites_nothing_outside_the_repository(tiny_book):
 
 @pytest.mark.slow
 def test_status_page_lists_the_ten_claims(tiny_book):
-    from smdnets.paper.status import CLAIMS
+    from smdnets.paper.book.status_data import CLAIMS
 
     text = (tiny_book / "book" / "notebooks" / "reproduction_status.html").read_text()
     for number, claim in CLAIMS.items():

@@ -1,5 +1,5 @@
-"""What a build cost and what N workers would take (smdnets.paper.build_cost): the scheduler's
-longest-first rule by hand, and the phases read from a build record."""
+"""What a build cost and what N workers would take (smdnets.paper.reference.build_cost): the
+scheduler's longest-first rule by hand, and the phases read from a build record."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from smdnets.paper import build_cost, results
+from smdnets.paper.reference import build_cost
+from smdnets.paper.reference import result_files as results
 
 REPO = Path(__file__).resolve().parents[1]
 

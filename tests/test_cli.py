@@ -221,7 +221,7 @@ def test_plan_lists_every_prefetch_job_once_with_fine_tunings_after_their_parent
     tmp_path, monkeypatch
 ):
     from smdnets.engine import experiments
-    from smdnets.paper.schedule import job_label, plan_commands, prefetch_jobs
+    from smdnets.paper.reference.schedule import job_label, plan_commands, prefetch_jobs
 
     monkeypatch.setenv("SMDNETS_DATA", str(tmp_path / "data"))  # the prepared KITTI frames
     runs, quiet = (tmp_path / "runs").resolve(), lambda _: None

@@ -1,4 +1,4 @@
-"""The convergence criterion (smdnets.paper.convergence): closed forms on hand-made logs."""
+"""The convergence criterion (smdnets.paper.stats.convergence): closed forms on hand-made logs."""
 
 from __future__ import annotations
 
@@ -8,8 +8,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from smdnets.paper import convergence
-from smdnets.paper.convergence import EPE_CV_TOL, LOSS_TOL, epe_cv, row_convergence, tail_change
+from smdnets.paper.stats import convergence
+from smdnets.paper.stats.convergence import (
+    EPE_CV_TOL,
+    LOSS_TOL,
+    epe_cv,
+    row_convergence,
+    tail_change,
+)
 
 
 def test_tail_change_of_a_line_is_its_relative_fall_over_the_window():

@@ -97,7 +97,7 @@ def test_cpu_kernels_are_pinned_and_reproduce_an_avx2_machine(tmp_path):
 
     from smdnets.engine.experiments import resolve, run_dir_for
     from smdnets.engine.runtime import PINNED_CPU_ISA
-    from smdnets.paper.results import reference_dir
+    from smdnets.paper.reference.result_files import reference_dir
 
     assert torch.backends.cpu.get_cpu_capability() == "AVX2"
     assert all(os.environ[k] == v for k, v in PINNED_CPU_ISA.items())

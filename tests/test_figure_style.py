@@ -68,7 +68,7 @@ def _checks(n=79):
 
 
 def test_the_forest_plot_is_legible_and_numbered_like_its_table():
-    from smdnets.paper import status_view
+    from smdnets.paper.book import status_page as status_view
 
     checks = _checks()
     fig = status_view.plot_forest(checks)
@@ -82,7 +82,7 @@ def test_the_forest_plot_is_legible_and_numbered_like_its_table():
 
 
 def test_convergence_panels_are_legible_and_red_only_when_failed():
-    from smdnets.paper import convergence
+    from smdnets.paper.stats import convergence
 
     steps = range(10, 1001, 10)
     rows = [{"preset": p, "seed": s, "step": st, "loss": 3 * np.exp(-st / 300) + 1,
@@ -99,7 +99,7 @@ def test_convergence_panels_are_legible_and_red_only_when_failed():
 
 
 def test_the_comparison_bars_put_both_sides_on_one_relative_scale():
-    from smdnets.paper import tables
+    from smdnets.paper.tables import synthetic as tables
 
     records = []
     for i, row in enumerate(tables.rows("table2")):

@@ -1,4 +1,4 @@
-"""Figure helpers: Fig. 3 maps (smdnets.paper.fig3_maps), Fig. 5 scales / zooms / memory
+"""Figure helpers: Fig. 3 maps (smdnets.paper.figures.fig3_maps), Fig. 5 scales / zooms / memory
 (fig5_resolution), Figs. 1 and 7 point clouds (fig1_point_clouds), the shared runs
 (figure_runs). Untrained tiny models stand
 in for trained runs (a checkpoint of their initial weights is written into a temporary run
@@ -20,13 +20,9 @@ from smdnets.engine import experiments  # noqa: E402
 from smdnets.engine.builders import build_model  # noqa: E402
 from smdnets.engine.checkpoint import save_checkpoint  # noqa: E402
 from smdnets.engine.config import get_preset, to_dict  # noqa: E402
-from smdnets.paper import (  # noqa: E402
-    fig1_point_clouds,
-    fig3_maps,
-    fig5_resolution,
-    figure_runs,  # noqa: E402
-)
-from smdnets.paper.report import claim_constant_memory  # noqa: E402
+from smdnets.paper.figures import fig1_point_clouds, fig3_maps, fig5_resolution  # noqa: E402
+from smdnets.paper.figures import runs as figure_runs
+from smdnets.paper.tables.claims import claim_constant_memory  # noqa: E402
 
 
 def fake_run(tmp_path, preset: str, seed: int = 0):

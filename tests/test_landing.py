@@ -4,8 +4,8 @@ from types import SimpleNamespace
 
 import pandas as pd
 
-from smdnets.paper import landing
-from smdnets.paper.status import CLAIMS
+from smdnets.paper.book import landing
+from smdnets.paper.book.status_data import CLAIMS
 
 
 def _checks(verdicts: dict) -> pd.DataFrame:
@@ -37,7 +37,7 @@ def test_by_claim_counts_and_combines_checks_by_rule_step_5(tmp_path):
 
 def test_landing_markdown_this_build_and_the_reference(tmp_path, monkeypatch):
     """The reference's verdicts lead (bold); a preview build's stand in the last column."""
-    from smdnets.paper import reference
+    from smdnets.paper.reference import committed as reference
 
     monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path / "no-plan"))  # no interim label
     store = tmp_path / "runs" / "results-cpu"
@@ -63,7 +63,7 @@ def test_landing_markdown_this_build_and_the_reference(tmp_path, monkeypatch):
 
 
 def test_landing_marks_interim_reference_verdicts(tmp_path, monkeypatch):
-    from smdnets.paper import reference
+    from smdnets.paper.reference import committed as reference
 
     monkeypatch.setattr(reference, "progress", lambda profile: (24, 192))
     ref = tmp_path / "ref"

@@ -75,7 +75,7 @@ def graph() -> dict[str, set[str]]:
 
 def test_the_graph_sees_the_packages_modules():
     g = graph()
-    assert {"smdnets.mixture", "smdnets.engine.train", "smdnets.paper.status"} <= set(g)
+    assert {"smdnets.mixture", "smdnets.engine.train", "smdnets.paper.book.status_data"} <= set(g)
     assert "smdnets.engine.config" in g["smdnets.engine.train"]  # a known edge is found
     assert layer("smdnets.backbones.psm") == "core" and layer("smdnets.bench.runner") == "bench"
 

@@ -5,8 +5,8 @@ from pathlib import Path
 import nbformat
 import pytest
 
-from smdnets.paper.book_build import toc_notebooks
-from smdnets.paper.notebook_params import (
+from smdnets.paper.book.build import toc_notebooks
+from smdnets.paper.book.notebook_params import (
     CHECK_TAG,
     check_cell_source,
     check_parameters,
@@ -70,7 +70,7 @@ def test_a_misspelt_parameter_fails_naming_the_valid_ones(tmp_path, monkeypatch)
 
 
 def test_the_injected_parameters_cell_is_hidden_in_the_book(tmp_path):
-    from smdnets.paper.book_build import hide_injected_parameters
+    from smdnets.paper.book.build import hide_injected_parameters
 
     nb = nbformat.v4.new_notebook()
     nb.cells = [

@@ -13,9 +13,9 @@ import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
 from smdnets import plotting  # noqa: E402
-from smdnets.paper import pages  # noqa: E402
-from smdnets.paper.report import Claim, claims_table1  # noqa: E402
-from smdnets.paper.verdicts import compare  # noqa: E402
+from smdnets.paper.book import page_blocks as pages  # noqa: E402
+from smdnets.paper.stats.verdicts import compare  # noqa: E402
+from smdnets.paper.tables.claims import Claim, claims_table1  # noqa: E402
 
 
 def _claims():
@@ -54,7 +54,7 @@ def test_verdict_markdown_lists_each_claim():
 
 def _results(seed_values=True):
     """A Table 1 frame as tables.reproduce returns it, three seeds per row."""
-    from smdnets.paper.tables import rows
+    from smdnets.paper.tables.synthetic import rows
 
     records = []
     for i, row in enumerate(rows("table1")):
@@ -110,7 +110,7 @@ def test_plot_seeds_draws_dots_bars_and_paper_markers_on_one_axis():
 
 
 def test_split_columns_keeps_a_metric_together_and_fits():
-    from smdnets.paper.report import side_by_side
+    from smdnets.paper.tables.claims import side_by_side
 
     wide = side_by_side(_results(), "table1", compact=True)
     parts = pages.split_columns(wide, max_columns=10)
@@ -135,7 +135,7 @@ def test_labelled_parts_keep_their_row_labels():
 
 
 def test_claims_of_a_real_table_frame_summarise():
-    from smdnets.paper.report import load_reported
+    from smdnets.paper.tables.claims import load_reported
 
     paper = load_reported()
     claims = claims_table1(paper[paper["table"] == "table1_output_representation"])
@@ -176,7 +176,8 @@ def test_scene_maps_on_a_shipped_middlebury_scene():
 
     from smdnets.engine import experiments
     from smdnets.engine.builders import build_model
-    from smdnets.paper import real_scenes, realtables
+    from smdnets.paper.figures import real_scenes
+    from smdnets.paper.tables import real as realtables
 
     plan = realtables.table7_plan(profile="tiny")
     torch.manual_seed(0)
@@ -203,7 +204,7 @@ def test_scene_maps_on_a_shipped_middlebury_scene():
     assert "middlebury" in fig._suptitle.get_text()
     plt.close(fig)
     # the 3D view: one cloud per map, a point per valid GT pixel, with the scene's calibration
-    from smdnets.paper.fig1_point_clouds import nominal_camera, plot_point_clouds
+    from smdnets.paper.figures.fig1_point_clouds import nominal_camera, plot_point_clouds
 
     clouds = real_scenes.scene_clouds(scene)
     assert list(clouds) == ["GT", *scene.disparity]
@@ -248,7 +249,7 @@ def _visible_code(name):
 
 
 def _notebooks():
-    from smdnets.paper.book_build import toc_notebooks
+    from smdnets.paper.book.build import toc_notebooks
 
     return [n for n in toc_notebooks() if n != "reproduction_status"]  # the lead's page
 

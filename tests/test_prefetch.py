@@ -3,8 +3,10 @@
 import json
 
 from smdnets.engine import experiments
-from smdnets.paper import realtables, schedule, tables
-from smdnets.paper.schedule import PrefetchJob, run_jobs
+from smdnets.paper.reference import schedule
+from smdnets.paper.reference.schedule import PrefetchJob, run_jobs
+from smdnets.paper.tables import real as realtables
+from smdnets.paper.tables import synthetic as tables
 
 
 def _job(args):

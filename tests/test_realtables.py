@@ -1,4 +1,4 @@
-"""Real-data tables (smdnets.paper.realtables, real_data, kitti_submission): data roots, the
+"""Real-data tables (smdnets.paper.tables.real, real_data, kitti_submission): data roots, the
 KITTI split / preparation / sparse edges, the Middlebury set-up, the plans' rows, the KITTI
 submission writer, and (slow) the tiny end-to-end Tables 5 and 7 on the real samples."""
 
@@ -21,8 +21,10 @@ from smdnets.engine import experiments
 from smdnets.engine.builders import build_model
 from smdnets.engine.checkpoint import save_checkpoint
 from smdnets.engine.config import get_preset, to_dict
-from smdnets.paper import kitti_submission, real_data, realtables, repository
-from smdnets.paper.report import paper_rows
+from smdnets.paper.book import repository
+from smdnets.paper.tables import kitti_submission, real_data
+from smdnets.paper.tables import real as realtables
+from smdnets.paper.tables.claims import paper_rows
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -254,7 +256,7 @@ def test_submission_d1_is_zero_for_the_gt(realdata, tmp_path):
 
 @pytest.mark.slow
 def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
-    from smdnets.paper.report import claims_real, side_by_side
+    from smdnets.paper.tables.claims import claims_real, side_by_side
 
     monkeypatch.setenv("SMDNETS_DATA", str(tmp_path / "data"))
     common = {"optim.steps": 2, "optim.ckpt_every": 2, "optim.milestones": (1,)}

@@ -1,4 +1,4 @@
-"""The plateau search's rules (smdnets.paper.recipe_search) on hand-made training logs."""
+"""The plateau search's rules (smdnets.paper.reference.recipe_search) on hand-made training logs."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from smdnets.paper import recipe_search as rs
+from smdnets.paper.reference import recipe_search as rs
 
 ROUND1 = rs.ROUNDS["plateau-1"]
 
@@ -52,7 +52,7 @@ def test_adopted_is_the_first_candidate_whose_every_case_escaped():
 def test_committed_rounds_are_reproduced_from_their_curves():
     """The rule (sixths of each candidate's run) gives every committed round's verdicts and
     outcome exactly; round 1's windows are the 150-300 / 750-900 steps it was run with."""
-    from smdnets.paper.results import reference_dir
+    from smdnets.paper.reference.result_files import reference_dir
 
     rounds = dict(rs.committed(reference_dir("cpu") / "recipe_search"))
     assert {"plateau-1", "plateau-2"} <= set(rounds)

@@ -3,7 +3,7 @@
 import pandas as pd
 import pytest
 
-from smdnets.paper import report
+from smdnets.paper.tables import claims as report
 
 
 def test_reported_has_every_row():

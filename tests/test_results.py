@@ -1,5 +1,5 @@
-"""Reference results (smdnets.paper.results): the files' round trip, the comparison line, the
-magnitude reading, and the committed cpu reference's schema."""
+"""Reference results (smdnets.paper.reference.result_files): the files' round trip, the comparison
+line, the magnitude reading, and the committed cpu reference's schema."""
 
 from __future__ import annotations
 
@@ -10,9 +10,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from smdnets.paper import rebuilds, results, status, verdicts
-from smdnets.paper.report import Claim
-from smdnets.paper.verdicts import Check, magnitude
+from smdnets.paper.book import status_data as status
+from smdnets.paper.reference import rebuilds
+from smdnets.paper.reference import result_files as results
+from smdnets.paper.stats import verdicts
+from smdnets.paper.stats.verdicts import Check, magnitude
+from smdnets.paper.tables.claims import Claim
 
 REPO = Path(__file__).resolve().parents[1]
 

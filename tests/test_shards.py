@@ -14,8 +14,9 @@ import torch
 
 from smdnets.engine import experiments
 from smdnets.engine.runtime import REFERENCE_NUMERICS, numerics_tag
-from smdnets.paper import reference, reproduce, shard_format, shards
-from smdnets.paper.tables import PER_IMAGE, evaluate_row, rows
+from smdnets.paper.reference import committed as reference
+from smdnets.paper.reference import reproduce, shard_format, shards
+from smdnets.paper.tables.synthetic import PER_IMAGE, evaluate_row, rows
 
 
 def _shard(**kw) -> dict:
@@ -312,7 +313,7 @@ def test_the_plan_runs_as_a_dask_graph_with_its_dependencies(tmp_path, monkeypat
     """The missing shards as a Dask graph on the local processes scheduler: each task writes
     its shard (the manifest serialized across processes), a KITTI fine-tuning runs after its
     parent, and the shards are those the project's own pool makes."""
-    from smdnets.paper import cluster
+    from smdnets.paper.reference import cluster
 
     monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path / "results"))
     runs = tmp_path / "runs"

@@ -1,5 +1,5 @@
-"""Sample sizes from a pilot (smdnets.paper.sizing): the half-width formula by hand, the search,
-and the plan's three outcomes."""
+"""Sample sizes from a pilot (smdnets.paper.stats.sizing): the half-width formula by hand, the
+search, and the plan's three outcomes."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import math
 import pandas as pd
 import pytest
 
-from smdnets.paper import sizing
-from smdnets.paper.verdicts import t_quantile
+from smdnets.paper.stats import sizing
+from smdnets.paper.stats.verdicts import t_quantile
 
 
 def test_half_width_by_hand():

@@ -123,7 +123,7 @@ def test_installed_wheel_works_outside_the_source_tree(wheel, tmp_path):
         assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
         return done.stdout
 
-    where = python("-c", "import smdnets, smdnets.paper.repository as r; "
+    where = python("-c", "import smdnets, smdnets.paper.book.repository as r; "
                    "print(smdnets.__file__); print(r.source_root())")  # fmt: skip
     assert where.splitlines() == [str(site / "smdnets" / "__init__.py"), "None"]
     python("-c", _readme_snippet() + "\nassert maps['disparity'].shape[-2:] == (256, 512)\n")
@@ -145,6 +145,6 @@ def test_installed_wheel_works_outside_the_source_tree(wheel, tmp_path):
     assert json.loads((run / "config.json").read_text())["profile"] == "tiny"
     assert (run / "metrics.json").is_file() and (work / "data").is_dir()
 
-    err = subprocess.run([sys.executable, "-m", "smdnets.paper.book_build", "--profile", "tiny"],
+    err = subprocess.run([sys.executable, "-m", "smdnets.paper.book.build", "--profile", "tiny"],
                          cwd=work, env=env, capture_output=True, text=True)  # fmt: skip
     assert err.returncode != 0 and "needs the smdnets source repository" in err.stderr

@@ -3,7 +3,9 @@
 import pandas as pd
 import pytest
 
-from smdnets.paper import report, status, tables
+from smdnets.paper.book import status_data as status
+from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import synthetic as tables
 
 
 def test_claims_for_dispatches_and_rejects_unknown():

@@ -1,13 +1,14 @@
-"""The status page's forest plot and compact tables (smdnets.paper.status_view)."""
+"""The status page's forest plot and compact tables (smdnets.paper.book.status_page)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
 
-from smdnets.paper import results, status_view
-from smdnets.paper.report import Claim
-from smdnets.paper.verdicts import Check
+from smdnets.paper.book import status_page as status_view
+from smdnets.paper.reference import result_files as results
+from smdnets.paper.stats.verdicts import Check
+from smdnets.paper.tables.claims import Claim
 
 
 def _claims():

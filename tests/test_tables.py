@@ -4,7 +4,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from smdnets.paper import qualitative, report, tables
+from smdnets.paper.figures import fig6_qualitative as qualitative
+from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import synthetic as tables
 
 
 def _fake_results(table: str, n_images: int = 4) -> pd.DataFrame:
@@ -128,8 +130,8 @@ def test_fig6_maps_and_figure(tmp_path):
 def test_table2_rhos_are_set_in_one_place(monkeypatch):
     """Changing Table 2's rho values is one edit: presets, rows and claim checks follow."""
     from smdnets.engine import presets
-    from smdnets.paper import report
-    from smdnets.paper import tables as tables_mod
+    from smdnets.paper.tables import claims as report
+    from smdnets.paper.tables import synthetic as tables_mod
 
     assert [r.variant for r in tables_mod.rows("table2")][1:] == [
         f"dda rho={r}" for r in presets.TABLE2_RHOS

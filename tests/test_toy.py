@@ -5,14 +5,14 @@ import pytest
 import torch
 
 from smdnets.engine.config import resolve_profile
-from smdnets.paper.toy import (
+from smdnets.paper.figures.fig2_toy import (
     TOY_PROFILES,
     bleeding_table,
     bleeding_width,
     fit_toy,
     plot_toy,
 )
-from smdnets.paper.toy_data import ToyStep, fourier_features, make_step
+from smdnets.paper.figures.fig2_toy_data import ToyStep, fourier_features, make_step
 
 # A fast setting (a few seconds per fit on 2 cores) at which the claim holds for seeds 0..7.
 FAST = {"steps": 1200, "n": 512, "hidden": (64, 32), "num_eval": 512, "lr": 3e-3}

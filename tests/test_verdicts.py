@@ -1,5 +1,5 @@
-"""The verdict rule (smdnets.paper.verdicts): quantiles, intervals, calibration under the null,
-power under a clear effect, and every claim function turned 'not held' by contradicting
+"""The verdict rule (smdnets.paper.stats.verdicts): quantiles, intervals, calibration under the
+null, power under a clear effect, and every claim function turned 'not held' by contradicting
 numbers."""
 
 from __future__ import annotations
@@ -10,8 +10,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from smdnets.paper import report, verdicts
-from smdnets.paper.verdicts import compare, paired_interval, seeds_needed, t_quantile
+from smdnets.paper.stats import verdicts
+from smdnets.paper.stats.verdicts import compare, paired_interval, seeds_needed, t_quantile
+from smdnets.paper.tables import claims as report
 
 
 @pytest.mark.parametrize(
@@ -160,7 +161,7 @@ def test_reproduced_samples_drive_the_interval():
 
 def test_figure_claims_held_and_contradicted():
     """Figs. 1-3: the same functions the status page uses, on hand-made samples."""
-    from smdnets.paper import figure_claims as fc
+    from smdnets.paper.figures import claims as fc
 
     rng = np.random.default_rng(1)
     low = 1.0 + 0.01 * rng.standard_normal((3, 8))

@@ -48,7 +48,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     # workers), and it did not help the seeds that sit on the regression plateau
     # (psm-disparity-random seed 1: loss 2.6-2.9 for all 1500 steps); nor did a 10 % lr
     # warm-up, lr 3e-4, lr 3e-3, no clipping or batch 8 x 500 steps, nor 4 group-wise
-    # correlation channels in the tiny PSMNet's cost volume (smdnets.paper.recipe_search
+    # correlation channels in the tiny PSMNet's cost volume (smdnets.paper.reference.recipe_search
     # rounds plateau-1 to plateau-3, book/results/cpu/recipe_search).
     "cpu": {
         "model.width": "tiny", "model.max_disp": 64, "model.head_hidden": (256, 128, 64),
@@ -106,8 +106,8 @@ def baseline_row(backbone: str, method: str, postprocess: str = "none"):
 
 
 #: Table 2's DDA band widths (px), the one place they are set: its presets
-#: (``psm-bimodal-dda<rho>``), its rows (:data:`smdnets.paper.tables.TABLE_ROWS`) and the checks
-#: of its claims (:func:`smdnets.paper.report.claims_table2`) all follow from it.
+#: (``psm-bimodal-dda<rho>``), its rows (:data:`smdnets.paper.tables.synthetic.TABLE_ROWS`) and the
+#: checks of its claims (:func:`smdnets.paper.tables.claims.claims_table2`) all follow from it.
 TABLE2_RHOS = (0, 10, 20)
 
 #: Preset table: name -> the keys in which the paper row differs from the profile defaults.

@@ -1,0 +1,16 @@
+"""The committed reference results: the frozen plan, its shards and every later build compared.
+
+- :mod:`smdnets.paper.reference.committed`: the committed plan and shards as the book reads them;
+- :mod:`smdnets.paper.reference.shard_format`: a shard's file format and checks;
+- :mod:`smdnets.paper.reference.shards`: what one training of the plan leaves (a shard);
+- :mod:`smdnets.paper.reference.reproduce`: ``smdnets reproduce``, training the missing shards;
+- :mod:`smdnets.paper.reference.cluster`: the same shards as a Dask task graph;
+- :mod:`smdnets.paper.reference.schedule`: the book build's training schedule (prefetch);
+- :mod:`smdnets.paper.reference.result_files`: ``rows.csv``, ``checks.csv``,
+  ``provenance.json`` of a build, and a build compared with the committed ones;
+- :mod:`smdnets.paper.reference.rebuilds`: second builds compared with the reference;
+- :mod:`smdnets.paper.reference.build_cost`: what a build cost, and with more workers;
+- :mod:`smdnets.paper.reference.recipe_search`: the search for the ``cpu`` training recipe.
+"""
+
+__all__ = []

@@ -1,0 +1,497 @@
+"""The committed reference plan and its shards, as the book reads them.
+
+``book/results/<profile>/plan.json`` is the plan frozen before its trainings ran (seeds, test
+pairs, the shards and their evaluations, the commit and training-path hash it was frozen at,
+the sizing output it came from). ``book/results/<profile>/shards/`` holds the committed shards
+(:mod:`smdnets.paper.reference.shards`) and ``shards/manifest.json`` their sha256. This module
+answers the book's questions from them:
+
+- :func:`reference_evaluation`: a table row's evaluation for one seed (what
+  :func:`smdnets.paper.tables.synthetic.evaluate_row` would compute after training);
+- :func:`figure_entry`, :func:`train_log`: a shard's figure values and training curve;
+- :func:`progress`, :func:`complete_seeds`: how much of the plan is committed (the book says
+  "interim (k of N shards)" until it is complete, and reads the seeds whose shards are all
+  committed);
+- :func:`add_shard`: write a shard and its manifest entry (the one writer,
+  :mod:`smdnets.paper.reference.reproduce`), after :func:`acceptance` said it belongs to the plan.
+
+Every shard read is checked against the manifest (a failing one is an error naming the file).
+``SMDNETS_SHARDS=off`` makes every question here answer "not committed".
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import pandas as pd
+
+from smdnets.engine import experiments
+from smdnets.engine.config import config_hash
+from smdnets.paper.reference.shard_format import (
+    ShardError,
+    portable_key,
+    read_shard,
+    shard_bytes,
+    shards_enabled,
+    training_path_hash,
+)
+
+__all__ = [
+    "MANIFEST",
+    "RESULTS_ENV",
+    "PLAN",
+    "SHARDS",
+    "acceptance",
+    "add_shard",
+    "complete_seeds",
+    "figure_entry",
+    "manifest",
+    "plan",
+    "pilot_agreement",
+    "plan_markdown",
+    "progress",
+    "reference_evaluation",
+    "interim",
+    "label",
+    "shard_for",
+    "spot_check_line",
+    "weighted",
+    "shards_dir",
+    "train_log",
+]
+
+PLAN, SHARDS, MANIFEST = "plan.json", "shards", "manifest.json"
+
+
+#: A folder holding ``<profile>/plan.json`` and ``<profile>/shards/`` to read instead of the
+#: repository's ``book/results/`` (tests, or a plan kept elsewhere).
+RESULTS_ENV = "SMDNETS_RESULTS_ROOT"
+
+
+def results_dir(profile: str) -> Path | None:
+    """``$SMDNETS_RESULTS_ROOT/<profile>/``, else ``book/results/<profile>/`` of the source
+    repository (None outside one)."""
+    import os
+
+    from smdnets.paper.book.repository import source_root
+
+    root = os.environ.get(RESULTS_ENV, "").strip()
+    if root:
+        return Path(root) / profile
+    repo = source_root()
+    return None if repo is None else repo / "book" / "results" / profile
+
+
+def shards_dir(profile: str) -> Path | None:
+    """``book/results/<profile>/shards/`` (None outside a source repository)."""
+    folder = results_dir(profile)
+    return None if folder is None else folder / SHARDS
+
+
+def plan(profile: str) -> dict | None:
+    """The frozen plan of ``profile`` (``plan.json``), or None when it has none."""
+    folder = results_dir(profile)
+    path = None if folder is None else folder / PLAN
+    if path is None or not path.is_file():
+        return None
+    return _read_json(path)
+
+
+@lru_cache(maxsize=16)
+def _read_json_cached(path: str, stamp: tuple) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def _read_json(path: Path) -> dict:
+    st = path.stat()
+    return _read_json_cached(str(path), (st.st_mtime_ns, st.st_size))
+
+
+def manifest(profile: str) -> dict:
+    """``{shard file relative to shards/: {"sha256", "bytes", ...}}`` ({} when none)."""
+    folder = shards_dir(profile)
+    path = None if folder is None else folder / MANIFEST
+    if path is None or not path.is_file():
+        return {}
+    return _read_json(path).get("shards", {})
+
+
+def _file_of(name: str) -> str:
+    return f"{name}.json.gz"
+
+
+@lru_cache(maxsize=512)
+def _load(path: str, sha: str) -> dict:
+    return read_shard(Path(path), sha256=sha)
+
+
+def load(profile: str, name: str) -> dict | None:
+    """The committed shard ``<preset>/seed<k>`` (checked), or None when it is not committed."""
+    if not shards_enabled():
+        return None
+    entry = manifest(profile).get(_file_of(name))
+    if entry is None:
+        return None
+    return _load(str(shards_dir(profile) / _file_of(name)), entry["sha256"])
+
+
+@lru_cache(maxsize=64)
+def _owners(profile: str, stamp: tuple) -> dict:
+    """{(train hash, seed): shard name} of the plan's shards (from ``plan.json``)."""
+    frozen = plan(profile) or {}
+    return {(s["train_hash"], int(s["seed"])): s["name"] for s in frozen.get("shards", [])}
+
+
+def shard_for(config, profile: str) -> str | None:
+    """The name of the plan's shard that trains ``config`` (None if the plan has none)."""
+    folder = results_dir(profile)
+    path = None if folder is None else folder / PLAN
+    if path is None or not path.is_file():
+        return None
+    st = path.stat()
+    owners = _owners(profile, (st.st_mtime_ns, st.st_size))
+    return owners.get((config_hash(config, scope="train"), int(config.optim.seed)))
+
+
+def reference_evaluation(row, *, profile: str, seed: int, overrides=None) -> dict | None:
+    """A table row's evaluation for one seed, read from the committed shard of its run:
+    ``{"metrics": {...}, "per_image": frame (column ``eval`` first, then ``name``), "key":
+    the evaluation key}``; None when that shard or evaluation is not committed (then the caller
+    trains). Only the plan's own configs qualify: ``overrides`` other than the fine-tuning
+    plan's data keys make it None."""
+    if not shards_enabled() or plan(profile) is None:
+        return None
+    extra = {k: v for k, v in (overrides or {}).items() if not k.startswith("data.")}
+    if extra:
+        return None
+    config = experiments.resolve(row.preset, profile, {"optim.seed": seed, **(overrides or {})})
+    name = shard_for(config, profile)
+    shard = load(profile, name) if name else None
+    if shard is None:
+        return None
+    run = experiments.Run(dir=Path("."), config=config)
+    key = run.evaluation_key(split=row.eval_split, postprocess=row.postprocess,
+                             resolution=row.resolution, dataset=row.dataset,
+                             dataset_kw=row.dataset_kw or None)  # fmt: skip
+    entry = shard["evaluations"].get(portable_key(key))
+    if entry is None:
+        return None
+    per_image = pd.DataFrame(entry["per_image"])  # JSON keeps no column order: name first
+    if "name" in per_image:
+        per_image["name"] = per_image["name"].astype(str)
+        per_image = per_image[["name", *[c for c in per_image.columns if c != "name"]]]
+    per_image.insert(0, "eval", key)
+    return {"metrics": dict(entry["metrics"]), "per_image": per_image, "key": key}
+
+
+def figure_entry(fig: str, preset: str, seed: int, *, profile: str, params: dict) -> dict | None:
+    """A shard's values of figure ``fig`` for ``preset`` / ``seed`` when they were computed at
+    ``params``; None otherwise (then the caller computes them from the run)."""
+    if not shards_enabled() or plan(profile) is None:
+        return None
+    config = experiments.resolve(preset, profile, {"optim.seed": seed})
+    name = shard_for(config, profile)
+    shard = load(profile, name) if name else None
+    entry = (shard or {}).get("figures", {}).get(fig)
+    if entry is None or entry.get("params") != params:
+        return None
+    return entry
+
+
+def train_log(preset: str, seed: int, *, profile: str, overrides=None) -> pd.DataFrame | None:
+    """The training curve of the committed shard that trains ``preset`` / ``seed``, or None."""
+    config = experiments.resolve(preset, profile, {"optim.seed": seed, **(overrides or {})})
+    name = shard_for(config, profile)
+    shard = load(profile, name) if name else None
+    return None if shard is None else pd.DataFrame(shard["train_log"])
+
+
+def progress(profile: str) -> tuple[int, int]:
+    """(committed shards, shards of the plan); (0, 0) without a plan."""
+    frozen = plan(profile)
+    if frozen is None:
+        return 0, 0
+    have = manifest(profile) if shards_enabled() else {}
+    names = [s["name"] for s in frozen["shards"]]
+    return sum(_file_of(n) in have for n in names), len(names)
+
+
+def complete_seeds(profile: str) -> tuple[int, ...]:
+    """The plan's seeds whose shards are all committed, in order."""
+    frozen = plan(profile)
+    if frozen is None or not shards_enabled():
+        return ()
+    have = manifest(profile)
+    out = []
+    for seed in frozen["seeds"]:
+        names = [s["name"] for s in frozen["shards"] if int(s["seed"]) == int(seed)]
+        if names and all(_file_of(n) in have for n in names):
+            out.append(int(seed))
+    return tuple(out)
+
+
+CERTIFICATES = "certificates.json"
+
+
+def certificates(profile: str) -> list[dict]:
+    """The committed certificates (``shards/certificates.json``): each a shard retrained from
+    scratch by a later commit's code, with the number of its numbers identical to the
+    committed shard."""
+    folder = shards_dir(profile)
+    path = None if folder is None else folder / CERTIFICATES
+    if path is None or not path.is_file():
+        return []
+    return list(_read_json(path).get("certificates", []))
+
+
+def certified_hashes(profile: str) -> set[str]:
+    """Training-path hashes accepted besides the freeze's: each has a certificate of a shard
+    retrained at it with every number identical (:func:`certificates`)."""
+    return {c["path_hash"] for c in certificates(profile)
+            if c.get("total") and c.get("identical") == c.get("total")}  # fmt: skip
+
+
+def acceptance(shard: dict, *, profile: str) -> list[str]:
+    """Why ``shard`` cannot join the plan of ``profile`` (empty when it can): it must be one
+    of the plan's shards, trained on the reference numerics (AVX2 kernels, one thread, one
+    process) by code whose training-path hash is the freeze's (or certified), and evaluated
+    on the plan's test pairs."""
+    from smdnets.engine.runtime import REFERENCE_NUMERICS
+
+    frozen = plan(profile)
+    if frozen is None:
+        return [f"book/results/{profile}/{PLAN} does not exist: freeze a plan first"]
+    problems = []
+    spec = next((s for s in frozen["shards"] if s["name"] == shard.get("name")), None)
+    if spec is None:
+        return [f"{shard.get('name')} is not a shard of the plan"]
+    if shard.get("train_hash") != spec["train_hash"]:
+        problems.append(f"train hash {shard.get('train_hash')} is not the plan's "
+                        f"{spec['train_hash']}")  # fmt: skip
+    env = shard.get("environment", {})
+    if env.get("device", "cpu") != "cpu":
+        problems.append(f"trained on {env.get('device')}, the plan is CPU")
+    if env.get("cpu_capability") != REFERENCE_NUMERICS["cpu_capability"]:
+        problems.append(f"trained with {env.get('cpu_capability')} CPU kernels, the plan's are "
+                        f"{REFERENCE_NUMERICS['cpu_capability']} (pin_cpu_isa)")  # fmt: skip
+    if env.get("threads") != REFERENCE_NUMERICS["threads"]:
+        problems.append(f"trained with {env.get('threads')} threads, the plan's is "
+                        f"{REFERENCE_NUMERICS['threads']}")  # fmt: skip
+    ok_hashes = {frozen["path_hash"], *certified_hashes(profile)}
+    if shard.get("path_hash") not in ok_hashes:
+        problems.append(f"training-path hash {shard.get('path_hash')} is neither the "
+                        f"freeze's ({frozen['path_hash']}) nor certified by a bit-identical "
+                        "retrain")  # fmt: skip
+    wanted = sorted(spec["evaluations"])
+    got = sorted(f"{t}:{k}" for k, e in shard.get("evaluations", {}).items() for t in e["tables"])
+    if got != wanted:
+        problems.append(f"evaluations {got} are not the plan's {wanted}")
+    pairs = frozen.get("test_pairs", {})
+    for key, entry in shard.get("evaluations", {}).items():
+        split = key.split("/")[0]
+        if split in pairs and int(entry["metrics"].get("n_images", -1)) != int(pairs[split]):
+            problems.append(f"{key} has {entry['metrics'].get('n_images')} test pairs, the "
+                            f"plan {pairs[split]} (regenerate the synthetic data: delete its "
+                            "folder)")  # fmt: skip
+    if sorted(shard.get("figures", {})) != sorted(spec.get("figures", [])):
+        problems.append(f"figure values {sorted(shard.get('figures', {}))} are not the "
+                        f"plan's {spec.get('figures')}")  # fmt: skip
+    return problems
+
+
+def add_shard(profile: str, shard: dict, *, folder: Path | None = None, weights=None) -> Path:
+    """Write ``shard`` (and, given, its model ``weights``) and its manifest entry.
+
+    Writers in several processes (the Dask graph of :mod:`smdnets.paper.reference.cluster`) take
+    turns on the manifest under a lock file (``shards/.manifest.lock``).
+
+    Raises:
+        ShardError: when :func:`acceptance` finds a problem (each one named).
+    """
+    from smdnets.files import atomic_write_bytes, atomic_write_json
+
+    problems = acceptance(shard, profile=profile)
+    if problems:
+        raise ShardError(f"shard {shard.get('name')} is not accepted: " + "; ".join(problems))
+    folder = folder or shards_dir(profile)
+    data = shard_bytes(shard)
+    rel = _file_of(shard["name"])
+    path = atomic_write_bytes(folder / rel, data)
+    entry = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+             "commit": shard["made"]["commit"], "path_hash": shard["path_hash"],
+             "date": shard["made"]["date"], "job_s": shard["seconds"]["job"]}  # fmt: skip
+    if weights is not None:
+        import io
+
+        import torch
+
+        buf = io.BytesIO()
+        torch.save(weights, buf)
+        wrel = f"{shard['name']}.weights.pt"
+        atomic_write_bytes(folder / wrel, buf.getvalue())
+        entry["weights"] = {"file": wrel, "sha256": hashlib.sha256(buf.getvalue()).hexdigest()}
+    import fcntl
+
+    path_m = folder / MANIFEST
+    with open(folder / ".manifest.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # read, change and write the manifest as one step
+        current = json.loads(path_m.read_text()) if path_m.is_file() else {"shards": {}}
+        current["shards"][rel] = entry
+        current["shards"] = dict(sorted(current["shards"].items()))
+        atomic_write_json(path_m, current, indent=1)
+    return path
+
+
+def interim(profile: str = "cpu") -> str:
+    """``"interim (k of N shards)"`` while the plan of ``profile`` is incomplete, else ``""``
+    (also ``""`` without a plan: a preview profile has no reference to be partial of)."""
+    k, n = progress(profile)
+    return f"interim ({k} of {n} shards)" if n and k < n else ""
+
+
+def label(verdict: str, profile: str = "cpu") -> str:
+    """A verdict as the book prints it: ``"held, interim (12 of 192 shards)"`` while the plan
+    of ``profile`` is incomplete (no optional stopping: a partial plan's verdicts say so)."""
+    tag = interim(profile)
+    return f"{verdict}, {tag}" if tag and verdict else verdict
+
+
+def weighted(profile: str) -> list[dict]:
+    """The committed shards that carry their model's weights (the book's figure runs)."""
+    frozen = plan(profile) or {}
+    have = manifest(profile)
+    return [s for s in frozen.get("shards", [])
+            if "weights" in have.get(_file_of(s["name"]), {})]  # fmt: skip
+
+
+def plan_markdown(profile: str, *, runs_dir=None) -> str:
+    """Markdown for the status page: the frozen plan, how much of it is committed, the seeds a
+    build reads, this build's spot-check (``<runs>/spot_check-<profile>.json``) and the
+    certificates of later code."""
+    frozen = plan(profile)
+    if frozen is None:
+        return (f"Profile `{profile}` has no frozen reference plan "
+                f"(`book/results/{profile}/plan.json`): this build trained what it "
+                "shows.")  # fmt: skip
+    k, n = progress(profile)
+    done = complete_seeds(profile)
+    pairs = ", ".join(f"{v} {s}" for s, v in frozen.get("test_pairs", {}).items())
+    lines = [
+        f"**The reference plan** (`book/results/{profile}/plan.json`, frozen at "
+        f"`{frozen['frozen_at'][:10]}` on {frozen['date'][:10]} before any of its shards "
+        f"trained): seeds {frozen['seeds'][0]}-{frozen['seeds'][-1]}, {pairs} synthetic "
+        f"pairs, {n} shards. **{k} of {n} shards committed**"
+        + (f"; complete seeds {list(done)}, which this build reads." if done else ".")
+        + ("" if k == n else " Until every shard is committed, every verdict of the book is "
+           f"marked *interim ({k} of {n} shards)*."),
+    ]  # fmt: skip
+    record = experiments.runs_root(runs_dir) / f"spot_check-{profile}.json"
+    if record.is_file():
+        result = json.loads(record.read_text())
+        lines.append(f"**This build's spot-check** (the shard this commit's hash chooses, "
+                     f"retrained from scratch in {result.get('seconds', 0):.0f} s): "
+                     f"{spot_check_line(result)}.")  # fmt: skip
+    else:
+        lines.append("This build retrained no shard (no spot-check record in its run store).")
+    pilot_csv = results_dir(profile) / "pilot" / "rows.csv"
+    if pilot_csv.is_file():
+        agree = pilot_agreement(profile, pd.read_csv(pilot_csv))
+        if agree["total"]:
+            seeds = sorted({int(n.rsplit("seed", 1)[1]) for n in agree["shards"]})
+            line = (f"**The pilot's numbers recomputed from the shards** (the pilot build, "
+                    f"`pilot/`, trained seeds 0-2 on 40 test pairs at another time on another "
+                    f"machine; the committed shards of seeds {seeds} hold those pairs as their "
+                    f"first 40): **{agree['identical']} of {agree['total']} numbers identical**, "
+                    f"from {len(agree['shards'])} shards.")  # fmt: skip
+            if agree["differ"]:
+                line += " Different: " + "; ".join(agree["differ"][:5]) + "."
+            lines.append(line)
+    certs = certificates(profile)
+    if certs:
+        items = [f"`{c['commit'][:10]}` ({c['shard']}, {c['identical']} of {c['total']} "
+                 "numbers)" for c in certs]  # fmt: skip
+        lines.append("Code after the freeze, certified by a shard retrained bit for bit: "
+                     + "; ".join(items) + ".")  # fmt: skip
+    return "\n\n".join(lines)
+
+
+def pilot_agreement(profile: str, pilot_rows: pd.DataFrame, *, pairs: int = 40) -> dict:
+    """Every number of the pilot build recomputed from the committed shards: the shards of
+    the pilot's seeds hold its test pairs as their first ``pairs`` (frames are seeded per
+    index), so aggregating their first ``pairs`` per-image rows must give the pilot's numbers
+    to the last bit, a retrain at another time on another machine. Real-data evaluations
+    (the same shipped pairs) compare as they are.
+
+    Args:
+        profile: the plan's profile.
+        pilot_rows: the pilot's ``rows.csv``
+            (:data:`smdnets.paper.reference.result_files.ROW_COLUMNS`).
+        pairs: the pilot's synthetic test pairs per split.
+    Returns:
+        ``{"identical", "total", "differ" (up to 20 lines), "shards"}``: the numbers whose
+        shard is committed, how many are identical, and the shards they came from.
+    """
+    from smdnets.metrics import aggregate
+
+    same, total, differ, used = 0, 0, [], set()
+    cache: dict = {}
+    planned = {s["name"] for s in (plan(profile) or {}).get("shards", [])}
+    for rec in pilot_rows.to_dict("records"):
+        name = f"{rec['preset']}/seed{int(rec['seed'])}"  # a training of its own (KITTI)
+        if name not in planned:  # an evaluation of another preset's training (BF, SM, ...)
+            config = experiments.resolve(rec["preset"], profile, {"optim.seed": int(rec["seed"])})
+            name = shard_for(config, profile)
+        shard = load(profile, name) if name else None
+        if shard is None:
+            continue
+        key = rec["evaluation_key"]
+        entry = shard["evaluations"].get(key)
+        if entry is None:
+            continue
+        split = key.split("/")[0]
+        if ":" in split:  # real data: the same pairs
+            value = entry["metrics"].get(rec["metric"])
+        else:
+            if (name, key) not in cache:
+                frame = pd.DataFrame(entry["per_image"])
+                first = frame[frame["name"].astype(str) < f"{split}/{pairs:05d}"]
+                cache[name, key] = aggregate(first.drop(columns=["name"]).to_dict("records"))
+            value = cache[name, key].get(rec["metric"])
+        total += 1
+        used.add(name)
+        ok = value == rec["value"] or (value != value and rec["value"] != rec["value"])
+        same += bool(ok)
+        if not ok and len(differ) < 20:
+            differ.append(f"{rec['preset']} seed {rec['seed']} {key} {rec['metric']}: "
+                          f"{value!r} vs {rec['value']!r}")  # fmt: skip
+    return {"identical": same, "total": total, "differ": differ, "shards": sorted(used)}
+
+
+def spot_check_line(result: dict) -> str:
+    """``shard <preset> seed <k> retrained here: N of N numbers identical to the committed
+    shard`` (or which differ), from a spot-check's result
+    (:func:`smdnets.paper.reference.reproduce.spot_check`)."""
+    preset, seed = result["shard"].split("/seed")
+    line = (f"shard {preset} seed {seed} retrained here: {result['identical']} of "
+            f"{result['total']} numbers identical to the committed shard")  # fmt: skip
+    if result["identical"] != result["total"]:
+        line += "; DIFFERENT: " + "; ".join(result["differ"][:5])
+    return line
+
+
+def current_path_hash() -> str:
+    """:func:`smdnets.paper.reference.shard_format.training_path_hash` of this checkout."""
+    return training_path_hash()
+
+
+__all__ += [
+    "CERTIFICATES",
+    "certificates",
+    "certified_hashes",
+    "current_path_hash",
+    "load",
+    "results_dir",
+]
