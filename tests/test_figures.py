@@ -21,7 +21,7 @@ from smdnets.engine.builders import build_model  # noqa: E402
 from smdnets.engine.checkpoint import save_checkpoint  # noqa: E402
 from smdnets.engine.config import get_preset, to_dict  # noqa: E402
 from smdnets.paper.figures import fig1_point_clouds, fig3_maps, fig5_resolution  # noqa: E402
-from smdnets.paper.figures import runs as figure_runs
+from smdnets.paper.figures import runs as figure_runs  # noqa: E402
 from smdnets.paper.tables.claims import claim_constant_memory  # noqa: E402
 
 
