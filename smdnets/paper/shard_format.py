@@ -42,6 +42,7 @@ TRAINING_PATH = (
     "backbones/*.py",
     "data/*.py",
     "engine/*.py",
+    "engine/config/*.py",
     "resources/splits/*.txt",
     "paper/real_data.py",
     "paper/fig1_point_clouds.py",
