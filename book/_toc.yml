@@ -26,6 +26,7 @@ parts:
       - file: book/notebooks/reproduction_status
       - file: book/notebooks/performance
       - file: book/gpu
+      - file: book/notes
       - file: book/api
         sections:
           - file: book/api/core_head

@@ -234,9 +234,9 @@ class SMDHead(nn.Module):
         While layer i runs, a point holds its input feature (in_dim), the previous hidden
         activation, the concatenated layer input (in_features of layer i) and the layer's
         output before and after the activation (2 x out_features); the largest such sum over the
-        layers, times the dtype's size. An upper bound since :meth:`raw` no longer materialises
-        the concatenation (and activates in place under inference): kept as it is so that the
-        default chunk (and the measured figures of ``smdnets bench``) did not move.
+        layers, times the dtype's size. An upper bound: :meth:`raw` does not materialise the
+        concatenation (and activates in place under inference); the bound is kept so that the
+        default chunk, and with it the figures of ``smdnets bench``, stay fixed.
         :func:`smdnets.query.chunk_points` turns a byte budget into points per chunk with it.
 
         Args:

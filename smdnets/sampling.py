@@ -138,8 +138,8 @@ def dda_points(
     (with replacement) plus a uniform sub-pixel offset. When one region is empty (no boundary,
     or the band covers every valid pixel) all ``n`` points come from the other region.
     A region covering >= 1/32 of the map is drawn by rejection (uniform map pixels kept inside
-    the region), which is exactly uniform too but consumes the generator differently from the
-    index-list draw of earlier versions: a seed reproduces this version's points, not theirs.
+    the region), which is exactly uniform too but consumes the generator differently from an
+    index-list draw: a seed fixes the points of this sampler, not of another uniform one.
 
     Args:
         disp: (H, W) GT disparity (tensor or numpy), units of ``threshold`` (paper: 1 px).

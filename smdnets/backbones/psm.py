@@ -74,7 +74,7 @@ class PSMNet(Backbone):
         in_channels: channels of one view (default 3 for binocular, 1 for active).
         correlation_groups: 0 (PSMNet's concatenation volume only, the default and the
             published network) or G > 0: G group-wise correlation channels (GwcNet) appended
-            to it, an addition outside PSMNet that the ``cpu`` recipe search tests.
+            to it, an addition outside the published PSMNet.
 
     Call: ``psm(left, right, original=False) -> BackboneOutput`` with left/right (B, C, H, W),
     H and W multiples of 16 (``stride``). features = [logits (B, max_disp/4, H/4, W/4),

@@ -59,7 +59,7 @@ def create_dataset(name: str, root, split: str | None = None, **kwargs) -> Datas
 
 
 # The loaders register themselves on import; they need the registry defined above.
-# synthetic.py (issue 3, synthetic benchmark) registers "synthetic" as an UnrealStereo4K subclass.
+# synthetic.py (the synthetic benchmark) registers "synthetic" as an UnrealStereo4K subclass.
 from . import eth3d, folder, kitti, middlebury, synthetic, unrealstereo4k  # noqa: E402
 from .eth3d import ETH3D  # noqa: E402
 from .folder import FolderStereo  # noqa: E402

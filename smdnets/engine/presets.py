@@ -39,17 +39,10 @@ PROFILES: dict[str, dict[str, Any]] = {
         "optim.batch_size": 2, "optim.steps": 20, "optim.log_every": 1, "optim.ckpt_every": 10,
         "eval.max_images": 4, "eval.chunk": 16384,
     },
-    # The book build on CPU (sized by a CPU feasibility probe: 1000 steps keep the 21 rows of
-    # Tables 1-4 near an hour per seed on 2 cores). lr 1e-3, not the paper's 1e-4: with 1e-4,
-    # 1000 steps left the tiny PSMNet undertrained and every head equal (psm-bimodal-dda10 SEE3
-    # 1.74 vs the L1 head 1.79, seed 0); with 1e-3 1.28 vs 1.81.
-    # Recipe 2 (1500 steps, lr x0.1 at 0.6 and 0.8), tried for convergence (issue 21), is not
-    # adopted: its 2-seed build would take ~3.5 h here (0.41-0.56 s per PSMNet step with two
-    # workers), and it did not help the seeds that sit on the regression plateau
-    # (psm-disparity-random seed 1: loss 2.6-2.9 for all 1500 steps); nor did a 10 % lr
-    # warm-up, lr 3e-4, lr 3e-3, no clipping or batch 8 x 500 steps, nor 4 group-wise
-    # correlation channels in the tiny PSMNet's cost volume (smdnets.paper.recipe_search
-    # rounds plateau-1 to plateau-3, book/results/cpu/recipe_search).
+    # The book build on CPU: 1000 steps keep the 21 rows of Tables 1-4 near an hour per seed on
+    # 2 cores. lr 1e-3, not the paper's 1e-4: at 1e-4 these 1000 steps leave the tiny PSMNet
+    # undertrained and every head at the same error. Why this recipe and what else was tried:
+    # the book's intro ("Profiles") and its notes page.
     "cpu": {
         "model.width": "tiny", "model.max_disp": 64, "model.head_hidden": (256, 128, 64),
         "data.dataset": "synthetic", "data.crop": (64, 128), "sampling.n_points": 2048,
