@@ -125,14 +125,18 @@ def _jumps_np2d(d: np.ndarray, threshold: float, valid, finite: bool) -> np.ndar
             if w > 1:  # horizontal pairs (j, j + 1) of rows r0..r1
                 va = None if valid is None else valid[r0:r1, 1:]
                 vb = None if valid is None else valid[r0:r1, :-1]
-                mark(d[r0:r1, 1:], d[r0:r1, :-1], m,
-                     (mask[r0:r1, 1:], va), (mask[r0:r1, :-1], vb))  # fmt: skip
+                mark(d[r0:r1, 1:], d[r0:r1, :-1], m, (mask[r0:r1, 1:], va), (mask[r0:r1, :-1], vb))
             m2 = min(r1, h - 1) - r0  # vertical pairs (r, r + 1), r in [r0, r1), r + 1 < h
             if m2 > 0:
                 va = None if valid is None else valid[r0 + 1 : r0 + 1 + m2]
                 vb = None if valid is None else valid[r0 : r0 + m2]
-                mark(d[r0 + 1 : r0 + 1 + m2], d[r0 : r0 + m2], m2,
-                     (mask[r0 + 1 : r0 + 1 + m2], va), (mask[r0 : r0 + m2], vb))  # fmt: skip
+                mark(
+                    d[r0 + 1 : r0 + 1 + m2],
+                    d[r0 : r0 + m2],
+                    m2,
+                    (mask[r0 + 1 : r0 + 1 + m2], va),
+                    (mask[r0 : r0 + m2], vb),
+                )
     return mask
 
 

@@ -52,8 +52,11 @@ def _add_train(sub, common) -> None:
     )
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--preset", help="a paper row, e.g. psm-bimodal-dda10")
-    source.add_argument("--config", help="a stored run's config.json: train that config again "
-                        "(e.g. in another store); --set still applies")  # fmt: skip
+    source.add_argument(
+        "--config",
+        help="a stored run's config.json: train that config again "
+        "(e.g. in another store); --set still applies",
+    )
     p.add_argument(
         "--profile", default=None, help="tiny | cpu | paper (default $SMDNETS_PROFILE or cpu)"
     )
@@ -100,8 +103,11 @@ def _add_predict(sub, common) -> None:
         help="predict a disparity map for your own stereo pair at any resolution",
     )
     p.add_argument("left", help="left image (PNG/JPEG), or a folder / a quoted glob of them")
-    p.add_argument("right", help="right image (same size), or the matching folder / glob: "
-                   "pairs by file name, each written to OUT/<name>/")  # fmt: skip
+    p.add_argument(
+        "right",
+        help="right image (same size), or the matching folder / glob: "
+        "pairs by file name, each written to OUT/<name>/",
+    )
     p.add_argument(
         "--checkpoint", help="checkpoint.pt of a run (default: the shipped cpu-profile model)"
     )
@@ -230,9 +236,13 @@ def _add_export(sub, common) -> None:
     p.add_argument("--in-size", required=True, help="input size HxW (input px), e.g. 384x1248")
     p.add_argument("--scale", type=float, help="output / input size factor")
     p.add_argument("--out-size", help="explicit output size HxW")
-    p.add_argument("--format", choices=["onnx", "torch"], default="onnx",
-                   help="onnx (onnxruntime; pip install onnx onnxscript) or torch "
-                   "(torch.export program, .pt2)")  # fmt: skip
+    p.add_argument(
+        "--format",
+        choices=["onnx", "torch"],
+        default="onnx",
+        help="onnx (onnxruntime; pip install onnx onnxscript) or torch "
+        "(torch.export program, .pt2)",
+    )
     p.add_argument("--out", required=True, help="the file to write (.onnx or .pt2)")
     p.set_defaults(handler="export")
 
@@ -266,7 +276,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors"
     )
     sub = parser.add_subparsers(dest="command", title="commands", metavar="COMMAND")
-    for add in (_add_train, _add_evaluate, _add_predict, _add_export, _add_bench, _add_store,
-                _add_plan, _add_reproduce):  # fmt: skip
+    for add in (
+        _add_train,
+        _add_evaluate,
+        _add_predict,
+        _add_export,
+        _add_bench,
+        _add_store,
+        _add_plan,
+        _add_reproduce,
+    ):
         add(sub, common)
     return parser

@@ -57,8 +57,14 @@ def smallest_text_pt(fig, *, column_px: int = COLUMN_PX) -> float:
     return min((s for _, s in text_sizes(fig, column_px=column_px)), default=float("inf"))
 
 
-def legible(fig, *, min_pt: float = MIN_PT, column_px: int = COLUMN_PX, layout: bool = True,
-            fit: bool = True):  # fmt: skip
+def legible(
+    fig,
+    *,
+    min_pt: float = MIN_PT,
+    column_px: int = COLUMN_PX,
+    layout: bool = True,
+    fit: bool = True,
+):
     """Make ``fig`` readable in the text column: with ``fit`` a figure wider than the column
     is resized to its width first (aspect kept: drawn at the size it is shown), then every
     text below ``min_pt`` (at its displayed size) is raised to ``min_pt`` and the figure is
@@ -102,11 +108,18 @@ def plain_log_ticks(ax, axis: str = "y") -> None:
 
 #: Words of the checks' labels and their short forms (the full label is in the table beside).
 ABBREVIATIONS = (
-    ("dim1 disparity (L1)", "L1"), ("dim2 unimodal", "unimodal"), ("_avg", ""),
-    ("out-of-domain/", "ood/"), ("in-domain/", ""), ("binocular", "bino"),
-    ("monocular", "mono"), ("flying pixels", "flying px"), ("elsewhere vs boundary band",
-    "off vs on edges"), ("3840x2160", "4K"), ("960x540", "540p"),
-)  # fmt: skip
+    ("dim1 disparity (L1)", "L1"),
+    ("dim2 unimodal", "unimodal"),
+    ("_avg", ""),
+    ("out-of-domain/", "ood/"),
+    ("in-domain/", ""),
+    ("binocular", "bino"),
+    ("monocular", "mono"),
+    ("flying pixels", "flying px"),
+    ("elsewhere vs boundary band", "off vs on edges"),
+    ("3840x2160", "4K"),
+    ("960x540", "540p"),
+)
 
 
 def abbreviate(text: str) -> str:

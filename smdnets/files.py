@@ -52,8 +52,10 @@ def check_name(value: str, what: str) -> str:
         what: how the message calls it, e.g. ``"preset"``.
     """
     if not isinstance(value, str) or not NAME_PATTERN.fullmatch(value) or ".." in value:
-        raise ValueError(f"{what} {value!r} is not a plain name (letters, digits and ._+-, "
-                         "no path separators or '..'): names become file names")  # fmt: skip
+        raise ValueError(
+            f"{what} {value!r} is not a plain name (letters, digits and ._+-, "
+            "no path separators or '..'): names become file names"
+        )
     return value
 
 
@@ -74,10 +76,13 @@ def no_space_left(folder: str | os.PathLike, need: int = 1 << 16) -> bool:
 
 
 def _full_disk(path: Path, exc: BaseException) -> OSError:
-    return OSError(errno.ENOSPC, f"no space left on the device of {path.parent} while writing "
-                   f"{path.name} ({type(exc).__name__}: {str(exc).strip()[:120]}); free some "
-                   "space and run again: the previous version of the file, if any, is "
-                   "unchanged")  # fmt: skip
+    return OSError(
+        errno.ENOSPC,
+        f"no space left on the device of {path.parent} while writing "
+        f"{path.name} ({type(exc).__name__}: {str(exc).strip()[:120]}); free some "
+        "space and run again: the previous version of the file, if any, is "
+        "unchanged",
+    )
 
 
 def fsync_dir(folder: str | os.PathLike) -> None:

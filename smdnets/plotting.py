@@ -117,18 +117,34 @@ def zoom(arr, center, size: int):
 def style_memory_time_axes(ax_memory, ax_time, *, memory_title: str, time_title: str) -> None:
     """The two panels of a memory / time vs output-size plot (Fig. 5, the performance page):
     log output pixels, memory from 0, log time, grids and small legends."""
-    ax_memory.set(xscale="log", xlabel="output pixels (Mpx)", ylabel="peak memory (MiB)",
-                  title=memory_title)  # fmt: skip
+    ax_memory.set(
+        xscale="log", xlabel="output pixels (Mpx)", ylabel="peak memory (MiB)", title=memory_title
+    )
     ax_memory.set_ylim(bottom=0)
-    ax_time.set(xscale="log", yscale="log", xlabel="output pixels (Mpx)", ylabel="time (s)",
-                title=time_title)  # fmt: skip
+    ax_time.set(
+        xscale="log",
+        yscale="log",
+        xlabel="output pixels (Mpx)",
+        ylabel="time (s)",
+        title=time_title,
+    )
     for ax in (ax_memory, ax_time):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
 
 
-def seed_dots(ax, labels, per_seed, *, lo=None, hi=None, paper=None, xlabel="", paper_label="",
-              same_axis: bool = False):  # fmt: skip
+def seed_dots(
+    ax,
+    labels,
+    per_seed,
+    *,
+    lo=None,
+    hi=None,
+    paper=None,
+    xlabel="",
+    paper_label="",
+    same_axis: bool = False,
+):
     """One line per row: its seeds as dots, their mean with an interval bar (``lo``, ``hi``;
     NaN: no bar) and, when given, the paper's value as a diamond: on the same axis
     (``same_axis``, values already on one scale) or on a second (top) axis.
@@ -158,8 +174,15 @@ def seed_dots(ax, labels, per_seed, *, lo=None, hi=None, paper=None, xlabel="", 
     ax.set_xlabel(xlabel, fontsize=8, color="C0")
     ax.grid(axis="x", alpha=0.3)
     if paper is not None and same_axis and np.isfinite(np.asarray(paper, dtype=float)).any():
-        ax.plot(np.asarray(paper, dtype=float), y, "D", mfc="none", color="C3", ms=6,
-                label=paper_label or "paper")  # fmt: skip
+        ax.plot(
+            np.asarray(paper, dtype=float),
+            y,
+            "D",
+            mfc="none",
+            color="C3",
+            ms=6,
+            label=paper_label or "paper",
+        )
         ax.legend(fontsize=8, loc="best", frameon=False)
     elif paper is not None and np.isfinite(np.asarray(paper, dtype=float)).any():
         top = ax.twiny()
@@ -184,8 +207,19 @@ def fill_sparse(arr, size: int = 5) -> np.ndarray:
     return np.where(empty, np.where(filled > low, filled, np.nan), a)
 
 
-def compare_scene(image, gt, disparity: dict, error: dict, *, center, patch: int, vmax_error=None,
-                  sparse: int = 0, title: str = "", size: float = 2.6):  # fmt: skip
+def compare_scene(
+    image,
+    gt,
+    disparity: dict,
+    error: dict,
+    *,
+    center,
+    patch: int,
+    vmax_error=None,
+    sparse: int = 0,
+    title: str = "",
+    size: float = 2.6,
+):
     """A real scene, two methods: left image, GT and each prediction on one colour scale;
     their absolute-error maps on one scale; and the zoomed crop (``patch`` px around
     ``center`` = (x, y)) of each. Three rows of four panels:
@@ -220,8 +254,9 @@ def compare_scene(image, gt, disparity: dict, error: dict, *, center, patch: int
     show_err = {m: fill_sparse(e, sparse) if sparse > 1 else e for m, e in errs.items()}
     H, W = gt.shape
     aspect = H / W
-    fig, axes = plt.subplots(3, 4, figsize=(4 * size, 3 * size * aspect + 1.0), squeeze=False,
-                             layout="constrained")  # fmt: skip
+    fig, axes = plt.subplots(
+        3, 4, figsize=(4 * size, 3 * size * aspect + 1.0), squeeze=False, layout="constrained"
+    )
     x0 = int(np.clip(center[0] - patch // 2, 0, max(W - patch, 0)))
     y0 = int(np.clip(center[1] - patch // 2, 0, max(H - patch, 0)))
     img = np.clip(to_numpy(image, np.float64), 0, 1)
@@ -252,8 +287,11 @@ def compare_scene(image, gt, disparity: dict, error: dict, *, center, patch: int
     show(axes[2, 3], zoom(to_numpy(disparity[b], np.float64), center, patch), f"{b}, zoom", **d_kw)
     # one colour bar per row, beside its row: a bar shared by rows 1 and 3 spans row 2 too and
     # covers the error bar
-    for row, im, label in ((0, d_im, "disparity (px)"), (1, e_im, "|error| (px)"),
-                           (2, d_im, "disparity (px)")):  # fmt: skip
+    for row, im, label in (
+        (0, d_im, "disparity (px)"),
+        (1, e_im, "|error| (px)"),
+        (2, d_im, "disparity (px)"),
+    ):
         fig.colorbar(im, ax=axes[row, :].tolist(), shrink=0.9, label=label, pad=0.01)
     note = f"disparity {lo:.1f}-{hi:.1f} px, error clipped at {emax:.2f} px"
     if sparse > 1:

@@ -56,12 +56,21 @@ class FolderStereo(Dataset):
         transform: optional callable ``StereoSample -> StereoSample``.
     """
 
-    def __init__(self, root: str | os.PathLike, split: str = "all", *,
-                 input_scale: float = 1.0, disparity: bool = True, transform=None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str = "all",
+        *,
+        input_scale: float = 1.0,
+        disparity: bool = True,
+        transform=None,
+    ) -> None:
         self.root = Path(root)
-        require_paths("folder dataset", self.root, {"root folder": self.root,
-                                                    "left/": self.root / "left",
-                                                    "right/": self.root / "right"})  # fmt: skip
+        require_paths(
+            "folder dataset",
+            self.root,
+            {"root folder": self.root, "left/": self.root / "left", "right/": self.root / "right"},
+        )
         self.left = _by_stem(self.root / "left", IMAGE_FORMATS)
         self.right = _by_stem(self.root / "right", IMAGE_FORMATS)
         self.disp = _by_stem(self.root / "disparity", DISPARITY_FORMATS) if disparity else {}
@@ -72,14 +81,21 @@ class FolderStereo(Dataset):
         elif split in ("all", "train", "test"):
             names = sorted(self.left)
         else:
-            raise FileNotFoundError(f"folder dataset: no split file {listed}; give one name "
-                                    "per line, or use the split 'all'")  # fmt: skip
-        missing = [n for n in names if n not in self.left or n not in self.right
-                   or (disparity and n not in self.disp)]  # fmt: skip
+            raise FileNotFoundError(
+                f"folder dataset: no split file {listed}; give one name "
+                "per line, or use the split 'all'"
+            )
+        missing = [
+            n
+            for n in names
+            if n not in self.left or n not in self.right or (disparity and n not in self.disp)
+        ]
         if missing:
             where = "left/, right/" + (" and disparity/" if disparity else "")
-            raise FileNotFoundError(f"folder dataset {self.root}: {len(missing)} pair(s) lack a "
-                                    f"file in {where}: {missing[:5]}")  # fmt: skip
+            raise FileNotFoundError(
+                f"folder dataset {self.root}: {len(missing)} pair(s) lack a "
+                f"file in {where}: {missing[:5]}"
+            )
         if not names:
             raise ValueError(f"folder dataset {self.root}: no pairs in split {split!r}")
         self.split, self.names = split, names
@@ -91,9 +107,11 @@ class FolderStereo(Dataset):
         name = self.names[index]
         left, right = read_image(self.left[name]), read_image(self.right[name])
         if left.shape != right.shape:
-            raise ValueError(f"folder dataset: {self.left[name]} is {left.shape[:2]} but "
-                             f"{self.right[name]} is {right.shape[:2]}; rectify and crop the "
-                             "pair to one size")  # fmt: skip
+            raise ValueError(
+                f"folder dataset: {self.left[name]} is {left.shape[:2]} but "
+                f"{self.right[name]} is {right.shape[:2]}; rectify and crop the "
+                "pair to one size"
+            )
         if self.with_gt:
             disp, valid = read_disparity(self.disp[name])
         else:

@@ -106,8 +106,16 @@ class Middlebury(Dataset):
         disp_r = valid_r = None
         if self.right_disparity and (d / "disp1GT.pfm").is_file():
             disp_r, valid_r = read_disparity(d / "disp1GT.pfm")
-        sample = scene_sample(d, d, disp, valid, name=scene, input_scale=self.input_scale,
-                              disp_right=disp_r, valid_right=valid_r)  # fmt: skip
+        sample = scene_sample(
+            d,
+            d,
+            disp,
+            valid,
+            name=scene,
+            input_scale=self.input_scale,
+            disp_right=disp_r,
+            valid_right=valid_r,
+        )
         return self.transform(sample) if self.transform is not None else sample
 
 

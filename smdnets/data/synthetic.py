@@ -152,8 +152,11 @@ def render_scene(scene: dict, supersample: int = 2, active=None, max_samples: in
     H, W = scene["size"]
     ss = int(supersample)
     C = 1 if active else 3
-    blank = {"image": ((H, W, C), np.float32), "disp": ((H, W), np.float32),
-             "layer": ((H, W), np.int16)}  # fmt: skip
+    blank = {
+        "image": ((H, W, C), np.float32),
+        "disp": ((H, W), np.float32),
+        "layer": ((H, W), np.int16),
+    }
     out = {f"{k}{v}": np.zeros(*spec) for k, spec in blank.items() for v in (0, 1)}
     band = max(1, max_samples // (W * ss * ss))
     for r0 in range(0, H, band):
@@ -196,8 +199,10 @@ SYNTHETIC_PROFILES: dict[str, dict] = {
 """Sizes (input (h, w); GT = input * gt_scale), frame counts per split, disparity ranges in
 INPUT px, foreground object count range, image samples per GT pixel and axis (the input
 pixel averages ``gt_scale**2 * supersample**2`` samples in any case)."""
-UNITS = ("Disp0/Disp1 .npy: float32 disparity in GT pixels (divide by gt_scale for input "
-         "pixels); images: 8-bit PNG at input resolution")  # fmt: skip
+UNITS = (
+    "Disp0/Disp1 .npy: float32 disparity in GT pixels (divide by gt_scale for input "
+    "pixels); images: 8-bit PNG at input resolution"
+)
 FORMAT_VERSION = 1
 
 
@@ -221,8 +226,15 @@ def resolve_config(profile="cpu", mode="binocular", seed=0, **overrides) -> dict
     cfg["counts"] = {k: int(cfg["counts"].get(k, 0)) for k in SPLIT_CODES}
     h, w = cfg["input_size"]
     f = int(cfg["gt_scale"])
-    cfg.update(profile=profile, mode=mode, seed=int(seed), gt_scale=f,
-               gt_size=(h * f, w * f), version=FORMAT_VERSION, units=UNITS)  # fmt: skip
+    cfg.update(
+        profile=profile,
+        mode=mode,
+        seed=int(seed),
+        gt_scale=f,
+        gt_size=(h * f, w * f),
+        version=FORMAT_VERSION,
+        units=UNITS,
+    )
     return json.loads(json.dumps(cfg))  # tuples -> lists, as read back from meta.json
 
 
@@ -286,9 +298,10 @@ def is_complete(root, cfg: dict) -> bool:
     except (OSError, ValueError):
         return False
     files = manifest.get("files", {}) if manifest.get("config") == cfg else None
-    return files is not None and all((Path(root) / p).is_file() and
-                                     (Path(root) / p).stat().st_size == n
-                                     for p, (n, _) in files.items())  # fmt: skip
+    return files is not None and all(
+        (Path(root) / p).is_file() and (Path(root) / p).stat().st_size == n
+        for p, (n, _) in files.items()
+    )
 
 
 #: The file that marks a folder as a synthetic benchmark smdnets writes (and may write into).
@@ -318,10 +331,12 @@ def check_owned(root: Path) -> None:
         raise ValueError(f"data root {root} is a file, not a folder")
     if (root / MARKER).is_file() or _own_meta(root) is not None or not any(root.iterdir()):
         return
-    raise ValueError(f"refusing to write the synthetic benchmark into {root}: the folder is not "
-                     f"empty and smdnets did not create it (no {MARKER} or meta.json of a "
-                     "benchmark); give data.root a new or empty folder, or leave it unset "
-                     "for the default store")  # fmt: skip
+    raise ValueError(
+        f"refusing to write the synthetic benchmark into {root}: the folder is not "
+        f"empty and smdnets did not create it (no {MARKER} or meta.json of a "
+        "benchmark); give data.root a new or empty folder, or leave it unset "
+        "for the default store"
+    )
 
 
 def generate_benchmark(
@@ -350,8 +365,10 @@ def generate_benchmark(
     old = _own_meta(root)
     # frames are seeded by (seed, split, index): other counts only add or drop frames
     if old is not None and {**old, "counts": None} != {**cfg, "counts": None}:
-        raise ValueError(f"{root} holds a synthetic benchmark with another config (see "
-                         f"{meta_path}); choose another root or delete it")  # fmt: skip
+        raise ValueError(
+            f"{root} holds a synthetic benchmark with another config (see "
+            f"{meta_path}); choose another root or delete it"
+        )
     atomic_write_json(meta_path, cfg, indent=1)
     active = _active_args(cfg)
     if active:  # the reference pattern, at GT and at input resolution
@@ -360,8 +377,12 @@ def generate_benchmark(
         pat = dot_pattern(xs, ys, active[0], active[1]).reshape(H, ss, W, ss).mean((1, 3))
         for name, img in (("pattern_gt.png", pat), ("pattern.png", box_downsample(pat, f))):
             atomic_write_bytes(root / name, _png(np.round(255 * img).astype(np.uint8)[..., None]))
-    jobs = [(root, cfg, s, i) for s, n in cfg["counts"].items() for i in range(n)
-            if not all((root / p).is_file() for p in _frame_files(s, i).values())]  # fmt: skip
+    jobs = [
+        (root, cfg, s, i)
+        for s, n in cfg["counts"].items()
+        for i in range(n)
+        if not all((root / p).is_file() for p in _frame_files(s, i).values())
+    ]
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     parallel = workers > 1 and len(jobs) > 1
     pool = multiprocessing.get_context().Pool(min(workers, len(jobs))) if parallel else None
@@ -373,8 +394,11 @@ def generate_benchmark(
             bar.update()
     for s, n in cfg["counts"].items():
         atomic_write_text(root / "splits" / f"{s}.txt", "".join(f"{s}/{i:05d}\n" for i in range(n)))
-    files = sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()
-                   and p.name != "manifest.json" and not p.name.startswith("."))  # fmt: skip
+    files = sorted(
+        str(p.relative_to(root))
+        for p in root.rglob("*")
+        if p.is_file() and p.name != "manifest.json" and not p.name.startswith(".")
+    )
     sha = {p: hashlib.sha256((root / p).read_bytes()).hexdigest() for p in files}
     manifest = {"config": cfg, "files": {p: [(root / p).stat().st_size, sha[p]] for p in files}}
     atomic_write_json(root / "manifest.json", manifest, indent=1)
@@ -401,9 +425,21 @@ class SyntheticStereo(UnrealStereo4K):
     check ``|disp_right(x - disp) - disp| <= 1 GT px``) when the right GT is loaded.
     """
 
-    def __init__(self, root, split="train", *, profile=None, mode=None, seed=None,
-                 overrides=None, ensure=True, workers=None, transform=None, nocc=True,
-                 **kw):  # fmt: skip
+    def __init__(
+        self,
+        root,
+        split="train",
+        *,
+        profile=None,
+        mode=None,
+        seed=None,
+        overrides=None,
+        ensure=True,
+        workers=None,
+        transform=None,
+        nocc=True,
+        **kw,
+    ):
         root = Path(root)
         meta = root / "meta.json"
         old = json.loads(meta.read_text()) if meta.is_file() else {}

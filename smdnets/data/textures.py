@@ -276,9 +276,17 @@ def dot_pattern(x: np.ndarray, y: np.ndarray, seed: int, cell: float) -> np.ndar
 _SHAPE_P = {"in": (0.25, 0.2, 0.25, 0.15, 0.15), "ood": (0.3, 0.25, 0.2, 0.25)}
 _TEX_P = {"in": (0.3, 0.15, 0.2, 0.15, 0.2), "ood": (0.3, 0.2, 0.25, 0.25)}
 # coarsest texture period in INPUT px (multiplied by f to get GT px)
-_TEX_SCALE = {"noise": (4, 12), "weak": (4, 12), "stripes": (2.5, 8), "blobs": (4, 12),
-              "checker": (1.5, 6), "dots": (2, 5), "rings": (2, 6), "wood": (3, 8),
-              "cells": (2, 6)}  # fmt: skip
+_TEX_SCALE = {
+    "noise": (4, 12),
+    "weak": (4, 12),
+    "stripes": (2.5, 8),
+    "blobs": (4, 12),
+    "checker": (1.5, 6),
+    "dots": (2, 5),
+    "rings": (2, 6),
+    "wood": (3, 8),
+    "cells": (2, 6),
+}
 
 
 def _plane(rng, cx, cy, ex, ey, lo, hi, slant=1.0):
@@ -304,12 +312,18 @@ def _texture(rng, domain, f, origin, kind=None):
         c1 = rng.uniform(0.05, 0.95, 3)
         if np.abs(c1 - c0).max() < 0.3:
             c1 = np.where(c0 > 0.5, c0 - 0.4, c0 + 0.4)
-    return {"kind": kind, "origin": (float(origin[0]), float(origin[1])),
-            "angle": float(rng.uniform(0, np.pi)),
-            "scale": float(f * rng.uniform(*_TEX_SCALE[kind])),
-            "seed": int(rng.integers(1 << 30)), "octaves": int(rng.integers(3, 5)),
-            "sharp": float(rng.uniform(1.5, 12)), "phase": float(rng.uniform(0, 2 * np.pi)),
-            "color0": c0.tolist(), "color1": c1.tolist()}  # fmt: skip
+    return {
+        "kind": kind,
+        "origin": (float(origin[0]), float(origin[1])),
+        "angle": float(rng.uniform(0, np.pi)),
+        "scale": float(f * rng.uniform(*_TEX_SCALE[kind])),
+        "seed": int(rng.integers(1 << 30)),
+        "octaves": int(rng.integers(3, 5)),
+        "sharp": float(rng.uniform(1.5, 12)),
+        "phase": float(rng.uniform(0, 2 * np.pi)),
+        "color0": c0.tolist(),
+        "color1": c1.tolist(),
+    }
 
 
 def _shape(rng, domain, f, H, W):
@@ -346,8 +360,11 @@ def _shape(rng, domain, f, H, W):
     elif kind == "cross":
         s.update(half_len=R, half_width=R * rng.uniform(0.12, 0.3))
     elif kind == "fence":
-        s.update(half_size=(R * 1.5, R), period=f * rng.uniform(4, 8),
-                 half_width=f * rng.uniform(0.3, 1.0))  # fmt: skip
+        s.update(
+            half_size=(R * 1.5, R),
+            period=f * rng.uniform(4, 8),
+            half_width=f * rng.uniform(0.3, 1.0),
+        )
     # bounding radius around the centre (GT px): the renderer tests only points inside it
     long_side = {"bar": s.get("half_len"), "frame": R, "fence": 1.5 * R, "cross": R}
     s["bound"] = float(np.hypot(long_side.get(kind) or R, R if kind != "bar" else s["half_width"]))

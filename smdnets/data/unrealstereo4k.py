@@ -72,8 +72,10 @@ def read_split_file(path: str | os.PathLike) -> list[tuple[str, str]]:
                 f"('<scene>/Image0/<frame>.png ...'), got {line!r}"
             )
         if token.is_absolute() or ".." in parts:  # a frame outside the dataset's root
-            raise ValueError(f"{path}:{n}: {line!r} leaves the dataset folder (an absolute "
-                             "path or '..'); list frames as '<scene>/<frame>'")  # fmt: skip
+            raise ValueError(
+                f"{path}:{n}: {line!r} leaves the dataset folder (an absolute "
+                "path or '..'); list frames as '<scene>/<frame>'"
+            )
     if not items:
         raise ValueError(f"{path}: split file lists no frames")
     return items

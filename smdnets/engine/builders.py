@@ -83,8 +83,9 @@ def build_optimizer(config: ExperimentConfig, params: list) -> torch.optim.Optim
     o = config.optim
     params = list(params)
     fused = bool(params) and all(p.device.type == "cpu" for p in params)
-    optimizer = torch.optim.Adam(params, lr=o.lr, betas=(0.9, 0.999),
-                                 weight_decay=o.weight_decay, fused=fused or None)  # fmt: skip
+    optimizer = torch.optim.Adam(
+        params, lr=o.lr, betas=(0.9, 0.999), weight_decay=o.weight_decay, fused=fused or None
+    )
     if fused:
         optimizer.register_load_state_dict_post_hook(_match_state_layout)
     return optimizer
@@ -217,8 +218,9 @@ class TrainItems(Dataset):
             sample = transform(sample, generator=generator)
         # Training reads images, GT and points only; optional maps that some transforms drop
         # (a flip-swap drops nocc/edges) would make a batch of mixed None/tensor uncollatable.
-        return dataclasses.replace(sample, disp_right=None, valid_right=None, nocc=None,
-                                   edges=None, calib=None)  # fmt: skip
+        return dataclasses.replace(
+            sample, disp_right=None, valid_right=None, nocc=None, edges=None, calib=None
+        )
 
 
 class LowResGT:
@@ -227,8 +229,16 @@ class LowResGT:
     def __call__(self, sample, generator=None):
         disp, valid = gt_at_input(sample.disp, sample.valid, tuple(sample.left.shape[-2:]))
         # The other GT maps are not needed after this point; dropping them keeps shapes coherent.
-        return dataclasses.replace(sample, disp=disp, valid=valid, disp_right=None,
-                                   valid_right=None, nocc=None, edges=None, scale=1.0)  # fmt: skip
+        return dataclasses.replace(
+            sample,
+            disp=disp,
+            valid=valid,
+            disp_right=None,
+            valid_right=None,
+            nocc=None,
+            edges=None,
+            scale=1.0,
+        )
 
 
 def build_train_transforms(config: ExperimentConfig) -> list:
@@ -271,8 +281,16 @@ class ResumableSampler(Sampler):
     draws ``[s B, (s + 1) B)``; rank r of W takes the r-th contiguous slice of B / W of them.
     """
 
-    def __init__(self, n: int, *, batch_size: int, seed: int, start_step: int = 0,
-                 rank: int = 0, world_size: int = 1) -> None:  # fmt: skip
+    def __init__(
+        self,
+        n: int,
+        *,
+        batch_size: int,
+        seed: int,
+        start_step: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
         if n <= 0:
             raise ValueError("the training dataset is empty")
         self.n, self.batch, self.seed = n, batch_size, seed
@@ -308,8 +326,9 @@ class AllReduceBatchNorm(nn.modules.batchnorm._BatchNorm):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training and self.track_running_stats:
-            return nn.functional.batch_norm(x, self.running_mean, self.running_var, self.weight,
-                                            self.bias, False, 0.0, self.eps)  # fmt: skip
+            return nn.functional.batch_norm(
+                x, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps
+            )
         from torch.distributed.nn.functional import all_reduce
 
         c, dims = x.shape[1], [0, *range(2, x.dim())]
@@ -338,8 +357,13 @@ def sync_batchnorm(module: nn.Module, device: torch.device) -> nn.Module:
         return nn.SyncBatchNorm.convert_sync_batchnorm(module)
     for name, child in module.named_children():
         if isinstance(child, nn.modules.batchnorm._BatchNorm):
-            new = AllReduceBatchNorm(child.num_features, child.eps, child.momentum, child.affine,
-                                      child.track_running_stats)  # fmt: skip
+            new = AllReduceBatchNorm(
+                child.num_features,
+                child.eps,
+                child.momentum,
+                child.affine,
+                child.track_running_stats,
+            )
             if child.affine:
                 new.weight, new.bias = child.weight, child.bias  # the same Parameters
             if child.track_running_stats:
@@ -404,8 +428,11 @@ class Objective(nn.Module):
             return losses.nll(params, batch["values"].float())
         h, w = left.shape[-2:]
         stride = int(getattr(model.backbone, "stride", 1))
-        out = model.backbone(pad_to_stride(left, stride), pad_to_stride(right, stride),
-                             original=self.original_request)  # fmt: skip
+        out = model.backbone(
+            pad_to_stride(left, stride),
+            pad_to_stride(right, stride),
+            original=self.original_request,
+        )
         target, valid = gt_at_input(batch["disp"], batch["valid"], (h, w))
         valid = valid & (target < self.max_disp)
         if self.method == "original":

@@ -86,8 +86,10 @@ def _example(model, in_size, batch: int = 1) -> tuple[Tensor, ...]:
 
 def _predictor(model, in_size, out_size, method: str) -> DensePredictor:
     if method != "smd":
-        raise ValueError(f"a model of method {method!r} predicts with its backbone's own output, "
-                         "not its SMD head: only SMD models export a dense predictor")  # fmt: skip
+        raise ValueError(
+            f"a model of method {method!r} predicts with its backbone's own output, "
+            "not its SMD head: only SMD models export a dense predictor"
+        )
     return DensePredictor(model, in_size=in_size, out_size=out_size).eval()
 
 
@@ -119,8 +121,10 @@ def export_onnx(model, path, *, in_size, out_size, method: str = "smd", opset: i
     try:
         import onnxscript  # noqa: F401  (torch.onnx's exporter needs it)
     except ImportError as err:
-        raise ImportError("ONNX export needs onnx and onnxscript: pip install onnx onnxscript "
-                          "(or smdnets[export])") from err  # fmt: skip
+        raise ImportError(
+            "ONNX export needs onnx and onnxscript: pip install onnx onnxscript "
+            "(or smdnets[export])"
+        ) from err
     predictor = _predictor(model, in_size, out_size, method)
     example = _example(model, in_size)
     names = ["left", "right"][: len(example)]
@@ -128,7 +132,14 @@ def export_onnx(model, path, *, in_size, out_size, method: str = "smd", opset: i
     with tempfile.TemporaryDirectory(dir=path.parent if path.parent.exists() else None) as tmp:
         out = Path(tmp) / "model.onnx"
         with torch.no_grad():
-            torch.onnx.export(predictor, example, str(out), dynamo=True, opset_version=opset,
-                              input_names=names, output_names=list(predictor.output_names),
-                              external_data=False)  # fmt: skip
+            torch.onnx.export(
+                predictor,
+                example,
+                str(out),
+                dynamo=True,
+                opset_version=opset,
+                input_names=names,
+                output_names=list(predictor.output_names),
+                external_data=False,
+            )
         return atomic_write_bytes(path, out.read_bytes())

@@ -195,16 +195,20 @@ def check_device(device) -> torch.device:
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as err:
-        raise ValueError(f"device {device!r} is not a device name (e.g. cpu, cuda, cuda:1): "
-                         f"{err}") from None  # fmt: skip
+        raise ValueError(
+            f"device {device!r} is not a device name (e.g. cpu, cuda, cuda:1): {err}"
+        ) from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
             build = "a CPU-only build" if torch.version.cuda is None else "no CUDA device found"
-            raise ValueError(f"device {device!r}: CUDA is not available on this machine "
-                             f"(torch {torch.__version__}, {build}); use --device cpu")  # fmt: skip
+            raise ValueError(
+                f"device {device!r}: CUDA is not available on this machine "
+                f"(torch {torch.__version__}, {build}); use --device cpu"
+            )
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ValueError(f"device {device!r}: this machine has "
-                             f"{torch.cuda.device_count()} CUDA device(s)")  # fmt: skip
+            raise ValueError(
+                f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+            )
     elif dev.type == "mps" and not torch.backends.mps.is_available():
         raise ValueError(f"device {device!r}: MPS is not available on this machine")
     return dev

@@ -69,8 +69,14 @@ __all__ = [
 ]
 
 PRIMARY = ("config.json", "checkpoint.pt")
-DERIVED = ("summary.json", "metrics.json", "per_image.csv", "timings.json", "real_evals.json",
-           "eval_sources.json")  # fmt: skip
+DERIVED = (
+    "summary.json",
+    "metrics.json",
+    "per_image.csv",
+    "timings.json",
+    "real_evals.json",
+    "eval_sources.json",
+)
 RECORDS = ("env.json", "train_log.csv")
 MANIFEST = "manifest.json"
 #: Files whose size and checksum the manifest records: those the engine writes
@@ -301,8 +307,10 @@ def load_checked(run_dir: Path, name: str, manifest: dict | None):
         return None, f"{path} is unreadable ({_reason(err)})"
     if entry is None and name in UNVERIFIED_MISS:
         # a result the manifest does not vouch for may have been changed behind the store's back
-        return None, (f"{path} is not recorded in manifest.json (written outside the store, or "
-                      "the manifest was lost): unverified")  # fmt: skip
+        return None, (
+            f"{path} is not recorded in manifest.json (written outside the store, or "
+            "the manifest was lost): unverified"
+        )
     if entry is not None:
         found = digest(path, data)
         if found["size"] != entry["size"]:

@@ -51,9 +51,11 @@ class Problem:
         if self.kind == "record":
             return "restore the file from a copy (only retraining remakes it)"
         if repaired and self.name == MANIFEST:
-            return ("rewritten for the primary files and the records (the records, env.json "
-                    "and train_log.csv, unverified); every result deleted, recomputed on next "
-                    "use")  # fmt: skip
+            return (
+                "rewritten for the primary files and the records (the records, env.json "
+                "and train_log.csv, unverified); every result deleted, recomputed on next "
+                "use"
+            )
         if repaired:
             return "deleted: recomputed on next use"
         return "a cache miss, recomputed on next use (--repair deletes it)"
@@ -77,8 +79,10 @@ def check_run(run_dir: Path) -> list[Problem]:
     run_dir = Path(run_dir)
     manifest, problem = read_manifest(run_dir)
     if problem is None and manifest is None:
-        problem = (f"{run_dir / MANIFEST} is missing: the run is unverified (its results are "
-                   "recomputed from the checkpoint when next used)")  # fmt: skip
+        problem = (
+            f"{run_dir / MANIFEST} is missing: the run is unverified (its results are "
+            "recomputed from the checkpoint when next used)"
+        )
     problems = [Problem(run_dir, MANIFEST, problem)] if problem else []
     content = {}
     for name in (*PRIMARY, *RECORDS, *DERIVED):
