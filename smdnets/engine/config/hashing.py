@@ -42,7 +42,8 @@ NON_RESULT_KEYS = (
 )
 
 #: Keys added after runs were stored, with the value that reproduces the older behaviour: at
-#: that value they are left out of :func:`config_hash`, so the existing run keys stay valid.
+#: that value they are left out of :func:`~smdnets.engine.config.config_hash`, so the existing
+#: run keys stay valid.
 HASH_NEUTRAL_DEFAULTS = {
     "optim.cpu_amp": False,
     "optim.warmup": 0.0,

@@ -38,8 +38,9 @@ __all__ = [
     "resolve_warmup",
 ]
 
-#: ``model.method`` -> how its runs predict (:func:`predict_method`): ``ce`` trains the cost
-#: volume with cross-entropy and predicts like ``original``, the backbone's own disparity.
+#: ``model.method`` -> how its runs predict (:func:`~smdnets.engine.config.predict_method`):
+#: ``ce`` trains the cost volume with cross-entropy and predicts like ``original``, the
+#: backbone's own disparity.
 PREDICT_METHOD = {"smd": "smd", "original": "original", "ce": "original"}
 METHODS = tuple(PREDICT_METHOD)
 GT_RESOLUTIONS = ("high", "low")
