@@ -1,11 +1,13 @@
 """Smoke tests of the benchmark runner: tables and CSV columns, never timings."""
 
 import json
+from pathlib import Path
 
 import pandas as pd
 import pytest
 
 from smdnets.bench.model import ConvCatReference
+from smdnets.bench.predict_isa import COMBINATIONS, kitti_sample_pair, predict_command
 from smdnets.bench.runner import BENCHMARKS, interleave, run_benchmarks, summarize, time_calls
 
 
@@ -44,6 +46,7 @@ def test_unknown_benchmark_name_lists_valid_ones(tmp_path):
         "full_predict",
         "full_train",
         "precision",
+        "predict_isa",
     }
 
 
@@ -130,3 +133,27 @@ def test_full_width_benchmarks_smoke(tmp_path):
     train = pd.read_csv(tmp_path / "full_train.csv")
     assert len(train) == 2 and train["loss"].notna().all()
     assert train["impl"].iloc[1].startswith("same step, optim.cpu_amp=true")
+
+
+@pytest.mark.slow
+def test_predict_isa_benchmark_times_the_real_command(tmp_path):
+    run_benchmarks(quick=True, only=["predict_isa"], out_dir=tmp_path, smoke=True, threads=1)
+    df = pd.read_csv(tmp_path / "predict_isa.csv")
+    assert list(zip(df.precision, df.kernels)) == list(COMBINATIONS)
+    assert (df.runs == 1).all() and (df.min_s <= df.median_s).all() and (df.median_s > 0).all()
+    pinned = df[df.kernels == "avx2"]
+    assert set(pinned.cpu_capability) == {"AVX2"}  # the pin reaches the child
+    # the ratio column is the within-run ratio of the same precision's medians
+    f32 = df[df.precision == "float32"].set_index("kernels").median_s
+    row = df[(df.precision == "float32") & (df.kernels == "native")].iloc[0]
+    assert row.speedup_vs_avx2 == pytest.approx(f32["avx2"] / f32["native"])
+    assert "native bfloat16 on this CPU" in (tmp_path / "predict_isa.txt").read_text()
+
+
+def test_predict_isa_command_is_the_cli_and_children_pick_their_kernels():
+    left, right = kitti_sample_pair()
+    cmd = predict_command(left, right, Path("/o"), scale=2.0, precision="bfloat16")
+    assert cmd[1:4] == ["-m", "smdnets", "predict"]
+    assert cmd[cmd.index("--precision") + 1] == "bfloat16" and cmd[cmd.index("--scale") + 1] == "2"
+    with pytest.raises(FileNotFoundError, match="source checkout"):
+        kitti_sample_pair("999999_10")

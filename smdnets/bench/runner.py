@@ -73,6 +73,7 @@ BENCHMARKS = {
     "full_predict": "smdnets.bench.fullwidth:bench_full_predict",
     "full_train": "smdnets.bench.fullwidth:bench_full_train",
     "precision": "smdnets.bench.precision:bench_precision",
+    "predict_isa": "smdnets.bench.predict_isa:bench_predict_isa",
 }
 
 _ROOT = Path(__file__).resolve().parents[2]
