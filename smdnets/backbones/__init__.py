@@ -7,7 +7,7 @@ called as ``backbone(left, right=None, *, original=False) -> BackboneOutput`` (s
 """
 
 # Importing a backbone module registers it (each imports the registry from .base itself).
-from . import hsm, psm, unet  # noqa: F401
+from . import hsm, hsm_official, psm, unet  # noqa: F401
 from .base import (
     MODES,
     WIDTHS,

@@ -26,6 +26,7 @@ from torch import Tensor, nn
 __all__ = [
     "HSMWidth",
     "HSM_WIDTHS",
+    "PROJ_SCALES",
     "HierarchicalFeatures",
     "DecoderBlock3d",
     "diff_volume",
@@ -177,20 +178,30 @@ class _UpConv2d(nn.Sequential):
         super().__init__(nn.Upsample(scale_factor=2, mode="nearest"), _conv_bn(cin, cout, 3))
 
 
+#: Scales (input px per cell) of the matching-feature projections, coarse to fine.
+PROJ_SCALES = (64, 32, 16, 8)
+
+
 class HierarchicalFeatures(nn.Module):
     """HSM's 2D U-Net feature extractor (reference ``unet``), applied to one batch of images.
 
     Args (constructor):
         in_channels: image channels (3 for RGB, 1 for the active grey image and dot pattern).
         width: channel plan.
+        proj_scales: which matching-feature projections to build and run, a subset of
+            :data:`PROJ_SCALES` (default: all four, HSMNet). The official SMD-Nets HSMNet uses
+            the 1/8 one only; unbuilt projections have no parameters.
 
     Forward: ``x`` (B, in_channels, H, W) with H, W multiples of 64. Returns a dict with
-        ``proj``: matching features at 1/64, 1/32, 1/16, 1/8, shapes (B, width.proj[i], H/s, W/s);
-        ``enc``: head features [stem (1/2), fusion (1/8), fusion (1/16), fusion (1/32)], the
-        tensors the official SMD-Nets code samples for its head.
+        ``proj``: matching features at the ``proj_scales`` s (1/64, 1/32, 1/16, 1/8 by default),
+        shapes (B, width.proj[i], H/s, W/s); ``enc``: head features [stem (1/2), fusion (1/8),
+        fusion (1/16), fusion (1/32)], the tensors the official SMD-Nets code samples for its
+        head.
     """
 
-    def __init__(self, in_channels: int, width: HSMWidth) -> None:
+    def __init__(
+        self, in_channels: int, width: HSMWidth, *, proj_scales: tuple[int, ...] = PROJ_SCALES
+    ) -> None:
         super().__init__()
         s, e, u, ic, pj = width.stem, width.encoder, width.up, width.iconv, width.proj
         self.stem = nn.Sequential(
@@ -209,10 +220,15 @@ class HierarchicalFeatures(nn.Module):
         self.fuse16 = _conv_bn(e[1] + u, ic[1], 3)
         self.up16 = _UpConv2d(ic[1], u)
         self.fuse8 = _conv_bn(e[0] + u, ic[2], 3)
-        self.proj64 = _conv_bn(e[3], pj[0], 1)
-        self.proj32 = _conv_bn(ic[0], pj[1], 1)
-        self.proj16 = _conv_bn(ic[1], pj[2], 1)
-        self.proj8 = _conv_bn(ic[2], pj[3], 1)
+        unknown = set(proj_scales) - set(PROJ_SCALES)
+        if unknown or not proj_scales:
+            raise ValueError(f"proj_scales must be a non-empty subset of {PROJ_SCALES}, got "
+                             f"{proj_scales!r}")  # fmt: skip
+        # Same creation order as before for the default (the RNG draws of the layers' init).
+        self.proj_scales = tuple(s for s in PROJ_SCALES if s in proj_scales)
+        for s, cin, cout in zip(PROJ_SCALES, (e[3], ic[0], ic[1], ic[2]), pj):
+            if s in self.proj_scales:
+                self.add_module(f"proj{s}", _conv_bn(cin, cout, 1))
 
     def forward(self, x: Tensor) -> dict[str, list[Tensor]]:
         c2 = self.stem(x)
@@ -223,7 +239,8 @@ class HierarchicalFeatures(nn.Module):
         d32 = self.fuse32(torch.cat([c32, self.up64(c64)], dim=1))
         d16 = self.fuse16(torch.cat([c16, self.up32(d32)], dim=1))
         d8 = self.fuse8(torch.cat([c8, self.up16(d16)], dim=1))
-        proj = [self.proj64(c64), self.proj32(d32), self.proj16(d16), self.proj8(d8)]
+        maps = dict(zip(PROJ_SCALES, (c64, d32, d16, d8)))
+        proj = [getattr(self, f"proj{s}")(maps[s]) for s in self.proj_scales]
         return {"proj": proj, "enc": [c2, d8, d16, d32]}
 
 
