@@ -88,7 +88,6 @@ import torch
 from torch import Tensor
 
 from smdnets.engine.official_arch import (
-    FIRST_CONV,
     INPUT_FORMATS,
     OfficialArch,
     inspect_official,
@@ -101,12 +100,14 @@ __all__ = ["load_official_checkpoint", "main", "official_to_smdnet"]
 
 
 def _build(arch: OfficialArch, *, activation: str = "sine", scale_map: str = "clamp"):
-    """Our SMDNet with the official architecture (PSMNet full + SMDHead)."""
+    """Our SMDNet with the official architecture (PSMNet or hsm-official full + SMDHead)."""
     from smdnets.backbones import create_backbone
     from smdnets.head import SMDHead
     from smdnets.model import SMDNet
 
-    backbone = create_backbone("psm", width="full", max_disp=arch.max_disp, mode="binocular")
+    backbone = create_backbone(
+        arch.backbone_name, width="full", max_disp=arch.max_disp, mode="binocular"
+    )
     head = SMDHead(
         backbone.feature_dim,
         output=arch.output,
@@ -131,6 +132,9 @@ def _transform(kind: str, value: Tensor, input_format: str) -> Tensor:
     value = value.detach()
     if kind == "squeeze_kernel":
         return value.squeeze(-1).clone() if value.ndim == 3 and value.shape[-1] == 1 else value
+    if kind == "unsqueeze_kernel":
+        # A 1x1 Conv2d over (d, h*w) with stride (s, 1) is a 1x1x1 Conv3d with stride (s, 1, 1).
+        return value.unsqueeze(-1).clone() if value.ndim == 4 else value
     if kind == "fold_input" and input_format == "rgb01":
         if value.ndim != 4 or value.shape[1] != 3:
             return value  # the shape check below names the problem
@@ -146,13 +150,14 @@ def official_to_smdnet(
     output: str | None = "bimodal",
     input_format: str = "rgb01",
 ) -> OrderedDict[str, Tensor]:
-    """Convert an official SMD-Nets (PSMNet + SMD head) state dict to our SMDNet's.
+    """Convert an official SMD-Nets (PSMNet or HSMNet + SMD head) state dict to our SMDNet's.
 
     Args:
         state_dict: ``checkpoint["state_dict"]`` of the official code, or the checkpoint dict
             itself; ``module.`` components in names are ignored.
         max_disp: the official ``--maxdisp`` (input px); None reads it from the head's input
-            dimension (4 * (in_dim - 32)). A value that disagrees raises.
+            dimension (PSMNet 4 * (in_dim - 32), HSMNet 16 * (in_dim - 352)). A value that
+            disagrees raises.
         output: "bimodal", "unimodal" or "disparity" (official "standard"); it must agree with
             the head's output width. None accepts whatever the checkpoint holds.
         input_format: "rgb01" (default: our RGB [0, 1] inputs, the official BGR [0, 255]
@@ -164,28 +169,33 @@ def official_to_smdnet(
 
     Raises:
         ValueError: naming the first official parameter without a counterpart, mapped twice,
-            of another shape, or the first of our parameters left unfilled.
+            of another shape, or the first of our parameters left unfilled. Official HSMNet
+            tensors its forward never uses (decoder6/5/4, disp_reg*) are dropped.
     """
     if input_format not in INPUT_FORMATS:
         raise ValueError(f"input_format must be one of {INPUT_FORMATS}, got {input_format!r}")
     sd = unwrap_state(state_dict)
     arch = resolve_arch(inspect_official(sd), max_disp, output)
-    first = sd[FIRST_CONV]
+    first = sd[arch.first_conv]
+    net = "HSMNet" if arch.backbone == "hsm" else "PSMNet"
     if first.ndim != 4 or first.shape[1] != 3:
         raise ValueError(
-            f"official parameter {FIRST_CONV!r} has shape {tuple(first.shape)}; the official "
-            "PSMNet takes 3-channel images (expected (32, 3, 3, 3))"
+            f"official parameter {arch.first_conv!r} has shape {tuple(first.shape)}; the "
+            f"official {net} takes 3-channel images (expected ({first.shape[0]}, 3, 3, 3))"
         )
     target = _target_layout(arch)
 
     out: dict[str, Tensor] = {}
     source: dict[str, str] = {}
     for name, value in sd.items():
-        ours, kind = map_name(name)
+        ours, kind = map_name(name, arch.backbone)
+        if kind == "drop":
+            continue  # built by the official class, never run by its forward
         if ours not in target:
             raise ValueError(
-                f"official parameter {name!r} maps to {ours!r}, which our SMDNet (PSMNet full, "
-                f"max_disp {arch.max_disp}, {arch.output} head {arch.hidden}) does not have"
+                f"official parameter {name!r} maps to {ours!r}, which our SMDNet "
+                f"({arch.backbone_name} full, max_disp {arch.max_disp}, {arch.output} head "
+                f"{arch.hidden}) does not have"
             )
         if ours in out:
             raise ValueError(
@@ -252,8 +262,8 @@ def load_official_checkpoint(
         trust: load with ``weights_only=False`` (only for files you trust).
 
     Returns:
-        SMDNet in eval mode: ``create_backbone("psm", width="full", max_disp=...)`` +
-        ``SMDHead(feature_dim, output, hidden, max_disp=..., scale_map="clamp")``.
+        SMDNet in eval mode: ``create_backbone("psm" or "hsm-official", width="full",
+        max_disp=...)`` + ``SMDHead(feature_dim, output, hidden, max_disp=..., scale_map="clamp")``.
     """
     from smdnets.engine.checkpoint import load_model_state
 
@@ -267,6 +277,9 @@ def load_official_checkpoint(
 
 _PRESETS = {"bimodal": "psm-bimodal-dda10", "unimodal": "psm-unimodal-random",
             "disparity": "psm-disparity-random"}  # fmt: skip
+#: HSMNet: the bimodal row has an HSM preset; the other outputs take the PSM row's settings.
+_HSM_PRESETS = {**_PRESETS, "bimodal": "hsm-bimodal-dda10"}
+_NET_NAME = {"psm": "PSMNet", "hsm": "HSMNet (official SMD-Nets variant)"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -277,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(
         prog="python -m smdnets.engine.convert",
-        description="Convert an official SMD-Nets checkpoint (PSMNet + SMD head) for "
+        description="Convert an official SMD-Nets checkpoint (PSMNet or HSMNet + SMD head) for "
         "'smdnets predict --checkpoint OUT.pt'.",
     )
     p.add_argument("official", help="official checkpoint (apps/train.py's net_latest / .pth)")
@@ -289,11 +302,13 @@ def main(argv: list[str] | None = None) -> int:
         raw = _read_official(args.official, trust=args.trust)
         arch = resolve_arch(inspect_official(raw), args.max_disp, None)
         state = official_to_smdnet(raw, max_disp=arch.max_disp, output=arch.output)
+        presets = _HSM_PRESETS if arch.backbone == "hsm" else _PRESETS
         config = override(
-            get_preset(_PRESETS[arch.output], "paper"),
-            {"model.max_disp": arch.max_disp, "model.output": arch.output,
-             "model.head_hidden": arch.hidden, "model.scale_floor": arch.scale_floor,
-             "model.scale_map": "clamp"},
+            get_preset(presets[arch.output], "paper"),
+            {"model.backbone": arch.backbone_name, "model.width": "full",
+             "model.mode": "binocular", "model.max_disp": arch.max_disp,
+             "model.output": arch.output, "model.head_hidden": arch.hidden,
+             "model.scale_floor": arch.scale_floor, "model.scale_map": "clamp"},
         )  # fmt: skip
         load_model_state(build_model(config), state)  # exactly what `smdnets predict` builds
         meta = raw if isinstance(raw, Mapping) and "state_dict" in raw else {}
@@ -315,8 +330,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     n = sum(v.numel() for k, v in state.items() if not k.endswith("num_batches_tracked"))
     print(
-        f"wrote {args.out}: PSMNet + {arch.output} head {arch.hidden}, max_disp {arch.max_disp}, "
-        f"{len(state)} tensors, {n:,} values"
+        f"wrote {args.out}: {_NET_NAME[arch.backbone]} + {arch.output} head {arch.hidden}, "
+        f"max_disp {arch.max_disp}, {len(state)} tensors, {n:,} values"
     )
     return 0
 

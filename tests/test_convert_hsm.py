@@ -1,0 +1,425 @@
+"""The official HSMNet + SMD head checkpoint through smdnets.engine.convert, against an
+independent re-implementation of the official module tree.
+
+``Official*`` below re-implement, module for module and with the official attribute names (so
+their state dict has the official key set), the official SMD-Nets code
+(github.com/fabiotosi92/SMD-Nets: ``lib/backbone/HSMNet/{hsm,submodule,utils}.py``,
+``lib/model/{SMDHead,Regressor}.py``, ``lib/utils.py``), written from reading it, not from our
+modules. The official code allocates its cost volume with ``torch.cuda.FloatTensor``; here it
+follows the features' device and dtype, so the whole official forward runs in float64 on the CPU.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections import OrderedDict
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from smdnets.engine.convert import _build, main, official_to_smdnet
+from smdnets.engine.official_arch import inspect_official, map_name, resolve_arch
+
+# ---------------------------------------------------------------------------------------------
+# The official 2D U-Net (lib/backbone/HSMNet/utils.py).
+
+
+class OfficialConvBN(nn.Module):  # conv2DBatchNorm
+    def __init__(self, cin, cout, k, stride, padding):
+        super().__init__()
+        self.cb_unit = nn.Sequential(
+            nn.Conv2d(cin, cout, k, stride=stride, padding=padding, bias=False),
+            nn.BatchNorm2d(cout),
+        )
+
+    def forward(self, x):
+        return self.cb_unit(x)
+
+
+class OfficialConvBNReLU(nn.Module):  # conv2DBatchNormRelu (LeakyReLU 0.1)
+    def __init__(self, cin, cout, k, stride, padding):
+        super().__init__()
+        self.cbr_unit = nn.Sequential(
+            nn.Conv2d(cin, cout, k, stride=stride, padding=padding, bias=False),
+            nn.BatchNorm2d(cout),
+            nn.LeakyReLU(0.1),
+        )
+
+    def forward(self, x):
+        return self.cbr_unit(x)
+
+
+class OfficialResidual(nn.Module):  # residualBlock: no activation after the sum
+    def __init__(self, cin, cout, stride, downsample):
+        super().__init__()
+        self.convbnrelu1 = OfficialConvBNReLU(cin, cout, 3, stride, 1)
+        self.convbn2 = OfficialConvBN(cout, cout, 3, 1, 1)
+        self.downsample = downsample
+
+    def forward(self, x):
+        out = self.convbn2(self.convbnrelu1(x))
+        return out + (x if self.downsample is None else self.downsample(x))
+
+
+class OfficialPyramidPooling(nn.Module):  # pyramidPooling(128, None, 'sum', 'icnet')
+    def __init__(self, c):
+        super().__init__()
+        self.path_module_list = nn.ModuleList(OfficialConvBNReLU(c, c, 1, 1, 0) for _ in range(4))
+
+    def forward(self, x):
+        h, w = x.shape[2:]
+        k = [(int(h / p), int(w / p)) for p in np.linspace(1, min(h, w) // 2, 4, dtype=int)][::-1]
+        s = x
+        for i, module in enumerate(self.path_module_list):
+            out = module(F.avg_pool2d(x, k[i], stride=k[i], padding=0))
+            s = s + 0.25 * F.interpolate(out, size=(h, w), mode="bilinear", align_corners=False)
+        return F.relu(s / 2.0)
+
+
+class OfficialUnet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.inplanes = 32
+        self.convbnrelu1_1 = OfficialConvBNReLU(3, 16, 3, 2, 1)
+        self.convbnrelu1_2 = OfficialConvBNReLU(16, 16, 3, 1, 1)
+        self.convbnrelu1_3 = OfficialConvBNReLU(16, 32, 3, 1, 1)
+        self.res_block3 = self._make_layer(64)
+        self.res_block5 = self._make_layer(128)
+        self.res_block6 = self._make_layer(128)
+        self.res_block7 = self._make_layer(128)
+        self.pyramid_pooling = OfficialPyramidPooling(128)
+        self.upconv6 = nn.Sequential(
+            nn.Upsample(scale_factor=2), OfficialConvBNReLU(128, 64, 3, 1, 1)
+        )
+        self.iconv5 = OfficialConvBNReLU(192, 128, 3, 1, 1)
+        self.upconv5 = nn.Sequential(
+            nn.Upsample(scale_factor=2), OfficialConvBNReLU(128, 64, 3, 1, 1)
+        )
+        self.iconv4 = OfficialConvBNReLU(192, 128, 3, 1, 1)
+        self.upconv4 = nn.Sequential(
+            nn.Upsample(scale_factor=2), OfficialConvBNReLU(128, 64, 3, 1, 1)
+        )
+        self.iconv3 = OfficialConvBNReLU(128, 64, 3, 1, 1)
+        self.proj6 = OfficialConvBNReLU(128, 32, 1, 1, 0)
+        self.proj5 = OfficialConvBNReLU(128, 16, 1, 1, 0)
+        self.proj4 = OfficialConvBNReLU(128, 16, 1, 1, 0)
+        self.proj3 = OfficialConvBNReLU(64, 16, 1, 1, 0)
+
+    def _make_layer(self, planes):  # one residualBlock, stride 2, with a projection
+        down = nn.Sequential(
+            nn.Conv2d(self.inplanes, planes, 1, stride=2, bias=False), nn.BatchNorm2d(planes)
+        )
+        layer = nn.Sequential(OfficialResidual(self.inplanes, planes, 2, down))
+        self.inplanes = planes
+        return layer
+
+    def forward(self, x):
+        conv1 = self.convbnrelu1_3(self.convbnrelu1_2(self.convbnrelu1_1(x)))
+        conv3 = self.res_block3(F.max_pool2d(conv1, 3, 2, 1))
+        conv4 = self.res_block5(conv3)
+        conv5 = self.res_block6(conv4)
+        conv6 = self.pyramid_pooling(self.res_block7(conv5))
+        conv5 = self.iconv5(torch.cat((conv5, self.upconv6(conv6)), dim=1))
+        conv4 = self.iconv4(torch.cat((conv4, self.upconv5(conv5)), dim=1))
+        conv3 = self.iconv3(torch.cat((conv3, self.upconv4(conv4)), dim=1))
+        return (self.proj6(conv6), self.proj5(conv5), self.proj4(conv4), self.proj3(conv3),
+                conv1, conv3, conv4, conv5)  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# The official 3D decoder (lib/backbone/HSMNet/submodule.py) and the simplified HSMNet (hsm.py).
+
+
+def official_sep_conv3d(cin, cout, k, stride, pad, bias=False):  # sepConv3d
+    conv = nn.Conv3d(cin, cout, k, padding=pad, stride=stride, bias=bias)
+    return nn.Sequential(conv) if bias else nn.Sequential(conv, nn.BatchNorm3d(cout))
+
+
+class OfficialProjFeat3d(nn.Module):  # projfeat3d: a 2D 1x1 conv over (d, h*w)
+    def __init__(self, cin, cout, stride):
+        super().__init__()
+        self.stride = stride
+        self.conv1 = nn.Conv2d(cin, cout, (1, 1), padding=(0, 0), stride=stride[:2], bias=False)
+        self.bn = nn.BatchNorm2d(cout)
+
+    def forward(self, x):
+        b, c, d, h, w = x.size()
+        x = self.bn(self.conv1(x.view(b, c, d, h * w)))
+        return x.view(b, -1, d // self.stride[0], h, w)
+
+
+class OfficialSepConv3dBlock(nn.Module):
+    def __init__(self, cin, cout, stride=(1, 1, 1)):
+        super().__init__()
+        same = cin == cout and stride == (1, 1, 1)
+        self.downsample = None if same else OfficialProjFeat3d(cin, cout, stride)
+        self.conv1 = official_sep_conv3d(cin, cout, 3, stride, 1)
+        self.conv2 = official_sep_conv3d(cout, cout, 3, (1, 1, 1), 1)
+
+    def forward(self, x):
+        out = F.relu(self.conv1(x))
+        if self.downsample:
+            x = self.downsample(x)
+        return F.relu(x + self.conv2(out))
+
+
+class OfficialDecoderBlock(nn.Module):
+    def __init__(self, nconvs, cin, c, stride=(1, 1, 1), up=False, pool=False):
+        super().__init__()
+        strides = [stride] + [(1, 1, 1)] * (nconvs - 1)
+        blocks = [OfficialSepConv3dBlock(cin, c, strides[0])]
+        blocks += [OfficialSepConv3dBlock(c, c, strides[i]) for i in range(1, nconvs)]
+        self.convs = nn.Sequential(*blocks)
+        self.classify = nn.Sequential(
+            official_sep_conv3d(c, c, 3, (1, 1, 1), 1),
+            nn.ReLU(),
+            official_sep_conv3d(c, 1, 3, (1, 1, 1), 1, bias=True),
+        )
+        self.up = False
+        if up:
+            self.up = nn.Sequential(
+                nn.Upsample(scale_factor=(2, 2, 2), mode="trilinear"),
+                official_sep_conv3d(c, c // 2, 3, (1, 1, 1), 1),
+                nn.ReLU(),
+            )
+        self.pool = pool
+        if pool:
+            self.pool_convs = nn.ModuleList(
+                official_sep_conv3d(c, c, 1, (1, 1, 1), 0) for _ in range(4)
+            )
+
+    def forward(self, fvl):  # only decoder3 runs (no pooling, no up): eval == train here
+        assert not self.pool and not self.up
+        fvl = self.convs(fvl)
+        return fvl, self.classify(fvl).squeeze(1)
+
+
+class OfficialDisparityRegression(nn.Module):  # its buffer is in the state dict
+    def __init__(self, maxdisp, divisor):
+        super().__init__()
+        n = int(maxdisp / divisor)
+        self.register_buffer("disp", torch.arange(n, dtype=torch.float32).reshape(1, n, 1, 1))
+
+
+class OfficialHSMNet(nn.Module):
+    def __init__(self, maxdisp):
+        super().__init__()
+        self.maxdisp = maxdisp
+        self.feature_extraction = OfficialUnet()
+        self.init_dim = 352 + maxdisp // 16
+        self.decoder6 = OfficialDecoderBlock(6, 32, 32, up=True, pool=True)
+        self.decoder5 = OfficialDecoderBlock(6, 32, 32, up=True, pool=True)
+        self.decoder4 = OfficialDecoderBlock(6, 32, 32, up=True)
+        self.decoder3 = OfficialDecoderBlock(5, 16, 32, stride=(2, 1, 1), up=False)
+        self.disp_reg8 = OfficialDisparityRegression(maxdisp, 16)
+        self.disp_reg16 = OfficialDisparityRegression(maxdisp, 16)
+        self.disp_reg32 = OfficialDisparityRegression(maxdisp, 32)
+        self.disp_reg64 = OfficialDisparityRegression(maxdisp, 64)
+
+    @staticmethod
+    def feature_vol(ref, target, maxdisp):
+        width = ref.shape[-1]
+        b, c, h, w = ref.shape
+        cost = ref.new_zeros(b, c, maxdisp, h, w)
+        for i in range(maxdisp):
+            cost[:, :, i, :, i:] = torch.abs(ref[:, :, :, i:width] - target[:, :, :, : width - i])
+        return cost.contiguous()
+
+    def forward(self, left, right):
+        n = left.shape[0]
+        outs = self.feature_extraction(torch.cat([left, right], 0))
+        conv1, enc = outs[3], outs[4:]
+        feat3 = self.feature_vol(conv1[:n], conv1[n:], self.maxdisp // 8)
+        _, cost3 = self.decoder3(feat3)
+        return [cost3, *(e[:n] for e in enc)]
+
+
+# ---------------------------------------------------------------------------------------------
+# The official head (lib/model/Regressor.py, SMDHead.py, lib/utils.py).
+
+
+class OfficialRegressor(nn.Module):
+    def __init__(self, fc):
+        super().__init__()
+        self.filters = []  # a plain list: its layers are registered as conv0 .. conv{n-1}
+        for lay in range(len(fc) - 1):
+            cin = fc[lay] + (fc[0] if lay else 0)
+            self.filters.append(nn.Conv1d(cin, fc[lay + 1], 1))
+            self.add_module(f"conv{lay}", self.filters[lay])
+
+    def forward(self, feature):
+        y = feature
+        for i, f in enumerate(self.filters):
+            y = f(y if i == 0 else torch.cat([y, feature], 1))
+            if i != len(self.filters) - 1:
+                y = torch.sin(y)
+        return y
+
+
+class OfficialSMDHead(nn.Module):
+    def __init__(self, maxdisp):
+        super().__init__()
+        self.maxdisp = maxdisp
+        self.stereo_network = OfficialHSMNet(maxdisp)
+        self.mlp = OfficialRegressor([self.stereo_network.init_dim, 1024, 512, 256, 128, 5])
+
+    def query(self, feat_list, points, height, width):
+        """points (B, 2, N) official pixel indices; returns [mu0, mu1, sigma0, sigma1, pi0]
+        (B, N) in official units (normalized by maxdisp; sigma clamped to [1e-2, 1])."""
+        u = torch.clamp(2 * points[:, 0:1] / (width - 1.0) - 1.0, -1.0, 1.0)
+        v = torch.clamp(2 * points[:, 1:2] / (height - 1.0) - 1.0, -1.0, 1.0)
+        uv = torch.cat([u, v], 1).transpose(1, 2).unsqueeze(2)
+        feats = torch.cat(
+            [F.grid_sample(f, uv, align_corners=False)[:, :, :, 0] for f in feat_list], 1
+        )
+        s = torch.sigmoid(self.mlp(feats))
+        return [s[:, 0], s[:, 1], s[:, 2].clamp(1e-2, 1.0), s[:, 3].clamp(1e-2, 1.0), s[:, 4]]
+
+
+# ---------------------------------------------------------------------------------------------
+
+MAX_DISP = 64
+
+
+def randomized(model: nn.Module, seed: int) -> nn.Module:
+    """Every parameter and BatchNorm statistic random (variances in [0.5, 1.5]); float64."""
+    g = torch.Generator().manual_seed(seed)
+    model = model.double()
+    with torch.no_grad():
+        for name, t in model.state_dict().items():
+            if name.endswith(".disp"):
+                continue  # disparityregression's 0 .. n-1 (unused by the forward)
+            if name.endswith("num_batches_tracked"):
+                t.fill_(17)
+            elif name.endswith("running_var") or (t.ndim == 1 and name.endswith("weight")):
+                t.copy_(0.5 + torch.rand(t.shape, generator=g, dtype=t.dtype))
+            elif t.ndim == 1:  # biases, running means
+                t.copy_(0.2 * torch.randn(t.shape, generator=g, dtype=t.dtype))
+            else:
+                fan_in = math.prod(t.shape[1:])
+                t.copy_(torch.randn(t.shape, generator=g, dtype=t.dtype) / math.sqrt(fan_in))
+    return model.eval()
+
+
+@pytest.fixture(scope="module")
+def official() -> OfficialSMDHead:
+    return randomized(OfficialSMDHead(MAX_DISP), seed=0)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(official) -> dict:
+    """The official apps/train.py file layout."""
+    return {"epoch": 9, "learning_rate": 1e-4, "state_dict": official.state_dict(),
+            "optimizer": {}}  # fmt: skip
+
+
+def ours_from(checkpoint: dict) -> nn.Module:
+    arch = resolve_arch(inspect_official(checkpoint), None, None)
+    model = _build(arch).double()
+    model.load_state_dict(official_to_smdnet(checkpoint), strict=True)
+    return model.eval()
+
+
+def test_layout_is_read_as_hsmnet(official, checkpoint):
+    arch = inspect_official(checkpoint)
+    assert (arch.backbone, arch.max_disp, arch.output, arch.in_dim) == ("hsm", 64, "bimodal", 356)
+    assert arch.hidden == (1024, 512, 256, 128) and arch.backbone_name == "hsm-official"
+    sd = checkpoint["state_dict"]
+    dropped = [k for k in sd if map_name(k, "hsm")[1] == "drop"]
+    # Exactly what the official forward never uses: the decoders at 1/64 .. 1/16, the unet's
+    # projections at those scales and the regressions' buffers.
+    net = official.stereo_network
+    unused = [net.decoder6, net.decoder5, net.decoder4, net.feature_extraction.proj6,
+              net.feature_extraction.proj5, net.feature_extraction.proj4, net.disp_reg8,
+              net.disp_reg16, net.disp_reg32, net.disp_reg64]  # fmt: skip
+    assert len(dropped) == sum(len(m.state_dict()) for m in unused) == 328
+    assert not [k for k in dropped if re.search(r"decoder3|proj3|convbnrelu|iconv", k)]
+    conv = official_to_smdnet(checkpoint)
+    assert len(conv) == len(sd) - len(dropped)  # the rest: each tensor used exactly once
+    # projfeat3d's 2D 1x1 kernel becomes a 1x1x1 3D one, the first conv takes RGB [0, 1].
+    w2d = sd["stereo_network.decoder3.convs.0.downsample.conv1.weight"]
+    assert torch.equal(conv["backbone.decoder3.convs.0.short.0.weight"], w2d[..., None])
+    w = sd["stereo_network.feature_extraction.convbnrelu1_1.cbr_unit.0.weight"]
+    assert torch.equal(conv["backbone.feature_extraction.stem.0.0.weight"], 255 * w[:, [2, 1, 0]])
+
+
+def test_features_and_outputs_match_the_official_forward(official, checkpoint):
+    ours = ours_from(checkpoint)
+    g = torch.Generator().manual_seed(1)
+    b, h, w = 2, 256, 320  # the 1/64 map is 4 x 5: the 2D pyramid pooling has two window sizes
+    left = torch.rand(b, 3, h, w, generator=g, dtype=torch.float64)
+    right = torch.rand(b, 3, h, w, generator=g, dtype=torch.float64)
+    # Official points: pixel indices; ours: x = p W / (W - 1). Interior points only: official
+    # grid_sample pads with zeros, ours with the border, which differ within half a cell of the
+    # edge of the coarsest (1/32) map, i.e. 16 px.
+    n = 300
+    u = torch.rand(b, 2, n, generator=g, dtype=torch.float64)
+    p = 16 + u * torch.tensor([w - 33.0, h - 33.0], dtype=torch.float64).view(1, 2, 1)
+    coords = torch.stack([p[:, 0] * w / (w - 1), p[:, 1] * h / (h - 1)], -1)
+    with torch.no_grad():
+        ref_feats = official.stereo_network(255 * left[:, [2, 1, 0]], 255 * right[:, [2, 1, 0]])
+        feats = ours.backbone(left, right).features
+        ref = official.query(ref_feats, p, h, w)
+        params = ours(left, right, coords)
+    assert [tuple(f.shape) for f in feats] == [tuple(f.shape) for f in ref_feats] == [
+        (b, 4, 32, 40), (b, 32, 128, 160), (b, 64, 32, 40), (b, 128, 16, 20), (b, 128, 8, 10)
+    ]  # fmt: skip
+    feat_diff = max(float((f - r).abs().max()) for f, r in zip(feats, ref_feats, strict=True))
+    scale = max(float(r.abs().max()) for r in ref_feats)
+    got = [params.mu1, params.mu2, params.b1, params.b2, params.pi]
+    units = [MAX_DISP, MAX_DISP, MAX_DISP, MAX_DISP, 1.0]  # ours: input px
+    out_diff = max(float((o - u * r).abs().max()) for o, u, r in zip(got, units, ref, strict=True))
+    print(f"HSMNet: max |features diff| {feat_diff:.3g} (max |feature| {scale:.3g}), "
+          f"max |output diff| {out_diff:.3g} px")  # fmt: skip
+    assert scale > 1.0 and float(params.b1.std()) > 0  # not a degenerate comparison
+    assert feat_diff < 1e-10 and out_diff < 1e-10
+
+
+def test_errors_name_the_offending_parameter(checkpoint):
+    sd = OrderedDict(checkpoint["state_dict"])
+    bad = OrderedDict(sd)
+    bad["stereo_network.decoder3.convs.1.conv1.0.weight"] = torch.zeros(32, 16, 3, 3, 3)
+    with pytest.raises(ValueError, match=r"'stereo_network\.decoder3\.convs\.1\.conv1\.0\.weight'"
+                       r".*\(32, 16, 3, 3, 3\)"):  # fmt: skip
+        official_to_smdnet(bad)
+    extra = OrderedDict(sd)
+    extra["stereo_network.feature_extraction.iconv2.cbr_unit.0.weight"] = torch.zeros(3)
+    with pytest.raises(ValueError, match=r"'stereo_network\.feature_extraction\.iconv2\.cbr_unit"
+                       r"\.0\.weight'.*no counterpart.*HSMNet"):  # fmt: skip
+        official_to_smdnet(extra)
+    extra = OrderedDict(sd)
+    extra["stereo_network.decoder3.convs.5.conv1.0.weight"] = torch.zeros(32, 32, 3, 3, 3)
+    name = r"decoder3\.convs\.5\.conv1\.0\.weight"
+    with pytest.raises(ValueError, match=rf"'stereo_network\.{name}' maps to 'backbone\.{name}'"):
+        official_to_smdnet(extra)
+    missing = OrderedDict((k, v) for k, v in sd.items() if ".iconv4." not in k)
+    with pytest.raises(ValueError, match=r"'backbone\.feature_extraction\.fuse16\.0\.weight' has "
+                       r"no official counterpart"):  # fmt: skip
+        official_to_smdnet(missing)
+    with pytest.raises(ValueError, match=r"max_disp=128.*352 \+ maxdisp // 16.*maxdisp 64"):
+        official_to_smdnet(sd, max_disp=128)
+    # The decoders the official forward never runs may be absent: nothing depends on them.
+    lean = OrderedDict((k, v) for k, v in sd.items() if map_name(k, "hsm")[1] != "drop")
+    full = official_to_smdnet(sd)
+    assert all(torch.equal(v, full[k]) for k, v in official_to_smdnet(lean).items())
+
+
+@pytest.mark.slow  # writes a checkpoint and builds the model twice
+def test_cli_writes_an_hsm_official_checkpoint(tmp_path, checkpoint):
+    src = tmp_path / "hsm_official.pth"
+    state = OrderedDict((k, v.float()) for k, v in checkpoint["state_dict"].items())
+    torch.save({**checkpoint, "state_dict": state}, src)
+    out = tmp_path / "converted.pt"
+    assert main([str(src), str(out)]) == 0
+    from smdnets.engine.predict import load_model_from_checkpoint
+
+    loaded, config = load_model_from_checkpoint(out)
+    m = config.model
+    assert (m.backbone, m.output, m.max_disp, m.scale_map) == ("hsm-official", "bimodal", 64,
+                                                                "clamp")  # fmt: skip
+    conv = official_to_smdnet(state)
+    assert all(torch.equal(v, conv[k]) for k, v in loaded.state_dict().items())
