@@ -408,6 +408,10 @@ def main(argv: list[str] | None = None) -> int:
         from smdnets.paper.reproduce import main as reproduce_main
 
         return reproduce_main(argv[1:])
+    if argv[:1] == ["convert"]:  # its own parser (smdnets.engine.convert)
+        from smdnets.engine.convert import main as convert_main
+
+        return convert_main(argv[1:], prog="smdnets convert")
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:  # plain ``smdnets``: the help, as with -h

@@ -14,7 +14,7 @@ __all__ = ["build_parser"]
 
 DESCRIPTION = (
     "SMD-Nets (Stereo Mixture Density Networks, CVPR 2021): train, evaluate, predict, bench; "
-    "check the run store; plan the book build's trainings."
+    "check the run store; plan the book build's trainings; convert the official weights."
 )
 EPILOG = "Run 'smdnets COMMAND --help' for the options of each command."
 TRAIN_DESCRIPTION = (
@@ -250,6 +250,19 @@ def _add_reproduce(sub, common) -> None:
     p.set_defaults(handler="reproduce")
 
 
+def _add_convert(sub, common) -> None:
+    """The ``convert`` subcommand: its options are those of ``smdnets.engine.convert``
+    (:func:`smdnets.cli.main` hands them over whole)."""
+    p = sub.add_parser(
+        "convert",
+        parents=[common],
+        help="convert an official SMD-Nets checkpoint (PSMNet or HSMNet + SMD head) for "
+        "'smdnets predict --checkpoint' (smdnets convert -h)",
+        add_help=False,
+    )
+    p.set_defaults(handler="convert")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``smdnets`` argument parser (its subcommands set ``func``)."""
     parser = argparse.ArgumentParser(prog="smdnets", description=DESCRIPTION, epilog=EPILOG)
@@ -267,6 +280,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", title="commands", metavar="COMMAND")
     for add in (_add_train, _add_evaluate, _add_predict, _add_export, _add_bench, _add_store,
-                _add_plan, _add_reproduce):  # fmt: skip
+                _add_plan, _add_reproduce, _add_convert):  # fmt: skip
         add(sub, common)
     return parser

@@ -307,7 +307,13 @@ def randomized(model: nn.Module, seed: int) -> nn.Module:
 
 @pytest.fixture(scope="module")
 def official() -> OfficialSMDHead:
-    return randomized(OfficialSMDHead(MAX_DISP), seed=0)
+    model = randomized(OfficialSMDHead(MAX_DISP), seed=0)
+    # Random weights on [0, 255] inputs give features up to ~700, which would saturate every
+    # sigmoid of the head: scale the MLP's feature columns so that its outputs vary.
+    with torch.no_grad():
+        for i, f in enumerate(model.mlp.filters):
+            f.weight[:, -model.stereo_network.init_dim :] /= 300.0 if i else 100.0
+    return model
 
 
 @pytest.fixture(scope="module")
@@ -375,7 +381,8 @@ def test_features_and_outputs_match_the_official_forward(official, checkpoint):
     out_diff = max(float((o - u * r).abs().max()) for o, u, r in zip(got, units, ref, strict=True))
     print(f"HSMNet: max |features diff| {feat_diff:.3g} (max |feature| {scale:.3g}), "
           f"max |output diff| {out_diff:.3g} px")  # fmt: skip
-    assert scale > 1.0 and float(params.b1.std()) > 0  # not a degenerate comparison
+    # Not a degenerate comparison: large features, most outputs off the sigmoid's saturation.
+    assert scale > 1.0 and min(float(((r > 0.02) & (r < 0.98)).double().mean()) for r in ref) > 0.5
     assert feat_diff < 1e-10 and out_diff < 1e-10
 
 
@@ -409,12 +416,15 @@ def test_errors_name_the_offending_parameter(checkpoint):
 
 
 @pytest.mark.slow  # writes a checkpoint and builds the model twice
-def test_cli_writes_an_hsm_official_checkpoint(tmp_path, checkpoint):
+def test_cli_writes_an_hsm_official_checkpoint(tmp_path, checkpoint, capsys):
     src = tmp_path / "hsm_official.pth"
     state = OrderedDict((k, v.float()) for k, v in checkpoint["state_dict"].items())
     torch.save({**checkpoint, "state_dict": state}, src)
     out = tmp_path / "converted.pt"
-    assert main([str(src), str(out)]) == 0
+    from smdnets.cli import main as smdnets_main
+
+    assert smdnets_main(["convert", str(src), str(out)]) == 0  # = smdnets convert SRC OUT
+    assert "HSMNet (official SMD-Nets variant) + bimodal head" in capsys.readouterr().out
     from smdnets.engine.predict import load_model_from_checkpoint
 
     loaded, config = load_model_from_checkpoint(out)
@@ -423,3 +433,7 @@ def test_cli_writes_an_hsm_official_checkpoint(tmp_path, checkpoint):
                                                                 "clamp")  # fmt: skip
     conv = official_to_smdnet(state)
     assert all(torch.equal(v, conv[k]) for k, v in loaded.state_dict().items())
+    assert main([str(tmp_path / "nope.pth"), str(out)]) == 2
+    with pytest.raises(SystemExit):
+        smdnets_main(["convert", "--help"])
+    assert capsys.readouterr().out.startswith("usage: smdnets convert")

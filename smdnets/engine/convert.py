@@ -1,15 +1,18 @@
-"""Load the official SMD-Nets checkpoints (PSMNet backbone + SMD head) into :class:`SMDNet`.
+"""Load the official SMD-Nets checkpoints (PSMNet or HSMNet + SMD head) into :class:`SMDNet`.
 
 The official code (github.com/fabiotosi92/SMD-Nets, ``apps/train.py``) saves
 ``{"epoch", "learning_rate", "state_dict", "optimizer"}`` with ``torch.save``; ``state_dict`` is
 that of ``lib/model/SMDHead.SMDHead`` (no DataParallel wrapper in the official scripts, but a
 ``module.`` component anywhere in a name is dropped, so wrapped copies load too). Its modules are
-``stereo_network`` (``lib/backbone/PSMNet/stackhourglass.PSMNet``) and ``mlp``
-(``lib/model/Regressor.Regressor``, whose layers are registered as ``conv0 .. conv4``; its
-``filters`` attribute is a plain list, so no ``filters.N`` names exist).
+``stereo_network`` (``lib/backbone/PSMNet/stackhourglass.PSMNet`` or
+``lib/backbone/HSMNet/hsm.HSMNet``) and ``mlp`` (``lib/model/Regressor.Regressor``, whose layers
+are registered as ``conv0 .. conv4``; its ``filters`` attribute is a plain list, so no
+``filters.N`` names exist). The three released checkpoints (the official README's "Pretrained
+models": PSMNet + SMD head, the same fine-tuned on KITTI, HSMNet + SMD head) all convert; the
+backbone is read from the names (:func:`~smdnets.engine.official_arch.inspect_official`).
 
-Name mapping (:data:`~smdnets.engine.official_arch.RULES`, applied in order, first match wins;
-``module.`` dropped first), official name -> our name [transform]:
+PSMNet name mapping (:data:`~smdnets.engine.official_arch.RULES`, applied in order, first match
+wins; ``module.`` dropped first), official name -> our name [transform]:
 
 1. ``stereo_network.feature_extraction.firstconv.0.0.weight`` ->
    ``backbone.feature_extraction.firstconv.0.0.weight`` [input fold, see below].
@@ -22,33 +25,69 @@ Name mapping (:data:`~smdnets.engine.official_arch.RULES`, applied in order, fir
    (out, in)) [squeeze the kernel dim].
 5. ``mlp.conv{l}.bias`` -> ``head.layers.{l}.bias`` [copy].
 
+HSMNet (:data:`~smdnets.engine.official_arch.HSM_RULES`). The official SMD-Nets HSMNet is a
+"simplified version of the original HSM": HSM's 2D U-Net, then only ``decoder3`` on the
+absolute-difference volume of the 1/8 features (``maxdisp / 8`` shifts, stride 2 along the
+disparity: ``maxdisp / 16`` bins), its input 16 channels (our ``hsm`` concatenates the up-sampled
+1/16 volume there, 32). That tree is our registered backbone ``hsm-official``
+(:mod:`smdnets.backbones.hsm_official`); ``hsm`` and its presets are unchanged. Mapping, all under
+``stereo_network.`` -> ``backbone.``, ``feature_extraction.`` on both sides unless noted:
+
+1. ``convbnrelu1_1.cbr_unit.0.weight`` -> ``stem.0.0.weight`` [input fold, see below];
+   ``convbnrelu1_{k}.cbr_unit.{j}.*`` -> ``stem.{k-1}.{j}.*`` [copy].
+2. ``res_block{3,5,6,7}.0.{convbnrelu1.cbr_unit, convbn2.cb_unit, downsample}.{j}.*`` ->
+   ``res{8,16,32,64}.{body.0, body.1, short}.{j}.*``; ``pyramid_pooling.path_module_list.{i}.
+   cbr_unit.{j}.*`` -> ``spp.paths.{i}.{j}.*`` (same branch order: branch 0 the smallest
+   window); ``upconv{6,5,4}.1.cbr_unit.{j}.*`` -> ``up{64,32,16}.1.{j}.*``; ``iconv{5,4,3}.
+   cbr_unit.{j}.*`` -> ``fuse{32,16,8}.{j}.*``; ``proj3.cbr_unit.{j}.*`` -> ``proj8.{j}.*``
+   [copy].
+3. ``decoder3.convs.{b}.conv{1,2}.{j}.*`` -> ``decoder3.convs.{b}.conv{1,2}.{j}.*`` [copy];
+   ``decoder3.convs.0.downsample.conv1.weight`` (projfeat3d: a 1x1 Conv2d over (d, h*w) with
+   stride (2, 1), shape (32, 16, 1, 1)) -> ``decoder3.convs.0.short.0.weight`` (a 1x1x1 Conv3d
+   with stride (2, 1, 1), (32, 16, 1, 1, 1)) [unsqueeze the kernel: the same linear map];
+   ``downsample.bn.*`` -> ``short.1.*``; ``decoder3.classify.0.{j}.*`` -> the same;
+   ``decoder3.classify.2.0.{weight,bias}`` -> ``decoder3.classify.1.{weight,bias}`` [copy].
+4. Dropped: ``decoder6``, ``decoder5``, ``decoder4`` (with their pooling convs), the U-Net's
+   ``proj6``, ``proj5``, ``proj4`` and the ``disp_reg{8,16,32,64}.disp`` buffers. The official
+   class builds them, but its forward never uses their outputs, so they never receive a
+   gradient and hold their random initialisation; they may also be absent.
+5. The head: PSMNet rules 4 and 5. Head input order, as the official ``SMDHead.query``:
+   ``[cost3 logits (maxdisp/16), stem (32, 1/2), iconv3 (64, 1/8), iconv4 (128, 1/16), iconv5
+   (128, 1/32)]`` = our ``HSMNetOfficial`` features, ``init_dim = 352 + maxdisp // 16``.
+
 BatchNorm ``num_batches_tracked`` buffers missing from very old checkpoints are filled with 0
-(they do not affect eval-mode outputs). Every official tensor must be used exactly once, every
-parameter of our model must be filled, and every shape must agree; otherwise a ValueError names
-the first offending official parameter.
+(they do not affect eval-mode outputs). Every official tensor must be used exactly once (except
+the dropped HSMNet ones above), every parameter of our model must be filled, and every shape must
+agree; otherwise a ValueError names the first offending official parameter (or ours, if one is
+left unfilled).
 
 What matches exactly (architecture): the whole PSMNet (feature extractor with SPP, concatenation
 cost volume with max_disp/4 levels, dres0/dres1, the three hourglasses with the official
-``pre1`` skip into the third, classif1-3 with accumulated logits), the head input order
-``[cost3 logits (max_disp/4 channels), left features (32)]`` (both sampled bilinearly), the
-residual MLP ``cat(hidden, feature)`` at every layer after the first (the last included), sine
-with ``w0 = 1``, sigmoid outputs, and the raw output order: bimodal ``(mu0, mu1, sigma0, sigma1,
-pi0)`` = our ``(mu1, mu2, b1, b2, pi)``, unimodal ``(mu, sigma)``, standard ``(d,)`` (our
-``"disparity"``). Units: official mu and sigma are normalized by ``maxdisp``; ours are
-``max_disp *`` those (input px), with the official clamp ``sigma in [1e-2, 1]`` reproduced by
-``SMDHead(scale_map="clamp")`` and the default scale floor ``0.01 * max_disp``. The official
-unimodal sigma has no floor; we use ``1e-6 * max_disp`` (identical unless sigmoid < 1e-6).
+``pre1`` skip into the third, classif1-3 with accumulated logits); the official HSMNet variant
+(U-Net with ICNet pyramid pooling, LeakyReLU(0.1) 2D layers, nearest x2 up-convolutions, the
+1/8 difference volume, decoder3's residual 3D blocks and classifier); the head input order
+``[cost3 logits (max_disp/4 channels), left features (32)]`` for PSMNet, the five maps above for
+HSMNet (all sampled bilinearly), the residual MLP ``cat(hidden, feature)`` at every layer after
+the first (the last included), sine with ``w0 = 1``, sigmoid outputs, and the raw output order:
+bimodal ``(mu0, mu1, sigma0, sigma1, pi0)`` = our ``(mu1, mu2, b1, b2, pi)``, unimodal ``(mu,
+sigma)``, standard ``(d,)`` (our ``"disparity"``). Units: official mu and sigma are normalized by
+``maxdisp``; ours are ``max_disp *`` those (input px), with the official clamp ``sigma in [1e-2,
+1]`` reproduced by ``SMDHead(scale_map="clamp")`` and the default scale floor ``0.01 *
+max_disp``. The official unimodal sigma has no floor; we use ``1e-6 * max_disp`` (identical
+unless sigmoid < 1e-6). Checked in float64 against re-implementations of the official module
+trees (``tests/test_convert_psm_official.py``, ``tests/test_convert_hsm.py``).
 
 Input convention (folded into the weights, exact): the official loaders feed ``cv2.imread``
 images, i.e. BGR in [0, 255], unnormalized; this package feeds RGB in [0, 1]. Because the first
-layer is a bias-free, zero-padded convolution, ``conv(255 * x[:, ::-1], W) ==
+layer of both backbones is a bias-free, zero-padded convolution, ``conv(255 * x[:, ::-1], W) ==
 conv(x, 255 * W[:, ::-1])``, so ``input_format="rgb01"`` (default) stores ``255 * W[:, [2, 1, 0]]``;
 ``input_format="bgr255"`` copies ``W`` unchanged for callers that feed official-format images.
 
-Refused, with an error (no faithful mapping): HSMNet and Stereodepth backbones (other layer
-trees); heads trained with ``--no_residual`` (our head always re-concatenates the feature);
-first convolutions with other than 3 input channels. ``--no_sine`` heads (LeakyReLU) load only
-through :func:`load_official_checkpoint` with ``activation="leaky_relu"`` (weights cannot tell).
+Refused, with an error (no faithful mapping): Stereodepth backbones (another layer tree); heads
+trained with ``--no_residual`` (our head always re-concatenates the feature); first
+convolutions with other than 3 input channels; a ``maxdisp`` that is not a multiple of 16.
+``--no_sine`` heads (LeakyReLU) load only through :func:`load_official_checkpoint` with
+``activation="leaky_relu"`` (weights cannot tell).
 
 Differences outside the weights (outputs agree only where these agree; not converted):
 
@@ -57,21 +96,29 @@ Differences outside the weights (outputs agree only where these agree; not conve
   ``x = p * W / (W_out - 1)`` input px (W: padded input width, W_out = W * superes_factor);
   :meth:`smdnets.model.SMDNet.predict` queries pixel centres ``x = (p + 0.5) * W / W_out``. Query
   :meth:`smdnets.model.SMDNet.forward` at those x to reproduce official samples.
+- Feature sampling at the border: the official ``grid_sample`` pads with zeros, ours
+  (:func:`smdnets.query.sample_features`) with the border value; they differ within half a cell
+  of a map's edge: 2 input px for PSMNet (1/4 maps), 16 px for HSMNet (its 1/32 map).
 - Padding: official test pads to a multiple of 64 at the top/right by edge replication; ours
-  pads to 16 at the bottom/right. SPP windows: ours are clamped on maps smaller than a window
-  (where the official code fails); identical when every window fits with > 1 cell.
+  pads to the backbone's stride (PSMNet 16, HSMNet 64) at the bottom/right. SPP windows (PSMNet):
+  ours are clamped on maps smaller than a window (where the official code fails); identical when
+  every window fits with > 1 cell. HSMNet's pyramid pooling: identical whenever the official one
+  runs (its 1/64 map at least 2 x 2 cells, i.e. inputs of at least 128 x 128).
 - The final estimate: official ``pi0 / sigma0 > pi1 / sigma1`` is ``mixture.mode(rule="peak")``;
   ``SMDNet.predict`` uses the paper's density rule (Eq. 6).
-- The converted checkpoint's config sets ``model.scale_map="clamp"``, so ``build_model`` (and
-  ``smdnets predict``) reproduce the official Laplacian scales b exactly.
+- The converted checkpoint's config sets ``model.scale_map="clamp"`` (and ``model.backbone``
+  ``"psm"`` or ``"hsm-official"``), so ``build_model`` (and ``smdnets predict``) reproduce the
+  official Laplacian scales b exactly.
 
-The name-mapping table (:data:`~smdnets.engine.official_arch.RULES`) and the reading of an
-official architecture (:func:`~smdnets.engine.official_arch.inspect_official`) live in
-:mod:`smdnets.engine.official_arch`; this module re-exports them.
+The name-mapping tables (:data:`~smdnets.engine.official_arch.RULES`,
+:data:`~smdnets.engine.official_arch.HSM_RULES`) and the reading of an official architecture
+(:func:`~smdnets.engine.official_arch.inspect_official`) live in
+:mod:`smdnets.engine.official_arch`.
 
-CLI: ``python -m smdnets.engine.convert OFFICIAL.pth OUT.pt [--max-disp N]`` writes a checkpoint of
-this package (``smdnets.engine.checkpoint`` format, config of the ``psm-<output>`` preset in the
-``paper`` profile) that ``smdnets predict --checkpoint OUT.pt`` reads.
+CLI: ``smdnets convert OFFICIAL.pth OUT.pt [--max-disp N] [--trust]`` (also ``python -m
+smdnets.engine.convert``) writes a checkpoint of this package (``smdnets.engine.checkpoint``
+format; config of the ``psm-<output>`` preset, or ``hsm-bimodal-dda10`` with ``model.backbone=
+"hsm-official"``, in the ``paper`` profile) that ``smdnets predict --checkpoint OUT.pt`` reads.
 """
 
 from __future__ import annotations
@@ -282,14 +329,23 @@ _HSM_PRESETS = {**_PRESETS, "bimodal": "hsm-bimodal-dda10"}
 _NET_NAME = {"psm": "PSMNet", "hsm": "HSMNet (official SMD-Nets variant)"}
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m smdnets.engine.convert OFFICIAL.pth OUT.pt``: write a checkpoint of ours."""
+def main(argv: list[str] | None = None, *, prog: str = "python -m smdnets.engine.convert") -> int:
+    """``smdnets convert OFFICIAL.pth OUT.pt`` (or ``python -m smdnets.engine.convert``): write a
+    checkpoint of ours.
+
+    Args:
+        argv: the arguments after the command (default ``sys.argv[1:]``).
+        prog: the command's name in its help and usage lines.
+
+    Returns:
+        The exit status: 0, or 2 with one ``error:`` line on stderr.
+    """
     from smdnets.engine.builders import build_model
     from smdnets.engine.checkpoint import load_model_state, save_checkpoint
     from smdnets.engine.config import get_preset, override, to_dict
 
     p = argparse.ArgumentParser(
-        prog="python -m smdnets.engine.convert",
+        prog=prog,
         description="Convert an official SMD-Nets checkpoint (PSMNet or HSMNet + SMD head) for "
         "'smdnets predict --checkpoint OUT.pt'.",
     )
