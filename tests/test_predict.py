@@ -111,7 +111,11 @@ def test_predict_writes_kitti_pngs_in_output_px(pair, tmp_path, capsys):
     out = tmp_path / "k"
     args = ["predict", str(pair / "left.png"), str(pair / "right.png"), "--scale", "2"]
     assert main([*args, "--format", "kitti", "--out", str(out)]) == 0
-    assert "shipped model" in capsys.readouterr().err
+    from smdnets.engine.predict import shipped_checkpoint
+
+    named = [ln for ln in capsys.readouterr().err.splitlines() if "shipped model" in ln]
+    assert len(named) == 1 and shipped_checkpoint().name in named[0]
+    assert "trained on the synthetic benchmark only" in named[0]
     names = sorted(p.name for p in out.iterdir())
     assert names == [".smdnets-predict", "disparity.npy", "disparity_kitti.png", "entropy.npy"]
     disp = np.load(out / "disparity.npy")
