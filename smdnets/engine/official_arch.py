@@ -1,8 +1,7 @@
 """The official SMD-Nets checkpoints' layout: the name-mapping tables onto our SMDNet (PSMNet
 and HSMNet backbones) and the architecture read from an official state dict (shapes only).
 
-Used by :mod:`smdnets.engine.convert` (which re-exports the public names; its module docstring
-describes the mapping).
+Used by :mod:`smdnets.engine.convert` (its module docstring describes both mappings).
 """
 
 from __future__ import annotations
@@ -77,11 +76,12 @@ RULES: tuple[Rule, ...] = (
 _FE = r"stereo_network\.feature_extraction\."
 _OURS_FE = "backbone.feature_extraction."
 #: Official unet stage -> ours (res_block3/5/6/7 work at 1/8, 1/16, 1/32, 1/64; upconv6/5/4 and
-#: iconv5/4/3 produce 1/32, 1/16, 1/8; proj6/5/4/3 are the 1/64 .. 1/8 matching features).
+#: iconv5/4/3 produce 1/32, 1/16, 1/8; proj3 gives the 1/8 matching features, the only ones the
+#: official forward uses).
 _HSM_STAGE = {"res_block3": "res8", "res_block5": "res16", "res_block6": "res32",
               "res_block7": "res64", "upconv6": "up64", "upconv5": "up32", "upconv4": "up16",
-              "iconv5": "fuse32", "iconv4": "fuse16", "iconv3": "fuse8", "proj6": "proj64",
-              "proj5": "proj32", "proj4": "proj16", "proj3": "proj8"}  # fmt: skip
+              "iconv5": "fuse32", "iconv4": "fuse16", "iconv3": "fuse8",
+              "proj3": "proj8"}  # fmt: skip
 
 #: The HSMNet table (official ``lib/backbone/HSMNet`` -> :mod:`smdnets.backbones.hsm_official`),
 #: first match wins; the official ``cbr_unit`` / ``cb_unit`` Sequential wrappers collapse into
