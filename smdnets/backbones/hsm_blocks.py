@@ -189,8 +189,8 @@ class HierarchicalFeatures(nn.Module):
         in_channels: image channels (3 for RGB, 1 for the active grey image and dot pattern).
         width: channel plan.
         proj_scales: which matching-feature projections to build and run, a subset of
-            :data:`PROJ_SCALES` (default: all four, HSMNet). The official SMD-Nets HSMNet uses
-            the 1/8 one only; unbuilt projections have no parameters.
+        :data:`PROJ_SCALES` (default: all four, HSMNet; the official SMD-Nets HSMNet uses the
+        1/8 one only, and unbuilt projections have no parameters).
 
     Forward: ``x`` (B, in_channels, H, W) with H, W multiples of 64. Returns a dict with
         ``proj``: matching features at the ``proj_scales`` s (1/64, 1/32, 1/16, 1/8 by default),
