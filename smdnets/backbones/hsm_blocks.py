@@ -98,9 +98,15 @@ class _OneValueSafe:
     def forward(self, input: Tensor) -> Tensor:
         if self.training and input.numel() // input.shape[1] <= 1:
             return F.batch_norm(
-                input, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0,
+                input,
+                self.running_mean,
+                self.running_var,
+                self.weight,
+                self.bias,
+                False,
+                0.0,
                 self.eps,
-            )  # fmt: skip
+            )
         return super().forward(input)
 
 
@@ -222,8 +228,9 @@ class HierarchicalFeatures(nn.Module):
         self.fuse8 = _conv_bn(e[0] + u, ic[2], 3)
         unknown = set(proj_scales) - set(PROJ_SCALES)
         if unknown or not proj_scales:
-            raise ValueError(f"proj_scales must be a non-empty subset of {PROJ_SCALES}, got "
-                             f"{proj_scales!r}")  # fmt: skip
+            raise ValueError(
+                f"proj_scales must be a non-empty subset of {PROJ_SCALES}, got {proj_scales!r}"
+            )
         # Same creation order as before for the default (the RNG draws of the layers' init).
         self.proj_scales = tuple(s for s in PROJ_SCALES if s in proj_scales)
         for s, cin, cout in zip(PROJ_SCALES, (e[3], ic[0], ic[1], ic[2]), pj):

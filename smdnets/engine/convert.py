@@ -322,8 +322,11 @@ def load_official_checkpoint(
     return model.to(device).eval()
 
 
-_PRESETS = {"bimodal": "psm-bimodal-dda10", "unimodal": "psm-unimodal-random",
-            "disparity": "psm-disparity-random"}  # fmt: skip
+_PRESETS = {
+    "bimodal": "psm-bimodal-dda10",
+    "unimodal": "psm-unimodal-random",
+    "disparity": "psm-disparity-random",
+}
 #: HSMNet: the bimodal row has an HSM preset; the other outputs take the PSM row's settings.
 _HSM_PRESETS = {**_PRESETS, "bimodal": "hsm-bimodal-dda10"}
 _NET_NAME = {"psm": "PSMNet", "hsm": "HSMNet (official SMD-Nets variant)"}
@@ -361,11 +364,17 @@ def main(argv: list[str] | None = None, *, prog: str = "python -m smdnets.engine
         presets = _HSM_PRESETS if arch.backbone == "hsm" else _PRESETS
         config = override(
             get_preset(presets[arch.output], "paper"),
-            {"model.backbone": arch.backbone_name, "model.width": "full",
-             "model.mode": "binocular", "model.max_disp": arch.max_disp,
-             "model.output": arch.output, "model.head_hidden": arch.hidden,
-             "model.scale_floor": arch.scale_floor, "model.scale_map": "clamp"},
-        )  # fmt: skip
+            {
+                "model.backbone": arch.backbone_name,
+                "model.width": "full",
+                "model.mode": "binocular",
+                "model.max_disp": arch.max_disp,
+                "model.output": arch.output,
+                "model.head_hidden": arch.hidden,
+                "model.scale_floor": arch.scale_floor,
+                "model.scale_map": "clamp",
+            },
+        )
         load_model_state(build_model(config), state)  # exactly what `smdnets predict` builds
         meta = raw if isinstance(raw, Mapping) and "state_dict" in raw else {}
         save_checkpoint(

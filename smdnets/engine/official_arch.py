@@ -78,10 +78,19 @@ _OURS_FE = "backbone.feature_extraction."
 #: Official unet stage -> ours (res_block3/5/6/7 work at 1/8, 1/16, 1/32, 1/64; upconv6/5/4 and
 #: iconv5/4/3 produce 1/32, 1/16, 1/8; proj3 gives the 1/8 matching features, the only ones the
 #: official forward uses).
-_HSM_STAGE = {"res_block3": "res8", "res_block5": "res16", "res_block6": "res32",
-              "res_block7": "res64", "upconv6": "up64", "upconv5": "up32", "upconv4": "up16",
-              "iconv5": "fuse32", "iconv4": "fuse16", "iconv3": "fuse8",
-              "proj3": "proj8"}  # fmt: skip
+_HSM_STAGE = {
+    "res_block3": "res8",
+    "res_block5": "res16",
+    "res_block6": "res32",
+    "res_block7": "res64",
+    "upconv6": "up64",
+    "upconv5": "up32",
+    "upconv4": "up16",
+    "iconv5": "fuse32",
+    "iconv4": "fuse16",
+    "iconv3": "fuse8",
+    "proj3": "proj8",
+}
 
 #: The HSMNet table (official ``lib/backbone/HSMNet`` -> :mod:`smdnets.backbones.hsm_official`),
 #: first match wins; the official ``cbr_unit`` / ``cb_unit`` Sequential wrappers collapse into

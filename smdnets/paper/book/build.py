@@ -168,8 +168,19 @@ class SpotCheck:
         record = cls.record_path(profile, runs)
         record.unlink(missing_ok=True)
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        cmd = [sys.executable, "-m", "smdnets.paper.reference.reproduce", "--profile", profile,
-               "--spot-check", name, "--runs-dir", str(store), "--record", str(record)]  # fmt: skip
+        cmd = [
+            sys.executable,
+            "-m",
+            "smdnets.paper.reference.reproduce",
+            "--profile",
+            profile,
+            "--spot-check",
+            name,
+            "--runs-dir",
+            str(store),
+            "--record",
+            str(record),
+        ]
         print(f"[book] spot-check: retraining the committed shard {name} from scratch")
         return cls(profile, name, subprocess.Popen(cmd, env=env), record)
 
@@ -183,8 +194,12 @@ class SpotCheck:
         try:
             result = json.loads(self.record.read_text())
         except (OSError, ValueError):
-            result = {"shard": self.name, "identical": 0, "total": 0,
-                      "differ": [f"the spot-check process failed (exit {code})"]}  # fmt: skip
+            result = {
+                "shard": self.name,
+                "identical": 0,
+                "total": 0,
+                "differ": [f"the spot-check process failed (exit {code})"],
+            }
             from smdnets.files import atomic_write_json
 
             atomic_write_json(self.record, result, indent=1)
@@ -236,20 +251,24 @@ class BuildRecord:
         from smdnets.engine.experiments import environment
 
         return {
-            "profile": self.profile, "workers": self.workers,
+            "profile": self.profile,
+            "workers": self.workers,
             "seeds_env": os.environ.get("SMDNETS_SEEDS") or None,
             "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.started)),
             "end": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "wall_s": round(self.wall_s(), 1), "phases_s": self.phases,
+            "wall_s": round(self.wall_s(), 1),
+            "phases_s": self.phases,
             "notebooks_s": {k: round(v, 1) for k, v in self.notebooks.items()},
-            "jobs": self.jobs, "environment": environment(),
-            "spot_check": None if self.spot_check is None else {
-                k: self.spot_check.get(k) for k in ("shard", "identical", "total", "seconds")},
+            "jobs": self.jobs,
+            "environment": environment(),
+            "spot_check": None
+            if self.spot_check is None
+            else {k: self.spot_check.get(k) for k in ("shard", "identical", "total", "seconds")},
             "cpu_count": os.cpu_count(),
             # `make book` passes the time it started (before the install step)
             "make_start": _make_start(),
             "make_wall_s": round(time.time() - start, 1) if (start := _make_start()) else None,
-        }  # fmt: skip
+        }
 
     def save(self, runs_dir: Path) -> Path:
         """Append this build to ``<runs>/book_build-<profile>.json`` (``{"history": [...]}``,

@@ -44,8 +44,10 @@ def by_claim(checks_csv: Path) -> pd.DataFrame | None:
     for number, text in CLAIMS.items():
         group = checks[checks["claim"] == number]
         counts = {k: int((group["verdict"] == k).sum()) for k in _KINDS}
-        found = [Check(label=str(lab), verdict=str(v))
-                 for lab, v in zip(group["label"], group["verdict"])]  # fmt: skip
+        found = [
+            Check(label=str(lab), verdict=str(v))
+            for lab, v in zip(group["label"], group["verdict"])
+        ]
         verdict = combine(found) if found else "missing"
         records.append({"claim #": number, "claim": text, **counts, "verdict": verdict})
     return pd.DataFrame(records).set_index("claim #")
@@ -75,8 +77,12 @@ def landing_markdown(profile: str, *, runs_dir=None, reference: Path | None = No
             f"was not executed.* See {link}."
         )
     main = ref if ref is not None else ours
-    head = ["#", "claim", f"reference `{DEFAULT_PROFILE}`" if ref is not None
-            else f"this build (`{profile}`)", "checks held / not held / inconclusive"]  # fmt: skip
+    head = [
+        "#",
+        "claim",
+        f"reference `{DEFAULT_PROFILE}`" if ref is not None else f"this build (`{profile}`)",
+        "checks held / not held / inconclusive",
+    ]
     if ref is not None and ours is not None:
         head.append(f"preview (`{profile}` build)")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -91,8 +97,10 @@ def landing_markdown(profile: str, *, runs_dir=None, reference: Path | None = No
         lines.append("| " + " | ".join(cells) + " |")
     note = ""
     if ours is not None and ref is not None:
-        note = (f" The last column is this `{profile}` build's own preview: a few training "
-                "steps, its verdicts are noise.")  # fmt: skip
+        note = (
+            f" The last column is this `{profile}` build's own preview: a few training "
+            "steps, its verdicts are noise."
+        )
     return (
         f"The verdict of each claim of the paper, by the rule of {link} (a 90 % interval over "
         f"training seeds and test pairs).{note}\n\n" + "\n".join(lines)

@@ -93,8 +93,9 @@ def checks_compact(claims, *, profile: str | None = None) -> pd.DataFrame:
                     "pairs": k.n_images,
                 }
             )
-    return pd.DataFrame(records, columns=["id", "check", "verdict", "effect % [90 %]", "seeds",
-                                          "pairs"])  # fmt: skip
+    return pd.DataFrame(
+        records, columns=["id", "check", "verdict", "effect % [90 %]", "seeds", "pairs"]
+    )
 
 
 def verdict_markdown(claims, *, profile: str | None = None) -> str:
@@ -153,8 +154,16 @@ def seed_points(results: pd.DataFrame, table: str, metric: str, *, level: float 
             lo, hi = mean - half, mean + half
         else:
             lo = hi = np.nan
-        records.append({"label": row_label(r), "seeds": seeds, "mean": mean, "lo": lo, "hi": hi,
-                        "paper": r.paper})  # fmt: skip
+        records.append(
+            {
+                "label": row_label(r),
+                "seeds": seeds,
+                "mean": mean,
+                "lo": lo,
+                "hi": hi,
+                "paper": r.paper,
+            }
+        )
     return pd.DataFrame(records, columns=["label", "seeds", "mean", "lo", "hi", "paper"])
 
 
@@ -176,8 +185,9 @@ def normalised_points(frame: pd.DataFrame) -> pd.DataFrame:
             out.loc[group, column] = out.loc[group, column] / ours
         out.loc[group, "seeds"] = pd.Series(
             [np.asarray(s, dtype=float) / ours for s in out.loc[group, "seeds"]],
-            index=out.index[group], dtype=object,
-        )  # fmt: skip
+            index=out.index[group],
+            dtype=object,
+        )
         out.loc[group, "paper"] = paper / theirs
     return out
 
@@ -196,14 +206,26 @@ def plot_seeds(results: pd.DataFrame, table: str, metrics=("SEE3_avg", "EPE_avg"
     frames = [normalised_points(seed_points(results, table, m)) for m in metrics]
     n = len(frames[0]) if frames else 0
     fig, axes = plt.subplots(
-        1, len(metrics), figsize=(7.0, 1.3 + 0.34 * max(n, 2)), squeeze=False,
-        sharey=True, layout="constrained",
-    )  # fmt: skip
+        1,
+        len(metrics),
+        figsize=(7.0, 1.3 + 0.34 * max(n, 2)),
+        squeeze=False,
+        sharey=True,
+        layout="constrained",
+    )
     for ax, metric, frame in zip(axes[0], metrics, frames):
         labels = [short_label(s, 28) for s in frame["label"]]
-        seed_dots(ax, labels, list(frame["seeds"]), lo=frame["lo"], hi=frame["hi"],
-                  paper=frame["paper"], xlabel=f"{metric} / mean row of its split",
-                  paper_label="paper", same_axis=True)  # fmt: skip
+        seed_dots(
+            ax,
+            labels,
+            list(frame["seeds"]),
+            lo=frame["lo"],
+            hi=frame["hi"],
+            paper=frame["paper"],
+            xlabel=f"{metric} / mean row of its split",
+            paper_label="paper",
+            same_axis=True,
+        )
         ax.axvline(1.0, color="0.6", lw=0.8, zorder=0)
     n_seeds = max((len(s) for f in frames for s in f["seeds"]), default=0)
     note = (
@@ -296,9 +318,17 @@ def cell_text(value, *, digits: int = 4) -> str:
 
 
 #: The styles of :func:`show`: text wraps inside its cell (no cut, no sideways overflow).
-_WRAP = [{"selector": "td, th",
-          "props": [("white-space", "normal"), ("word-break", "break-word"),
-                    ("max-width", "28em"), ("text-align", "left")]}]  # fmt: skip
+_WRAP = [
+    {
+        "selector": "td, th",
+        "props": [
+            ("white-space", "normal"),
+            ("word-break", "break-word"),
+            ("max-width", "28em"),
+            ("text-align", "left"),
+        ],
+    }
+]
 
 
 def show(frame, *, index: bool | None = None, digits: int = 4, caption: str | None = None):

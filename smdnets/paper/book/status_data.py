@@ -256,8 +256,9 @@ def checks_table(claims) -> pd.DataFrame:
     )
     for column in ("effect", "lo", "hi", "tolerance"):
         frame[column] = 100 * frame[column]
-    return frame.rename(columns={"effect": "reproduced %", "lo": "lo %", "hi": "hi %",
-                                 "tolerance": "tolerance %"})  # fmt: skip
+    return frame.rename(
+        columns={"effect": "reproduced %", "lo": "lo %", "hi": "hi %", "tolerance": "tolerance %"}
+    )
 
 
 #: The ten claims of the paper checked by :func:`status`, by number.
@@ -293,13 +294,25 @@ def claim_checks() -> pd.DataFrame:
     found = paper_claims()
     memory = claim_constant_memory({1.0: 1.0, 16.0: 1.0})
     records = [
-        {"claim #": CLAIM_NUMBER[c.id], "claim": CLAIMS[CLAIM_NUMBER[c.id]], "check id": c.id,
-         "check": c.text, "on the paper's numbers": c.evidence}
+        {
+            "claim #": CLAIM_NUMBER[c.id],
+            "claim": CLAIMS[CLAIM_NUMBER[c.id]],
+            "check id": c.id,
+            "check": c.text,
+            "on the paper's numbers": c.evidence,
+        }
         for c in found
-    ]  # fmt: skip
-    records.append({"claim #": 7, "claim": CLAIMS[7], "check id": memory.id, "check": memory.text,
-                    "on the paper's numbers": "peak memory at x16 / x1 <= 1.15 (Fig. 5 plots "
-                    "memory, it prints no number)"})  # fmt: skip
+    ]
+    records.append(
+        {
+            "claim #": 7,
+            "claim": CLAIMS[7],
+            "check id": memory.id,
+            "check": memory.text,
+            "on the paper's numbers": "peak memory at x16 / x1 <= 1.15 (Fig. 5 plots "
+            "memory, it prints no number)",
+        }
+    )
     from smdnets.paper.figures.claims import FIG_CLAIM_TEXT
 
     in_words = {
@@ -365,12 +378,18 @@ def status_summary(frame: pd.DataFrame, *, profile: str, seeds=None) -> str:
     from smdnets.paper.reference.committed import interim
 
     tag = interim(profile)
-    lead = (f"**Interim: {tag.removeprefix('interim ')[1:-1]} of the frozen plan are "
-            "committed**; the reference verdicts are those of the complete plan, whatever they "
-            "say. " if tag else "")  # fmt: skip
+    lead = (
+        f"**Interim: {tag.removeprefix('interim ')[1:-1]} of the frozen plan are "
+        "committed**; the reference verdicts are those of the complete plan, whatever they "
+        "say. "
+        if tag
+        else ""
+    )
     if len(seeds) == 1:
-        lead += ("With one seed the intervals cover the test pairs only, not the spread over "
-                 "trainings: a decided check may change as seeds are added. ")  # fmt: skip
+        lead += (
+            "With one seed the intervals cover the test pairs only, not the spread over "
+            "trainings: a decided check may change as seeds are added. "
+        )
     return lead + (
         f"**Profile** `{profile}`, seeds {list(seeds)}: {held} of {len(frame)} checks held, "
         f"{not_held} did not hold, {unsure} were inconclusive (the 90 % interval straddles the "

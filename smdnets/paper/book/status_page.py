@@ -72,10 +72,14 @@ def claim_lines(claims, *, profile: str | None = None) -> pd.DataFrame:
         if best is not None:
             evidence = f"{best.label}: {_interval(best.lo, best.hi, best.effect)} {best.verdict}"
         verdict = combine(checks) if checks else "missing"
-        records.append({"claim": f"{number}. {text}",
-                        "verdict": verdict if profile is None else label(verdict, profile),
-                        **counts,
-                        "strongest evidence": _short(evidence, EVIDENCE_CHARS)})  # fmt: skip
+        records.append(
+            {
+                "claim": f"{number}. {text}",
+                "verdict": verdict if profile is None else label(verdict, profile),
+                **counts,
+                "strongest evidence": _short(evidence, EVIDENCE_CHARS),
+            }
+        )
     return pd.DataFrame(records)
 
 
@@ -103,7 +107,7 @@ def check_lines(
             ],
             "paper": [
                 f"{100 * p:+.1f} %" if math.isfinite(p) else "-" for p in checks["paper_effect"]
-            ],  # fmt: skip
+            ],
             "verdict": verdict,
             "vs the paper's effect": checks["magnitude"],
             "seeds": checks["n_seeds"],
@@ -138,8 +142,14 @@ def plot_forest(checks: pd.DataFrame, *, clip: float = 1.0):
         rows = y[claims == number]
         if i % 2 == 0:
             ax.axhspan(rows.min() - 0.5, rows.max() + 0.5, color="0.95", zorder=0)
-        ax.text(1.01, rows.mean(), f"claim {number}", transform=ax.get_yaxis_transform(),
-                va="center", fontsize=9)  # fmt: skip
+        ax.text(
+            1.01,
+            rows.mean(),
+            f"claim {number}",
+            transform=ax.get_yaxis_transform(),
+            va="center",
+            fontsize=9,
+        )
 
     def c(v):
         return float(np.clip(100 * v, -100 * clip, 100 * clip)) if math.isfinite(v) else np.nan
@@ -163,11 +173,20 @@ def plot_forest(checks: pd.DataFrame, *, clip: float = 1.0):
     ax.set_ylim(-0.7, n - 0.3)
     ax.set_xlim(-100 * clip * 1.05, 100 * clip * 1.05)
     ax.set_xlabel("relative effect mean(A) / mean(B) - 1 (%), 90 % interval", fontsize=9)
-    handles = [Line2D([], [], color=col, marker=_MARKERS[k], lw=1.4, label=k)
-               for k, col in VERDICT_COLORS.items() if k in set(frame["verdict"])]  # fmt: skip
+    handles = [
+        Line2D([], [], color=col, marker=_MARKERS[k], lw=1.4, label=k)
+        for k, col in VERDICT_COLORS.items()
+        if k in set(frame["verdict"])
+    ]
     handles.append(Line2D([], [], color="black", marker="|", lw=0, ms=7, label="paper's effect"))
     if (frame["kind"] == "par").any():
         handles.append(Line2D([], [], color="#0072B2", lw=1.0, label="on-par tolerance"))
-    ax.legend(handles=handles, fontsize=9, loc="lower left", bbox_to_anchor=(0, 1.0), ncol=2,
-              frameon=False)  # fmt: skip
+    ax.legend(
+        handles=handles,
+        fontsize=9,
+        loc="lower left",
+        bbox_to_anchor=(0, 1.0),
+        ncol=2,
+        frameon=False,
+    )
     return legible(fig)

@@ -132,22 +132,26 @@ def fig1_samples(
         counts = {"SMD": [], "original": []}
         for seed in seeds:
             for label in counts:
-                entry = figure_entry("fig1", presets[label], seed, profile=profile,
-                                     params=params)  # fmt: skip
+                entry = figure_entry("fig1", presets[label], seed, profile=profile, params=params)
                 if entry is None:
-                    run = load_runs({label: presets[label]}, profile=profile, seed=seed,
-                                    runs_dir=runs_dir)[label]  # fmt: skip
+                    run = load_runs(
+                        {label: presets[label]}, profile=profile, seed=seed, runs_dir=runs_dir
+                    )[label]
                     entry = {"flying": flying_counts(run, run.load_model(), **params)}
                 counts[label].append(entry["flying"])
-        out[mode] = (np.array(counts["SMD"], dtype=float),
-                     np.array(counts["original"], dtype=float))  # fmt: skip
+        out[mode] = (
+            np.array(counts["SMD"], dtype=float),
+            np.array(counts["original"], dtype=float),
+        )
     return out
 
 
 def fig1_claim(samples: dict) -> Claim:
     """Figs. 1 / 7: flying pixels of SMD < those of the original backbone, per mode."""
-    checks = [compare(smd, orig, f"{mode} flying pixels SMD vs original")
-              for mode, (smd, orig) in samples.items()]  # fmt: skip
+    checks = [
+        compare(smd, orig, f"{mode} flying pixels SMD vs original")
+        for mode, (smd, orig) in samples.items()
+    ]
     return Claim("fig1.flying", FIG_CLAIM_TEXT["fig1.flying"], tuple(checks))
 
 
@@ -157,8 +161,10 @@ def fig2_samples(*, profile: str, seeds, tol: float = 1.0, settings: dict | None
     :func:`smdnets.paper.figures.fig2_toy.fit_toy` (default: the profile's
     :data:`smdnets.paper.figures.fig2_toy.TOY_PROFILES`)."""
     settings = dict(toy.TOY_PROFILES[profile] if settings is None else settings)
-    fits = [(toy.fit_toy("bimodal", seed=s, **settings), toy.fit_toy("l1", seed=s, **settings))
-            for s in seeds]  # fmt: skip
+    fits = [
+        (toy.fit_toy("bimodal", seed=s, **settings), toy.fit_toy("l1", seed=s, **settings))
+        for s in seeds
+    ]
     return {
         "bimodal": np.array([[b.bleeding_width(tol)] for b, _ in fits], dtype=float),
         "l1": np.array([[l1.bleeding_width(tol)] for _, l1 in fits], dtype=float),
@@ -171,9 +177,14 @@ def fig2_claim(samples: dict) -> Claim:
     bimodal, l1, cell = samples["bimodal"], samples["l1"], samples["cell"]
     checks = (
         compare(bimodal, l1, "toy bleeding width bimodal vs L1"),
-        compare(bimodal, np.full_like(bimodal, 2 * cell), "toy bleeding width bimodal vs 2 grid "
-                "cells", kind="par", tolerance=0.0),
-    )  # fmt: skip
+        compare(
+            bimodal,
+            np.full_like(bimodal, 2 * cell),
+            "toy bleeding width bimodal vs 2 grid cells",
+            kind="par",
+            tolerance=0.0,
+        ),
+    )
     return Claim("fig2.bleeding", FIG_CLAIM_TEXT["fig2.bleeding"], checks)
 
 
@@ -181,12 +192,16 @@ def figure_claims(*, profile: str, seeds, runs_dir=None) -> list[Claim]:
     """The Figs. 1-3 claims for the status page (missing, with the reason, where a run fails)."""
     out = []
     for cid, build in (
-        ("fig1.flying", lambda: fig1_claim(fig1_samples(profile=profile, seeds=seeds,
-                                                         runs_dir=runs_dir))),
+        (
+            "fig1.flying",
+            lambda: fig1_claim(fig1_samples(profile=profile, seeds=seeds, runs_dir=runs_dir)),
+        ),
         ("fig2.bleeding", lambda: fig2_claim(fig2_samples(profile=profile, seeds=seeds))),
-        ("fig3.uncertainty", lambda: fig3_claim(fig3_samples(profile=profile, seeds=seeds,
-                                                              runs_dir=runs_dir))),
-    ):  # fmt: skip
+        (
+            "fig3.uncertainty",
+            lambda: fig3_claim(fig3_samples(profile=profile, seeds=seeds, runs_dir=runs_dir)),
+        ),
+    ):
         try:
             out.append(build())
         except (FileNotFoundError, ValueError, KeyError) as err:

@@ -47,11 +47,22 @@ def nominal_camera(sample) -> dict:
     if "cam0" in calib and "baseline" in calib:
         cam = np.asarray(calib["cam0"], dtype=float).reshape(3, 3)
         sx = W / float(calib.get("width", W))
-        return {"focal": cam[0, 0] * sx, "baseline": float(calib["baseline"]),
-                "doffs": float(calib.get("doffs", 0.0)) * sx, "cx": cam[0, 2] * sx,
-                "cy": cam[1, 2] * sx, "source": "calib.txt"}  # fmt: skip
-    return {"focal": float(W), "baseline": 1.0, "doffs": 0.0, "cx": W / 2, "cy": H / 2,
-            "source": "nominal (focal = GT width, baseline = 1)"}  # fmt: skip
+        return {
+            "focal": cam[0, 0] * sx,
+            "baseline": float(calib["baseline"]),
+            "doffs": float(calib.get("doffs", 0.0)) * sx,
+            "cx": cam[0, 2] * sx,
+            "cy": cam[1, 2] * sx,
+            "source": "calib.txt",
+        }
+    return {
+        "focal": float(W),
+        "baseline": 1.0,
+        "doffs": 0.0,
+        "cx": W / 2,
+        "cy": H / 2,
+        "source": "nominal (focal = GT width, baseline = 1)",
+    }
 
 
 def point_cloud(disp, sample, *, camera: dict | None = None, valid=None):
@@ -70,8 +81,9 @@ def point_cloud(disp, sample, *, camera: dict | None = None, valid=None):
 
     cam = camera or nominal_camera(sample)
     d_gt = np.asarray(disp, dtype=np.float64) * float(sample.scale)  # GT-grid px
-    depth = disparity_to_depth(d_gt, focal=cam["focal"], baseline=cam["baseline"],
-                               doffs=cam["doffs"])  # fmt: skip
+    depth = disparity_to_depth(
+        d_gt, focal=cam["focal"], baseline=cam["baseline"], doffs=cam["doffs"]
+    )
     if valid is not None:
         depth[~np.asarray(valid, dtype=bool)] = np.inf
     points, index = depth_to_points(depth, focal=cam["focal"], cx=cam["cx"], cy=cam["cy"])
@@ -112,15 +124,27 @@ def clouds_of(
         disp = np.asarray(disp)
         points, colors, index = point_cloud(disp, sample, camera=cam, valid=ok)
         flying_map = region & (np.abs(disp - gt) > rel_tol * np.where(ok, gt, np.inf))
-        clouds[label] = {"disp": disp, "points": points, "colors": colors, "index": index,
-                         "flying": flying_map.ravel()[index], "flying_map": flying_map}  # fmt: skip
+        clouds[label] = {
+            "disp": disp,
+            "points": points,
+            "colors": colors,
+            "index": index,
+            "flying": flying_map.ravel()[index],
+            "flying_map": flying_map,
+        }
     return clouds
 
 
 def cloud_comparison(
-    models: dict, runs: dict[str, experiments.Run], sample, *, out_dir=None, rel_tol=0.05,
-    band=3, camera: dict | None = None,
-) -> tuple[pd.DataFrame, dict]:  # fmt: skip
+    models: dict,
+    runs: dict[str, experiments.Run],
+    sample,
+    *,
+    out_dir=None,
+    rel_tol=0.05,
+    band=3,
+    camera: dict | None = None,
+) -> tuple[pd.DataFrame, dict]:
     """Point clouds of GT and of each run's prediction, with flying-pixel counts.
 
     Args:
@@ -194,8 +218,14 @@ def plot_point_clouds(clouds: dict, *, max_points: int = 20000, seed: int = 0, t
         cc[f] = (1.0, 0.0, 0.0)
         ax = fig.add_subplot(len(clouds), 2, 2 * i + 1, projection="3d")
         ax.scatter(p[:, 0], p[:, 2], -p[:, 1], c=cc, s=0.5, depthshade=False, linewidths=0)
-        ax.set(xlabel="X", ylabel="Z (depth)", zlabel="-Y", xlim=(lo[0], hi[0]),
-               ylim=(lo[2], hi[2]), zlim=(-hi[1], -lo[1]))  # fmt: skip
+        ax.set(
+            xlabel="X",
+            ylabel="Z (depth)",
+            zlabel="-Y",
+            xlim=(lo[0], hi[0]),
+            ylim=(lo[2], hi[2]),
+            zlim=(-hi[1], -lo[1]),
+        )
         ax.view_init(elev=20, azim=-60)
         ax.set_title(f"{label}: oblique view", fontsize=9)
         ax2 = fig.add_subplot(len(clouds), 2, 2 * i + 2)

@@ -188,10 +188,19 @@ def fit_toy(
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be a positive int, got {steps!r}")
     settings = dict(
-        kind=kind, steps=steps, seed=seed, hidden=tuple(hidden), n=n, num_eval=num_eval,
-        bands=bands, lr=lr, max_disp=max_disp, scale_floor=scale_floor,
-        spread_init=spread_init, **step_kw,
-    )  # fmt: skip
+        kind=kind,
+        steps=steps,
+        seed=seed,
+        hidden=tuple(hidden),
+        n=n,
+        num_eval=num_eval,
+        bands=bands,
+        lr=lr,
+        max_disp=max_disp,
+        scale_floor=scale_floor,
+        spread_init=spread_init,
+        **step_kw,
+    )
     x, d, step = make_step(n, seed=seed, **step_kw)
     lo, hi = (
         float(step.surfaces(np.array([0.0, 1.0])).min()),
@@ -202,11 +211,20 @@ def fit_toy(
             f"the step's disparities span [{lo:.1f}, {hi:.1f}] px, outside the head's range "
             f"[0, max_disp={max_disp}]; raise max_disp"
         )
-    head = _toy_head(kind, d, bands=bands, hidden=hidden, max_disp=max_disp,
-                     scale_floor=scale_floor, spread_init=spread_init, seed=seed)  # fmt: skip
+    head = _toy_head(
+        kind,
+        d,
+        bands=bands,
+        hidden=hidden,
+        max_disp=max_disp,
+        scale_floor=scale_floor,
+        spread_init=spread_init,
+        seed=seed,
+    )
     losses = _fit_head(head, kind, x, d, bands=bands, steps=steps, lr=lr)
-    return _toy_result(head, kind, step, x, d, losses, bands=bands, num_eval=num_eval,
-                       settings=settings)  # fmt: skip
+    return _toy_result(
+        head, kind, step, x, d, losses, bands=bands, num_eval=num_eval, settings=settings
+    )
 
 
 def _toy_head(kind, d, *, bands, hidden, max_disp, scale_floor, spread_init, seed) -> SMDHead:
@@ -216,9 +234,12 @@ def _toy_head(kind, d, *, bands, hidden, max_disp, scale_floor, spread_init, see
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         head = SMDHead(
-            1 + 2 * bands, output=output, hidden=tuple(hidden), max_disp=max_disp,
+            1 + 2 * bands,
+            output=output,
+            hidden=tuple(hidden),
+            max_disp=max_disp,
             scale_floor=scale_floor,
-        )  # fmt: skip
+        )
     if kind == "bimodal" and spread_init:
         q = torch.quantile(d, torch.tensor([0.1, 0.9])).clamp(0.01 * max_disp, 0.99 * max_disp)
         with torch.no_grad():
@@ -345,9 +366,13 @@ def plot_toy(l1_result: ToyResult, bimodal_result: ToyResult, *, tol: float = 1.
         )
     r1, r2 = l1_result, bimodal_result
     fig, axes = plt.subplots(
-        2, 2, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [2.2, 1]},
+        2,
+        2,
+        figsize=(11, 6.5),
+        sharex=True,
+        gridspec_kw={"height_ratios": [2.2, 1]},
         constrained_layout=True,
-    )  # fmt: skip
+    )
     lo = min(r1.surfaces.min(), r2.surfaces.min())
     hi = max(r1.surfaces.max(), r2.surfaces.max())
     pad = 0.25 * (hi - lo)
@@ -358,8 +383,11 @@ def plot_toy(l1_result: ToyResult, bimodal_result: ToyResult, *, tol: float = 1.
     ax.plot(r1.x, r1.gt, "k-", lw=1, label="GT")
     w1 = r1.bleeding_width(tol)
     ax.plot(r1.x, r1.estimate, "C3", lw=2, label=f"L1 regression (bleeds over {w1:.3f})")
-    ax.set(title="(a) regression: a smooth curve interpolates the step", ylabel="disparity d [px]",
-           ylim=ylim)  # fmt: skip
+    ax.set(
+        title="(a) regression: a smooth curve interpolates the step",
+        ylabel="disparity d [px]",
+        ylim=ylim,
+    )
     ax.legend(loc="upper left", fontsize=8)
     _zoom(ax, r1, ("C3",), ("estimate",), ylim)
 
@@ -367,9 +395,13 @@ def plot_toy(l1_result: ToyResult, bimodal_result: ToyResult, *, tol: float = 1.
     dgrid = np.linspace(*ylim, 300)
     dens = r2.density(dgrid)
     ax.imshow(
-        np.log1p(dens / dens.max() * 50), origin="lower", aspect="auto", cmap="Greys",
-        extent=(0, 1, ylim[0], ylim[1]), alpha=0.7,
-    )  # fmt: skip
+        np.log1p(dens / dens.max() * 50),
+        origin="lower",
+        aspect="auto",
+        cmap="Greys",
+        extent=(0, 1, ylim[0], ylim[1]),
+        alpha=0.7,
+    )
     ax.plot(r2.x, r2.gt, "k-", lw=1, label="GT")
     ax.plot(r2.x, r2.mu1, "C0--", lw=1.2, label=r"$\mu_1$")
     ax.plot(r2.x, r2.mu2, "C1--", lw=1.2, label=r"$\mu_2$")

@@ -109,6 +109,8 @@ def map_statistics(maps: dict[str, np.ndarray], sample, *, band: int = 3) -> pd.
         n = int(region.sum())
         values = [maps["entropy"], sep, is_mu1, err]
         means = [float(a[region].mean()) if n else math.nan for a in values]
-        rows[name] = dict(zip(["entropy [nats]", "|mu1 - mu2| [px]", "estimate = mu1",
-                               "EPE [px]"], means), pixels=n)  # fmt: skip
+        rows[name] = dict(
+            zip(["entropy [nats]", "|mu1 - mu2| [px]", "estimate = mu1", "EPE [px]"], means),
+            pixels=n,
+        )
     return pd.DataFrame(rows).T.rename_axis("region")

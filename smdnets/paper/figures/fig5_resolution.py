@@ -209,9 +209,16 @@ def fig5_memory_path(runs_dir=None, profile: str = "cpu") -> Path:
 
 
 def child_memory(
-    *, config: dict, checkpoint: str, inputs: str, scale: float, method: str, chunk: int,
-    folder: str, device: str = "cpu",
-) -> dict:  # fmt: skip
+    *,
+    config: dict,
+    checkpoint: str,
+    inputs: str,
+    scale: float,
+    method: str,
+    chunk: int,
+    folder: str,
+    device: str = "cpu",
+) -> dict:
     """One (method, scale) measurement, run in a fresh process by :func:`measure_memory`.
 
     ``method="smd"``: ``SMDNet.predict`` of the disparity into a memory-mapped ``.npy`` file.
@@ -244,8 +251,14 @@ def child_memory(
         if method == "smd":
             model.predict(left, right, out_size=out_size, chunk=chunk, outputs={"disparity": mm})
         else:
-            disp = predict_sample(model, left, right, out_size=tuple(left.shape[-2:]),
-                                  method=mp, postprocess_name=post)["disparity"]  # fmt: skip
+            disp = predict_sample(
+                model,
+                left,
+                right,
+                out_size=tuple(left.shape[-2:]),
+                method=mp,
+                postprocess_name=post,
+            )["disparity"]
             mm[...] = to_numpy(resize_nearest(disp.float(), tuple(out_size)))
             del disp
     seconds = time.perf_counter() - start
@@ -254,9 +267,15 @@ def child_memory(
     del mm
     path.unlink()
     cuda_peak = torch.cuda.max_memory_allocated() if device.startswith("cuda") else None
-    return {"seconds": seconds, "peak_anon": peak.peak, "base_anon": base,
-            "ru_maxrss": ru_maxrss_bytes(), "out_size": list(out_size), "finite": finite,
-            "cuda_peak": cuda_peak}  # fmt: skip
+    return {
+        "seconds": seconds,
+        "peak_anon": peak.peak,
+        "base_anon": base,
+        "ru_maxrss": ru_maxrss_bytes(),
+        "out_size": list(out_size),
+        "finite": finite,
+        "cuda_peak": cuda_peak,
+    }
 
 
 def measure_memory(
@@ -375,8 +394,13 @@ def plot_memory(df: pd.DataFrame, *, title: str = ""):
     for i, (label, sel) in enumerate(df.groupby("method", sort=False)):
         sel = sel.sort_values("out_mpx")
         ax1.plot(sel["out_mpx"], sel["peak_anon_mib"], marker="o", color=f"C{i}", label=label)
-        ax1.plot(sel["out_mpx"], sel["ru_maxrss_mib"], ls=":", color=f"C{i}",
-                 label=f"{label}: ru_maxrss (incl. mapped output)")  # fmt: skip
+        ax1.plot(
+            sel["out_mpx"],
+            sel["ru_maxrss_mib"],
+            ls=":",
+            color=f"C{i}",
+            label=f"{label}: ru_maxrss (incl. mapped output)",
+        )
         ax2.plot(sel["out_mpx"], sel["seconds"], marker="o", color=f"C{i}", label=label)
     style_memory_time_axes(
         ax1,

@@ -67,8 +67,9 @@ def _first_build(provenance: dict) -> dict:
     """The build that trained the runs (the first of ``builds``): the from-scratch cost."""
     builds = provenance.get("builds") or []
     if not builds:
-        raise ValueError("provenance.json has no build record ('builds'): rebuild the results "
-                         "with make book")  # fmt: skip
+        raise ValueError(
+            "provenance.json has no build record ('builds'): rebuild the results with make book"
+        )
     return builds[0]
 
 

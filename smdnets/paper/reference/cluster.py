@@ -36,8 +36,9 @@ def _task(spec, profile: str, runs_dir: str, keep_weights: bool, *parents) -> st
     return spec.name
 
 
-def shard_graph(*, profile: str = "cpu", seeds=None, presets=None, runs_dir=None,
-                weights_seeds=(0,)) -> dict:  # fmt: skip
+def shard_graph(
+    *, profile: str = "cpu", seeds=None, presets=None, runs_dir=None, weights_seeds=(0,)
+) -> dict:
     """``{shard name: dask.delayed task}`` of the plan's missing shards (filtered by
     ``seeds`` / ``presets``); a fine-tuning's task takes its parent's task as an argument
     when the parent is in the graph. The plan is checked first

@@ -173,9 +173,13 @@ def reference_evaluation(row, *, profile: str, seed: int, overrides=None) -> dic
     if shard is None:
         return None
     run = experiments.Run(dir=Path("."), config=config)
-    key = run.evaluation_key(split=row.eval_split, postprocess=row.postprocess,
-                             resolution=row.resolution, dataset=row.dataset,
-                             dataset_kw=row.dataset_kw or None)  # fmt: skip
+    key = run.evaluation_key(
+        split=row.eval_split,
+        postprocess=row.postprocess,
+        resolution=row.resolution,
+        dataset=row.dataset,
+        dataset_kw=row.dataset_kw or None,
+    )
     entry = shard["evaluations"].get(portable_key(key))
     if entry is None:
         return None
@@ -250,8 +254,11 @@ def certificates(profile: str) -> list[dict]:
 def certified_hashes(profile: str) -> set[str]:
     """Training-path hashes accepted besides the freeze's: each has a certificate of a shard
     retrained at it with every number identical (:func:`certificates`)."""
-    return {c["path_hash"] for c in certificates(profile)
-            if c.get("total") and c.get("identical") == c.get("total")}  # fmt: skip
+    return {
+        c["path_hash"]
+        for c in certificates(profile)
+        if c.get("total") and c.get("identical") == c.get("total")
+    }
 
 
 def acceptance(shard: dict, *, profile: str) -> list[str]:
@@ -269,22 +276,29 @@ def acceptance(shard: dict, *, profile: str) -> list[str]:
     if spec is None:
         return [f"{shard.get('name')} is not a shard of the plan"]
     if shard.get("train_hash") != spec["train_hash"]:
-        problems.append(f"train hash {shard.get('train_hash')} is not the plan's "
-                        f"{spec['train_hash']}")  # fmt: skip
+        problems.append(
+            f"train hash {shard.get('train_hash')} is not the plan's {spec['train_hash']}"
+        )
     env = shard.get("environment", {})
     if env.get("device", "cpu") != "cpu":
         problems.append(f"trained on {env.get('device')}, the plan is CPU")
     if env.get("cpu_capability") != REFERENCE_NUMERICS["cpu_capability"]:
-        problems.append(f"trained with {env.get('cpu_capability')} CPU kernels, the plan's are "
-                        f"{REFERENCE_NUMERICS['cpu_capability']} (pin_cpu_isa)")  # fmt: skip
+        problems.append(
+            f"trained with {env.get('cpu_capability')} CPU kernels, the plan's are "
+            f"{REFERENCE_NUMERICS['cpu_capability']} (pin_cpu_isa)"
+        )
     if env.get("threads") != REFERENCE_NUMERICS["threads"]:
-        problems.append(f"trained with {env.get('threads')} threads, the plan's is "
-                        f"{REFERENCE_NUMERICS['threads']}")  # fmt: skip
+        problems.append(
+            f"trained with {env.get('threads')} threads, the plan's is "
+            f"{REFERENCE_NUMERICS['threads']}"
+        )
     ok_hashes = {frozen["path_hash"], *certified_hashes(profile)}
     if shard.get("path_hash") not in ok_hashes:
-        problems.append(f"training-path hash {shard.get('path_hash')} is neither the "
-                        f"freeze's ({frozen['path_hash']}) nor certified by a bit-identical "
-                        "retrain")  # fmt: skip
+        problems.append(
+            f"training-path hash {shard.get('path_hash')} is neither the "
+            f"freeze's ({frozen['path_hash']}) nor certified by a bit-identical "
+            "retrain"
+        )
     wanted = sorted(spec["evaluations"])
     got = sorted(f"{t}:{k}" for k, e in shard.get("evaluations", {}).items() for t in e["tables"])
     if got != wanted:
@@ -293,12 +307,16 @@ def acceptance(shard: dict, *, profile: str) -> list[str]:
     for key, entry in shard.get("evaluations", {}).items():
         split = key.split("/")[0]
         if split in pairs and int(entry["metrics"].get("n_images", -1)) != int(pairs[split]):
-            problems.append(f"{key} has {entry['metrics'].get('n_images')} test pairs, the "
-                            f"plan {pairs[split]} (regenerate the synthetic data: delete its "
-                            "folder)")  # fmt: skip
+            problems.append(
+                f"{key} has {entry['metrics'].get('n_images')} test pairs, the "
+                f"plan {pairs[split]} (regenerate the synthetic data: delete its "
+                "folder)"
+            )
     if sorted(shard.get("figures", {})) != sorted(spec.get("figures", [])):
-        problems.append(f"figure values {sorted(shard.get('figures', {}))} are not the "
-                        f"plan's {spec.get('figures')}")  # fmt: skip
+        problems.append(
+            f"figure values {sorted(shard.get('figures', {}))} are not the "
+            f"plan's {spec.get('figures')}"
+        )
     return problems
 
 
@@ -320,9 +338,14 @@ def add_shard(profile: str, shard: dict, *, folder: Path | None = None, weights=
     data = shard_bytes(shard)
     rel = _file_of(shard["name"])
     path = atomic_write_bytes(folder / rel, data)
-    entry = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
-             "commit": shard["made"]["commit"], "path_hash": shard["path_hash"],
-             "date": shard["made"]["date"], "job_s": shard["seconds"]["job"]}  # fmt: skip
+    entry = {
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "bytes": len(data),
+        "commit": shard["made"]["commit"],
+        "path_hash": shard["path_hash"],
+        "date": shard["made"]["date"],
+        "job_s": shard["seconds"]["job"],
+    }
     if weights is not None:
         import io
 
@@ -363,8 +386,7 @@ def weighted(profile: str) -> list[dict]:
     """The committed shards that carry their model's weights (the book's figure runs)."""
     frozen = plan(profile) or {}
     have = manifest(profile)
-    return [s for s in frozen.get("shards", [])
-            if "weights" in have.get(_file_of(s["name"]), {})]  # fmt: skip
+    return [s for s in frozen.get("shards", []) if "weights" in have.get(_file_of(s["name"]), {})]
 
 
 def plan_markdown(profile: str, *, runs_dir=None) -> str:
@@ -373,9 +395,11 @@ def plan_markdown(profile: str, *, runs_dir=None) -> str:
     certificates of later code."""
     frozen = plan(profile)
     if frozen is None:
-        return (f"Profile `{profile}` has no frozen reference plan "
-                f"(`book/results/{profile}/plan.json`): this build trained what it "
-                "shows.")  # fmt: skip
+        return (
+            f"Profile `{profile}` has no frozen reference plan "
+            f"(`book/results/{profile}/plan.json`): this build trained what it "
+            "shows."
+        )
     k, n = progress(profile)
     done = complete_seeds(profile)
     pairs = ", ".join(f"{v} {s}" for s, v in frozen.get("test_pairs", {}).items())
@@ -385,15 +409,21 @@ def plan_markdown(profile: str, *, runs_dir=None) -> str:
         f"trained): seeds {frozen['seeds'][0]}-{frozen['seeds'][-1]}, {pairs} synthetic "
         f"pairs, {n} shards. **{k} of {n} shards committed**"
         + (f"; complete seeds {list(done)}, which this build reads." if done else ".")
-        + ("" if k == n else " Until every shard is committed, every verdict of the book is "
-           f"marked *interim ({k} of {n} shards)*."),
-    ]  # fmt: skip
+        + (
+            ""
+            if k == n
+            else " Until every shard is committed, every verdict of the book is "
+            f"marked *interim ({k} of {n} shards)*."
+        ),
+    ]
     record = experiments.runs_root(runs_dir) / f"spot_check-{profile}.json"
     if record.is_file():
         result = json.loads(record.read_text())
-        lines.append(f"**This build's spot-check** (the shard this commit's hash chooses, "
-                     f"retrained from scratch in {result.get('seconds', 0):.0f} s): "
-                     f"{spot_check_line(result)}.")  # fmt: skip
+        lines.append(
+            f"**This build's spot-check** (the shard this commit's hash chooses, "
+            f"retrained from scratch in {result.get('seconds', 0):.0f} s): "
+            f"{spot_check_line(result)}."
+        )
     else:
         lines.append("This build retrained no shard (no spot-check record in its run store).")
     pilot_csv = results_dir(profile) / "pilot" / "rows.csv"
@@ -401,20 +431,27 @@ def plan_markdown(profile: str, *, runs_dir=None) -> str:
         agree = pilot_agreement(profile, pd.read_csv(pilot_csv))
         if agree["total"]:
             seeds = sorted({int(n.rsplit("seed", 1)[1]) for n in agree["shards"]})
-            line = (f"**The pilot's numbers recomputed from the shards** (the pilot build, "
-                    f"`pilot/`, trained seeds 0-2 on 40 test pairs at another time on another "
-                    f"machine; the committed shards of seeds {seeds} hold those pairs as their "
-                    f"first 40): **{agree['identical']} of {agree['total']} numbers identical**, "
-                    f"from {len(agree['shards'])} shards.")  # fmt: skip
+            line = (
+                f"**The pilot's numbers recomputed from the shards** (the pilot build, "
+                f"`pilot/`, trained seeds 0-2 on 40 test pairs at another time on another "
+                f"machine; the committed shards of seeds {seeds} hold those pairs as their "
+                f"first 40): **{agree['identical']} of {agree['total']} numbers identical**, "
+                f"from {len(agree['shards'])} shards."
+            )
             if agree["differ"]:
                 line += " Different: " + "; ".join(agree["differ"][:5]) + "."
             lines.append(line)
     certs = certificates(profile)
     if certs:
-        items = [f"`{c['commit'][:10]}` ({c['shard']}, {c['identical']} of {c['total']} "
-                 "numbers)" for c in certs]  # fmt: skip
-        lines.append("Code after the freeze, certified by a shard retrained bit for bit: "
-                     + "; ".join(items) + ".")  # fmt: skip
+        items = [
+            f"`{c['commit'][:10]}` ({c['shard']}, {c['identical']} of {c['total']} numbers)"
+            for c in certs
+        ]
+        lines.append(
+            "Code after the freeze, certified by a shard retrained bit for bit: "
+            + "; ".join(items)
+            + "."
+        )
     return "\n\n".join(lines)
 
 
@@ -465,8 +502,10 @@ def pilot_agreement(profile: str, pilot_rows: pd.DataFrame, *, pairs: int = 40) 
         ok = value == rec["value"] or (value != value and rec["value"] != rec["value"])
         same += bool(ok)
         if not ok and len(differ) < 20:
-            differ.append(f"{rec['preset']} seed {rec['seed']} {key} {rec['metric']}: "
-                          f"{value!r} vs {rec['value']!r}")  # fmt: skip
+            differ.append(
+                f"{rec['preset']} seed {rec['seed']} {key} {rec['metric']}: "
+                f"{value!r} vs {rec['value']!r}"
+            )
     return {"identical": same, "total": total, "differ": differ, "shards": sorted(used)}
 
 
@@ -475,8 +514,10 @@ def spot_check_line(result: dict) -> str:
     shard`` (or which differ), from a spot-check's result
     (:func:`smdnets.paper.reference.reproduce.spot_check`)."""
     preset, seed = result["shard"].split("/seed")
-    line = (f"shard {preset} seed {seed} retrained here: {result['identical']} of "
-            f"{result['total']} numbers identical to the committed shard")  # fmt: skip
+    line = (
+        f"shard {preset} seed {seed} retrained here: {result['identical']} of "
+        f"{result['total']} numbers identical to the committed shard"
+    )
     if result["identical"] != result["total"]:
         line += "; DIFFERENT: " + "; ".join(result["differ"][:5])
     return line

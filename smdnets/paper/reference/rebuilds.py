@@ -54,22 +54,29 @@ def rebuild(presets, *, profile: str, seeds, runs_dir=None, reference=None):
     known = {p for table in TABLE_ROWS for p in tables.presets(table)}
     unknown = [p for p in presets if p not in known]
     if unknown or not presets or not seeds:
-        raise ValueError(f"rebuild needs presets of Tables 1-4 and seeds; unknown {unknown}, "
-                         f"seeds {seeds}; valid presets: {sorted(known)}")  # fmt: skip
+        raise ValueError(
+            f"rebuild needs presets of Tables 1-4 and seeds; unknown {unknown}, "
+            f"seeds {seeds}; valid presets: {sorted(known)}"
+        )
     if reference is None:
         reference, _ = read_reference(reference_dir(profile))
         if reference is None:
-            raise FileNotFoundError(f"no committed reference for profile {profile!r} "
-                                    f"(book/results/{profile}/rows.csv): build it with make book "
-                                    f"PROFILE={profile}")  # fmt: skip
+            raise FileNotFoundError(
+                f"no committed reference for profile {profile!r} "
+                f"(book/results/{profile}/rows.csv): build it with make book "
+                f"PROFILE={profile}"
+            )
     frames = {
         table: reproduce(table, profile=profile, seeds=seeds, runs_dir=runs_dir, only=presets)
         for table, table_rows in TABLE_ROWS.items()
         if any(r.preset in presets for r in table_rows)
     }
     rows = rows_records(frames)
-    wanted = (reference["table"].isin(list(frames)) & reference["preset"].isin(presets)
-              & reference["seed"].astype("int64").isin(seeds))  # fmt: skip
+    wanted = (
+        reference["table"].isin(list(frames))
+        & reference["preset"].isin(presets)
+        & reference["seed"].astype("int64").isin(seeds)
+    )
     return rows, compare_rows(rows, reference[wanted])
 
 
@@ -89,9 +96,11 @@ def rebuild_lines(profile: str, root: Path | None = None) -> list[str]:
             cost = f"{rec['wall_s'] / 60:.0f} min from make to HTML"
         else:
             cost = f"{rec['wall_s']:.0f} s"
-        lines.append(f"{'Full build' if full else 'Rebuild'} `{path.stem}` (commit "
-                     f"`{(rec.get('commit') or '?')[:10]}`, {rec.get('where', 'another clone')}, "
-                     f"seeds {rec['seeds']}, {what}; {cost}): {rec['line']}")  # fmt: skip
+        lines.append(
+            f"{'Full build' if full else 'Rebuild'} `{path.stem}` (commit "
+            f"`{(rec.get('commit') or '?')[:10]}`, {rec.get('where', 'another clone')}, "
+            f"seeds {rec['seeds']}, {what}; {cost}): {rec['line']}"
+        )
     return lines
 
 
@@ -126,18 +135,27 @@ def compare_build(profile: str, runs_dir: Path, reference_folder: Path | None = 
     # a build that stopped before saving its record: its trainings' own env.json say where
     env = last.get("environment") or _trained_environment(Path(runs_dir))
     return {
-        "kind": "build", "commit": env.get("git_sha"), "reference_commit": prov.get("commit"),
-        "profile": profile, "presets": sorted(rows["preset"].unique()),
+        "kind": "build",
+        "commit": env.get("git_sha"),
+        "reference_commit": prov.get("commit"),
+        "profile": profile,
+        "presets": sorted(rows["preset"].unique()),
         "seeds": sorted(int(x) for x in rows["seed"].unique()),
         "wall_s": first.get("make_wall_s") or first.get("wall_s"),
-        "phases_s": first.get("phases_s"), "workers": first.get("workers"),
-        "start": first.get("start"), "end": last.get("end"),
-        "machine": {"platform": env.get("platform"), "device": env.get("device"),
-                    "cpu": env.get("cpu"), "cpu_capability": env.get("cpu_capability"),
-                    "cpu_count": last.get("cpu_count")},
+        "phases_s": first.get("phases_s"),
+        "workers": first.get("workers"),
+        "start": first.get("start"),
+        "end": last.get("end"),
+        "machine": {
+            "platform": env.get("platform"),
+            "device": env.get("device"),
+            "cpu": env.get("cpu"),
+            "cpu_capability": env.get("cpu_capability"),
+            "cpu_count": last.get("cpu_count"),
+        },
         "checks_identical": results_unchanged(src, folder),
         **_comparison_fields(comparison, prov),
-    }  # fmt: skip
+    }
 
 
 def _trained_environment(runs_dir: Path) -> dict:
@@ -152,10 +170,14 @@ def _trained_environment(runs_dir: Path) -> dict:
 
 
 def _comparison_fields(comparison: dict, prov: dict) -> dict:
-    return {"identical": comparison["identical"], "total": comparison["total"],
-            "missing": comparison["missing"], "new": comparison["new"],
-            "differ": comparison["differ"].to_dict("records"),
-            "line": comparison_line(comparison, prov)}  # fmt: skip
+    return {
+        "identical": comparison["identical"],
+        "total": comparison["total"],
+        "missing": comparison["missing"],
+        "new": comparison["new"],
+        "differ": comparison["differ"].to_dict("records"),
+        "line": comparison_line(comparison, prov),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -170,19 +192,25 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m smdnets.paper.reference.rebuilds")
     sub = parser.add_subparsers(dest="command", required=True)
-    cmd = sub.add_parser("rebuild", help="retrain rows of Tables 1-4 and compare with the "
-                         "committed reference")  # fmt: skip
+    cmd = sub.add_parser(
+        "rebuild", help="retrain rows of Tables 1-4 and compare with the committed reference"
+    )
     cmd.add_argument("--profile", default="cpu")
     cmd.add_argument("--preset", action="append", required=True, help="repeat for several")
     cmd.add_argument("--seeds", default="0", help="comma-separated, e.g. 0,1")
     cmd.add_argument("--runs", type=Path, required=True, help="run store (empty: from scratch)")
     cmd.add_argument("--where", default="another clone", help="said beside the line")
     cmd.add_argument("--out", type=Path, help="write the record (JSON) here")
-    cmd.add_argument("--threads", type=int, default=1,
-                     help="torch threads (1: as the book build's workers, so the sums of every "
-                     "kernel run in the same order)")  # fmt: skip
-    cmp = sub.add_parser("compare", help="compare a finished make book (its run store) with "
-                         "the committed reference")  # fmt: skip
+    cmd.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (1: as the book build's workers, so the sums of every "
+        "kernel run in the same order)",
+    )
+    cmp = sub.add_parser(
+        "compare", help="compare a finished make book (its run store) with the committed reference"
+    )
     cmp.add_argument("--profile", default="cpu")
     cmp.add_argument("--runs", type=Path, required=True, help="the build's run store")
     cmp.add_argument("--where", default="another clone", help="said beside the line")
@@ -203,21 +231,33 @@ def main(argv: list[str] | None = None) -> int:
     seeds = parse_seeds(args.seeds, source="--seeds")
     reference, prov = read_reference(reference_dir(args.profile))
     start = time.time()
-    rows, comparison = rebuild(args.preset, profile=args.profile, seeds=seeds,
-                               runs_dir=args.runs, reference=reference)  # fmt: skip
+    rows, comparison = rebuild(
+        args.preset, profile=args.profile, seeds=seeds, runs_dir=args.runs, reference=reference
+    )
     fields = _comparison_fields(comparison, prov)
     print(fields["line"])
     if args.out:
         env = environment()
-        atomic_write_json(args.out, {
-            "commit": env.get("git_sha"), "reference_commit": prov.get("commit"),
-            "profile": args.profile, "presets": args.preset, "seeds": list(seeds),
-            "where": args.where, "threads": args.threads,
-            "wall_s": round(time.time() - start, 1),
-            "machine": {"platform": env.get("platform"), "device": env.get("device"),
-                        "cpu": env.get("cpu"), "cpu_capability": env.get("cpu_capability")},
-            **fields,
-        })  # fmt: skip
+        atomic_write_json(
+            args.out,
+            {
+                "commit": env.get("git_sha"),
+                "reference_commit": prov.get("commit"),
+                "profile": args.profile,
+                "presets": args.preset,
+                "seeds": list(seeds),
+                "where": args.where,
+                "threads": args.threads,
+                "wall_s": round(time.time() - start, 1),
+                "machine": {
+                    "platform": env.get("platform"),
+                    "device": env.get("device"),
+                    "cpu": env.get("cpu"),
+                    "cpu_capability": env.get("cpu_capability"),
+                },
+                **fields,
+            },
+        )
     return 0 if comparison["identical"] == comparison["total"] and comparison["total"] else 1
 
 

@@ -195,8 +195,9 @@ def judge(curves: pd.DataFrame, search: Round) -> pd.DataFrame:
                 ok, change = below_baseline(log, base, steps=steps, drop=search.drop)
             else:
                 ok, change = escaped(log, steps=steps, drop=search.drop)
-            rows.append({"candidate": name, "preset": preset, "seed": seed, "escaped": ok,
-                         "change": change})  # fmt: skip
+            rows.append(
+                {"candidate": name, "preset": preset, "seed": seed, "escaped": ok, "change": change}
+            )
     return pd.DataFrame(rows)
 
 
@@ -232,8 +233,14 @@ def _train(args) -> dict:
     start = time.perf_counter()
     fit(config, run_dir, max_steps=run_steps(search, name), progress=False)
     log = pd.read_csv(run_dir / "train_log.csv")
-    return {"candidate": name, "preset": preset, "seed": seed, "run": run_dir.name,
-            "seconds": round(time.perf_counter() - start, 1), "log": log}  # fmt: skip
+    return {
+        "candidate": name,
+        "preset": preset,
+        "seed": seed,
+        "run": run_dir.name,
+        "seconds": round(time.perf_counter() - start, 1),
+        "log": log,
+    }
 
 
 def main(argv=None) -> int:
@@ -252,30 +259,49 @@ def main(argv=None) -> int:
 
     pin_cpu_isa()  # the workers inherit it
     search = ROUNDS[args.round]
-    jobs = [(args.round, name, p, s, args.runs) for name in search.candidates
-            for p, s in search.cases]  # fmt: skip
+    jobs = [
+        (args.round, name, p, s, args.runs) for name in search.candidates for p, s in search.cases
+    ]
     started = time.time()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         done = list(pool.map(_train, jobs))
-    curves = pd.concat([d["log"][["step", "loss", "lr"]].assign(
-        candidate=d["candidate"], preset=d["preset"], seed=d["seed"]) for d in done])  # fmt: skip
-    runs = pd.DataFrame([{k: d[k] for k in ("candidate", "preset", "seed", "run", "seconds")}
-                         for d in done])  # fmt: skip
+    curves = pd.concat(
+        [
+            d["log"][["step", "loss", "lr"]].assign(
+                candidate=d["candidate"], preset=d["preset"], seed=d["seed"]
+            )
+            for d in done
+        ]
+    )
+    runs = pd.DataFrame(
+        [{k: d[k] for k in ("candidate", "preset", "seed", "run", "seconds")} for d in done]
+    )
     key = ["candidate", "preset", "seed"]
     verdicts = runs.merge(judge(curves, search), on=key, how="left", validate="one_to_one")
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "curves.csv", curves.to_csv(index=False))
     atomic_write_text(args.out / "verdicts.csv", verdicts.to_csv(index=False))
     lo, hi, late = windows(search.steps)
-    atomic_write_json(args.out / "search.json", {
-        "round": args.round, "adopted": adopted(verdicts, search), "base": search.base,
-        "cases": search.cases, "candidates": search.candidates, "baseline": search.baseline,
-        "search_steps": search.steps, "window": search.steps - late, "drop": search.drop,
-        "early": (lo, hi), "against": search.against,
-        "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
-        "wall_s": round(time.time() - started, 1), "workers": args.workers,
-        "environment": environment(),
-    })  # fmt: skip
+    atomic_write_json(
+        args.out / "search.json",
+        {
+            "round": args.round,
+            "adopted": adopted(verdicts, search),
+            "base": search.base,
+            "cases": search.cases,
+            "candidates": search.candidates,
+            "baseline": search.baseline,
+            "search_steps": search.steps,
+            "window": search.steps - late,
+            "drop": search.drop,
+            "early": (lo, hi),
+            "against": search.against,
+            "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
+            "wall_s": round(time.time() - started, 1),
+            "workers": args.workers,
+            "environment": environment(),
+        },
+    )
     print(verdicts.to_string(index=False))
     print("adopted:", adopted(verdicts, search))
     return 0
@@ -283,15 +309,21 @@ def main(argv=None) -> int:
 
 def committed(root: Path) -> list[tuple[str, Path]]:
     """(round, folder) of every round of :data:`ROUNDS` whose output is in ``root/<round>/``."""
-    return [(name, Path(root) / name) for name in ROUNDS
-            if (Path(root) / name / "search.json").is_file()]  # fmt: skip
+    return [
+        (name, Path(root) / name)
+        for name in ROUNDS
+        if (Path(root) / name / "search.json").is_file()
+    ]
 
 
 def load(folder: Path) -> tuple[pd.DataFrame, pd.DataFrame, dict]:
     """(curves, verdicts, search.json) of a committed search folder."""
     folder = Path(folder)
-    return (pd.read_csv(folder / "curves.csv"), pd.read_csv(folder / "verdicts.csv"),
-            json.loads((folder / "search.json").read_text()))  # fmt: skip
+    return (
+        pd.read_csv(folder / "curves.csv"),
+        pd.read_csv(folder / "verdicts.csv"),
+        json.loads((folder / "search.json").read_text()),
+    )
 
 
 def plot_search(curves: pd.DataFrame, verdicts: pd.DataFrame):

@@ -77,8 +77,16 @@ def _prepare_data(specs: list[ShardSpec], profile: str, log) -> None:
         log(f"[reproduce] data {root}: {sizes}")
 
 
-def reproduce(*, profile: str = "cpu", seeds=None, presets=None, workers: int = 2,
-              runs_dir=None, weights_seeds=(0,), log=print) -> list[str]:  # fmt: skip
+def reproduce(
+    *,
+    profile: str = "cpu",
+    seeds=None,
+    presets=None,
+    workers: int = 2,
+    runs_dir=None,
+    weights_seeds=(0,),
+    log=print,
+) -> list[str]:
     """Train and commit (write) the missing shards of the plan; returns the names written.
 
     Args:
@@ -102,8 +110,10 @@ def reproduce(*, profile: str = "cpu", seeds=None, presets=None, workers: int = 
     check_plan(profile, specs)
     todo = jobs_of(specs, seeds=seeds, presets=presets, have=reference.manifest(profile))
     total = len(specs)
-    log(f"[reproduce] {reference.progress(profile)[0]} of {total} shards committed; "
-        f"{len(todo)} to train on {workers} workers")  # fmt: skip
+    log(
+        f"[reproduce] {reference.progress(profile)[0]} of {total} shards committed; "
+        f"{len(todo)} to train on {workers} workers"
+    )
     if not todo:
         return []
     _prepare_data(todo, profile, log)
@@ -120,8 +130,11 @@ def reproduce(*, profile: str = "cpu", seeds=None, presets=None, workers: int = 
     started = time.time()
 
     def take():
-        ready = [s for s in pending if parent[s.name] is None or parent[s.name] not in names
-                 or parent[s.name] in done]  # fmt: skip
+        ready = [
+            s
+            for s in pending
+            if parent[s.name] is None or parent[s.name] not in names or parent[s.name] in done
+        ]
         if not ready:
             return None
         low = min(s.seed for s in ready)
@@ -137,10 +150,12 @@ def reproduce(*, profile: str = "cpu", seeds=None, presets=None, workers: int = 
         k, n = reference.progress(profile)
         left = sum(costs[s.name] for s in pending) + sum(costs[s.name] for s in running.values())
         rate = (time.time() - started) / max(sum(costs[x] for x in done), 1e-9)
-        log(f"[reproduce] {spec.name} done in {shard['seconds']['job']:.0f} s "
+        log(
+            f"[reproduce] {spec.name} done in {shard['seconds']['job']:.0f} s "
             f"(train {shard['seconds']['train_call']:.0f} s): {k} of {n} shards committed; "
             f"this batch {len(written)} of {len(todo)}, "
-            f"about {left * rate / 60:.0f} min left")  # fmt: skip
+            f"about {left * rate / 60:.0f} min left"
+        )
 
     with ProcessPoolExecutor(max_workers=workers) as pool:
         while pending or running:
@@ -158,8 +173,15 @@ def reproduce(*, profile: str = "cpu", seeds=None, presets=None, workers: int = 
     return written
 
 
-def freeze(*, profile: str, seeds, test_pairs: dict, sizing: dict, runs_dir=None,
-           require_clean: bool = True) -> dict:  # fmt: skip
+def freeze(
+    *,
+    profile: str,
+    seeds,
+    test_pairs: dict,
+    sizing: dict,
+    runs_dir=None,
+    require_clean: bool = True,
+) -> dict:
     """Write ``book/results/<profile>/plan.json``: the plan, before any of its shards trains.
 
     Args:
@@ -189,18 +211,23 @@ def freeze(*, profile: str, seeds, test_pairs: dict, sizing: dict, runs_dir=None
         dirty = subprocess.run(cmd, cwd=root, capture_output=True, text=True, check=True)
         dirty = dirty.stdout.strip()
     if dirty:
-        raise ShardError(f"uncommitted changes under smdnets/ ({dirty.splitlines()[0]} "
-                         "...): commit them first, the plan names the commit it was frozen "
-                         "at")  # fmt: skip
+        raise ShardError(
+            f"uncommitted changes under smdnets/ ({dirty.splitlines()[0]} "
+            "...): commit them first, the plan names the commit it was frozen "
+            "at"
+        )
     specs = plan_specs(profile=profile, seeds=seeds, runs_dir=runs_dir)
     plan = {
-        "profile": profile, "seeds": [int(s) for s in seeds], "test_pairs": test_pairs,
+        "profile": profile,
+        "seeds": [int(s) for s in seeds],
+        "test_pairs": test_pairs,
         "frozen_at": environment()["git_sha"],
         "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "path_hash": reference.current_path_hash(), "numerics": REFERENCE_NUMERICS,
+        "path_hash": reference.current_path_hash(),
+        "numerics": REFERENCE_NUMERICS,
         "sizing": sizing,
         "shards": [s.describe(profile) for s in specs],
-    }  # fmt: skip
+    }
     atomic_write_json(path, plan, indent=1)
     return plan
 
@@ -230,8 +257,9 @@ def spot_check(profile: str, name: str, *, runs_dir, log=print) -> dict:
     if committed is None:
         raise ShardError(f"{name} is not a committed shard of the {profile} plan")
     seed = int(committed["seed"])
-    specs = [s for s in plan_specs(profile=profile, seeds=[seed], runs_dir=runs_dir)
-             if s.name == name]  # fmt: skip
+    specs = [
+        s for s in plan_specs(profile=profile, seeds=[seed], runs_dir=runs_dir) if s.name == name
+    ]
     if not specs or frozen is None:
         raise ShardError(f"{name} is not planned by this code")
     start = time.time()
@@ -239,10 +267,16 @@ def spot_check(profile: str, name: str, *, runs_dir, log=print) -> dict:
     a, b = shard_numbers(fresh), shard_numbers(committed)
     same = [k for k in b if k in a and (a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]))]
     differ = [f"{k}: {a.get(k)!r} vs {b[k]!r}" for k in b if k not in set(same)]
-    result = {"shard": name, "identical": len(same), "total": len(b), "differ": differ[:20],
-              "seconds": round(time.time() - start, 1),
-              "commit": _commit_env().get("git_sha"),
-              "path_hash": fresh["path_hash"], "environment": fresh["environment"]}  # fmt: skip
+    result = {
+        "shard": name,
+        "identical": len(same),
+        "total": len(b),
+        "differ": differ[:20],
+        "seconds": round(time.time() - start, 1),
+        "commit": _commit_env().get("git_sha"),
+        "path_hash": fresh["path_hash"],
+        "environment": fresh["environment"],
+    }
     log(spot_check_line(result))
     return result
 
@@ -278,14 +312,21 @@ def certify(profile: str, name: str, *, runs_dir, log=print) -> dict:
     if result["identical"] != result["total"]:
         raise ShardError("not certified: " + spot_check_line(result))
     path = reference.shards_dir(profile) / reference.CERTIFICATES
-    certificates = [*reference.certificates(profile), {
-        "path_hash": result["path_hash"], "commit": result["commit"], "shard": name,
-        "identical": result["identical"], "total": result["total"],
-        "seconds": result["seconds"],
-        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "cpu": result["environment"].get("cpu"),
-        "cpu_capability": result["environment"].get("cpu_capability"),
-        "threads": result["environment"].get("threads")}]  # fmt: skip
+    certificates = [
+        *reference.certificates(profile),
+        {
+            "path_hash": result["path_hash"],
+            "commit": result["commit"],
+            "shard": name,
+            "identical": result["identical"],
+            "total": result["total"],
+            "seconds": result["seconds"],
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "cpu": result["environment"].get("cpu"),
+            "cpu_capability": result["environment"].get("cpu_capability"),
+            "threads": result["environment"].get("threads"),
+        },
+    ]
     atomic_write_json(path, {"certificates": certificates}, indent=1)
     return result
 
@@ -305,9 +346,26 @@ def cluster_lines(profile: str, *, seeds=None, presets=None, runs_dir=None) -> l
     todo = jobs_of(specs, seeds=seeds, presets=presets, have=reference.manifest(profile))
     root = experiments.runs_root(runs_dir)
     order = sorted(todo, key=lambda s: (s.seed, s.real))
-    return [" ".join(shlex.quote(str(p)) for p in (
-        "smdnets", "reproduce", "--profile", profile, "--presets", s.preset, "--seeds", s.seed,
-        "--workers", 1, "--runs-dir", root)) for s in order]  # fmt: skip
+    return [
+        " ".join(
+            shlex.quote(str(p))
+            for p in (
+                "smdnets",
+                "reproduce",
+                "--profile",
+                profile,
+                "--presets",
+                s.preset,
+                "--seeds",
+                s.seed,
+                "--workers",
+                1,
+                "--runs-dir",
+                root,
+            )
+        )
+        for s in order
+    ]
 
 
 def gather(profile: str, other: Path, *, log=print) -> list[str]:
@@ -383,10 +441,14 @@ def _main(argv=None) -> int:
         "--gather", metavar="CHECKOUT", default=None, help="add the shards another checkout trained"
     )
     parser.add_argument("--record", default=None, help="--spot-check: write the result here")
-    parser.add_argument("--engine", choices=("pool", "dask"), default="pool",
-                        help="pool: this machine's worker processes (default); dask: the shards "
-                        "as a Dask task graph on the local processes scheduler "
-                        "(smdnets.paper.reference.cluster; pip install dask)")  # fmt: skip
+    parser.add_argument(
+        "--engine",
+        choices=("pool", "dask"),
+        default="pool",
+        help="pool: this machine's worker processes (default); dask: the shards "
+        "as a Dask task graph on the local processes scheduler "
+        "(smdnets.paper.reference.cluster; pip install dask)",
+    )
     args = parser.parse_args(argv)
     pin_cpu_isa()
     from smdnets.paper.tables.synthetic import parse_seeds
@@ -397,8 +459,11 @@ def _main(argv=None) -> int:
         print("\n".join(status_lines(args.profile)))
         return 0
     if args.print_lines:
-        print("\n".join(cluster_lines(args.profile, seeds=seeds, presets=presets,
-                                      runs_dir=args.runs_dir)))  # fmt: skip
+        print(
+            "\n".join(
+                cluster_lines(args.profile, seeds=seeds, presets=presets, runs_dir=args.runs_dir)
+            )
+        )
         return 0
     if args.gather:
         gather(args.profile, Path(args.gather))
@@ -422,14 +487,20 @@ def _main(argv=None) -> int:
     if args.engine == "dask":
         from smdnets.paper.reference.cluster import run_graph, shard_graph
 
-        tasks = shard_graph(profile=args.profile, seeds=seeds, presets=presets,
-                            runs_dir=args.runs_dir)  # fmt: skip
+        tasks = shard_graph(
+            profile=args.profile, seeds=seeds, presets=presets, runs_dir=args.runs_dir
+        )
         print(f"[reproduce] dask graph: {len(tasks)} shards on {args.workers} processes")
         for name in run_graph(tasks, workers=args.workers):
             print(f"[reproduce] {name} written")
         return 0
-    reproduce(profile=args.profile, seeds=seeds, presets=presets, workers=args.workers,
-              runs_dir=args.runs_dir)  # fmt: skip
+    reproduce(
+        profile=args.profile,
+        seeds=seeds,
+        presets=presets,
+        workers=args.workers,
+        runs_dir=args.runs_dir,
+    )
     return 0
 
 

@@ -43,11 +43,35 @@ __all__ = [
     "write_store_results",
 ]
 
-ROW_COLUMNS = ["table", "preset", "variant", "mode", "backbone", "seed", "evaluation_key",
-               "metric", "value"]  # fmt: skip
-CHECK_COLUMNS = ["claim", "check_id", "label", "kind", "tolerance", "verdict", "effect", "lo",
-                 "hi", "n_seeds", "n_images", "paper_effect", "magnitude", "added", "var_seed",
-                 "var_images"]  # fmt: skip
+ROW_COLUMNS = [
+    "table",
+    "preset",
+    "variant",
+    "mode",
+    "backbone",
+    "seed",
+    "evaluation_key",
+    "metric",
+    "value",
+]
+CHECK_COLUMNS = [
+    "claim",
+    "check_id",
+    "label",
+    "kind",
+    "tolerance",
+    "verdict",
+    "effect",
+    "lo",
+    "hi",
+    "n_seeds",
+    "n_images",
+    "paper_effect",
+    "magnitude",
+    "added",
+    "var_seed",
+    "var_images",
+]
 #: Results files of a build, in ``<runs>/results-<profile>/`` and ``book/results/<profile>/``.
 FILES = ("rows.csv", "checks.csv", "provenance.json")
 #: Checks on a quantity this machine measures (peak memory): checks.csv keeps their verdict
@@ -72,11 +96,19 @@ def rows_records(frames: dict) -> pd.DataFrame:
             continue
         for rec in frame.to_dict("records"):
             for seed, key, value in zip(rec["seeds"], rec["eval_keys"], rec["seed_values"]):
-                records.append({"table": table, "preset": rec["preset"],
-                                "variant": rec["variant"], "mode": rec["mode"],
-                                "backbone": rec["backbone"], "seed": seed,
-                                "evaluation_key": portable_key(key), "metric": rec["metric"],
-                                "value": value})  # fmt: skip
+                records.append(
+                    {
+                        "table": table,
+                        "preset": rec["preset"],
+                        "variant": rec["variant"],
+                        "mode": rec["mode"],
+                        "backbone": rec["backbone"],
+                        "seed": seed,
+                        "evaluation_key": portable_key(key),
+                        "metric": rec["metric"],
+                        "value": value,
+                    }
+                )
     return pd.DataFrame(records, columns=ROW_COLUMNS)
 
 
@@ -101,14 +133,26 @@ def checks_records(claims, *, paper=None, added=frozenset()) -> pd.DataFrame:
             if claim.id in MEASURED:  # the verdict only: the numbers are this machine's
                 nan = float("nan")
                 check = replace(check, effect=nan, lo=nan, hi=nan, var_seed=nan, var_images=nan)
-            records.append({"claim": CLAIM_NUMBER.get(claim.id, 0), "check_id": claim.id,
-                            "label": check.label, "kind": check.kind,
-                            "tolerance": check.tolerance, "verdict": check.verdict,
-                            "effect": check.effect, "lo": check.lo, "hi": check.hi,
-                            "n_seeds": check.n_seeds, "n_images": check.n_images,
-                            "paper_effect": p, "magnitude": magnitude(check.lo, check.hi, p),
-                            "added": claim.id in added, "var_seed": check.var_seed,
-                            "var_images": check.var_images})  # fmt: skip
+            records.append(
+                {
+                    "claim": CLAIM_NUMBER.get(claim.id, 0),
+                    "check_id": claim.id,
+                    "label": check.label,
+                    "kind": check.kind,
+                    "tolerance": check.tolerance,
+                    "verdict": check.verdict,
+                    "effect": check.effect,
+                    "lo": check.lo,
+                    "hi": check.hi,
+                    "n_seeds": check.n_seeds,
+                    "n_images": check.n_images,
+                    "paper_effect": p,
+                    "magnitude": magnitude(check.lo, check.hi, p),
+                    "added": claim.id in added,
+                    "var_seed": check.var_seed,
+                    "var_images": check.var_images,
+                }
+            )
     return pd.DataFrame(records, columns=CHECK_COLUMNS)
 
 
@@ -148,8 +192,10 @@ def read_reference(folder: Path | None) -> tuple[pd.DataFrame | None, dict]:
     rows = pd.read_csv(folder / "rows.csv")
     missing = [c for c in ROW_COLUMNS if c not in rows.columns]
     if missing:
-        raise ValueError(f"{folder / 'rows.csv'} lacks the columns {missing}: it is not a "
-                         f"results file of this version; rebuild it with make book")  # fmt: skip
+        raise ValueError(
+            f"{folder / 'rows.csv'} lacks the columns {missing}: it is not a "
+            f"results file of this version; rebuild it with make book"
+        )
     path = folder / "provenance.json"
     return rows, (json.loads(path.read_text()) if path.is_file() else {})
 
@@ -188,20 +234,28 @@ def compare_rows(rows: pd.DataFrame, reference: pd.DataFrame) -> dict:
 def comparison_line(result: dict | None, provenance: dict) -> str:
     """Markdown: "N of N numbers identical to the reference build of <commit>" or what moved."""
     if result is None:
-        return ("No committed reference results for this profile: this build's files are the "
-                "first (`book/results/<profile>/` after a full `make book`).")  # fmt: skip
+        return (
+            "No committed reference results for this profile: this build's files are the "
+            "first (`book/results/<profile>/` after a full `make book`)."
+        )
     commit = (provenance.get("commit") or "?")[:10]
-    head = (f"**{result['identical']} of {result['total']} numbers identical** to the "
-            f"reference build of `{commit}`")  # fmt: skip
+    head = (
+        f"**{result['identical']} of {result['total']} numbers identical** to the "
+        f"reference build of `{commit}`"
+    )
     moved = result["differ"]
     extra = []
     if len(moved):
         worst = moved.sort_values("relative", ascending=False).head(5)
-        items = ", ".join(f"{r.preset} seed {r.seed} {r.metric} {r.value:.4g} vs "
-                          f"{r.reference:.4g}" for r in worst.itertuples())  # fmt: skip
+        items = ", ".join(
+            f"{r.preset} seed {r.seed} {r.metric} {r.value:.4g} vs {r.reference:.4g}"
+            for r in worst.itertuples()
+        )
         rel = moved["relative"].replace([np.inf], np.nan)
-        extra.append(f"{len(moved)} differ (largest relative difference "
-                     f"{100 * float(rel.max()):.3g} %: {items})")  # fmt: skip
+        extra.append(
+            f"{len(moved)} differ (largest relative difference "
+            f"{100 * float(rel.max()):.3g} %: {items})"
+        )
     if result["missing"]:
         extra.append(f"{result['missing']} reference numbers missing in this build")
     if result["new"]:
@@ -234,18 +288,26 @@ def publish(profile: str, *, runs_dir=None, history=(), root=None) -> Path | Non
     first, last = (history[0], history[-1]) if history else ({}, {})
     env = last.get("environment", {})
     provenance = {
-        "commit": env.get("git_sha"), "profile": profile,
+        "commit": env.get("git_sha"),
+        "profile": profile,
         "seeds": sorted({int(s) for s in rows["seed"].dropna()}),
-        "test_pairs": _test_pairs(src), "numbers": int(len(rows)),
-        "start": first.get("start"), "end": last.get("end"),
+        "test_pairs": _test_pairs(src),
+        "numbers": int(len(rows)),
+        "start": first.get("start"),
+        "end": last.get("end"),
         "wall_s": first.get("make_wall_s") or first.get("wall_s"),
-        "phases_s": first.get("phases_s"), "workers": first.get("workers"),
-        "machine": {"platform": env.get("platform"), "cpu_count": last.get("cpu_count"),
-                    "device": env.get("device")},
-        "torch": env.get("torch"), "python": env.get("python"),
+        "phases_s": first.get("phases_s"),
+        "workers": first.get("workers"),
+        "machine": {
+            "platform": env.get("platform"),
+            "cpu_count": last.get("cpu_count"),
+            "device": env.get("device"),
+        },
+        "torch": env.get("torch"),
+        "python": env.get("python"),
         "trained_at_commit": first.get("environment", {}).get("git_sha"),
         "builds": history,
-    }  # fmt: skip
+    }
     dst.mkdir(parents=True, exist_ok=True)
     for name in FILES[:2]:
         atomic_write_bytes(dst / name, (src / name).read_bytes())

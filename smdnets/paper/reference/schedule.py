@@ -51,8 +51,14 @@ def _prefetch_real(args) -> tuple[str, int, float]:
     row, profile, seed, store, overrides, init_runs_dir, threads = args
     torch.set_num_threads(threads)
     start = time.perf_counter()
-    evaluate_real_row(row, profile=profile, seed=seed, runs_dir=store, overrides=overrides,
-                      init_runs_dir=init_runs_dir)  # fmt: skip
+    evaluate_real_row(
+        row,
+        profile=profile,
+        seed=seed,
+        runs_dir=store,
+        overrides=overrides,
+        init_runs_dir=init_runs_dir,
+    )
     return row.preset, seed, time.perf_counter() - start
 
 
@@ -60,10 +66,14 @@ def _prefetch_real(args) -> tuple[str, int, float]:
 #: ``smdnets.bench.train_profile`` (one thread; psm SMD = 1): orders the prefetch queue so that
 #: the long trainings start first. Unknown pairs count 1.
 STEP_COST = {
-    ("psm", "smd"): 1.0, ("psm", "original"): 0.8, ("psm", "ce"): 0.9,
-    ("hsm", "smd"): 0.4, ("hsm", "original"): 0.25, ("hsm", "ce"): 0.9,
+    ("psm", "smd"): 1.0,
+    ("psm", "original"): 0.8,
+    ("psm", "ce"): 0.9,
+    ("hsm", "smd"): 0.4,
+    ("hsm", "original"): 0.25,
+    ("hsm", "ce"): 0.9,
     ("unet", "smd"): 0.4,
-}  # fmt: skip
+}
 
 
 def train_cost(config) -> float:
@@ -121,8 +131,9 @@ def prefetch_jobs(tables_=None, *, profile: str, seeds=None, runs_dir=None, log=
             store, parents = plan_store(plan, runs_dir), runs_dir  # parents: the main store
         for row in real_rows:
             for seed in seeds:
-                found = reference_evaluation(row, profile=profile, seed=seed,
-                                             overrides=plan.overrides)  # fmt: skip
+                found = reference_evaluation(
+                    row, profile=profile, seed=seed, overrides=plan.overrides
+                )
                 if found is not None:
                     continue
                 config = experiments.resolve(
@@ -130,9 +141,15 @@ def prefetch_jobs(tables_=None, *, profile: str, seeds=None, runs_dir=None, log=
                 )
                 parent = experiments.resolve(config.optim.init_from, profile, {"optim.seed": seed})
                 args = (row, profile, seed, store, plan.overrides, parents, 1)
-                jobs.append(PrefetchJob(("table5", row, seed), _prefetch_real, args,
-                                        train_cost(config),
-                                        owner.get(config_hash(parent, scope="train"))))  # fmt: skip
+                jobs.append(
+                    PrefetchJob(
+                        ("table5", row, seed),
+                        _prefetch_real,
+                        args,
+                        train_cost(config),
+                        owner.get(config_hash(parent, scope="train")),
+                    )
+                )
     return jobs
 
 
@@ -284,8 +301,19 @@ def _evaluate_command(row, run_dir, config, owner_config, data_dir) -> tuple[str
             f"{row.preset}: its evaluation {key} is not what smdnets evaluate makes on the run "
             f"of {owner_config.preset}; the two presets' eval.max_images differ"
         )
-    return _command("smdnets", "evaluate", run_dir, "--split", split, "--postprocess", post,
-                    "--resolution", row.resolution, *_stores(data_dir), "--quiet"), key  # fmt: skip
+    return _command(
+        "smdnets",
+        "evaluate",
+        run_dir,
+        "--split",
+        split,
+        "--postprocess",
+        post,
+        "--resolution",
+        row.resolution,
+        *_stores(data_dir),
+        "--quiet",
+    ), key
 
 
 def plan_commands(
@@ -329,8 +357,16 @@ def plan_commands(
     def add(command, job, run_dir, after) -> int:
         row, _, seed = job.args[:3]
         depends = [trains[after]] if after in trains else []
-        lines.append({"command": command, "preset": row.preset, "seed": seed,
-                      "depends_on": depends, "run_dir": str(run_dir), "jobs": []})  # fmt: skip
+        lines.append(
+            {
+                "command": command,
+                "preset": row.preset,
+                "seed": seed,
+                "depends_on": depends,
+                "run_dir": str(run_dir),
+                "jobs": [],
+            }
+        )
         return len(lines) - 1
 
     for job in _dependency_order(jobs):
@@ -339,8 +375,15 @@ def plan_commands(
             _, _, _, store, overrides, parents, _ = job.args
             sets = {"optim.seed": seed, **overrides}
             run_dir = experiments.run_dir_for(experiments.resolve(row.preset, profile, sets), store)
-            command = _train_command(row.preset, profile, sets, runs_dir=store, parents=parents,
-                                     data_dir=data_dir, evaluate=False)  # fmt: skip
+            command = _train_command(
+                row.preset,
+                profile,
+                sets,
+                runs_dir=store,
+                parents=parents,
+                data_dir=data_dir,
+                evaluate=False,
+            )
             trains[job.key] = add(command, job, run_dir, job.after)
             lines[trains[job.key]]["jobs"].append(job_label(job))
             continue
@@ -351,8 +394,14 @@ def plan_commands(
         command, key = _evaluate_command(row, run_dir, config, owner_config, data_dir)
         if job.after is None:  # the job that trains the run, with the preset's evaluation
             default = experiments.Run(dir=run_dir, config=config).evaluation_key()
-            train = _train_command(row.preset, profile, {"optim.seed": seed}, runs_dir=root,
-                                   data_dir=data_dir, evaluate=key == default)  # fmt: skip
+            train = _train_command(
+                row.preset,
+                profile,
+                {"optim.seed": seed},
+                runs_dir=root,
+                data_dir=data_dir,
+                evaluate=key == default,
+            )
             trains[job.key] = add(train, job, run_dir, None)
             if key == default:
                 makes[(run_dir, key)] = trains[job.key]

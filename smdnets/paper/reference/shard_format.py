@@ -50,8 +50,15 @@ TRAINING_PATH = (
     "paper/figures/runs.py",
 )
 #: Modules of :data:`TRAINING_PATH` that never run in a training or an evaluation.
-_NOT_TRAINING = {"cli.py", "cli_parser.py", "__main__.py", "engine/convert.py",
-                 "engine/official_arch.py", "engine/verify.py", "plotting.py"}  # fmt: skip
+_NOT_TRAINING = {
+    "cli.py",
+    "cli_parser.py",
+    "__main__.py",
+    "engine/convert.py",
+    "engine/official_arch.py",
+    "engine/verify.py",
+    "plotting.py",
+}
 
 
 class ShardError(ValueError):
@@ -103,8 +110,12 @@ def portable_key(key) -> str:
 
 def shard_bytes(shard: dict) -> bytes:
     """The shard as gzip-compressed JSON, byte-identical for equal content (no time stamp)."""
-    text = json.dumps({k: v for k, v in shard.items() if not k.startswith("_")},
-                      sort_keys=True, separators=(",", ":"), allow_nan=True)  # fmt: skip
+    text = json.dumps(
+        {k: v for k, v in shard.items() if not k.startswith("_")},
+        sort_keys=True,
+        separators=(",", ":"),
+        allow_nan=True,
+    )
     return gzip.compress(text.encode(), compresslevel=9, mtime=0)
 
 
@@ -115,21 +126,29 @@ def read_shard(path: Path, *, sha256: str | None = None) -> dict:
     try:
         data = path.read_bytes()
     except OSError as err:
-        raise ShardError(f"shard {path} cannot be read ({err.strerror or err}); restore it "
-                         f"from git (git checkout -- {path}) or retrain it with smdnets "
-                         "reproduce") from None  # fmt: skip
+        raise ShardError(
+            f"shard {path} cannot be read ({err.strerror or err}); restore it "
+            f"from git (git checkout -- {path}) or retrain it with smdnets "
+            "reproduce"
+        ) from None
     if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
-        raise ShardError(f"shard {path} fails its sha256 check in the manifest (changed or "
-                         f"corrupt); restore it from git (git checkout -- {path}) or retrain "
-                         "it with smdnets reproduce")  # fmt: skip
+        raise ShardError(
+            f"shard {path} fails its sha256 check in the manifest (changed or "
+            f"corrupt); restore it from git (git checkout -- {path}) or retrain "
+            "it with smdnets reproduce"
+        )
     try:
         shard = json.loads(gzip.decompress(data))
     except (OSError, ValueError, EOFError) as err:
-        raise ShardError(f"shard {path} is not a gzip-compressed JSON shard ({err}); restore "
-                         "it from git or retrain it with smdnets reproduce") from None  # fmt: skip
+        raise ShardError(
+            f"shard {path} is not a gzip-compressed JSON shard ({err}); restore "
+            "it from git or retrain it with smdnets reproduce"
+        ) from None
     if not isinstance(shard, dict) or shard.get("version") != SHARD_VERSION:
-        raise ShardError(f"shard {path} has version {shard.get('version')!r}, this smdnets "
-                         f"reads {SHARD_VERSION}; retrain it with smdnets reproduce")  # fmt: skip
+        raise ShardError(
+            f"shard {path} has version {shard.get('version')!r}, this smdnets "
+            f"reads {SHARD_VERSION}; retrain it with smdnets reproduce"
+        )
     return shard
 
 

@@ -83,11 +83,17 @@ class ShardSpec:
         """The portable description written into ``plan.json``."""
         changes = {"optim.seed": self.seed, **(self.overrides if self.real else {})}
         config = experiments.resolve(self.preset, profile, changes)
-        return {"name": self.name, "preset": self.preset, "seed": self.seed,
-                "train_hash": config_hash(config, scope="train"),
-                "real": self.real, "figures": list(self.figures),
-                "evaluations": sorted({f"{t}:{_row_key(r, profile, self)}"
-                                       for t, r in self.evaluations})}  # fmt: skip
+        return {
+            "name": self.name,
+            "preset": self.preset,
+            "seed": self.seed,
+            "train_hash": config_hash(config, scope="train"),
+            "real": self.real,
+            "figures": list(self.figures),
+            "evaluations": sorted(
+                {f"{t}:{_row_key(r, profile, self)}" for t, r in self.evaluations}
+            ),
+        }
 
 
 def _row_config(row: Row, profile: str, seed: int, overrides=None):
@@ -98,8 +104,13 @@ def _row_key(row: Row, profile: str, spec: ShardSpec) -> str:
     """The portable evaluation key of ``row`` on the run of ``spec``."""
     config = _row_config(row, profile, spec.seed, spec.overrides if spec.real else None)
     run = experiments.Run(dir=Path("."), config=config)
-    where = dict(split=row.eval_split, postprocess=row.postprocess, resolution=row.resolution,
-                 dataset=row.dataset, dataset_kw=row.dataset_kw or None)  # fmt: skip
+    where = dict(
+        split=row.eval_split,
+        postprocess=row.postprocess,
+        resolution=row.resolution,
+        dataset=row.dataset,
+        dataset_kw=row.dataset_kw or None,
+    )
     return portable_key(run.evaluation_key(**where))
 
 
@@ -141,8 +152,12 @@ def plan_specs(*, profile: str, seeds, runs_dir=None, data_root=None) -> list[Sh
     from smdnets.paper.tables import real as realtables
 
     table_rows = [(t, r) for t in TABLE_ROWS for r in rows(t)]
-    table_rows += [("table7", r) for r in realtables.table7_plan(
-        profile=profile, data_root=data_root, runs_dir=runs_dir).rows]  # fmt: skip
+    table_rows += [
+        ("table7", r)
+        for r in realtables.table7_plan(
+            profile=profile, data_root=data_root, runs_dir=runs_dir
+        ).rows
+    ]
     kitti = realtables.table5_plan(profile=profile, data_root=data_root, runs_dir=runs_dir)
     figures = _figure_presets()
     out = []
@@ -158,8 +173,11 @@ def plan_specs(*, profile: str, seeds, runs_dir=None, data_root=None) -> list[Sh
             out.append(ShardSpec(preset, seed, tuple(evaluations), figs))
         store = str(kitti.store) if kitti.store is not None else None
         for row in kitti.rows:
-            out.append(ShardSpec(row.preset, seed, (("table5", row),), (), True,
-                                 dict(kitti.overrides), store))  # fmt: skip
+            out.append(
+                ShardSpec(
+                    row.preset, seed, (("table5", row),), (), True, dict(kitti.overrides), store
+                )
+            )
     return out
 
 
@@ -171,30 +189,40 @@ def check_plan(profile: str, specs: list[ShardSpec], *, check_hash: bool = True)
 
     frozen = reference.plan(profile)
     if frozen is None:
-        raise ShardError(f"book/results/{profile}/plan.json does not exist: the plan must be "
-                         "frozen before its shards are trained")  # fmt: skip
+        raise ShardError(
+            f"book/results/{profile}/plan.json does not exist: the plan must be "
+            "frozen before its shards are trained"
+        )
     now = {s.name: s.describe(profile) for s in specs}
     was = {s["name"]: s for s in frozen["shards"]}
     for name in sorted(set(now) | set(was)):
         a, b = now.get(name), was.get(name)
         if a is None or b is None or any(a[k] != b.get(k) for k in a):
-            raise ShardError(f"shard {name}: this code plans {a}, the frozen plan has {b}; "
-                             "the plan cannot change after its freeze")  # fmt: skip
+            raise ShardError(
+                f"shard {name}: this code plans {a}, the frozen plan has {b}; "
+                "the plan cannot change after its freeze"
+            )
     path_hash = reference.current_path_hash()
     if check_hash and path_hash not in {frozen["path_hash"], *reference.certified_hashes(profile)}:
-        raise ShardError(f"this checkout's training path (hash {path_hash}) is not the one the "
-                         f"plan was frozen with ({frozen['path_hash']}) nor certified: its "
-                         "shards would not be accepted. Certify it first (python -m "
-                         "smdnets.paper.reference.reproduce --certify NAME retrains a committed "
-                         "shard and compares it bit for bit)")  # fmt: skip
+        raise ShardError(
+            f"this checkout's training path (hash {path_hash}) is not the one the "
+            f"plan was frozen with ({frozen['path_hash']}) nor certified: its "
+            "shards would not be accepted. Certify it first (python -m "
+            "smdnets.paper.reference.reproduce --certify NAME retrains a committed "
+            "shard and compares it bit for bit)"
+        )
     return frozen
 
 
 def jobs_of(specs: list[ShardSpec], *, seeds=None, presets=None, have=()) -> list[ShardSpec]:
     """The shards still to train: of ``seeds`` / ``presets`` (None: all), not in ``have``."""
-    return [s for s in specs if (seeds is None or s.seed in seeds)
-            and (presets is None or s.preset in presets)
-            and f"{s.name}.json.gz" not in have]  # fmt: skip
+    return [
+        s
+        for s in specs
+        if (seeds is None or s.seed in seeds)
+        and (presets is None or s.preset in presets)
+        and f"{s.name}.json.gz" not in have
+    ]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -209,8 +237,15 @@ def _columns(frame: pd.DataFrame) -> dict:
 def _spec_run(spec: ShardSpec, profile: str, runs_dir):
     overrides = {"optim.seed": spec.seed, **(spec.overrides if spec.real else {})}
     store = spec.store if spec.real else runs_dir
-    return experiments.run(spec.preset, profile, overrides=overrides, runs_dir=store,
-                           evaluate=False, progress=False, init_runs_dir=runs_dir)  # fmt: skip
+    return experiments.run(
+        spec.preset,
+        profile,
+        overrides=overrides,
+        runs_dir=store,
+        evaluate=False,
+        progress=False,
+        init_runs_dir=runs_dir,
+    )
 
 
 def figure_values(spec: ShardSpec, run, *, profile: str) -> dict:
@@ -223,8 +258,10 @@ def figure_values(spec: ShardSpec, run, *, profile: str) -> dict:
     model = run.load_model()
     if "fig1" in spec.figures:
         params = dict(figure_claims.FIG1_PARAMS)
-        out["fig1"] = {"params": params,
-                       "flying": figure_claims.flying_counts(run, model, **params)}  # fmt: skip
+        out["fig1"] = {
+            "params": params,
+            "flying": figure_claims.flying_counts(run, model, **params),
+        }
     if "fig3" in spec.figures:
         params = dict(figure_claims.FIG3_PARAMS)
         values = figure_claims.map_values(run, model, **params)
@@ -254,9 +291,14 @@ def make_shard(spec: ShardSpec, *, profile: str, runs_dir=None, weights: bool = 
             result = evaluate_row(row, runs_dir=runs_dir, reference=False, **kw)
         else:
             store = spec.store if spec.real else runs_dir
-            result = evaluate_real_row(row, runs_dir=store, init_runs_dir=runs_dir,
-                                       overrides=spec.overrides if spec.real else None,
-                                       reference=False, **kw)  # fmt: skip
+            result = evaluate_real_row(
+                row,
+                runs_dir=store,
+                init_runs_dir=runs_dir,
+                overrides=spec.overrides if spec.real else None,
+                reference=False,
+                **kw,
+            )
         key = portable_key(result[EVAL_KEY])
         entry = evaluations.setdefault(key, {"tables": [], "metrics": None, "per_image": None})
         entry["tables"] = sorted({*entry["tables"], table})
@@ -268,19 +310,31 @@ def make_shard(spec: ShardSpec, *, profile: str, runs_dir=None, weights: bool = 
     env = json.loads((run.dir / "env.json").read_text())
     timings = json.loads(p.read_text()) if (p := run.dir / "timings.json").is_file() else {}
     shard = {
-        "version": SHARD_VERSION, "name": spec.name, "preset": spec.preset,
-        "profile": profile, "seed": spec.seed, "real": spec.real,
-        "run": run.dir.name, "train_hash": config_hash(run.config, scope="train"),
-        "config": to_dict(run.config), "train_log": _columns(log),
-        "evaluations": evaluations, "figures": figures,
-        "environment": env, "path_hash": training_path_hash(),
-        "seconds": {"train": float(log["time"].max()) if "time" in log and len(log) else None,
-                    "job": round(time.time() - started, 1),
-                    "evaluations": {portable_key(k): v for k, v in timings.items()},
-                    "train_call": round(trained - started, 1)},
-        "made": {"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                 "commit": experiments.environment().get("git_sha")},
-    }  # fmt: skip
+        "version": SHARD_VERSION,
+        "name": spec.name,
+        "preset": spec.preset,
+        "profile": profile,
+        "seed": spec.seed,
+        "real": spec.real,
+        "run": run.dir.name,
+        "train_hash": config_hash(run.config, scope="train"),
+        "config": to_dict(run.config),
+        "train_log": _columns(log),
+        "evaluations": evaluations,
+        "figures": figures,
+        "environment": env,
+        "path_hash": training_path_hash(),
+        "seconds": {
+            "train": float(log["time"].max()) if "time" in log and len(log) else None,
+            "job": round(time.time() - started, 1),
+            "evaluations": {portable_key(k): v for k, v in timings.items()},
+            "train_call": round(trained - started, 1),
+        },
+        "made": {
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "commit": experiments.environment().get("git_sha"),
+        },
+    }
     if weights:
         shard["_weights"] = run.load_model().state_dict()
     return shard
@@ -310,9 +364,11 @@ def hydrate(profile: str, *, runs_dir=None, data_root=None, log=print) -> list[P
         path = reference.shards_dir(profile) / entry["file"]
         data = path.read_bytes() if path.is_file() else b""
         if hashlib.sha256(data).hexdigest() != entry["sha256"]:
-            raise ShardError(f"weights {path} are missing or fail their sha256 check in "
-                             "the manifest; restore them from git "
-                             f"(git checkout -- {path})")  # fmt: skip
+            raise ShardError(
+                f"weights {path} are missing or fail their sha256 check in "
+                "the manifest; restore them from git "
+                f"(git checkout -- {path})"
+            )
         config = from_dict(shard["config"])
         overrides = {}
         if shard.get("real"):
@@ -320,8 +376,9 @@ def hydrate(profile: str, *, runs_dir=None, data_root=None, log=print) -> list[P
 
             kitti = table5_plan(profile=profile, data_root=data_root, runs_dir=runs_dir)
             overrides, store_dir = kitti.overrides, kitti.store
-            config = experiments.resolve(shard["preset"], profile,
-                                         {"optim.seed": shard["seed"], **overrides})  # fmt: skip
+            config = experiments.resolve(
+                shard["preset"], profile, {"optim.seed": shard["seed"], **overrides}
+            )
         else:
             store_dir = runs_dir
         run_dir = experiments.run_dir_for(config, store_dir, tag="")  # reference numerics
@@ -335,17 +392,29 @@ def hydrate(profile: str, *, runs_dir=None, data_root=None, log=print) -> list[P
         run_dir.mkdir(parents=True, exist_ok=True)
         steps = int(config.optim.steps)
         atomic_write_json(run_dir / "config.json", to_dict(config))
-        save_checkpoint(run_dir / "checkpoint.pt",
-                        {"model": weights, "config": to_dict(config), "step": steps})  # fmt: skip
-        atomic_write_text(run_dir / "train_log.csv",
-                          pd.DataFrame(shard["train_log"]).to_csv(index=False))  # fmt: skip
+        save_checkpoint(
+            run_dir / "checkpoint.pt", {"model": weights, "config": to_dict(config), "step": steps}
+        )
+        atomic_write_text(
+            run_dir / "train_log.csv", pd.DataFrame(shard["train_log"]).to_csv(index=False)
+        )
         atomic_write_json(run_dir / "env.json", shard["environment"])
-        atomic_write_json(run_dir / "summary.json", {
-            "preset": config.preset, "profile": profile, "step": steps, "steps": steps,
-            "finished": True, "train_hash": config_hash(config, scope="train"),
-            "from_shard": spec["name"]})  # fmt: skip
+        atomic_write_json(
+            run_dir / "summary.json",
+            {
+                "preset": config.preset,
+                "profile": profile,
+                "step": steps,
+                "steps": steps,
+                "finished": True,
+                "train_hash": config_hash(config, scope="train"),
+                "from_shard": spec["name"],
+            },
+        )
         store.write_manifest(run_dir, store.TRAINING_FILES)
         written.append(run_dir)
-        log(f"[book] run {run_dir.name} from the committed shard {spec['name']} (weights, "
-            "no training)")  # fmt: skip
+        log(
+            f"[book] run {run_dir.name} from the committed shard {spec['name']} (weights, "
+            "no training)"
+        )
     return written

@@ -64,8 +64,9 @@ def tail_change(steps, losses, *, total_steps: int | None = None, tail: float = 
     steps = np.asarray(steps, dtype=np.float64)
     losses = np.asarray(losses, dtype=np.float64)
     if steps.shape != losses.shape or steps.ndim != 1:
-        raise ValueError(f"steps and losses must be 1-D of one length, got {steps.shape}, "
-                         f"{losses.shape}")  # fmt: skip
+        raise ValueError(
+            f"steps and losses must be 1-D of one length, got {steps.shape}, {losses.shape}"
+        )
     if not np.isfinite(losses).all():
         raise ValueError("the training log holds a NaN or inf loss: that run diverged")
     total = float(total_steps if total_steps is not None else (steps.max() if len(steps) else 0))
@@ -151,8 +152,11 @@ def training_curves(presets, *, profile: str, seeds, runs_dir=None) -> pd.DataFr
                 log = experiments.Run(dir=run_dir, config=config).train_log
             if not len(log):
                 continue
-            frames.append(log[["step", "loss"]].assign(preset=preset, seed=seed,
-                                                       total_steps=config.optim.steps))  # fmt: skip
+            frames.append(
+                log[["step", "loss"]].assign(
+                    preset=preset, seed=seed, total_steps=config.optim.steps
+                )
+            )
     if not frames:
         return pd.DataFrame(columns=["preset", "seed", "step", "loss", "total_steps"])
     return pd.concat(frames, ignore_index=True)[["preset", "seed", "step", "loss", "total_steps"]]
@@ -176,9 +180,15 @@ def convergence_report(curves: pd.DataFrame, rows: pd.DataFrame, *, metric="EPE_
     per_seed = []
     for (preset, seed), log in curves.groupby(["preset", "seed"], sort=False):
         change = tail_change(log["step"], log["loss"], total_steps=int(log["total_steps"].iloc[0]))
-        per_seed.append({"preset": preset, "seed": int(seed), "tail_change": change,
-                         "final_loss": float(log["loss"].iloc[-1]),
-                         "EPE": float(epe.get((preset, seed), np.nan))})  # fmt: skip
+        per_seed.append(
+            {
+                "preset": preset,
+                "seed": int(seed),
+                "tail_change": change,
+                "final_loss": float(log["loss"].iloc[-1]),
+                "EPE": float(epe.get((preset, seed), np.nan)),
+            }
+        )
     per_seed = pd.DataFrame(
         per_seed, columns=["preset", "seed", "tail_change", "final_loss", "EPE"]
     )

@@ -49,19 +49,27 @@ IMAGE_STEP = 10
 
 
 def half_width(
-    var_seed: float, var_images: float, *, n_seeds: int, n_images: int, pilot_images: int,
+    var_seed: float,
+    var_images: float,
+    *,
+    n_seeds: int,
+    n_images: int,
+    pilot_images: int,
     level: float = LEVEL,
-) -> float:  # fmt: skip
+) -> float:
     """Half-width of the interval at ``n_seeds`` x ``n_images`` for a pilot's variances."""
     if n_seeds < 1 or n_images < 1 or pilot_images < 1:
-        raise ValueError(f"sizes must be >= 1, got {n_seeds} seeds, {n_images} images, "
-                         f"{pilot_images} pilot images")  # fmt: skip
+        raise ValueError(
+            f"sizes must be >= 1, got {n_seeds} seeds, {n_images} images, "
+            f"{pilot_images} pilot images"
+        )
     se = math.sqrt(var_seed / n_seeds + var_images * pilot_images / n_images)
     return t_quantile(0.5 + level / 2, n_seeds - 1) * se
 
 
-def target_half_width(kind: str, paper_effect: float, tolerance: float = 0.0,
-                      fraction: float = FRACTION) -> float:  # fmt: skip
+def target_half_width(
+    kind: str, paper_effect: float, tolerance: float = 0.0, fraction: float = FRACTION
+) -> float:
     """:data:`FRACTION` of the paper effect's distance to the decision boundary (NaN if none)."""
     boundary = tolerance if kind == "par" else 0.0
     if not math.isfinite(paper_effect):
@@ -70,9 +78,15 @@ def target_half_width(kind: str, paper_effect: float, tolerance: float = 0.0,
 
 
 def required_sizes(
-    var_seed: float, var_images: float, target: float, *, pilot_images: int,
-    max_seeds: int = MAX_SEEDS, max_images: int = MAX_IMAGES, min_seeds: int = 2,
-) -> tuple[int, int] | None:  # fmt: skip
+    var_seed: float,
+    var_images: float,
+    target: float,
+    *,
+    pilot_images: int,
+    max_seeds: int = MAX_SEEDS,
+    max_images: int = MAX_IMAGES,
+    min_seeds: int = 2,
+) -> tuple[int, int] | None:
     """The fewest seeds, then the fewest test pairs, whose half-width is <= ``target``.
 
     Returns:
@@ -84,17 +98,22 @@ def required_sizes(
     images = [n for n in images if pilot_images <= n <= max(max_images, pilot_images)]
     for n_s in range(min_seeds, max_seeds + 1):
         for n_i in images:
-            w = half_width(var_seed, var_images, n_seeds=n_s, n_images=n_i,
-                           pilot_images=pilot_images)  # fmt: skip
+            w = half_width(
+                var_seed, var_images, n_seeds=n_s, n_images=n_i, pilot_images=pilot_images
+            )
             if w <= target:
                 return n_s, n_i
     return None
 
 
 def size_plan(
-    checks: pd.DataFrame, *, fraction: float = FRACTION, max_seeds: int = MAX_SEEDS,
-    max_images: int = MAX_IMAGES, fixed_images=("table5", "table7"),
-) -> pd.DataFrame:  # fmt: skip
+    checks: pd.DataFrame,
+    *,
+    fraction: float = FRACTION,
+    max_seeds: int = MAX_SEEDS,
+    max_images: int = MAX_IMAGES,
+    fixed_images=("table5", "table7"),
+) -> pd.DataFrame:
     """The seeds and test pairs each check needs, from a pilot's ``checks.csv``.
 
     Args:
@@ -118,15 +137,28 @@ def size_plan(
         n_s, n_i = int(c.get("n_seeds") or 0), int(c.get("n_images") or 0)
         var_s, var_i = float(c.get("var_seed", np.nan)), float(c.get("var_images", np.nan))
         fixed = str(c["check_id"]).startswith(tuple(fixed_images))
-        record = {"check_id": c["check_id"], "label": c["label"], "target": target,
-                  "pilot_half_width": np.nan, "seeds": None, "images": None}  # fmt: skip
+        record = {
+            "check_id": c["check_id"],
+            "label": c["label"],
+            "target": target,
+            "pilot_half_width": np.nan,
+            "seeds": None,
+            "images": None,
+        }
         if n_s < 2 or n_i < 1 or not math.isfinite(var_s) or not math.isfinite(var_i):
             records.append({**record, "plan": "no spread"})
             continue
-        record["pilot_half_width"] = half_width(var_s, var_i, n_seeds=n_s, n_images=n_i,
-                                                pilot_images=n_i)  # fmt: skip
-        found = required_sizes(var_s, var_i, target, pilot_images=n_i, max_seeds=max_seeds,
-                               max_images=n_i if fixed else max_images)  # fmt: skip
+        record["pilot_half_width"] = half_width(
+            var_s, var_i, n_seeds=n_s, n_images=n_i, pilot_images=n_i
+        )
+        found = required_sizes(
+            var_s,
+            var_i,
+            target,
+            pilot_images=n_i,
+            max_seeds=max_seeds,
+            max_images=n_i if fixed else max_images,
+        )
         if found is None:
             records.append({**record, "plan": "underpowered"})
         else:

@@ -154,9 +154,14 @@ def paired_interval(a, b, *, level: float = LEVEL) -> dict:
 
 
 def seeds_needed(
-    effect: float, var_seed: float, var_images: float, *, margin: float = 0.0,
-    level: float = LEVEL, max_seeds: int = 100,
-) -> int | None:  # fmt: skip
+    effect: float,
+    var_seed: float,
+    var_images: float,
+    *,
+    margin: float = 0.0,
+    level: float = LEVEL,
+    max_seeds: int = 100,
+) -> int | None:
     """Seeds for which the interval at the observed spread would exclude ``margin``.
 
     Args:

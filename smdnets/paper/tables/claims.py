@@ -432,8 +432,12 @@ def checks_frame(claims: list[Claim]) -> pd.DataFrame:
 
 def claims_for(table: str, df: pd.DataFrame) -> list[Claim]:
     """The claims of one table (``table1`` .. ``table5``, ``table7``) checked on ``df``."""
-    checks = {"table1": claims_table1, "table2": claims_table2, "table3": claims_table3,
-              "table4": claims_table4}  # fmt: skip
+    checks = {
+        "table1": claims_table1,
+        "table2": claims_table2,
+        "table3": claims_table3,
+        "table4": claims_table4,
+    }
     if table in checks:
         return checks[table](df)
     if table in ("table5", "table7"):

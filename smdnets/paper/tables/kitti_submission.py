@@ -24,9 +24,15 @@ SUBMISSION_FOLDERS = {"original": "psm_original", "+CE+SM": "psm_ce_sm", "+Ours"
 
 
 def write_kitti_submission(
-    run: experiments.Run, root, out_dir, *, part: str = "testing", frames=None,
-    input_scale: float | None = None, device: str = "cpu",
-) -> pd.DataFrame:  # fmt: skip
+    run: experiments.Run,
+    root,
+    out_dir,
+    *,
+    part: str = "testing",
+    frames=None,
+    input_scale: float | None = None,
+    device: str = "cpu",
+) -> pd.DataFrame:
     """Write the KITTI 2015 online-benchmark folder ``<out_dir>/disp_0/<frame>_10.png``.
 
     Disparities are predicted on the full-resolution grid of each image (SMD queried there,
@@ -75,13 +81,28 @@ def write_kitti_submission(
         size = scaled_size((H, W), scale)
         lt = image_to_tensor(resize_image(left, size))[None].to(device)
         rt = image_to_tensor(resize_image(right, size))[None].to(device)
-        pred = predict_sample(model, lt, rt, out_size=(H, W), method=method, postprocess_name=post,
-                              chunk=run.config.eval.chunk)["disparity"]  # fmt: skip
+        pred = predict_sample(
+            model,
+            lt,
+            rt,
+            out_size=(H, W),
+            method=method,
+            postprocess_name=post,
+            chunk=run.config.eval.chunk,
+        )["disparity"]
         # full-resolution px, clipped to what uint16 / 256 stores (KITTI GT stays below 230)
         disp = np.clip(to_numpy(pred[0], np.float32) * (W / size[1]), 0, KITTI_MAX_DISP)
         write_kitti_png(out / name, disp)
-        rows.append({"frame": frame, "path": str(out / name), "height": H, "width": W,
-                     "min_disp": float(disp.min()), "max_disp": float(disp.max())})  # fmt: skip
+        rows.append(
+            {
+                "frame": frame,
+                "path": str(out / name),
+                "height": H,
+                "width": W,
+                "min_disp": float(disp.min()),
+                "max_disp": float(disp.max()),
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -110,9 +131,15 @@ def submission_d1(out_dir, gt_root, frames=None) -> pd.DataFrame:
         if pred.shape != gt.shape:
             raise ValueError(f"{sub / name}: shape {pred.shape} != GT {gt.shape}")
         p, g, v = torch.from_numpy(pred), torch.from_numpy(gt), torch.from_numpy(valid)
-        rows.append({"frame": frame, "D1_all": float(d1_kitti(p, g, v)),
-                     "EPE": float(epe(p, g, v)), "valid_px": int(v.sum()),
-                     "predicted_px": int(ok.sum())})  # fmt: skip
+        rows.append(
+            {
+                "frame": frame,
+                "D1_all": float(d1_kitti(p, g, v)),
+                "EPE": float(epe(p, g, v)),
+                "valid_px": int(v.sum()),
+                "predicted_px": int(ok.sum()),
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -121,7 +148,8 @@ def paper_table6() -> pd.DataFrame:
     from smdnets.paper.tables.claims import paper_rows
 
     df = paper_rows("table6")
-    wide = df.pivot_table(index=["backbone", "variant"], columns="metric", values="value",
-                          sort=False)  # fmt: skip
+    wide = df.pivot_table(
+        index=["backbone", "variant"], columns="metric", values="value", sort=False
+    )
     order = [f"D1_{a}_{b}" for a in ("all", "noc") for b in ("bg", "fg", "all")]
     return wide[[c for c in order if c in wide.columns]]

@@ -213,8 +213,9 @@ def table7_plan(*, profile: str, data_root=None, runs_dir=None, seed: int = 0) -
     split, scale = middlebury_setup(root, profile)
     kw = {"root": str(root), "input_scale": scale}
     scenes = create_dataset("middlebury", split=split, **kw).scenes
-    rows = _psm_rows(MIDDLEBURY_SPLIT_LABEL, TABLE7_PRESETS, eval_split=split, dataset="middlebury",
-                     kw=kw)  # fmt: skip
+    rows = _psm_rows(
+        MIDDLEBURY_SPLIT_LABEL, TABLE7_PRESETS, eval_split=split, dataset="middlebury", kw=kw
+    )
     data = {
         "source": source,
         "root": str(root),
@@ -267,8 +268,12 @@ def evaluate_real_row(
 
         found = reference_evaluation(row, profile=profile, seed=seed, overrides=overrides)
         if found is not None:
-            return {**found["metrics"], PER_IMAGE: found["per_image"], EVAL_KEY: found["key"],
-                    SEED: seed}  # fmt: skip
+            return {
+                **found["metrics"],
+                PER_IMAGE: found["per_image"],
+                EVAL_KEY: found["key"],
+                SEED: seed,
+            }
 
     run = experiments.run(
         row.preset,

@@ -78,8 +78,10 @@ _LOOKS_LIKE = {
     "kitti2015": lambda p: (p / "training" / "image_2").is_dir(),
     "middlebury": lambda p: p.name == "MiddEval3" or (p / "MiddEval3").is_dir(),
 }
-_SUBDIRS = {"kitti2015": ("kitti2015", "KITTI2015", "kitti"), "middlebury": ("middlebury2014",
-            "middlebury", "MiddEval3")}  # fmt: skip
+_SUBDIRS = {
+    "kitti2015": ("kitti2015", "KITTI2015", "kitti"),
+    "middlebury": ("middlebury2014", "middlebury", "MiddEval3"),
+}
 
 
 def dataset_root(data_root, name: str) -> Path:
@@ -210,8 +212,7 @@ class SparseJumpEdges:
 
         if sample.edges is not None:
             return sample
-        edges = jump_edges(sample.disp, sample.valid, threshold=self.threshold,
-                           window=self.window)  # fmt: skip
+        edges = jump_edges(sample.disp, sample.valid, threshold=self.threshold, window=self.window)
         return dataclasses.replace(sample, edges=edges)
 
     def __repr__(self) -> str:

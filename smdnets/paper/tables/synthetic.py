@@ -135,9 +135,15 @@ def presets(table: str) -> list[str]:
 
 
 def evaluate_row(
-    row: Row, *, profile: str, seed: int = 0, runs_dir=None, overrides=None, progress=False,
+    row: Row,
+    *,
+    profile: str,
+    seed: int = 0,
+    runs_dir=None,
+    overrides=None,
+    progress=False,
     reference: bool = True,
-) -> dict:  # fmt: skip
+) -> dict:
     """Train (if needed) and evaluate the run of one row for one seed: aggregated metrics.
 
     The returned dict also holds ``PER_IMAGE``: the evaluation's per-image rows (sorted by pair
@@ -151,8 +157,12 @@ def evaluate_row(
 
         found = reference_evaluation(row, profile=profile, seed=seed, overrides=overrides)
         if found is not None:
-            return {**found["metrics"], PER_IMAGE: found["per_image"], EVAL_KEY: found["key"],
-                    SEED: seed}  # fmt: skip
+            return {
+                **found["metrics"],
+                PER_IMAGE: found["per_image"],
+                EVAL_KEY: found["key"],
+                SEED: seed,
+            }
     changes = {"optim.seed": seed, **(overrides or {})}
     run = experiments.run(
         row.preset, profile, overrides=changes, runs_dir=runs_dir, evaluate=False, progress=progress
@@ -324,8 +334,9 @@ def provenance(table: str, *, profile: str, seeds=(0,), runs_dir=None) -> pd.Dat
             shard = load(profile, name) if name else None
             if shard is not None:  # the committed shard of the run
                 run_name = f"{shard['run']} (shard {name})"
-                n_images = {k: int(e["metrics"].get("n_images", 0))
-                            for k, e in shard["evaluations"].items()}  # fmt: skip
+                n_images = {
+                    k: int(e["metrics"].get("n_images", 0)) for k, e in shard["evaluations"].items()
+                }
                 log = pd.DataFrame(shard["train_log"])
             else:
                 run_dir = experiments.run_dir_for(config, runs_dir)
