@@ -58,12 +58,15 @@ def child_predict(
 ) -> dict:
     """One (method, scale) measurement in a fresh process: times and peak memory.
 
-    ``method="smd"``: ``SMDNet.predict`` of every output into ``np.lib.format.open_memmap``
-    files. ``method="original"``: the backbone's cost logits upsampled (trilinear) to the
-    output size and soft-argmin (PSMNet's own full-resolution regression), result copied into
-    a memory-mapped file.
+    ``method="smd"``: the SMD predictor (:mod:`smdnets.engine.predictors`, i.e.
+    ``SMDNet.predict``) of every output into ``np.lib.format.open_memmap`` files.
+    ``method="original"``: the backbone's cost logits upsampled (trilinear) to the output size
+    and soft-argmin (PSMNet's own full-resolution regression, a baseline of this benchmark, not
+    a registered predictor: the paper evaluates the original output nearest-upsampled), result
+    copied into a memory-mapped file.
     """
     from smdnets.backbones.psm_blocks import soft_argmin, upsample_logits
+    from smdnets.engine.predictors import build_predictor
 
     model, left, right = _predict_model(in_size, max_disp, hidden, seed)
     out_size = model.output_size(tuple(in_size), None, float(scale))
@@ -79,16 +82,17 @@ def child_predict(
     # chunk None: sized by chunk_bytes (None = the default budget), as SMDNet.predict does
     kw = {"chunk": chunk} if chunk is not None else {"chunk_bytes": chunk_bytes}
     points = model.chunk_size(**kw)
+    predictor = build_predictor(method="smd", **kw)  # what evaluation and smdnets predict run
     # warm-up (lazy initialisation, oneDNN primitives of the backbone) on an 8x8 output, so
     # that the timed calls measure steady-state work; the memory baseline is taken after it
-    model.predict(left, right, out_size=(8, 8), keys=["disparity"], **kw)
+    predictor(model, left, right, out_size=(8, 8))
     base = rss_anon_bytes()
     times = []
     with PeakRSS() as peak:
         for _ in range(repeats):
             start = time.perf_counter()
             if method == "smd":
-                model.predict(left, right, scale=float(scale), outputs=mm, **kw)
+                predictor(model, left, right, out_size=out_size, outputs=mm)
             else:
                 with torch.inference_mode():
                     cost = model.backbone(left, right).features[0]

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from smdnets.backbones.base import MODES, WIDTHS
+from smdnets.engine.predictors import POSTPROCESS, PREDICT_METHOD  # the registry's names
 from smdnets.engine.presets import KITTI_FT, PRESETS, PROFILES
 from smdnets.files import check_name
 from smdnets.head import OUTPUT_DIMS
@@ -42,13 +43,9 @@ __all__ = ["DataConfig", "EvalConfig", "ExperimentConfig", "GT_RESOLUTIONS", "ME
            "to_dict"]
 # fmt: on
 
-#: ``model.method`` -> how its runs predict (:func:`predict_method`): ``ce`` trains the cost
-#: volume with cross-entropy and predicts like ``original``, the backbone's own disparity.
-PREDICT_METHOD = {"smd": "smd", "original": "original", "ce": "original"}
-METHODS = tuple(PREDICT_METHOD)
+METHODS = tuple(PREDICT_METHOD)  # the training methods
 GT_RESOLUTIONS = ("high", "low")
 SAMPLING_METHODS = ("random", "dda")
-POSTPROCESS = ("none", "bf", "sm")
 
 
 _TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
@@ -522,7 +519,7 @@ def compose(
 def predict_method(config: ExperimentConfig) -> str:
     """How a run of ``config`` predicts: ``smd`` (the head) or ``original`` (the backbone's
     own disparity, also for ``ce`` runs); the ``method`` of
-    :func:`smdnets.engine.evaluate.predict_sample`."""
+    :func:`smdnets.engine.predictors.build_predictor`."""
     return PREDICT_METHOD[config.model.method]
 
 

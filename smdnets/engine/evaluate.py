@@ -6,11 +6,10 @@ are *nearest*-upsampled to the GT grid (Table 4's note). Disparities stay in inp
 numbers of every method share one unit. ``resolution="input"`` evaluates instead on the input
 grid against the GT sampled at the input pixel centres (Table 3's "eval 960x540" rows).
 
-Methods: ``smd`` (the head's estimate, Eq. 6), ``original`` (the backbone's own regression),
-and post-processing of the original output: ``bf`` (weighted median,
-:func:`smdnets.postprocess.weighted_median`) and ``sm`` (single-modal weighted average over the
-backbone's probability volume, :func:`smdnets.postprocess.single_modal`; with a CE-trained
-backbone this is the paper's "CE+SM").
+Methods: the predictors of :mod:`smdnets.engine.predictors`, ``smd`` (the head's estimate,
+Eq. 6), ``original`` (the backbone's own regression), and post-processing of the original
+output: ``bf`` (weighted median) and ``sm`` (single-modal average; with a CE-trained backbone
+the paper's "CE+SM").
 """
 
 from __future__ import annotations
@@ -21,12 +20,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
-from smdnets import metrics, postprocess, uncertainty
-from smdnets.engine.config import PREDICT_METHOD
-from smdnets.precision import check_precision
+from smdnets import metrics, uncertainty
+from smdnets.engine.predictors import (
+    BF_LABELS,
+    POSTPROCESS,
+    PREDICT_METHODS,
+    build_predictor,
+    resize_nearest,
+)
 
 __all__ = [
     "BF_LABELS",
@@ -38,31 +41,10 @@ __all__ = [
     "resize_nearest",
 ]
 
-#: the prediction methods: what :func:`smdnets.engine.config.predict_method` maps each
-#: ``model.method`` (:data:`smdnets.engine.config.METHODS`) to.
-METHODS = tuple(dict.fromkeys(PREDICT_METHOD.values()))
-POSTPROCESS = ("none", "bf", "sm")
+#: the prediction methods of the registry (:mod:`smdnets.engine.predictors`): what
+#: :func:`smdnets.engine.config.predict_method` maps each ``model.method`` to.
+METHODS = PREDICT_METHODS
 RESOLUTIONS = ("gt", "input")
-#: Disparity labels of the BF weighted median (Ma et al. filter one label slice each).
-BF_LABELS = 128
-
-
-def _check(name: str, value: str, valid: tuple[str, ...]) -> None:
-    if value not in valid:
-        raise ValueError(f"unknown {name} {value!r}; valid: {list(valid)}")
-
-
-def resize_nearest(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """Nearest resampling of (..., h, w) maps by pixel centres (``nearest-exact``).
-
-    Under the package convention (pixel j covers [j, j+1)) an output pixel takes the value of
-    the input pixel that contains its centre, for any (also non-integer) factor.
-    """
-    lead = x.shape[:-2]
-    flat = x.reshape(-1, 1, *x.shape[-2:])
-    dtype = flat.dtype
-    out = F.interpolate(flat.float(), size=tuple(size), mode="nearest-exact")
-    return out.to(dtype).reshape(*lead, *size)
 
 
 def predict_sample(
@@ -79,52 +61,26 @@ def predict_sample(
     bf_kw: dict | None = None,
     precision: str = "float32",
 ) -> dict[str, torch.Tensor]:
-    """Dense prediction of one method for a batch, on an (H_out, W_out) grid.
+    """Dense prediction of one method for a batch, as a dict: the registry's predictor
+    (:func:`smdnets.engine.predictors.build_predictor`), kept for the callers of this name.
 
     Args:
-        model: an :class:`smdnets.model.SMDNet` (its backbone gives the original outputs).
+        model: an :class:`smdnets.model.SMDNet`.
         left, right: (B, C, h, w) input images in [0, 1] (right None for monocular).
         out_size: output grid (H_out, W_out), output px.
-        method: ``smd`` or ``original``.
-        postprocess_name: ``none``, ``bf`` or ``sm`` (original method only).
-        chunk: points per head call (smd); default: from ``chunk_bytes``.
-        chunk_bytes: activation bytes per head call (smd; default
-            :data:`smdnets.query.DEFAULT_CHUNK_BYTES`); give chunk or chunk_bytes.
-        with_entropy: also return the entropy map (smd, probabilistic heads).
-        bf_kw: keyword arguments of :func:`smdnets.postprocess.weighted_median`.
-        precision: ``"float32"`` or ``"bfloat16"`` (smd only; :mod:`smdnets.precision`).
+        method, postprocess_name: the predictor's names (``smd``; ``original`` with ``none``,
+            ``bf`` or ``sm``).
+        chunk, chunk_bytes, with_entropy, bf_kw, precision: the predictor's options
+            (:class:`smdnets.engine.predictors.Predictor`).
 
     Returns:
         dict with ``disparity`` (B, H_out, W_out) in input px, and ``entropy`` when asked.
     """
-    _check("method", method, METHODS)
-    _check("postprocess", postprocess_name, POSTPROCESS)
-    if method != "smd" and check_precision(precision) != "float32":
-        raise ValueError(f"precision {precision!r} applies to method='smd' only")
-    if method == "smd":
-        if postprocess_name != "none":
-            raise ValueError("post-processing (bf, sm) applies to method='original' only")
-        keys = ["disparity"]
-        if with_entropy and model.head.output != "disparity":
-            keys.append("entropy")
-        maps = model.predict(
-            left, right, out_size=out_size, chunk=chunk, chunk_bytes=chunk_bytes, keys=keys,
-            precision=precision,
-        )  # fmt: skip
-        return {k: torch.as_tensor(v) for k, v in maps.items()}
-    disp, logits = model.original_outputs(left, right)
-    if postprocess_name == "sm":
-        if logits is None:
-            raise ValueError(f"{type(model.backbone).__name__} has no cost volume for SM")
-        disp = postprocess.single_modal(logits, dim=1)
-    elif postprocess_name == "bf":
-        guide = left.mean(dim=1) if left.shape[1] > 1 else left[:, 0]
-        # network output is continuous: quantise it to BF_LABELS labels between its min and max
-        options = {"num_labels": BF_LABELS, **(bf_kw or {})}
-        disp = torch.stack(
-            [postprocess.weighted_median(d, g, **options) for d, g in zip(disp, guide)]
-        )
-    return {"disparity": resize_nearest(disp, out_size)}
+    predictor = build_predictor(
+        method=method, post_process=postprocess_name, chunk=chunk, chunk_bytes=chunk_bytes,
+        with_entropy=with_entropy, bf_kw=bf_kw, precision=precision,
+    )  # fmt: skip
+    return predictor(model, left, right, out_size=out_size).as_dict()
 
 
 def evaluate(
@@ -149,7 +105,8 @@ def evaluate(
     Args:
         model: an :class:`smdnets.model.SMDNet`.
         dataset: a dataset of :class:`smdnets.data.StereoSample` (GT disp in input px at GT res).
-        method, postprocess_name: see :func:`predict_sample`.
+        method, postprocess_name: the predictor (:func:`smdnets.engine.predictors.build_predictor`:
+            ``smd``, or ``original`` with ``none``, ``bf`` or ``sm``), checked before any image.
         resolution: ``gt`` (the paper's protocol) or ``input`` (GT sampled at input centres).
         device: where to run (default: the model's device).
         chunk: points per head call; default: from ``chunk_bytes``.
@@ -161,13 +118,18 @@ def evaluate(
         with_uncertainty: add ``AUSE`` of the entropy against the error (probabilistic heads).
         bf_kw: options of the BF weighted median.
         progress: show a progress bar.
-        precision: ``"float32"`` or ``"bfloat16"`` (see :func:`predict_sample`).
+        precision: ``"float32"`` or ``"bfloat16"`` (smd only; :mod:`smdnets.precision`).
 
     Returns:
         DataFrame with columns name, SEE3_avg, SEE3_s1, SEE3_s2, SEE5_*, EPE_avg, EPE_s1..3,
         n_edges, n_valid, seconds (and AUSE), one row per image.
     """
-    _check("resolution", resolution, RESOLUTIONS)
+    if resolution not in RESOLUTIONS:
+        raise ValueError(f"unknown resolution {resolution!r}; valid: {list(RESOLUTIONS)}")
+    predictor = build_predictor(
+        method=method, post_process=postprocess_name, chunk=chunk, chunk_bytes=chunk_bytes,
+        with_entropy=with_uncertainty, bf_kw=bf_kw, precision=precision,
+    )  # fmt: skip
     if len(dataset) == 0:
         raise ValueError("the dataset is empty: nothing to evaluate (check root and split)")
     device = torch.device(device) if device is not None else next(model.parameters()).device
@@ -177,19 +139,7 @@ def evaluate(
         sample = dataset[i]
         left, right, gt, valid, edges = _sample_on(sample, device, resolution)
         start = time.perf_counter()
-        out = predict_sample(
-            model,
-            left,
-            right,
-            out_size=tuple(gt.shape[-2:]),
-            method=method,
-            postprocess_name=postprocess_name,
-            chunk=chunk,
-            chunk_bytes=chunk_bytes,
-            with_entropy=with_uncertainty,
-            bf_kw=bf_kw,
-            precision=precision,
-        )
+        out = predictor(model, left, right, out_size=tuple(gt.shape[-2:])).as_dict()
         seconds = time.perf_counter() - start
         pred = out["disparity"][0].float().cpu()
         row = _image_row(sample.name, pred, out, gt, valid, edges, seconds, with_uncertainty)

@@ -1,11 +1,12 @@
 """Run a trained model on your own stereo pair at any output resolution.
 
-``smdnets predict left.png right.png --scale 4 --out result/`` calls :func:`predict_files`:
-the backbone runs once on the input pair, the SMD head is queried chunk by chunk on the output
-grid and every map is written straight into a memory-mapped ``.npy`` file, so memory stays flat
-in the output size (16x the input pixels of a 0.5 Mpx pair is a 128 Mpx map, 512 MB per map on
-disk, a few hundred MB of RAM). Disparities are in pixels of the *input* image, as in the paper;
-multiply by the scale factor for output-grid pixels.
+``smdnets predict left.png right.png --scale 4 --out result/`` calls :func:`predict_files`,
+which predicts with the run's predictor (:func:`smdnets.engine.predictors.build_predictor`): for
+an SMD run the backbone runs once on the input pair, the SMD head is queried chunk by chunk on
+the output grid and every map is written straight into a memory-mapped ``.npy`` file, so memory
+stays flat in the output size (16x the input pixels of a 0.5 Mpx pair is a 128 Mpx map, 512 MB
+per map on disk, a few hundred MB of RAM). Disparities are in pixels of the *input* image, as
+in the paper; multiply by the scale factor for output-grid pixels.
 """
 
 from __future__ import annotations
@@ -248,6 +249,7 @@ def predict_files(
     import shutil
 
     from smdnets.data.io import write_pfm
+    from smdnets.engine.predictors import build_predictor
     from smdnets.engine.runtime import check_device
     from smdnets.plotting import colorize, save_png
 
@@ -263,6 +265,9 @@ def predict_files(
     check_output_dir(out_dir)
     if model is None:
         model, config = load_model_from_checkpoint(checkpoint, device)
+    # the run's own method (an original-method run predicts with its backbone, as it evaluates)
+    predictor = build_predictor(config, chunk=chunk, chunk_bytes=chunk_bytes,
+                                precision=precision, with_entropy=True)  # fmt: skip
     left_t, right_t = _load_pair(left, right, model.backbone.in_channels)
     right_t = None if config.model.mode == "monocular" else right_t
     h, w = left_t.shape[-2:]
@@ -278,15 +283,8 @@ def predict_files(
             path = stage / f"{k}.npy"
             arrays[k] = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=size)
             _preallocate(path)
-        model.predict(
-            left_t.to(device),
-            None if right_t is None else right_t.to(device),
-            out_size=size,
-            chunk=chunk,
-            chunk_bytes=chunk_bytes,
-            outputs=arrays,
-            precision=precision,
-        )
+        predictor(model, left_t.to(device), None if right_t is None else right_t.to(device),
+                  out_size=size, outputs=arrays)  # fmt: skip
         names = []
         for k, arr in arrays.items():
             arr.flush()

@@ -14,8 +14,7 @@ import numpy as np
 
 from smdnets.arrays import to_numpy
 from smdnets.engine import experiments
-from smdnets.engine.config import predict_method
-from smdnets.engine.evaluate import predict_sample
+from smdnets.engine.predictors import build_predictor
 
 __all__ = [
     "batch_of",
@@ -54,13 +53,14 @@ def test_pair(run: experiments.Run, index: int = 0, split: str | None = None):
 
 
 def method_of(run: experiments.Run) -> tuple[str, str]:
-    """(method, postprocess) of :func:`~smdnets.engine.evaluate.predict_sample` for a config."""
-    cfg = run.config
-    method = predict_method(cfg)
-    return method, cfg.eval.postprocess if method == "original" else "none"
+    """(method, post_process) of a run's predictor
+    (:func:`~smdnets.engine.predictors.build_predictor` of its config)."""
+    predictor = build_predictor(run.config)
+    return predictor.method, predictor.post_process
 
 
 def batch_of(sample):
+    """(left, right) of a StereoSample as batches of one, (1, C, h, w) (right None: mono)."""
     left = sample.left[None]
     right = None if sample.right is None else sample.right[None]
     return left, right
@@ -76,15 +76,7 @@ def predict_gt(model, run: experiments.Run, sample, *, grid: str = "gt") -> np.n
     """
     if grid not in ("gt", "input"):
         raise ValueError(f"grid must be 'gt' or 'input', got {grid!r}")
-    method, post = method_of(run)
     left, right = batch_of(sample)
-    out = predict_sample(
-        model,
-        left,
-        right,
-        out_size=tuple(sample.disp.shape if grid == "gt" else left.shape[-2:]),
-        method=method,
-        postprocess_name=post,
-        chunk=run.config.eval.chunk,
-    )
-    return to_numpy(out["disparity"][0], np.float32)
+    size = tuple(sample.disp.shape if grid == "gt" else left.shape[-2:])
+    prediction = build_predictor(run.config)(model, left, right, out_size=size)
+    return to_numpy(prediction.disparity[0], np.float32)
