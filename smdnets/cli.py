@@ -85,13 +85,6 @@ def parse_overrides(items: list[str] | None) -> dict[str, str]:
     return out
 
 
-def _stored_state(run_dir: Path, train_hash: str) -> str:
-    """``"cached"``, ``"resume"`` or ``"new"``: :func:`smdnets.engine.train.run_state`."""
-    from smdnets.engine.train import run_state
-
-    return run_state(run_dir, train_hash)[0]
-
-
 def _shown(data: dict, key: str) -> str:
     """The value of dotted ``key`` in a config dict (:func:`smdnets.engine.config.to_dict`).
 
@@ -121,13 +114,46 @@ def _stored_differences(run_dir: Path, requested: dict, keys: list[str]) -> list
     return [f"{k}={_shown(stored, k)}" for k in keys if _shown(stored, k) != _shown(requested, k)]
 
 
+def _print_state(state: str, run_dir: Path, config, requested: dict, overrides: dict) -> None:
+    """The line ``smdnets train`` prints for the training's decision (``new``, ``resume`` or
+    ``cached``), and for a cached run the stored values of overridden non-result keys.
+
+    Args:
+        state: the decision of :func:`smdnets.engine.train.fit`.
+        run_dir: the run directory.
+        config: the requested config; ``requested``: it as a dict.
+        overrides: the ``--set`` keys and values.
+    """
+    from smdnets.engine.config import NON_RESULT_KEYS
+
+    if state == "cached":
+        print(
+            "cached run, not retrained: the store holds a finished run of this training "
+            "config; to train it afresh, use another store (--runs-dir DIR or "
+            "SMDNETS_RUNS=DIR) or delete the run directory"
+        )
+        outside = [k for k in overrides if k in NON_RESULT_KEYS]
+        differ = _stored_differences(run_dir, requested, outside)
+        if differ:
+            print(
+                f"note: the stored run was trained with {', '.join(differ)}; these keys only "
+                "change how a run trains, not its weights, so they are not part of the run "
+                "key and make no new run"
+            )
+    elif state == "resume":
+        print(f"resuming the unfinished run ({config.optim.steps} steps in all)")
+    else:
+        print(f"training {config.optim.steps} steps")
+    sys.stdout.flush()
+
+
 def cmd_train(args) -> int:
     """``smdnets train``: print the run directory and overrides, then train and evaluate.
 
     Args:
         args: the parsed ``train`` options.
     """
-    from smdnets.engine.config import NON_RESULT_KEYS, config_hash, to_dict
+    from smdnets.engine.config import to_dict
     from smdnets.engine.experiments import resolve, run, run_dir_for
 
     overrides = parse_overrides(args.set)
@@ -147,34 +173,18 @@ def cmd_train(args) -> int:
         else:
             config = resolve(args.preset, args.profile, overrides or None)
         run_dir = run_dir_for(config)
-        state = _stored_state(run_dir, config_hash(config, scope="train"))
         requested = to_dict(config)
         applied = ", ".join(f"{k}={_shown(requested, k)}" for k in overrides)
         print(f"run directory: {run_dir}")
         print(f"overrides: {applied or 'none'}")
-        if state == "cached":
-            print(
-                "cached run, not retrained: the store holds a finished run of this training "
-                "config; to train it afresh, use another store (--runs-dir DIR or "
-                "SMDNETS_RUNS=DIR) or delete the run directory"
-            )
-            outside = [k for k in overrides if k in NON_RESULT_KEYS]
-            differ = _stored_differences(run_dir, requested, outside)
-            if differ:
-                print(
-                    f"note: the stored run was trained with {', '.join(differ)}; these keys only "
-                    "change how a run trains, not its weights, so they are not part of the run "
-                    "key and make no new run"
-                )
-        elif state == "resume":
-            print(f"resuming the unfinished run ({config.optim.steps} steps in all)")
-        else:
-            print(f"training {config.optim.steps} steps")
-        sys.stdout.flush()
+
+        def report(state: str) -> None:
+            """Say what the training decided (:func:`smdnets.engine.train.run_state`)."""
+            _print_state(state, run_dir, config, requested, overrides)
+
         parents = Path(args.parent_runs_dir).resolve() if args.parent_runs_dir else None
-        result = run(
-            config, evaluate=not args.no_eval, progress=not args.quiet, init_runs_dir=parents
-        )
+        result = run(config, evaluate=not args.no_eval, progress=not args.quiet,
+                     init_runs_dir=parents, on_state=report)  # fmt: skip
     print(f"run: {result.dir}")
     for key, metrics in result.metrics.items():
         shown = {k: round(v, 3) for k, v in metrics.items() if k in ("SEE3_avg", "EPE_avg")}

@@ -108,17 +108,20 @@ def test_objectives_give_finite_losses_and_gradients(data_root, preset):
 
 def test_fit_resume_is_bit_identical_and_finished_run_is_a_no_op(tmp_path, data_root):
     cfg = tiny(data_root)
-    ref = fit(cfg, tmp_path / "ref", progress=False)
+    states = []  # fit's one decision, as smdnets train reports it
+    ref = fit(cfg, tmp_path / "ref", progress=False, on_state=states.append)
     assert ref["finished"] and ref["step"] == 6
-    part = fit(cfg, tmp_path / "resumed", progress=False, max_steps=3)
+    part = fit(cfg, tmp_path / "resumed", progress=False, max_steps=3, on_state=states.append)
     assert not part["finished"] and part["step"] == 3
-    fit(cfg, tmp_path / "resumed", progress=False)
+    fit(cfg, tmp_path / "resumed", progress=False, on_state=states.append)
+    assert states == ["new", "new", "resume"]
     assert_same_weights(weights(tmp_path / "ref"), weights(tmp_path / "resumed"))
     assert losses(tmp_path / "ref") == losses(tmp_path / "resumed")
     assert [s for s, _ in losses(tmp_path / "ref")] == list(range(1, 7))
     # idempotent: a finished run does not train again
     stamp = (tmp_path / "ref" / "checkpoint.pt").stat().st_mtime_ns
-    again = fit(cfg, tmp_path / "ref", progress=False)
+    again = fit(cfg, tmp_path / "ref", progress=False, on_state=states.append)
+    assert states[-1] == "cached"
     assert again == ref and (tmp_path / "ref" / "checkpoint.pt").stat().st_mtime_ns == stamp
     # same seed in a fresh directory: the same weights (determinism)
     with pytest.raises(ValueError, match="another config"):
@@ -215,6 +218,32 @@ def test_cpu_amp_trains_the_backbone_in_bfloat16(tmp_path, data_root, monkeypatc
     # the same first batch and weights: the losses differ by bfloat16 rounding only
     assert l32 != l16 and abs(l32 - l16) < 0.05 * abs(l32)
     assert all(torch.isfinite(w).all() for w in weights(tmp_path / "bf16").values())
+
+
+def test_a_training_session_holds_the_state_a_checkpoint_saves(tmp_path):
+    from smdnets.engine.config import NON_RESULT_KEYS, to_dict
+
+    cfg = get_preset(PRESET, "tiny")
+    session = train_mod.TrainingSession(config=cfg, config_dict=to_dict(cfg), run_dir=tmp_path,
+                                        train_hash="abc", rank=0, world=1,
+                                        device=torch.device("cpu"), step=4, loss_sum=1.5,
+                                        loss_count=2)  # fmt: skip
+    assert session.is_main and session.ckpt_path == tmp_path / "checkpoint.pt"
+    assert session.log_path == tmp_path / "train_log.csv"
+    model = torch.nn.Linear(2, 1)
+    optimizer = torch.optim.Adam(model.parameters())
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=[2])
+    state = session.checkpoint(model, optimizer, scheduler, ["rng"], 12.5)
+    # the checkpoint format: these keys in this order, the config serialized once
+    assert list(state) == ["model", "optimizer", "scheduler", "step", "elapsed", "acc", "config",
+                           "rng"]  # fmt: skip
+    assert (state["step"], state["elapsed"], state["acc"]) == (4, 12.5, [1.5, 2])
+    assert state["config"] is session.config_dict and state["rng"] == ["rng"]
+    # the keys a resume must share: every trained key but the one NON_RESULT_KEYS list
+    keys = train_mod._train_keys(session.config_dict)
+    assert not set(keys) & set(NON_RESULT_KEYS) and "optim.lr" in keys
+    trained = {f"{s}.{k}" for s in ("model", "data", "sampling", "optim") for k in to_dict(cfg)[s]}
+    assert set(keys) == trained - set(NON_RESULT_KEYS)
 
 
 def test_run_state_is_the_one_finished_run_check(tmp_path):

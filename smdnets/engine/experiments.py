@@ -384,6 +384,7 @@ def run(
     resolution: str = "gt",
     progress: bool = True,
     init_runs_dir: str | Path | None = None,
+    on_state=None,
 ) -> Run:
     """Train (if not already trained) and evaluate one experiment; returns its :class:`Run`.
 
@@ -403,6 +404,8 @@ def run(
             (``$SMDNETS_RUNS`` or ``./runs``), not ``runs_dir``, so a fine-tuning in a store of
             its own finds its parent where the tables trained it. The config keeps the preset's
             name, so a run's key does not depend on where the stores live.
+        on_state: called with the training's decision, ``"new"``, ``"resume"`` or ``"cached"``
+            (:func:`smdnets.engine.train.fit`, under the run's lock), before it trains.
     """
     from smdnets.engine.train import fit
 
@@ -418,7 +421,7 @@ def run(
             before = store.stamps(run_dir, store.TRAINING_FILES)
             if not (run_dir / "env.json").is_file():
                 atomic_write_json(run_dir / "env.json", environment(), remove_stale=True)
-        fit(config, run_dir, progress=progress, init_checkpoint=init)
+        fit(config, run_dir, progress=progress, init_checkpoint=init, on_state=on_state)
         if rank == 0:
             store.write_manifest(run_dir, store.TRAINING_FILES, since=before)
     result = Run(dir=run_dir, config=config)

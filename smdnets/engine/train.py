@@ -30,6 +30,8 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -53,6 +55,7 @@ from smdnets.engine.checkpoint import (
     save_checkpoint,
 )
 from smdnets.engine.config import (
+    NON_RESULT_KEYS,
     ExperimentConfig,
     config_hash,
     resolve_milestones,
@@ -71,7 +74,14 @@ from smdnets.engine.runtime import (
 )
 from smdnets.files import atomic_write_json, atomic_write_text
 
-__all__ = ["LOG_FIELDS", "fit", "run_state", "tensorboard_writer"]
+__all__ = [
+    "LOG_FIELDS",
+    "TrainingSession",
+    "build_scheduler",
+    "fit",
+    "run_state",
+    "tensorboard_writer",
+]
 
 LOG_FIELDS = ("step", "loss", "lr", "grad_norm", "time")
 
@@ -138,6 +148,74 @@ class _Step(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------
+# The state of one training
+
+
+@dataclass
+class TrainingSession:
+    """The mutable state of one training on this rank, in one object.
+
+    The loop's helpers (logging, checkpointing, the summary) read and update it instead of
+    threading step, times and the open logging interval through their arguments.
+
+    Attributes:
+        config: the run's config; ``config_dict``: it serialized once per run
+            (:func:`~smdnets.engine.config.to_dict`), written to ``config.json`` and into every
+            checkpoint.
+        run_dir: the run's folder; ``train_hash``: ``config_hash(config, scope="train")``.
+        rank, world: this process's rank and the number of ranks (1 without torchrun).
+        device: where it trains.
+        step: optimiser steps done (from the checkpoint on resume).
+        elapsed: training seconds of the earlier sessions (from the checkpoint).
+        loss_sum, loss_count: the open logging interval (saved in checkpoints as ``acc``).
+        start_step, start_time: where and when (``time.perf_counter``) this session started.
+        end: the step this session stops at (``optim.steps`` or ``max_steps``).
+        last_log: ``time.perf_counter`` of the last logged interval (TensorBoard's rate).
+    """
+
+    config: ExperimentConfig
+    config_dict: dict
+    run_dir: Path
+    train_hash: str
+    rank: int
+    world: int
+    device: torch.device
+    step: int = 0
+    elapsed: float = 0.0
+    loss_sum: float = 0.0
+    loss_count: int = 0
+    start_step: int = 0
+    start_time: float = 0.0
+    end: int = 0
+    last_log: float = 0.0
+
+    @property
+    def is_main(self) -> bool:
+        """Rank 0: the rank that writes files."""
+        return self.rank == 0
+
+    @property
+    def ckpt_path(self) -> Path:
+        return self.run_dir / "checkpoint.pt"
+
+    @property
+    def log_path(self) -> Path:
+        return self.run_dir / "train_log.csv"
+
+    def seconds(self) -> float:
+        """Cumulative training seconds: earlier sessions' plus this one's so far."""
+        return self.elapsed + time.perf_counter() - self.start_time
+
+    def checkpoint(self, model, optimizer, scheduler, rngs: list, seconds: float) -> dict:
+        """The checkpoint's content (key order and values are the checkpoint format)."""
+        return {
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(), "step": self.step, "elapsed": seconds,
+            "acc": [self.loss_sum, self.loss_count], "config": self.config_dict, "rng": rngs,
+        }  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
 # fit
 
 
@@ -148,6 +226,7 @@ def fit(
     progress: bool = True,
     max_steps: int | None = None,
     init_checkpoint: str | os.PathLike | None = None,
+    on_state: Callable[[str], None] | None = None,
 ) -> dict:
     """Train ``config`` in ``run_dir`` (resuming if a checkpoint exists); return the summary.
 
@@ -162,6 +241,9 @@ def fit(
             preset (:func:`smdnets.engine.experiments.run` resolves it in the run store); a file
             path in ``optim.init_from`` needs none. Training only reads files: it never looks
             for other runs.
+        on_state: called with the decision of :func:`run_state` (``"new"``, ``"resume"`` or
+            ``"cached"``) before any training: the one decision, which ``smdnets train``
+            reports.
     Returns:
         the summary dict (also ``run_dir/summary.json``).
     """
@@ -178,88 +260,73 @@ def fit(
                 f"{run_dir} holds a run of another config (train hash "
                 f"{summary.get('train_hash')} vs {train_hash}); use another run directory"
             )
+        if on_state is not None:
+            on_state(state)
         if state == "cached":
             return summary
-        return _train(config, run_dir, rank=rank, world=world, progress=progress,
-                      max_steps=max_steps, train_hash=train_hash,
+        session = TrainingSession(config=config, config_dict=to_dict(config), run_dir=run_dir,
+                                  train_hash=train_hash, rank=rank, world=world,
+                                  device=train_device())  # fmt: skip
+        return _train(session, progress=progress, max_steps=max_steps,
                       init_checkpoint=init_checkpoint)  # fmt: skip
     finally:
         if own_pg:
             dist.destroy_process_group()
 
 
-def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, init_checkpoint):
-    """Train ``config`` in ``run_dir`` on this rank (:func:`fit` checked the run directory).
+def _train(session: TrainingSession, *, progress, max_steps, init_checkpoint) -> dict:
+    """Train ``session``'s config on this rank (:func:`fit` checked the run directory).
 
     Set-up (model, optimiser, resume, loader) runs in a fixed order, which is part of the
     bitwise-resume contract: a resumed run draws the same random numbers as an uninterrupted
     one. Returns the summary (written to ``summary.json`` by rank 0).
     """
-    o = config.optim
-    is_main = rank == 0
-    ckpt_path, log_path = run_dir / "checkpoint.pt", run_dir / "train_log.csv"
-    device = train_device()
-    if is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(run_dir / "config.json", to_dict(config), remove_stale=True)
+    config, o, device = session.config, session.config.optim, session.device
+    if session.is_main:
+        session.run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(session.run_dir / "config.json", session.config_dict, remove_stale=True)
 
     model, objective, params, optimizer, scheduler = _setup_model_and_optim(config, device)
-    step, elapsed, acc = _resume_or_init(
-        config, ckpt_path, model, optimizer, scheduler,
-        device=device, rank=rank, init_checkpoint=init_checkpoint,
-    )  # fmt: skip
-    if is_main:
-        _truncate_log(log_path, step)
+    _resume_or_init(session, model, optimizer, scheduler, init_checkpoint=init_checkpoint)
+    if session.is_main:
+        _truncate_log(session.log_path, session.step)
 
-    net = _wrap_for_training(model, objective, world=world, device=device)
+    net = _wrap_for_training(model, objective, world=session.world, device=device)
     autocast, amp_dtype = autocast_context(device, o.amp, cpu_bf16=o.cpu_amp)
     if amp_dtype is not None:
         fp32_head(model, device.type)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
-    loader = _train_loader(config, start_step=step, rank=rank, world=world, device=device)
-    end = o.steps if max_steps is None else min(o.steps, int(max_steps))
-    bar = tqdm(total=o.steps, initial=step, disable=not (progress and is_main),
+    loader = _train_loader(config, start_step=session.step, rank=session.rank,
+                           world=session.world, device=device)  # fmt: skip
+    session.end = o.steps if max_steps is None else min(o.steps, int(max_steps))
+    bar = tqdm(total=o.steps, initial=session.step, disable=not (progress and session.is_main),
                desc=config.preset or "train", dynamic_ncols=True)  # fmt: skip
     batches = iter(loader)
-    start_time, start_step = time.perf_counter(), step
+    session.start_time, session.start_step = time.perf_counter(), session.step
     net.train()
-    log_file = open(log_path, "a", newline="") if is_main else None
-    board = tensorboard_writer(run_dir) if o.tensorboard and is_main else None
-    last_log = time.perf_counter()
+    log_file = open(session.log_path, "a", newline="") if session.is_main else None
+    board = tensorboard_writer(session.run_dir) if o.tensorboard and session.is_main else None
+    session.last_log = time.perf_counter()
     try:
         writer = csv.DictWriter(log_file, fieldnames=LOG_FIELDS) if log_file else None
-        if writer and log_path.stat().st_size == 0:
+        if writer and session.log_path.stat().st_size == 0:
             writer.writeheader()
-        while step < end:
+        while session.step < session.end:
             batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
                      for k, v in next(batches).items()}  # fmt: skip
             lr = optimizer.param_groups[0]["lr"]
             loss, grad_norm = _train_step(
                 net, batch, optimizer, scheduler, scaler,
-                params=params, autocast=autocast, grad_clip=o.grad_clip, step=step,
+                params=params, autocast=autocast, grad_clip=o.grad_clip, step=session.step,
             )  # fmt: skip
-            step += 1
-            acc[0] += loss.item()
-            acc[1] += 1
+            session.step += 1
+            session.loss_sum += loss.item()
+            session.loss_count += 1
             bar.update()
-            if step % o.log_every == 0 or step == end:
-                mean = _log_interval(writer, log_file, bar, acc, step=step, lr=lr,
-                                     grad_norm=grad_norm, world=world, elapsed=elapsed,
-                                     start_time=start_time)  # fmt: skip
-                if board is not None:  # the same interval, for TensorBoard
-                    now = time.perf_counter()
-                    board.add_scalar("train/loss", mean, step)
-                    board.add_scalar("train/lr", lr, step)
-                    board.add_scalar("train/grad_norm", float(grad_norm), step)
-                    board.add_scalar("train/seconds_per_step", (now - last_log) / acc[1], step)
-                    last_log = now
-                acc = [0.0, 0]
-            _maybe_checkpoint(
-                ckpt_path, config, model, optimizer, scheduler,
-                step=step, end=end, acc=acc, world=world, is_main=is_main,
-                elapsed=elapsed, start_time=start_time,
-            )  # fmt: skip
+            if session.step % o.log_every == 0 or session.step == session.end:
+                _log_interval(session, writer, log_file, bar, board, lr=lr, grad_norm=grad_norm)
+            _maybe_checkpoint(session, model, optimizer, scheduler)
     finally:
         bar.close()
         del batches  # shuts the loader's worker processes down, also on errors
@@ -267,20 +334,9 @@ def _train(config, run_dir, *, rank, world, progress, max_steps, train_hash, ini
             log_file.close()
         if board is not None:
             board.close()
-    session = time.perf_counter() - start_time
-    summary = _summary(
-        config,
-        run_dir,
-        step=step,
-        session=session,
-        done=step - start_step,
-        world=world,
-        device=device,
-        amp=amp_dtype,
-        train_hash=train_hash,
-    )
-    if is_main:
-        atomic_write_json(run_dir / "summary.json", summary, remove_stale=True)
+    summary = _summary(session, seconds=time.perf_counter() - session.start_time, amp=amp_dtype)
+    if session.is_main:
+        atomic_write_json(session.run_dir / "summary.json", summary, remove_stale=True)
     return summary
 
 
@@ -312,30 +368,29 @@ def build_scheduler(o, optimizer):
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-def _resume_or_init(
-    config, ckpt_path, model, optimizer, scheduler, *, device, rank, init_checkpoint
-) -> tuple[int, float, list]:
-    """Load the run's checkpoint (all state and this rank's RNG) or the ``init_from`` weights.
-
-    Returns ``(step, elapsed seconds, [loss sum, count] of the open logging interval)``:
-    zeros for a fresh run.
-    """
-    o = config.optim
-    if ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path, map_location=device)
-        check_config(state["config"], config, keys=_train_keys(config), where=str(ckpt_path))
+def _resume_or_init(session: TrainingSession, model, optimizer, scheduler, *,
+                    init_checkpoint) -> None:  # fmt: skip
+    """Load the run's checkpoint (all state and this rank's RNG) into the model, optimiser,
+    scheduler and ``session`` (step, elapsed seconds, the open logging interval), or the
+    ``init_from`` weights into the model; a fresh run keeps the session's zeros."""
+    o = session.config.optim
+    if session.ckpt_path.is_file():
+        state = load_checkpoint(session.ckpt_path, map_location=session.device)
+        check_config(state["config"], session.config, keys=_train_keys(session.config_dict),
+                     where=str(session.ckpt_path))  # fmt: skip
         load_model_state(model, state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         rngs = state["rng"]
-        set_rng_state(rngs[rank] if rank < len(rngs) else rngs[0])
-        return int(state["step"]), float(state["elapsed"]), list(state["acc"])
+        set_rng_state(rngs[session.rank] if session.rank < len(rngs) else rngs[0])
+        session.step, session.elapsed = int(state["step"]), float(state["elapsed"])
+        session.loss_sum, session.loss_count = state["acc"]
+        return
     if o.init_from:
         path = _init_path(o.init_from, init_checkpoint)
-        init = load_checkpoint(path, map_location=device)
-        check_config(init["config"], config, where=f"init_from {o.init_from}")
+        init = load_checkpoint(path, map_location=session.device)
+        check_config(init["config"], session.config, where=f"init_from {o.init_from}")
         load_model_state(model, init["model"])
-    return 0, 0.0, [0.0, 0]
 
 
 def _wrap_for_training(model, objective, *, world: int, device: torch.device) -> nn.Module:
@@ -391,20 +446,28 @@ def _train_step(
     return loss, grad_norm
 
 
-def _log_interval(writer, log_file, bar, acc, *, step, lr, grad_norm, world, elapsed, start_time):
-    """Log the mean loss of the interval (averaged over ranks) as a row of ``train_log.csv``."""
-    mean = torch.tensor([acc[0] / acc[1]], dtype=torch.float64)
-    if world > 1:
+def _log_interval(session: TrainingSession, writer, log_file, bar, board, *, lr, grad_norm):
+    """Log the mean loss of the open interval (averaged over ranks) as a row of
+    ``train_log.csv`` (and TensorBoard), then start the next interval."""
+    mean = torch.tensor([session.loss_sum / session.loss_count], dtype=torch.float64)
+    if session.world > 1:
         dist.all_reduce(mean)
-        mean /= world
+        mean /= session.world
     if writer:
-        row = {"step": step, "loss": repr(mean.item()), "lr": repr(lr),
-               "grad_norm": repr(float(grad_norm)),
-               "time": f"{elapsed + time.perf_counter() - start_time:.3f}"}  # fmt: skip
+        row = {"step": session.step, "loss": repr(mean.item()), "lr": repr(lr),
+               "grad_norm": repr(float(grad_norm)), "time": f"{session.seconds():.3f}"}  # fmt: skip
         writer.writerow(row)
         log_file.flush()
         bar.set_postfix(loss=f"{mean.item():.4g}")
-    return float(mean.item())
+    if board is not None:  # the same interval, for TensorBoard
+        now, step = time.perf_counter(), session.step
+        board.add_scalar("train/loss", float(mean.item()), step)
+        board.add_scalar("train/lr", lr, step)
+        board.add_scalar("train/grad_norm", float(grad_norm), step)
+        board.add_scalar("train/seconds_per_step", (now - session.last_log) / session.loss_count,
+                         step)  # fmt: skip
+        session.last_log = now
+    session.loss_sum, session.loss_count = 0.0, 0
 
 
 def tensorboard_writer(run_dir: Path):
@@ -420,37 +483,31 @@ def tensorboard_writer(run_dir: Path):
     return SummaryWriter(log_dir=str(Path(run_dir) / "tensorboard"))
 
 
-def _maybe_checkpoint(
-    ckpt_path, config, model, optimizer, scheduler,
-    *, step, end, acc, world, is_main, elapsed, start_time,
-) -> None:  # fmt: skip
-    """Every ``optim.ckpt_every`` steps and at ``end``: save all state and every rank's RNG."""
-    if not (step % config.optim.ckpt_every == 0 or step == end):
+def _maybe_checkpoint(session: TrainingSession, model, optimizer, scheduler) -> None:
+    """Every ``optim.ckpt_every`` steps and at the end: save all state and every rank's RNG."""
+    step = session.step
+    if not (step % session.config.optim.ckpt_every == 0 or step == session.end):
         return
-    now = elapsed + time.perf_counter() - start_time
-    rngs = [None] * world
-    if world > 1:
+    now = session.seconds()
+    rngs = [None] * session.world
+    if session.world > 1:
         dist.all_gather_object(rngs, rng_state())
     else:
         rngs = [rng_state()]
-    if is_main:
-        save_checkpoint(ckpt_path, {
-            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(), "step": step, "elapsed": now,
-            "acc": acc, "config": to_dict(config), "rng": rngs,
-        })  # fmt: skip
-    if world > 1:
+    if session.is_main:
+        save_checkpoint(session.ckpt_path,
+                        session.checkpoint(model, optimizer, scheduler, rngs, now))  # fmt: skip
+    if session.world > 1:
         dist.barrier()
 
 
-def _train_keys(config: ExperimentConfig) -> tuple[str, ...]:
-    """Config keys a resumed checkpoint must share with the requested config."""
-    from smdnets.engine.config import NON_RESULT_KEYS
-
-    d = to_dict(config)
-    skip = set(NON_RESULT_KEYS)  # the keys that change nothing a training computes
+def _train_keys(config_dict: dict) -> tuple[str, ...]:
+    """Config keys a resumed checkpoint must share with the requested config (a serialized
+    config): every key of the trained sections but :data:`~smdnets.engine.config.NON_RESULT_KEYS`,
+    the one list of keys that change nothing a training computes."""
+    skip = set(NON_RESULT_KEYS)
     return tuple(
-        f"{s}.{k}" for s in ("model", "data", "sampling", "optim") for k in d[s]
+        f"{s}.{k}" for s in ("model", "data", "sampling", "optim") for k in config_dict[s]
         if f"{s}.{k}" not in skip
     )  # fmt: skip
 
@@ -461,19 +518,22 @@ def _collate():
     return collate
 
 
-def _summary(config, run_dir, *, step, session, done, world, device, amp, train_hash):
+def _summary(session: TrainingSession, *, seconds: float, amp) -> dict:
+    """The run's ``summary.json``: where it stopped, whether it finished, its last logged loss
+    and this session's speed and numerics settings (``seconds``: this session's)."""
+    config, step, done = session.config, session.step, session.step - session.start_step
     last = None
-    log = Path(run_dir) / "train_log.csv"
-    if log.is_file():
-        with open(log, newline="") as f:
+    if session.log_path.is_file():
+        with open(session.log_path, newline="") as f:
             rows = list(csv.DictReader(f))
         last = float(rows[-1]["loss"]) if rows else None
     return {
-        "preset": config.preset, "profile": config.profile, "train_hash": train_hash,
+        "preset": config.preset, "profile": config.profile, "train_hash": session.train_hash,
         "step": step, "steps": config.optim.steps, "finished": step >= config.optim.steps,
-        "final_loss": last, "session_seconds": round(session, 3),
-        "steps_per_second": round(done / session, 4) if session > 0 and done else None,
-        "world_size": world, "device": str(device), "amp_dtype": str(amp) if amp else None,
+        "final_loss": last, "session_seconds": round(seconds, 3),
+        "steps_per_second": round(done / seconds, 4) if seconds > 0 and done else None,
+        "world_size": session.world, "device": str(session.device),
+        "amp_dtype": str(amp) if amp else None,
         "threads": torch.get_num_threads(), "torch": torch.__version__,
         "cudnn": {"benchmark": torch.backends.cudnn.benchmark,
                   "deterministic": torch.backends.cudnn.deterministic,
