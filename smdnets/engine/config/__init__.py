@@ -39,8 +39,6 @@ from smdnets.engine.config.hashing import (
 from smdnets.engine.config.schema import (
     GT_RESOLUTIONS,
     METHODS,
-    POSTPROCESS,
-    PREDICT_METHOD,
     SAMPLING_METHODS,
     SECTIONS,
     DataConfig,
@@ -52,6 +50,7 @@ from smdnets.engine.config.schema import (
     resolve_milestones,
     resolve_warmup,
 )
+from smdnets.engine.predictors import POSTPROCESS, PREDICT_METHOD
 
 __all__ = [
     "GT_RESOLUTIONS",

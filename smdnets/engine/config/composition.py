@@ -16,7 +16,8 @@ import difflib
 from typing import Any
 
 from smdnets.engine.config.coercion import override
-from smdnets.engine.config.schema import PREDICT_METHOD, ExperimentConfig
+from smdnets.engine.config.schema import ExperimentConfig
+from smdnets.engine.predictors import PREDICT_METHOD
 from smdnets.engine.presets import KITTI_FT, PRESETS, PROFILES
 
 __all__ = ["compose", "get_preset", "predict_method", "resolve_profile"]
@@ -57,7 +58,7 @@ def compose(
 def predict_method(config: ExperimentConfig) -> str:
     """How a run of ``config`` predicts: ``smd`` (the head) or ``original`` (the backbone's
     own disparity, also for ``ce`` runs); the ``method`` of
-    :func:`smdnets.engine.evaluate.predict_sample`."""
+    :func:`smdnets.engine.predictors.build_predictor`."""
     return PREDICT_METHOD[config.model.method]
 
 

@@ -17,6 +17,7 @@ import typing
 from dataclasses import dataclass, field
 
 from smdnets.backbones.base import MODES, WIDTHS
+from smdnets.engine.predictors import POSTPROCESS, PREDICT_METHOD  # the registry's names
 from smdnets.engine.presets import PROFILES
 from smdnets.files import check_name
 from smdnets.head import OUTPUT_DIMS
@@ -24,8 +25,6 @@ from smdnets.head import OUTPUT_DIMS
 __all__ = [
     "GT_RESOLUTIONS",
     "METHODS",
-    "POSTPROCESS",
-    "PREDICT_METHOD",
     "SAMPLING_METHODS",
     "SECTIONS",
     "DataConfig",
@@ -38,14 +37,9 @@ __all__ = [
     "resolve_warmup",
 ]
 
-#: ``model.method`` -> how its runs predict (:func:`~smdnets.engine.config.predict_method`):
-#: ``ce`` trains the cost volume with cross-entropy and predicts like ``original``, the
-#: backbone's own disparity.
-PREDICT_METHOD = {"smd": "smd", "original": "original", "ce": "original"}
-METHODS = tuple(PREDICT_METHOD)
+METHODS = tuple(PREDICT_METHOD)  # the training methods
 GT_RESOLUTIONS = ("high", "low")
 SAMPLING_METHODS = ("random", "dda")
-POSTPROCESS = ("none", "bf", "sm")
 
 
 class _Section:
