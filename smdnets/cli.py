@@ -164,11 +164,14 @@ def cmd_train(args) -> int:
             try:
                 stored = from_dict(json.loads(Path(args.config).read_text()))
             except (OSError, ValueError, TypeError) as err:
-                raise CLIError(f"--config {args.config}: not a readable config.json "
-                               f"({err})") from None  # fmt: skip
+                raise CLIError(
+                    f"--config {args.config}: not a readable config.json ({err})"
+                ) from None
             if args.profile is not None and args.profile != stored.profile:
-                raise CLIError(f"--profile {args.profile} conflicts with the config's profile "
-                               f"{stored.profile!r}")  # fmt: skip
+                raise CLIError(
+                    f"--profile {args.profile} conflicts with the config's profile "
+                    f"{stored.profile!r}"
+                )
             config = resolve(stored, None, overrides or None)
         else:
             config = resolve(args.preset, args.profile, overrides or None)
@@ -183,8 +186,13 @@ def cmd_train(args) -> int:
             _print_state(state, run_dir, config, requested, overrides)
 
         parents = Path(args.parent_runs_dir).resolve() if args.parent_runs_dir else None
-        result = run(config, evaluate=not args.no_eval, progress=not args.quiet,
-                     init_runs_dir=parents, on_state=report)  # fmt: skip
+        result = run(
+            config,
+            evaluate=not args.no_eval,
+            progress=not args.quiet,
+            init_runs_dir=parents,
+            on_state=report,
+        )
     print(f"run: {result.dir}")
     for key, metrics in result.metrics.items():
         shown = {k: round(v, 3) for k, v in metrics.items() if k in ("SEE3_avg", "EPE_avg")}
@@ -234,9 +242,12 @@ def cmd_predict(args) -> int:
         raise CLIError("--calib conflicts with --focal/--baseline: give one of them")
     if not args.checkpoint:
         shipped = shipped_checkpoint()
-        print(f"smdnets predict: no --checkpoint given, using the shipped model {shipped.name} "
-              "(psm-bimodal-dda10, cpu profile), trained on the synthetic benchmark only, not "
-              "on real images", file=sys.stderr)  # fmt: skip
+        print(
+            f"smdnets predict: no --checkpoint given, using the shipped model {shipped.name} "
+            "(psm-bimodal-dda10, cpu profile), trained on the synthetic benchmark only, not "
+            "on real images",
+            file=sys.stderr,
+        )
     options = dict(
         scale=args.scale,
         out_size=_parse_size(args.out_size) if args.out_size else None,
@@ -250,13 +261,25 @@ def cmd_predict(args) -> int:
     )
     many = any(Path(p).is_dir() or any(c in p for c in "*?[") for p in (args.left, args.right))
     if not many:  # one pair (a missing file is named by predict_files)
-        written = predict_files(args.left, args.right, checkpoint=args.checkpoint,
-                                out_dir=args.out, device=args.device, **options)  # fmt: skip
+        written = predict_files(
+            args.left,
+            args.right,
+            checkpoint=args.checkpoint,
+            out_dir=args.out,
+            device=args.device,
+            **options,
+        )
     else:  # folders or globs: one output folder per pair
         pairs = find_pairs(args.left, args.right)
         print(f"smdnets predict: {len(pairs)} pairs -> {args.out}/<name>/", file=sys.stderr)
-        written = predict_pairs(pairs, out_dir=args.out, checkpoint=args.checkpoint,
-                                device=args.device, progress=not args.quiet, **options)  # fmt: skip
+        written = predict_pairs(
+            pairs,
+            out_dir=args.out,
+            checkpoint=args.checkpoint,
+            device=args.device,
+            progress=not args.quiet,
+            **options,
+        )
     for path in written:
         print(path)
     return 0
@@ -279,15 +302,17 @@ def cmd_export(args) -> int:
         raise CLIError("give exactly one of --scale and --out-size")
     in_size = _parse_size(args.in_size)
     model, config = load_model_from_checkpoint(args.checkpoint, "cpu")
-    out_size = model.output_size(in_size, _parse_size(args.out_size) if args.out_size else None,
-                                 args.scale)  # fmt: skip
+    out_size = model.output_size(
+        in_size, _parse_size(args.out_size) if args.out_size else None, args.scale
+    )
     method = predict_method(config)
     write = export_onnx if args.format == "onnx" else export_program
     path = write(model, args.out, in_size=in_size, out_size=out_size, method=method)
     # the file against eager PyTorch on a random pair of the exported size
     c = model.backbone.in_channels
-    views = [torch.rand(1, c, *in_size) for _ in range(1 if model.backbone.mode == "monocular"
-                                                       else 2)]  # fmt: skip
+    views = [
+        torch.rand(1, c, *in_size) for _ in range(1 if model.backbone.mode == "monocular" else 2)
+    ]
     with torch.no_grad():
         eager = DensePredictor(model, in_size=in_size, out_size=out_size)(*views)[0]
     if args.format == "onnx":
@@ -367,8 +392,13 @@ def cmd_plan(args) -> int:
 
     seeds = _parse_seeds(args.seeds)
     with _stores(args):
-        lines = plan_commands(profile=resolve_profile(args.profile), seeds=seeds,
-                              runs_dir=args.runs_dir, data_dir=args.data_dir, log=log)  # fmt: skip
+        lines = plan_commands(
+            profile=resolve_profile(args.profile),
+            seeds=seeds,
+            runs_dir=args.runs_dir,
+            data_dir=args.data_dir,
+            log=log,
+        )
     if args.json:
         print(json.dumps(lines, indent=2))
     else:
@@ -414,6 +444,18 @@ def main(argv: list[str] | None = None) -> int:
         argv: the arguments after ``smdnets``.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        return _dispatch(argv)
+    except BrokenPipeError:
+        # the reader of stdout left (``smdnets reproduce --status | head``): not an error of
+        # the command; stdout goes to /dev/null so that the interpreter's final flush is quiet
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a shell reports for a command killed by the pipe
+
+
+def _dispatch(argv: list[str]) -> int:
+    """The subcommand of ``argv`` run, with one-line errors (see :func:`main`)."""
     if argv[:1] == ["reproduce"]:  # its own parser (smdnets.paper.reference.reproduce)
         from smdnets.paper.reference.reproduce import main as reproduce_main
 

@@ -172,8 +172,16 @@ def weighted_median(
     rows = max(1, chunk_elements // (w * (2 * (n_labels + 1) + 4 * guide.shape[0] + 8)))
     for y0 in range(0, h, rows):
         y1 = min(h, y0 + rows)
-        hist = _label_histogram(idx_pad, g_pad, guide[:, y0:y1], y0, r, n_labels,
-                                sigma_space, None if uniform_color else sigma_color)  # fmt: skip
+        hist = _label_histogram(
+            idx_pad,
+            g_pad,
+            guide[:, y0:y1],
+            y0,
+            r,
+            n_labels,
+            sigma_space,
+            None if uniform_color else sigma_color,
+        )
         p = (y1 - y0) * w
         cum = hist.view(n_labels + 1, p)[:n_labels].cumsum(dim=0)  # C_l(p) for every label l
         total = cum[-1]

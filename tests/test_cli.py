@@ -298,3 +298,13 @@ def test_train_config_reruns_a_stored_run_to_the_same_numbers(tmp_path, capsys):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["train", "--preset", "x", "--config", "y"])
     assert main(["train", "--config", str(tmp_path / "none.json")]) == 2
+
+
+def test_a_closed_pipe_ends_the_command_without_a_traceback():
+    # `smdnets reproduce --status | head -0`: the reader is gone before the first line
+    child = subprocess.Popen([sys.executable, "-m", "smdnets", "reproduce", "--status"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    child.stdout.close()
+    stderr = child.stderr.read().decode()
+    assert child.wait(timeout=120) == 141  # 128 + SIGPIPE, as a shell reports it
+    assert "Traceback" not in stderr and "BrokenPipeError" not in stderr, stderr

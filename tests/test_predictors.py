@@ -9,7 +9,6 @@ from smdnets import postprocess
 from smdnets.engine import predictors
 from smdnets.engine.builders import build_model
 from smdnets.engine.config import POSTPROCESS, get_preset, override, predict_method
-from smdnets.engine.evaluate import predict_sample
 from smdnets.engine.predictors import (
     BFPredictor,
     OriginalPredictor,
@@ -128,10 +127,7 @@ def test_original_predictors_are_the_paper_protocol_bit_for_bit():
         )
         assert torch.equal(got.disparity, resize_nearest(at_input, size)), post
         assert got.entropy is None
-        # the compatibility wrapper gives the same floats
-        old = predict_sample(model, left, right, out_size=size, method="original",
-                             postprocess_name=post)  # fmt: skip
-        assert old.keys() == {"disparity"} and torch.equal(old["disparity"], got.disparity)
+        assert got.as_dict().keys() == {"disparity"}
     maps = {"disparity": np.zeros(size, np.float32)}  # (H, W) for a batch of one
     build_predictor(method="original")(model, left, right, out_size=size, outputs=maps)
     assert np.array_equal(maps["disparity"], resize_nearest(disp, size)[0].numpy())

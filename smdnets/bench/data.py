@@ -162,12 +162,17 @@ def _bench_dda(ctx, rng: random.Random, repeats: int) -> dict:
     t_draw = time.perf_counter() - t_draw
     agree = all(bool(band[i, j]) == r for (i, j), r in zip(pix, ref))
     ref_total = t_px * dh * dw + t_draw
-    return {"op": f"dda_points N={n} rho=10", "size": f"{dw}x{dh}", "impl": "vectorized",
-            "median_s": median_of(t_dda), "ref_s": ref_total,
-            "ref_measured_on": f"{m} px, extrapolated x{dh * dw / m:.0f} (+ Python draw)",
-            "speedup": ref_total / median_of(t_dda), "max_abs_diff": 0.0 if agree else 1.0,
-            "agree": f"band test equal on {m} px: {agree}; band fraction {frac:.3f} "
-            "(target 0.5)"}  # fmt: skip
+    return {
+        "op": f"dda_points N={n} rho=10",
+        "size": f"{dw}x{dh}",
+        "impl": "vectorized",
+        "median_s": median_of(t_dda),
+        "ref_s": ref_total,
+        "ref_measured_on": f"{m} px, extrapolated x{dh * dw / m:.0f} (+ Python draw)",
+        "speedup": ref_total / median_of(t_dda),
+        "max_abs_diff": 0.0 if agree else 1.0,
+        "agree": f"band test equal on {m} px: {agree}; band fraction {frac:.3f} (target 0.5)",
+    }
 
 
 def _bench_see(ctx, rng: random.Random, repeats: int) -> dict:
@@ -182,8 +187,9 @@ def _bench_see(ctx, rng: random.Random, repeats: int) -> dict:
     prng = np.random.default_rng(3)
     pred = (gt + prng.normal(0, 0.5, gt.shape)).astype(np.float32)
     gt_t, pred_t, valid_t = (torch.from_numpy(a) for a in (gt, pred, valid))
-    t_see = interleave({"see": lambda: soft_edge_error(pred_t, gt_t, k=3, valid_mask=valid_t)},
-                       repeats)["see"]  # fmt: skip
+    t_see = interleave(
+        {"see": lambda: soft_edge_error(pred_t, gt_t, k=3, valid_mask=valid_t)}, repeats
+    )["see"]
     per_edge = soft_edge_error(pred_t, gt_t, k=3, valid_mask=valid_t, reduction="none").numpy()
     edges = (boundary_mask(gt_t, 1.0, valid_t) & valid_t).numpy()
     edge_idx = np.argwhere(edges)
@@ -200,12 +206,18 @@ def _bench_see(ctx, rng: random.Random, repeats: int) -> dict:
     diff = float(np.max(np.abs(np.asarray(ref_vals) - per_edge[sel]))) if m_e else 0.0
     edge_ok = all(bool(edges[i, j]) == e for (i, j), e in zip(pix, ref_edges))
     ref_total = t_edge_px * sh * sw + t_see_px * len(edge_idx)
-    return {"op": "soft_edge_error k=3", "size": f"{sw}x{sh}", "impl": "vectorized",
-            "median_s": median_of(t_see), "ref_s": ref_total,
-            "ref_measured_on": f"edge test {m_px} px + window {m_e} of {len(edge_idx)} "
-            "edge px, extrapolated", "speedup": ref_total / median_of(t_see),
-            "max_abs_diff": diff, "agree": f"edge test equal: {edge_ok}; SEE values "
-            f"max diff {diff:.1e}"}  # fmt: skip
+    return {
+        "op": "soft_edge_error k=3",
+        "size": f"{sw}x{sh}",
+        "impl": "vectorized",
+        "median_s": median_of(t_see),
+        "ref_s": ref_total,
+        "ref_measured_on": f"edge test {m_px} px + window {m_e} of {len(edge_idx)} "
+        "edge px, extrapolated",
+        "speedup": ref_total / median_of(t_see),
+        "max_abs_diff": diff,
+        "agree": f"edge test equal: {edge_ok}; SEE values max diff {diff:.1e}",
+    }
 
 
 def _bench_entropy(ctx, rng: random.Random) -> dict:
@@ -231,11 +243,17 @@ def _bench_entropy(ctx, rng: random.Random) -> dict:
         ours = h_map.reshape(-1)[flat].numpy()
     diff = float(np.max(np.abs(np.asarray(ref_h) - ours)))
     ref_total = t_ent_px * eh * ew
-    return {"op": "mixture.entropy (bimodal)", "size": f"{ew}x{eh}", "impl": "vectorized",
-            "median_s": median_of(t_ent), "ref_s": ref_total,
-            "ref_measured_on": f"{m_ent} px, extrapolated x{eh * ew / m_ent:.0f}",
-            "speedup": ref_total / median_of(t_ent), "max_abs_diff": diff,
-            "agree": f"max |h - h_ref| {diff:.1e} nats on {m_ent} px"}  # fmt: skip
+    return {
+        "op": "mixture.entropy (bimodal)",
+        "size": f"{ew}x{eh}",
+        "impl": "vectorized",
+        "median_s": median_of(t_ent),
+        "ref_s": ref_total,
+        "ref_measured_on": f"{m_ent} px, extrapolated x{eh * ew / m_ent:.0f}",
+        "speedup": ref_total / median_of(t_ent),
+        "max_abs_diff": diff,
+        "agree": f"max |h - h_ref| {diff:.1e} nats on {m_ent} px",
+    }
 
 
 # =============================================================================================
@@ -273,8 +291,9 @@ def _write_paper_pairs(root: Path, count: int, size: tuple[int, int]) -> None:
             low = rng.random((h // 8, w // 8, 3), dtype=np.float32)
             img = cv2.resize(low, (w, h)) * 0.7 + rng.random((h, w, 3), dtype=np.float32) * 0.3
             (root / "00000" / f"Image{view}").mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(root / "00000" / f"Image{view}" / f"{k:05d}.png"),
-                        (img * 255).astype(np.uint8))  # fmt: skip
+            cv2.imwrite(
+                str(root / "00000" / f"Image{view}" / f"{k:05d}.png"), (img * 255).astype(np.uint8)
+            )
             (root / "00000" / f"Disp{view}").mkdir(parents=True, exist_ok=True)
             np.save(root / "00000" / f"Disp{view}" / f"{k:05d}.npy", disp)
         frames.append(f"00000/{k:05d}")
@@ -297,9 +316,10 @@ def bench_config(ctx, preset: str, profile: str, **changes):
     from smdnets.engine.config import get_preset, override
 
     root = profile_data(ctx, profile)
-    return override(get_preset(preset, profile), {
-        "data.dataset": "unrealstereo4k", "data.root": str(root), "optim.amp": False,
-        **changes})  # fmt: skip
+    return override(
+        get_preset(preset, profile),
+        {"data.dataset": "unrealstereo4k", "data.root": str(root), "optim.amp": False, **changes},
+    )
 
 
 def hand_step(model, batch, optimizer):
@@ -330,14 +350,20 @@ def _data_vs_step(ctx, profile: str) -> dict:
         return collate([items[(i % len(items), next(draw))] for i in range(bs)])
 
     batch = get_batch()
-    t = interleave({"data": get_batch, "step": lambda: hand_step(model, batch, opt)},
-                   ctx.pick(5, 3, 1))  # fmt: skip
+    t = interleave(
+        {"data": get_batch, "step": lambda: hand_step(model, batch, opt)}, ctx.pick(5, 3, 1)
+    )
     td, ts = median_of(t["data"]), median_of(t["step"])
-    return {"what": f"training batch (B={bs}, N={config.sampling.n_points})",
-            "format": "png", "profile": profile,
-            "shape": f"crop {config.data.crop[0]}x{config.data.crop[1]}, GT x4",
-            "median_s": td, "pairs_per_s": bs / td, "step_s": ts,
-            "data_over_step": td / ts}  # fmt: skip
+    return {
+        "what": f"training batch (B={bs}, N={config.sampling.n_points})",
+        "format": "png",
+        "profile": profile,
+        "shape": f"crop {config.data.crop[0]}x{config.data.crop[1]}, GT x4",
+        "median_s": td,
+        "pairs_per_s": bs / td,
+        "step_s": ts,
+        "data_over_step": td / ts,
+    }
 
 
 def bench_data(ctx):
@@ -353,8 +379,10 @@ def bench_data(ctx):
     for png in sorted(root.glob("*/Image*/*.png")):
         convert(png)
     rows = []
-    loaders = {fmt: create_dataset("unrealstereo4k", root, "train", image_format=fmt,
-                                   input_scale=0.25) for fmt in ("png", "npy")}  # fmt: skip
+    loaders = {
+        fmt: create_dataset("unrealstereo4k", root, "train", image_format=fmt, input_scale=0.25)
+        for fmt in ("png", "npy")
+    }
 
     def load_all(ds):
         return lambda: [ds[i] for i in range(len(ds))]
@@ -365,10 +393,17 @@ def bench_data(ctx):
     shape += f"GT {s0.disp.shape[-1]}x{s0.disp.shape[-2]}"
     for fmt in loaders:
         t = median_of(times[fmt]) / count
-        rows.append({"what": "UnrealStereo4K loader, paper size", "format": fmt,
-                     "profile": "paper", "shape": shape, "median_s": t, "pairs_per_s": 1 / t,
-                     "speedup_vs_png": median_of(times["png"])
-                     / median_of(times[fmt])})  # fmt: skip
+        rows.append(
+            {
+                "what": "UnrealStereo4K loader, paper size",
+                "format": fmt,
+                "profile": "paper",
+                "shape": shape,
+                "median_s": t,
+                "pairs_per_s": 1 / t,
+                "speedup_vs_png": median_of(times["png"]) / median_of(times[fmt]),
+            }
+        )
     # tiny / cpu: training items (crop, augment, flips, point sampling) vs one training step
     for profile in ctx.pick(("tiny", "cpu"), ("tiny", "cpu"), ("tiny",)):
         rows.append(_data_vs_step(ctx, profile))

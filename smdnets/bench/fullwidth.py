@@ -130,9 +130,16 @@ def child_full_predict(
             model.predict(left, right, scale=float(scale), outputs=mm, **kw)
             times.append(time.perf_counter() - start)
     finite = close_outputs(mm, folder, f"full_{tag}_*.npy")
-    return {"times": times, "peak_anon": peak.peak, "base_anon": base,
-            "ru_maxrss": ru_maxrss_bytes(), "out_size": list(out_size), "finite": finite,
-            "chunk_points": points, "max_abs_diff": diff}  # fmt: skip
+    return {
+        "times": times,
+        "peak_anon": peak.peak,
+        "base_anon": base,
+        "ru_maxrss": ru_maxrss_bytes(),
+        "out_size": list(out_size),
+        "finite": finite,
+        "chunk_points": points,
+        "max_abs_diff": diff,
+    }
 
 
 def bench_full_predict(ctx):
@@ -147,15 +154,23 @@ def bench_full_predict(ctx):
     folder = scratch_dir(ctx, "full_predict")
     series = [
         ("SMDNet.predict (chunk_bytes default)", None, DEFAULT_CHUNK_BYTES, scales, "float32"),
-        (f"previous: chunk={PREVIOUS_CHUNK} points", PREVIOUS_CHUNK, None, previous_scales,
-         "float32"),
+        (
+            f"previous: chunk={PREVIOUS_CHUNK} points",
+            PREVIOUS_CHUNK,
+            None,
+            previous_scales,
+            "float32",
+        ),
         (BF16_LABEL, None, DEFAULT_CHUNK_BYTES, scales, "bfloat16"),
-    ]  # fmt: skip
+    ]
     rows = []
     for label, chunk, chunk_bytes, todo, precision in series:
         for s in todo:
-            rows.append(_full_predict_row(ctx, label, chunk, chunk_bytes, precision, s, in_size,
-                                          hidden, folder))  # fmt: skip
+            rows.append(
+                _full_predict_row(
+                    ctx, label, chunk, chunk_bytes, precision, s, in_size, hidden, folder
+                )
+            )
     df = _full_predict_frame(rows, [label for label, *_ in series])
     notes = _full_predict_notes(ctx, df, [series[0][0], series[2][0]], max(scales), in_size, hidden)
     return df, notes
@@ -166,25 +181,44 @@ def _full_predict_row(ctx, label, chunk, chunk_bytes, precision, s, in_size, hid
     gib = 2**30
     ho, wo = in_size[0] * s, in_size[1] * s
     reps = 1 if ho * wo > 2e6 or ctx.quick else 2
-    res = run_child("smdnets.bench.fullwidth:child_full_predict", {
-        "in_size": list(in_size), "scale": s, "max_disp": _MAX_DISP,
-        "hidden": list(hidden), "chunk": chunk, "chunk_bytes": chunk_bytes,
-        "repeats": reps, "folder": str(folder), "precision": precision},
-        threads=ctx.threads)  # fmt: skip
+    res = run_child(
+        "smdnets.bench.fullwidth:child_full_predict",
+        {
+            "in_size": list(in_size),
+            "scale": s,
+            "max_disp": _MAX_DISP,
+            "hidden": list(hidden),
+            "chunk": chunk,
+            "chunk_bytes": chunk_bytes,
+            "repeats": reps,
+            "folder": str(folder),
+            "precision": precision,
+        },
+        threads=ctx.threads,
+    )
     same = tuple(in_size) == _IN_SIZE and tuple(hidden) == PAPER_HIDDEN
     off_s, off_gib = OFFICIAL_PREDICT.get(s, (math.nan,) * 2) if same else (math.nan,) * 2
     t = median_of(res["times"])
     return {
-        "impl": label, "scale": float(s), "input": f"{in_size[0]}x{in_size[1]}",
-        "out_size": f"{ho}x{wo}", "out_mpx": ho * wo / 1e6,
-        "chunk": res["chunk_points"], "chunk_bytes": chunk_bytes,
-        "median_s": t, "min_s": min(res["times"]), "repeats": len(res["times"]),
-        "peak_rss_gib": res["ru_maxrss"] / gib, "peak_anon_gib": res["peak_anon"] / gib,
-        "official_s": off_s, "official_peak_gib": off_gib,
+        "impl": label,
+        "scale": float(s),
+        "input": f"{in_size[0]}x{in_size[1]}",
+        "out_size": f"{ho}x{wo}",
+        "out_mpx": ho * wo / 1e6,
+        "chunk": res["chunk_points"],
+        "chunk_bytes": chunk_bytes,
+        "median_s": t,
+        "min_s": min(res["times"]),
+        "repeats": len(res["times"]),
+        "peak_rss_gib": res["ru_maxrss"] / gib,
+        "peak_anon_gib": res["peak_anon"] / gib,
+        "official_s": off_s,
+        "official_peak_gib": off_gib,
         "time_vs_official": t / off_s,
-        "peak_vs_official": res["ru_maxrss"] / gib / off_gib, "finite": res["finite"],
+        "peak_vs_official": res["ru_maxrss"] / gib / off_gib,
+        "finite": res["finite"],
         "max_abs_diff_px": res["max_abs_diff"],
-    }  # fmt: skip
+    }
 
 
 def _full_predict_frame(rows: list[dict], labels: list[str]) -> pd.DataFrame:
@@ -242,8 +276,10 @@ def _full_predict_notes(ctx, df, judged, top, in_size, hidden) -> list[str]:
         "Load average at the start and end: see the .json file.",
     ]
     if ctx.quick:
-        notes.append("quick mode: scales 1 and 2 only; `smdnets bench --only full_predict` "
-                     "measures 1/2/4/8 (x8 takes minutes).")  # fmt: skip
+        notes.append(
+            "quick mode: scales 1 and 2 only; `smdnets bench --only full_predict` "
+            "measures 1/2/4/8 (x8 takes minutes)."
+        )
     return notes
 
 
@@ -304,8 +340,7 @@ def child_full_train(
             start = time.perf_counter()
             loss = step()
             times.append(time.perf_counter() - start)
-    return {"times": times, "peak_anon": peak.peak, "ru_maxrss": ru_maxrss_bytes(),
-            "loss": loss}  # fmt: skip
+    return {"times": times, "peak_anon": peak.peak, "ru_maxrss": ru_maxrss_bytes(), "loss": loss}
 
 
 def bench_full_train(ctx):
@@ -322,19 +357,38 @@ def bench_full_train(ctx):
         ("SMDNet train step (DDA + forward + NLL + backward + Adam)", False),
         ("same step, optim.cpu_amp=true (bf16 autocast backbone, fp32 head)", True),
     ):
-        res = run_child("smdnets.bench.fullwidth:child_full_train", {
-            "in_size": list(in_size), "gt_scale": gt_scale, "n_points": n_points,
-            "max_disp": _MAX_DISP, "hidden": list(hidden), "repeats": repeats, "cpu_amp": cpu_amp},
-            threads=ctx.threads)  # fmt: skip
+        res = run_child(
+            "smdnets.bench.fullwidth:child_full_train",
+            {
+                "in_size": list(in_size),
+                "gt_scale": gt_scale,
+                "n_points": n_points,
+                "max_disp": _MAX_DISP,
+                "hidden": list(hidden),
+                "repeats": repeats,
+                "cpu_amp": cpu_amp,
+            },
+            threads=ctx.threads,
+        )
         t = median_of(res["times"])
-        rows.append({
-            "impl": impl, "input": f"{in_size[0]}x{in_size[1]}",
-            "gt_size": f"{in_size[0] * gt_scale}x{in_size[1] * gt_scale}", "points": n_points,
-            "batch": 1, "median_s": t, "min_s": min(res["times"]), "repeats": len(res["times"]),
-            "peak_rss_gib": res["ru_maxrss"] / 2**30, "peak_anon_gib": res["peak_anon"] / 2**30,
-            "official_s": official, "time_vs_official": t / official, "target_s": 20.0,
-            "loss": res["loss"],
-        })  # fmt: skip
+        rows.append(
+            {
+                "impl": impl,
+                "input": f"{in_size[0]}x{in_size[1]}",
+                "gt_size": f"{in_size[0] * gt_scale}x{in_size[1] * gt_scale}",
+                "points": n_points,
+                "batch": 1,
+                "median_s": t,
+                "min_s": min(res["times"]),
+                "repeats": len(res["times"]),
+                "peak_rss_gib": res["ru_maxrss"] / 2**30,
+                "peak_anon_gib": res["peak_anon"] / 2**30,
+                "official_s": official,
+                "time_vs_official": t / official,
+                "target_s": 20.0,
+                "loss": res["loss"],
+            }
+        )
     row = rows[0]
     notes = [
         f"one training step of full-width PSMNet (max_disp {_MAX_DISP}) + SMDHead{hidden} "

@@ -94,8 +94,9 @@ def train_rate(steps: int, warmup: int) -> dict:
     g = torch.Generator(device=dev).manual_seed(0)
     left = torch.rand(b, 3, h, w, device=dev, generator=g)
     right = torch.roll(left, -8, dims=-1)
-    yy, xx = torch.meshgrid(torch.arange(h * f, device=dev), torch.arange(w * f, device=dev),
-                            indexing="ij")  # fmt: skip
+    yy, xx = torch.meshgrid(
+        torch.arange(h * f, device=dev), torch.arange(w * f, device=dev), indexing="ij"
+    )
     disp = 20.0 + 0.02 * xx + 40.0 * ((xx // 256 + yy // 256) % 2)  # planes with jumps (px)
     valid = torch.ones_like(disp, dtype=torch.bool)
 
@@ -119,9 +120,15 @@ def train_rate(steps: int, warmup: int) -> dict:
         loss = step()
     _sync()
     dt = time.perf_counter() - start
-    return {"it_per_s": steps / dt, "s_per_it": dt / steps, "batch": b, "crop": f"{h}x{w}",
-            "points": cfg.sampling.n_points, "loss": float(loss),
-            "amp": str(dtype).replace("torch.", "")}  # fmt: skip
+    return {
+        "it_per_s": steps / dt,
+        "s_per_it": dt / steps,
+        "batch": b,
+        "crop": f"{h}x{w}",
+        "points": cfg.sampling.n_points,
+        "loss": float(loss),
+        "amp": str(dtype).replace("torch.", ""),
+    }
 
 
 def predict_4k(scales, repeats: int) -> list[dict]:
@@ -143,22 +150,29 @@ def predict_4k(scales, repeats: int) -> list[dict]:
     with tempfile.TemporaryDirectory(prefix="smdnets-gpu-") as tmp:
         for s in scales:
             size = model.output_size((540, 960), None, float(s))
-            mm = {k: np.lib.format.open_memmap(Path(tmp) / f"{k}.npy", mode="w+",
-                                               dtype=np.float32, shape=(1, *size))
-                  for k in ("disparity", "entropy")}  # fmt: skip
+            mm = {
+                k: np.lib.format.open_memmap(
+                    Path(tmp) / f"{k}.npy", mode="w+", dtype=np.float32, shape=(1, *size)
+                )
+                for k in ("disparity", "entropy")
+            }
             torch.cuda.empty_cache()
             torch.cuda.reset_peak_memory_stats()
             times = []
             for _ in range(repeats):
                 _sync()
                 start = time.perf_counter()
-                model.predict(left, right, scale=float(s), outputs=mm,
-                              chunk_bytes=GPU_CHUNK_BYTES)  # fmt: skip
+                model.predict(left, right, scale=float(s), outputs=mm, chunk_bytes=GPU_CHUNK_BYTES)
                 _sync()
                 times.append(time.perf_counter() - start)
-            rows.append({"scale": s, "out_size": f"{size[0]}x{size[1]}",
-                         "median_s": statistics.median(times),
-                         "peak_gib": torch.cuda.max_memory_allocated() / 2**30})  # fmt: skip
+            rows.append(
+                {
+                    "scale": s,
+                    "out_size": f"{size[0]}x{size[1]}",
+                    "median_s": statistics.median(times),
+                    "peak_gib": torch.cuda.max_memory_allocated() / 2**30,
+                }
+            )
             del mm
     return rows
 
@@ -186,9 +200,10 @@ def run_to_run(folder: str | Path, steps: int = 30) -> dict:
     old = os.environ.get(DETERMINISTIC_ENV)
     os.environ[DETERMINISTIC_ENV] = "1"
     try:
-        cfg = override(get_preset("psm-bimodal-dda10", "tiny"),
-                       {"data.root": str(folder / "data"), "optim.steps": steps,
-                        "optim.ckpt_every": steps})  # fmt: skip
+        cfg = override(
+            get_preset("psm-bimodal-dda10", "tiny"),
+            {"data.root": str(folder / "data"), "optim.steps": steps, "optim.ckpt_every": steps},
+        )
         summaries = [fit(cfg, folder / f"run{i}", progress=False) for i in range(2)]
     finally:
         if old is None:
@@ -202,9 +217,12 @@ def run_to_run(folder: str | Path, steps: int = 30) -> dict:
     weight_rel = float((fa - fb).norm() / fb.norm().clamp_min(1e-12))
     la, lb = (s["final_loss"] for s in summaries)
     loss_rel = abs(la - lb) / max(abs(lb), 1e-12)
-    return {"weight_rel": weight_rel, "loss_rel": loss_rel,
-            "deterministic": bool(summaries[0]["cudnn"]["deterministic"]),
-            "held": weight_rel <= CUDA_WEIGHT_RTOL and loss_rel <= CUDA_LOSS_RTOL}  # fmt: skip
+    return {
+        "weight_rel": weight_rel,
+        "loss_rel": loss_rel,
+        "deterministic": bool(summaries[0]["cudnn"]["deterministic"]),
+        "held": weight_rel <= CUDA_WEIGHT_RTOL and loss_rel <= CUDA_LOSS_RTOL,
+    }
 
 
 def main(quick: bool = False) -> int:
@@ -228,9 +246,15 @@ def main(quick: bool = False) -> int:
     rows = []
     steps, warm = (30, 5) if quick else (300, 20)
     tr = train_rate(steps, warm)
-    rows.append({"check": "train it/s (paper profile, AMP)", "setting":
-                 f"batch {tr['batch']}, crop {tr['crop']}, N {tr['points']:,}, {tr['amp']}, "
-                 f"{steps} it", "value": tr["it_per_s"], "unit": "it/s"})  # fmt: skip
+    rows.append(
+        {
+            "check": "train it/s (paper profile, AMP)",
+            "setting": f"batch {tr['batch']}, crop {tr['crop']}, N {tr['points']:,}, {tr['amp']}, "
+            f"{steps} it",
+            "value": tr["it_per_s"],
+            "unit": "it/s",
+        }
+    )
     torch.cuda.empty_cache()
     for r in predict_4k((1, 4, 16), 1 if quick else 2):
         rows.append(
@@ -259,11 +283,18 @@ def main(quick: bool = False) -> int:
             "unit": "held" if rr["held"] else "NOT held",
         }
     )
-    rows.append({"check": "run-to-run final loss (rel)", "setting":
-                 f"tol {CUDA_LOSS_RTOL:g}", "value": rr["loss_rel"],
-                 "unit": "held" if rr["held"] else "NOT held"})  # fmt: skip
+    rows.append(
+        {
+            "check": "run-to-run final loss (rel)",
+            "setting": f"tol {CUDA_LOSS_RTOL:g}",
+            "value": rr["loss_rel"],
+            "unit": "held" if rr["held"] else "NOT held",
+        }
+    )
     df = pd.DataFrame(rows)
-    print(f"smdnets bench --gpu on {name}, torch {torch.__version__}, "
-          f"{time.perf_counter() - start:.0f} s")  # fmt: skip
+    print(
+        f"smdnets bench --gpu on {name}, torch {torch.__version__}, "
+        f"{time.perf_counter() - start:.0f} s"
+    )
     print(df.to_string(index=False, formatters={"value": lambda v: f"{v:.4g}"}))
     return 0 if rr["held"] else 1

@@ -103,20 +103,30 @@ def _bench_epe_bad(ctx, repeats):
     def four_calls():
         return [metrics.epe(p, g, v)] + [metrics.bad(p, g, t, v) for t in (1.0, 2.0, 3.0)]
 
-    variants = {"official": official, "previous": previous, "new": new,
-                "new, 4 calls (epe + 3x bad)": four_calls}  # fmt: skip
+    variants = {
+        "official": official,
+        "previous": previous,
+        "new": new,
+        "new, 4 calls (epe + 3x bad)": four_calls,
+    }
     times = interleave(variants, repeats)
     vo = np.array(official())
     vp, vn, v4 = (np.array([t.item() for t in f()]) for f in (previous, new, four_calls))
     checks = {
-        "new": {"max_abs_diff_vs_previous": float(np.abs(vn - vp).max()),
-                "check": f"EPE {vn[0]:.6f} px, bad1/2/3 {vn[1]:.4f}/{vn[2]:.4f}/{vn[3]:.4f} % "
-                "(metrics.epe_and_bad)"},
-        "new, 4 calls (epe + 3x bad)": {"max_abs_diff_vs_previous": float(np.abs(v4 - vp).max()),
-                                        "check": "epe + 3x bad, each streaming the maps"},
-        "official": {"check": f"EPE {vo[0]:.6f} px, bad1/2/3 {vo[1]:.4f}/{vo[2]:.4f}/"
-                     f"{vo[3]:.4f} % (max |diff| vs new {np.abs(vo - vn).max():.1e})"},
-    }  # fmt: skip
+        "new": {
+            "max_abs_diff_vs_previous": float(np.abs(vn - vp).max()),
+            "check": f"EPE {vn[0]:.6f} px, bad1/2/3 {vn[1]:.4f}/{vn[2]:.4f}/{vn[3]:.4f} % "
+            "(metrics.epe_and_bad)",
+        },
+        "new, 4 calls (epe + 3x bad)": {
+            "max_abs_diff_vs_previous": float(np.abs(v4 - vp).max()),
+            "check": "epe + 3x bad, each streaming the maps",
+        },
+        "official": {
+            "check": f"EPE {vo[0]:.6f} px, bad1/2/3 {vo[1]:.4f}/{vo[2]:.4f}/"
+            f"{vo[3]:.4f} % (max |diff| vs new {np.abs(vo - vn).max():.1e})"
+        },
+    }
     return _rows("epe + bad-1/2/3", f"{w}x{h}", times, "ratio >= 3", checks)
 
 
@@ -132,16 +142,27 @@ def _bench_paper_metrics(ctx, repeats):
         out = off.official_eval_disp(pred, gt0, mask)
         return out, [off.official_soft_edge_error(pred, gt0, mask, k) for k in (3, 5)]
 
-    times = interleave({"official": official,
-                        "previous": lambda: ref.paper_metrics(p, g, v),
-                        "new": lambda: metrics.paper_metrics(p, g, v)}, repeats)  # fmt: skip
+    times = interleave(
+        {
+            "official": official,
+            "previous": lambda: ref.paper_metrics(p, g, v),
+            "new": lambda: metrics.paper_metrics(p, g, v),
+        },
+        repeats,
+    )
     rn, rp = metrics.paper_metrics(p, g, v), ref.paper_metrics(p, g, v)
     diff = max(abs(rn[k] - rp[k]) for k in rn)
-    checks = {"new": {"max_abs_diff_vs_previous": diff,
-                      "check": f"EPE {rn['EPE_avg']:.6f}, SEE3 {rn['SEE3_avg']:.6f}, SEE5 "
-                      f"{rn['SEE5_avg']:.6f}; keys equal: {list(rn) == list(rp)}"},
-              "official": {"check": "eval_disp + 2x eval_edges (SEE3, SEE5) of the official "
-                           "approach; no sigma columns for SEE"}}  # fmt: skip
+    checks = {
+        "new": {
+            "max_abs_diff_vs_previous": diff,
+            "check": f"EPE {rn['EPE_avg']:.6f}, SEE3 {rn['SEE3_avg']:.6f}, SEE5 "
+            f"{rn['SEE5_avg']:.6f}; keys equal: {list(rn) == list(rp)}",
+        },
+        "official": {
+            "check": "eval_disp + 2x eval_edges (SEE3, SEE5) of the official "
+            "approach; no sigma columns for SEE"
+        },
+    }
     return _rows("paper_metrics", f"{w}x{h}", times, "seconds <= 0.4", checks, kind="s")
 
 
@@ -155,17 +176,28 @@ def _bench_see(ctx, repeats):
     def official():
         return off.official_soft_edge_error(pred, gt0, np.logical_and(gt0 > 0, gt0 < 1e4), 3)
 
-    times = interleave({"official": official,
-                        "previous": lambda: ref.soft_edge_error(p, g, 3, v),
-                        "new": lambda: metrics.soft_edge_error(p, g, 3, v)}, repeats)  # fmt: skip
+    times = interleave(
+        {
+            "official": official,
+            "previous": lambda: ref.soft_edge_error(p, g, 3, v),
+            "new": lambda: metrics.soft_edge_error(p, g, 3, v),
+        },
+        repeats,
+    )
     en = metrics.soft_edge_error(p, g, 3, v, reduction="none")
     ep = ref.soft_edge_error(p, g, 3, v, reduction="none")
     same = en.shape == ep.shape
     diff = float((en - ep).abs().max()) if same and en.numel() else (0.0 if same else math.inf)
-    checks = {"new": {"max_abs_diff_vs_previous": diff,
-                      "check": f"SEE3 {en.mean().item():.6f} over {en.numel()} edge px"},
-              "official": {"check": f"SEE3 {official():.6f} (zero-filled border, no validity "
-                           "test in its edge detector)"}}  # fmt: skip
+    checks = {
+        "new": {
+            "max_abs_diff_vs_previous": diff,
+            "check": f"SEE3 {en.mean().item():.6f} over {en.numel()} edge px",
+        },
+        "official": {
+            "check": f"SEE3 {official():.6f} (zero-filled border, no validity "
+            "test in its edge detector)"
+        },
+    }
     return _rows("see3 (incl. edges)", f"{w}x{h}", times, "ratio >= 6", checks)
 
 
@@ -178,10 +210,14 @@ def _bench_dda(ctx, repeats):
     g = torch.from_numpy(gt)
     gen = torch.Generator().manual_seed(0)
     rng = np.random.default_rng(0)
-    times = interleave({"official": lambda: off.official_dda(gt, n, 10, rng=rng),
-                        "previous": lambda: ref.dda_points(g, n, rho=10, generator=gen),
-                        "new": lambda: dda_points(g, n, rho=10, generator=gen)},
-                       repeats)  # fmt: skip
+    times = interleave(
+        {
+            "official": lambda: off.official_dda(gt, n, 10, rng=rng),
+            "previous": lambda: ref.dda_points(g, n, rho=10, generator=gen),
+            "new": lambda: dda_points(g, n, rho=10, generator=gen),
+        },
+        repeats,
+    )
     band = (ref.dilate(ref.boundary_mask(g, 1.0), 10)).numpy()
 
     def frac(coords):
@@ -191,13 +227,21 @@ def _bench_dda(ctx, repeats):
     fp = frac(ref.dda_points(g, n, rho=10, generator=gen)[0])
     pts = off.official_dda(gt, n, 10, rng=rng)
     obands = off.official_boundaries(gt, 1.0, 10)
-    fo = float(obands[np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1),
-                      np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)].mean())  # fmt: skip
-    checks = {"new": {"max_abs_diff_vs_previous": abs(fn - fp),
-                      "check": f"band fraction {fn:.3f} (previous {fp:.3f}; random draws, "
-                      "so the diff is of the statistic)"},
-              "previous": {"check": f"band fraction {fp:.3f}"},
-              "official": {"check": f"band fraction {fo:.3f} (own band, rint lookup)"}}  # fmt: skip
+    fo = float(
+        obands[
+            np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1),
+            np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1),
+        ].mean()
+    )
+    checks = {
+        "new": {
+            "max_abs_diff_vs_previous": abs(fn - fp),
+            "check": f"band fraction {fn:.3f} (previous {fp:.3f}; random draws, "
+            "so the diff is of the statistic)",
+        },
+        "previous": {"check": f"band fraction {fp:.3f}"},
+        "official": {"check": f"band fraction {fo:.3f} (own band, rint lookup)"},
+    }
     return _rows(f"dda N={n} rho=10", f"{w}x{h}", times, "ratio >= 12", checks)
 
 
@@ -232,10 +276,14 @@ def _bench_entropy(ctx, repeats):
     pick = np.random.default_rng(5).choice(h * w, m, replace=False)
     flat = [f.reshape(-1)[pick].astype(np.float64) for f in fields]
     fine = np.array([off.fine_entropy(*(float(f[i]) for f in flat)) for i in range(m)])
-    err = {k: float(np.abs(v.reshape(-1)[pick] - fine).max())
-           for k, v in (("official", h_off), ("previous", h_prev), ("new", h_new))}  # fmt: skip
-    checks = {k: {"max_err_vs_fine_nats": e, "check": f"max error {e:.1e} nats on {m} px"}
-              for k, e in err.items()}  # fmt: skip
+    err = {
+        k: float(np.abs(v.reshape(-1)[pick] - fine).max())
+        for k, v in (("official", h_off), ("previous", h_prev), ("new", h_new))
+    }
+    checks = {
+        k: {"max_err_vs_fine_nats": e, "check": f"max error {e:.1e} nats on {m} px"}
+        for k, e in err.items()
+    }
     checks["official"]["check"] += f" (time: sum of {len(blocks)} interleaved row blocks)"
     checks["new"]["max_abs_diff_vs_previous"] = float(np.abs(h_new - h_prev).max())
     checks["new"]["check"] += " (target <= 1e-4)"

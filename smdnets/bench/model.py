@@ -97,8 +97,16 @@ def bench_head(ctx):
     def matmul():
         torch.matmul(a, b)
 
-    times = interleave({"matmul": matmul, "fwd_smd": fwd_smd, "fwd_ref": fwd_ref,
-                        "fb_smd": fb_smd, "fb_ref": fb_ref}, repeats)  # fmt: skip
+    times = interleave(
+        {
+            "matmul": matmul,
+            "fwd_smd": fwd_smd,
+            "fwd_ref": fwd_ref,
+            "fb_smd": fb_smd,
+            "fb_ref": fb_ref,
+        },
+        repeats,
+    )
     # numeric agreement (same weights): outputs, and gradients of the first layer
     with torch.no_grad():
         out_smd = head.raw(x)
@@ -109,25 +117,43 @@ def bench_head(ctx):
     g_smd, g_ref = head.layers[0].weight.grad, ref.convs[0].weight.grad.squeeze(-1)
     diff_grad = float((g_smd - g_ref).abs().max() / g_ref.abs().max().clamp_min(1e-30))
     mm_rate = mm_flops / median_of(times["matmul"])
-    rows = [{
-        "impl": "torch.matmul", "pass": f"({n}x{big.in_features})@({big.in_features}x"
-        f"{big.out_features})", "points": n, "median_s": median_of(times["matmul"]),
-        "min_s": min(times["matmul"]), "points_per_s": math.nan, "gflops": mm_rate / 1e9,
-        "frac_of_matmul": 1.0, "ratio_ref_over_smd": math.nan, "max_abs_diff": math.nan,
-    }]  # fmt: skip
+    rows = [
+        {
+            "impl": "torch.matmul",
+            "pass": f"({n}x{big.in_features})@({big.in_features}x{big.out_features})",
+            "points": n,
+            "median_s": median_of(times["matmul"]),
+            "min_s": min(times["matmul"]),
+            "points_per_s": math.nan,
+            "gflops": mm_rate / 1e9,
+            "frac_of_matmul": 1.0,
+            "ratio_ref_over_smd": math.nan,
+            "max_abs_diff": math.nan,
+        }
+    ]
     for pas, factor in (("fwd", 1.0), ("fwd+bwd", 3.0)):
         key = "fwd" if pas == "fwd" else "fb"
         t_smd = median_of(times[f"{key}_smd"])
-        for impl, k in (("SMDHead (Linear, rows)", f"{key}_smd"),
-                        ("reference (Conv1d + cat)", f"{key}_ref")):  # fmt: skip
+        for impl, k in (
+            ("SMDHead (Linear, rows)", f"{key}_smd"),
+            ("reference (Conv1d + cat)", f"{key}_ref"),
+        ):
             t = median_of(times[k])
             rate = factor * fpp * n / t
-            rows.append({
-                "impl": impl, "pass": pas, "points": n, "median_s": t, "min_s": min(times[k]),
-                "points_per_s": n / t, "gflops": rate / 1e9, "frac_of_matmul": rate / mm_rate,
-                "ratio_ref_over_smd": t / t_smd,
-                "max_abs_diff": diff_fwd if pas == "fwd" else diff_grad,
-            })  # fmt: skip
+            rows.append(
+                {
+                    "impl": impl,
+                    "pass": pas,
+                    "points": n,
+                    "median_s": t,
+                    "min_s": min(times[k]),
+                    "points_per_s": n / t,
+                    "gflops": rate / 1e9,
+                    "frac_of_matmul": rate / mm_rate,
+                    "ratio_ref_over_smd": t / t_smd,
+                    "max_abs_diff": diff_fwd if pas == "fwd" else diff_grad,
+                }
+            )
     df = pd.DataFrame(rows)
     df["in_dim"], df["hidden"], df["flops_per_point"] = in_dim, str(hidden), fpp
     notes = [
@@ -188,13 +214,19 @@ def _train_gt_rows(left, right, gts, in_size, n, hidden, repeats) -> list[dict]:
     times = interleave(fns, repeats)
     rows = []
     for s, (disp, _) in gts.items():
-        rows.append({
-            "gt_scale": s, "gt_size": f"{disp.shape[0]}x{disp.shape[1]}",
-            "input": f"{in_size[0]}x{in_size[1]}", "points": n, "hidden": str(hidden),
-            "step_median_s": median_of(times[f"step{s}"]), "step_min_s": min(times[f"step{s}"]),
-            "sampling_median_s": median_of(times[f"sample{s}"]),
-            "ratio_vs_x1": median_of(times[f"step{s}"]) / median_of(times["step1"]),
-        })  # fmt: skip
+        rows.append(
+            {
+                "gt_scale": s,
+                "gt_size": f"{disp.shape[0]}x{disp.shape[1]}",
+                "input": f"{in_size[0]}x{in_size[1]}",
+                "points": n,
+                "hidden": str(hidden),
+                "step_median_s": median_of(times[f"step{s}"]),
+                "step_min_s": min(times[f"step{s}"]),
+                "sampling_median_s": median_of(times[f"sample{s}"]),
+                "ratio_vs_x1": median_of(times[f"step{s}"]) / median_of(times["step1"]),
+            }
+        )
     return rows
 
 
@@ -203,8 +235,9 @@ def bench_train_gt(ctx):
     from smdnets.engine.builders import gt_at_input
 
     in_size = ctx.pick((128, 256), (64, 128), (32, 64))
-    configs = ctx.pick([(2048, CPU_HIDDEN), (50_000, PAPER_HIDDEN)], [(2048, CPU_HIDDEN)],
-                       [(256, (32, 16))])  # fmt: skip
+    configs = ctx.pick(
+        [(2048, CPU_HIDDEN), (50_000, PAPER_HIDDEN)], [(2048, CPU_HIDDEN)], [(256, (32, 16))]
+    )
     repeats = ctx.pick(7, 5, 1)
     left, right, disp4, f = _cpu_frame(in_size)
     valid4 = torch.isfinite(disp4) & (disp4 > 0)
@@ -239,8 +272,11 @@ def _e2e_row(ctx, config, run_dir, warm: int, steps: int, reps: int) -> dict:
 
         fit(config, run_dir, progress=False, max_steps=warm)
         summary = fit(config, run_dir, progress=False, max_steps=warm + steps)
-        row.update(via="train.fit", it_per_s=summary["steps_per_second"],
-                   s_per_it=1 / summary["steps_per_second"])  # fmt: skip
+        row.update(
+            via="train.fit",
+            it_per_s=summary["steps_per_second"],
+            s_per_it=1 / summary["steps_per_second"],
+        )
     except Exception as exc:  # fit not usable (yet): hand loop over the builders
         torch.manual_seed(0)
         model = build_model(config).train()
@@ -254,28 +290,40 @@ def _e2e_row(ctx, config, run_dir, warm: int, steps: int, reps: int) -> dict:
             hand_step(model, b, opt)
 
         t = interleave({"s": one_step}, steps, warmup=warm)["s"]
-        row.update(via=f"hand loop (fit: {type(exc).__name__}: {str(exc)[:60]})",
-                   it_per_s=1 / median_of(t), s_per_it=median_of(t))  # fmt: skip
+        row.update(
+            via=f"hand loop (fit: {type(exc).__name__}: {str(exc)[:60]})",
+            it_per_s=1 / median_of(t),
+            s_per_it=median_of(t),
+        )
     # inference at the profile's input size (one pair), x1 and x4 (GT resolution)
     torch.manual_seed(0)
     model = build_model(config).eval()
     sample = build_dataset(config, split="test")[0]
     left, right = sample.left.unsqueeze(0), sample.right.unsqueeze(0)
-    t = interleave({
-        "x1": lambda: model.predict(left, right, scale=1.0),
-        "x4": lambda: model.predict(left, right, scale=4.0),
-        "orig": lambda: model.predict_original(left, right),
-    }, reps)  # fmt: skip
-    row.update(input=f"{left.shape[-2]}x{left.shape[-1]}",
-               infer_ms_x1=1e3 * median_of(t["x1"]), infer_ms_x4=1e3 * median_of(t["x4"]),
-               infer_ms_original=1e3 * median_of(t["orig"]))  # fmt: skip
+    t = interleave(
+        {
+            "x1": lambda: model.predict(left, right, scale=1.0),
+            "x4": lambda: model.predict(left, right, scale=4.0),
+            "orig": lambda: model.predict_original(left, right),
+        },
+        reps,
+    )
+    row.update(
+        input=f"{left.shape[-2]}x{left.shape[-1]}",
+        infer_ms_x1=1e3 * median_of(t["x1"]),
+        infer_ms_x4=1e3 * median_of(t["x4"]),
+        infer_ms_original=1e3 * median_of(t["orig"]),
+    )
     return row
 
 
 def bench_e2e(ctx):
     """Training iterations/s per backbone and profile (``engine.train.fit``), inference ms/pair."""
-    backbones = {"unet": "unet-bimodal-random", "psm": "psm-bimodal-dda10",
-                 "hsm": "hsm-bimodal-dda10"}  # fmt: skip
+    backbones = {
+        "unet": "unet-bimodal-random",
+        "psm": "psm-bimodal-dda10",
+        "hsm": "hsm-bimodal-dda10",
+    }
     profiles = ctx.pick(("tiny", "cpu"), ("tiny", "cpu"), ("tiny",))
     warm, steps = ctx.pick(2, 1, 1), ctx.pick(10, 3, 1)
     reps = ctx.pick(5, 3, 1)
@@ -284,12 +332,18 @@ def bench_e2e(ctx):
         for name, preset in backbones.items():
             if ctx.smoke and name != "psm":
                 continue
-            config = bench_config(ctx, preset, profile, **{"optim.ckpt_every": 10**6,
-                                                           "optim.log_every": 10**6})  # fmt: skip
+            config = bench_config(
+                ctx, preset, profile, **{"optim.ckpt_every": 10**6, "optim.log_every": 10**6}
+            )
             run_dir = scratch_dir(ctx, f"run-{preset}-{profile}")
-            row = {"backbone": name, "profile": profile, "preset": preset,
-                   "batch": config.optim.batch_size, "points": config.sampling.n_points,
-                   "crop": f"{config.data.crop[0]}x{config.data.crop[1]}"}  # fmt: skip
+            row = {
+                "backbone": name,
+                "profile": profile,
+                "preset": preset,
+                "batch": config.optim.batch_size,
+                "points": config.sampling.n_points,
+                "crop": f"{config.data.crop[0]}x{config.data.crop[1]}",
+            }
             try:
                 row.update(_e2e_row(ctx, config, run_dir, warm, steps, reps))
             except Exception as exc:  # report the failure in the table, keep going

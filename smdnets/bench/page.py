@@ -103,10 +103,17 @@ def machine_table(results: dict[str, BenchResult]) -> pd.DataFrame:
     rows = []
     for r in results.values():
         m = r.provenance.get("machine", {})
-        rows.append({"CPU": m.get("cpu"), "logical CPUs": m.get("logical_cpus"),
-                     "memory (GiB)": m.get("memory_gib"), "GPU": m.get("cuda") or "none",
-                     "python": m.get("python"), "torch": m.get("torch"),
-                     "platform": m.get("platform")})  # fmt: skip
+        rows.append(
+            {
+                "CPU": m.get("cpu"),
+                "logical CPUs": m.get("logical_cpus"),
+                "memory (GiB)": m.get("memory_gib"),
+                "GPU": m.get("cuda") or "none",
+                "python": m.get("python"),
+                "torch": m.get("torch"),
+                "platform": m.get("platform"),
+            }
+        )
     return pd.DataFrame(rows).drop_duplicates().reset_index(drop=True)
 
 
@@ -122,13 +129,18 @@ def provenance_table(results: dict[str, BenchResult]) -> pd.DataFrame:
         p = r.provenance
         git, m = p.get("git", {}), p.get("machine", {})
         load = m.get("loadavg_1_5_15", [None])[0], m.get("loadavg_at_end", [None])[0]
-        rows.append({
-            "benchmark": name, "mode": p.get("mode", "unknown"),
-            "measured": p.get("started", "unknown"),
-            "commit": (git.get("commit") or "unknown")[:12],
-            "dirty": git.get("dirty"), "threads": p.get("threads"),
-            "load start/end": f"{load[0]} / {load[1]}", "wall (s)": p.get("wall_s"),
-        })  # fmt: skip
+        rows.append(
+            {
+                "benchmark": name,
+                "mode": p.get("mode", "unknown"),
+                "measured": p.get("started", "unknown"),
+                "commit": (git.get("commit") or "unknown")[:12],
+                "dirty": git.get("dirty"),
+                "threads": p.get("threads"),
+                "load start/end": f"{load[0]} / {load[1]}",
+                "wall (s)": p.get("wall_s"),
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -137,8 +149,10 @@ def commands_markdown(results: dict[str, BenchResult]) -> str:
     by_command: dict[str, list[str]] = {}
     for name, r in results.items():
         by_command.setdefault(r.provenance.get("command", "unknown"), []).append(name)
-    return "\n\n".join(f"{', '.join(f'`{n}`' for n in names)}:\n\n```console\n{command}\n```"
-                         for command, names in by_command.items())  # fmt: skip
+    return "\n\n".join(
+        f"{', '.join(f'`{n}`' for n in names)}:\n\n```console\n{command}\n```"
+        for command, names in by_command.items()
+    )
 
 
 def commits_since(commit: str | None) -> int | None:
@@ -150,9 +164,13 @@ def commits_since(commit: str | None) -> int | None:
     if not commit:
         return None
     try:
-        done = subprocess.run(["git", "rev-list", "--count", f"{commit}..HEAD"],
-                              cwd=Path(__file__).resolve().parent, capture_output=True,
-                              text=True, timeout=30)  # fmt: skip
+        done = subprocess.run(
+            ["git", "rev-list", "--count", f"{commit}..HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return int(done.stdout.strip()) if done.returncode == 0 and done.stdout.strip() else None
@@ -166,13 +184,17 @@ def measured_line(result: BenchResult) -> str:
     git, machine = prov.get("git") or {}, prov.get("machine") or {}
     commit = git.get("commit")
     where = machine.get("cpu") or "an unrecorded CPU"
-    line = (f"Measured {prov.get('started', '?')} at commit `{(commit or '?')[:10]}`"
-            f"{' (with uncommitted changes)' if git.get('dirty') else ''} on {where}, "
-            f"{prov.get('threads', '?')} thread(s), {prov.get('mode', '?')} mode.")  # fmt: skip
+    line = (
+        f"Measured {prov.get('started', '?')} at commit `{(commit or '?')[:10]}`"
+        f"{' (with uncommitted changes)' if git.get('dirty') else ''} on {where}, "
+        f"{prov.get('threads', '?')} thread(s), {prov.get('mode', '?')} mode."
+    )
     behind = commits_since(commit)
     if behind:
-        line += (f" **The code is {behind} commit(s) newer**: these figures are of the older "
-                 "code (`make bench` measures again).")  # fmt: skip
+        line += (
+            f" **The code is {behind} commit(s) newer**: these figures are of the older "
+            "code (`make bench` measures again)."
+        )
     elif behind == 0:
         line += " The code is that commit's."
     return line
@@ -196,8 +218,13 @@ def shown(result: BenchResult) -> pd.DataFrame:
     return view
 
 
-def full_predict_verdict(result: BenchResult, *, impl: str | None = None,
-                         time_ratio: float = 0.5, memory_ratio: float = 1.15) -> str:  # fmt: skip
+def full_predict_verdict(
+    result: BenchResult,
+    *,
+    impl: str | None = None,
+    time_ratio: float = 0.5,
+    memory_ratio: float = 1.15,
+) -> str:
     """Markdown: the dense-predict targets judged from the table (issue targets: time <= half
     the official at every measured scale, peak RSS at x8 within 15 % of x1).
 
@@ -276,16 +303,37 @@ def plot_full_predict(result: BenchResult):
         ax2.plot(sel["scale"], sel["peak_rss_gib"], marker="o", label=impl)
     off = df.dropna(subset=["official_s"]).drop_duplicates("scale").sort_values("scale")
     if len(off):
-        ax1.plot(off["scale"], off["official_s"], marker="s", ls="--", color="k",
-                 label="official code")  # fmt: skip
-        ax1.plot(off["scale"], off["official_s"] / 2, ls=":", color="grey",
-                 label="target: half the official time")  # fmt: skip
-        ax2.plot(off["scale"], off["official_peak_gib"], marker="s", ls="--", color="k",
-                 label="official code")  # fmt: skip
-    ax1.set(xscale="log", yscale="log", xlabel="output scale (x input 256x512)",
-            ylabel="time (s)", title="dense predict time")  # fmt: skip
-    ax2.set(xscale="log", xlabel="output scale", ylabel="peak RSS (GiB)",
-            title="peak resident memory (fresh process)")  # fmt: skip
+        ax1.plot(
+            off["scale"], off["official_s"], marker="s", ls="--", color="k", label="official code"
+        )
+        ax1.plot(
+            off["scale"],
+            off["official_s"] / 2,
+            ls=":",
+            color="grey",
+            label="target: half the official time",
+        )
+        ax2.plot(
+            off["scale"],
+            off["official_peak_gib"],
+            marker="s",
+            ls="--",
+            color="k",
+            label="official code",
+        )
+    ax1.set(
+        xscale="log",
+        yscale="log",
+        xlabel="output scale (x input 256x512)",
+        ylabel="time (s)",
+        title="dense predict time",
+    )
+    ax2.set(
+        xscale="log",
+        xlabel="output scale",
+        ylabel="peak RSS (GiB)",
+        title="peak resident memory (fresh process)",
+    )
     ax2.set_ylim(bottom=0)
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
@@ -313,8 +361,11 @@ def plot_full_train(result: BenchResult):
     fig, ax = plt.subplots(figsize=(7, 1.2 + 0.45 * len(values)))
     ax.barh(labels, values, color=colors)
     ax.axvline(row.get("target_s", 20.0), ls=":", color="grey", label="target")
-    ax.set(xlabel="seconds per step", title=f"training step, input {row['input']}, GT "
-           f"{row['gt_size']}, N = {int(row['points']):,}")  # fmt: skip
+    ax.set(
+        xlabel="seconds per step",
+        title=f"training step, input {row['input']}, GT "
+        f"{row['gt_size']}, N = {int(row['points']):,}",
+    )
     ax.invert_yaxis()
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -349,8 +400,10 @@ def plot_head(result: BenchResult):
 
     df = result.table
     fig, ax = plt.subplots(figsize=(6, 2.8))
-    labels = [f"{i} ({p})" if i != "torch.matmul" else "torch.matmul (largest layer)"
-              for i, p in zip(df["impl"], df["pass"])]  # fmt: skip
+    labels = [
+        f"{i} ({p})" if i != "torch.matmul" else "torch.matmul (largest layer)"
+        for i, p in zip(df["impl"], df["pass"])
+    ]
     ax.barh(labels, df["gflops"], color="C0")
     ax.set(xlabel="GFLOP/s (1 thread)", title="SMD head throughput")
     ax.invert_yaxis()

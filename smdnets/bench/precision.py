@@ -47,8 +47,12 @@ def _pixel_differences(model, dataset, n: int, precision: str) -> dict[str, floa
         count += diff.numel()
         for k in ("mu1", "mu2"):
             worst_modes = max(worst_modes, float((got[k] - ref[k]).abs().max()))
-    return {"max": worst, "mean": total / max(count, 1),
-            "over_1px_pct": 100.0 * over / max(count, 1), "max_modes": worst_modes}  # fmt: skip
+    return {
+        "max": worst,
+        "mean": total / max(count, 1),
+        "over_1px_pct": 100.0 * over / max(count, 1),
+        "max_modes": worst_modes,
+    }
 
 
 def bench_precision(ctx):
@@ -76,30 +80,55 @@ def bench_precision(ctx):
         if metric not in ref:
             continue
         diff = low[metric] - ref[metric]
-        rows.append({
-            "metric": metric, "float32": float(ref[metric].mean()),
-            "bfloat16": float(low[metric].mean()), "mean_diff": float(diff.mean()),
-            "rel_diff_pct": 100.0 * float(diff.mean()) / float(ref[metric].mean()),
-            "max_abs_diff_per_image": float(diff.abs().max()), "images": n,
-            "pixels_over_1px_pct": np.nan,
-        })  # fmt: skip
+        rows.append(
+            {
+                "metric": metric,
+                "float32": float(ref[metric].mean()),
+                "bfloat16": float(low[metric].mean()),
+                "mean_diff": float(diff.mean()),
+                "rel_diff_pct": 100.0 * float(diff.mean()) / float(ref[metric].mean()),
+                "max_abs_diff_per_image": float(diff.abs().max()),
+                "images": n,
+                "pixels_over_1px_pct": np.nan,
+            }
+        )
     px = _pixel_differences(model, dataset, n, "bfloat16")
-    rows.append({
-        "metric": "disparity px (per pixel)", "float32": np.nan, "bfloat16": np.nan,
-        "mean_diff": px["mean"], "rel_diff_pct": np.nan, "max_abs_diff_per_image": px["max"],
-        "images": n, "pixels_over_1px_pct": px["over_1px_pct"],
-    })  # fmt: skip
-    rows.append({
-        "metric": "mu1, mu2 px (per pixel)", "float32": np.nan, "bfloat16": np.nan,
-        "mean_diff": np.nan, "rel_diff_pct": np.nan, "max_abs_diff_per_image": px["max_modes"],
-        "images": n, "pixels_over_1px_pct": np.nan,
-    })  # fmt: skip
-    rows.append({
-        "metric": "evaluation seconds", "float32": seconds["float32"],
-        "bfloat16": seconds["bfloat16"], "mean_diff": seconds["bfloat16"] - seconds["float32"],
-        "rel_diff_pct": 100.0 * (seconds["bfloat16"] / seconds["float32"] - 1.0),
-        "max_abs_diff_per_image": np.nan, "images": n, "pixels_over_1px_pct": np.nan,
-    })  # fmt: skip
+    rows.append(
+        {
+            "metric": "disparity px (per pixel)",
+            "float32": np.nan,
+            "bfloat16": np.nan,
+            "mean_diff": px["mean"],
+            "rel_diff_pct": np.nan,
+            "max_abs_diff_per_image": px["max"],
+            "images": n,
+            "pixels_over_1px_pct": px["over_1px_pct"],
+        }
+    )
+    rows.append(
+        {
+            "metric": "mu1, mu2 px (per pixel)",
+            "float32": np.nan,
+            "bfloat16": np.nan,
+            "mean_diff": np.nan,
+            "rel_diff_pct": np.nan,
+            "max_abs_diff_per_image": px["max_modes"],
+            "images": n,
+            "pixels_over_1px_pct": np.nan,
+        }
+    )
+    rows.append(
+        {
+            "metric": "evaluation seconds",
+            "float32": seconds["float32"],
+            "bfloat16": seconds["bfloat16"],
+            "mean_diff": seconds["bfloat16"] - seconds["float32"],
+            "rel_diff_pct": 100.0 * (seconds["bfloat16"] / seconds["float32"] - 1.0),
+            "max_abs_diff_per_image": np.nan,
+            "images": n,
+            "pixels_over_1px_pct": np.nan,
+        }
+    )
     in_size = tuple(dataset[0].left.shape[-2:])
     gt_size = tuple(dataset[0].disp.shape[-2:])
     notes = [

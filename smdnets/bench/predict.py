@@ -101,9 +101,16 @@ def child_predict(
                     del cost, disp
             times.append(time.perf_counter() - start)
     finite = close_outputs(mm, folder, f"{method}_{scale}_*.npy")
-    return {"times": times, "peak_anon": peak.peak, "base_anon": base,
-            "ru_maxrss": ru_maxrss_bytes(), "out_size": list(out_size), "finite": finite,
-            "keys": keys, "chunk_points": points}  # fmt: skip
+    return {
+        "times": times,
+        "peak_anon": peak.peak,
+        "base_anon": base,
+        "ru_maxrss": ru_maxrss_bytes(),
+        "out_size": list(out_size),
+        "finite": finite,
+        "keys": keys,
+        "chunk_points": points,
+    }
 
 
 def _plot_memory_time(df: pd.DataFrame, path: Path, title: str) -> None:
@@ -113,9 +120,11 @@ def _plot_memory_time(df: pd.DataFrame, path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
-    styles = {"smd": ("C0", "o", "SMD head, default chunk_bytes, memmap outputs"),
-              "smd chunk=": ("C2", "^", "SMD head, chunk {chunk}, memmap outputs"),
-              "original": ("C3", "s", "original: cost volume upsampled + soft-argmin")}  # fmt: skip
+    styles = {
+        "smd": ("C0", "o", "SMD head, default chunk_bytes, memmap outputs"),
+        "smd chunk=": ("C2", "^", "SMD head, chunk {chunk}, memmap outputs"),
+        "original": ("C3", "s", "original: cost volume upsampled + soft-argmin"),
+    }
     for method, (color, marker, label) in styles.items():
         if method.endswith("="):
             names = [m for m in df["method"].unique() if m.startswith(method)]
@@ -129,13 +138,27 @@ def _plot_memory_time(df: pd.DataFrame, path: Path, title: str) -> None:
         ax1.plot(sel["out_mpx"], sel["peak_anon_mib"], marker=marker, color=color, label=label)
         ax2.plot(sel["out_mpx"], sel["median_s"], marker=marker, color=color, label=label)
         if method == "smd":
-            ax1.plot(sel["out_mpx"], sel["ru_maxrss_mib"], ls=":", color=color,
-                     label="SMD, ru_maxrss (incl. mapped output pages)")  # fmt: skip
-    ax1.set(xscale="log", xlabel="output pixels (Mpx)", ylabel="peak memory (MiB)",
-            title="peak resident memory (fresh process)")  # fmt: skip
+            ax1.plot(
+                sel["out_mpx"],
+                sel["ru_maxrss_mib"],
+                ls=":",
+                color=color,
+                label="SMD, ru_maxrss (incl. mapped output pages)",
+            )
+    ax1.set(
+        xscale="log",
+        xlabel="output pixels (Mpx)",
+        ylabel="peak memory (MiB)",
+        title="peak resident memory (fresh process)",
+    )
     ax1.set_ylim(bottom=0)
-    ax2.set(xscale="log", yscale="log", xlabel="output pixels (Mpx)", ylabel="time (s)",
-            title="time (median)")  # fmt: skip
+    ax2.set(
+        xscale="log",
+        yscale="log",
+        xlabel="output pixels (Mpx)",
+        ylabel="time (s)",
+        title="time (median)",
+    )
     smd = df[(df["method"] == "smd")].sort_values("out_mpx")
     if len(smd):
         x = np.array([smd["out_mpx"].min(), smd["out_mpx"].max()])
@@ -159,13 +182,13 @@ def _chunk_sweep(ctx, in_size, max_disp, hidden) -> list[dict]:
 
     model, left, right = _predict_model(in_size, max_disp, hidden)
     mib = 2**20
-    configs = {f"chunk={c}": {"chunk": c} for c in ctx.pick((8192, 65536), (8192, 65536),
-                                                            (1024,))}  # fmt: skip
+    configs = {f"chunk={c}": {"chunk": c} for c in ctx.pick((8192, 65536), (8192, 65536), (1024,))}
     for b in ctx.pick((16, 32, 64, 128, 256), (32, 64, 128), (64,)):
         configs[f"chunk_bytes={b} MiB"] = {"chunk_bytes": b * mib}
     model.predict(left, right, out_size=(8, 8))
-    fns = {k: (lambda kw=kw: model.predict(left, right, scale=4.0, **kw)) for k, kw in
-           configs.items()}  # fmt: skip
+    fns = {
+        k: (lambda kw=kw: model.predict(left, right, scale=4.0, **kw)) for k, kw in configs.items()
+    }
     times = interleave(fns, ctx.pick(3, 3, 1))
     ho, wo = 4 * in_size[0], 4 * in_size[1]
     default = f"chunk_bytes={DEFAULT_CHUNK_BYTES // mib} MiB"
@@ -174,12 +197,22 @@ def _chunk_sweep(ctx, in_size, max_disp, hidden) -> list[dict]:
     for k, t in times.items():
         kw = configs[k]
         med = median_of(t)
-        rows.append({"method": f"sweep {k}", "chunk": model.chunk_size(**kw),
-                     "chunk_bytes": kw.get("chunk_bytes", math.nan), "scale": 4.0,
-                     "out_size": f"{ho}x{wo}", "out_mpx": ho * wo / 1e6, "median_s": med,
-                     "min_s": min(t), "repeats": len(t), "s_per_mpx": med / (ho * wo / 1e6),
-                     "vs_default": med / ref,
-                     "note": f"time / time({default}) = {med / ref:.2f}"})  # fmt: skip
+        rows.append(
+            {
+                "method": f"sweep {k}",
+                "chunk": model.chunk_size(**kw),
+                "chunk_bytes": kw.get("chunk_bytes", math.nan),
+                "scale": 4.0,
+                "out_size": f"{ho}x{wo}",
+                "out_mpx": ho * wo / 1e6,
+                "median_s": med,
+                "min_s": min(t),
+                "repeats": len(t),
+                "s_per_mpx": med / (ho * wo / 1e6),
+                "vs_default": med / ref,
+                "note": f"time / time({default}) = {med / ref:.2f}",
+            }
+        )
     return rows
 
 
@@ -206,8 +239,12 @@ def bench_predict(ctx):
     rows += _chunk_sweep(ctx, in_size, max_disp, hidden)
     df = _predict_frame(rows, [method for method, _ in series])
     plot = ctx.out_dir / "bench_memory_time.png"
-    _plot_memory_time(df, plot, f"tiny PSM + SMD head {hidden}, input {in_size[0]}x{in_size[1]}, "
-                      f"{ctx.threads} threads ({ctx.mode} mode)")  # fmt: skip
+    _plot_memory_time(
+        df,
+        plot,
+        f"tiny PSM + SMD head {hidden}, input {in_size[0]}x{in_size[1]}, "
+        f"{ctx.threads} threads ({ctx.mode} mode)",
+    )
     return df, _predict_notes(df, in_size, scales, max_disp, hidden, small, budget, plot)
 
 
@@ -230,21 +267,36 @@ def _predict_row(ctx, method, ck, s, in_size, max_disp, hidden, budget, folder) 
         row.update(median_s=math.nan, note=f"skipped: est. {est / 2**30:.1f} GiB volume")
         return row
     reps = 1 if px > 2e6 or ctx.quick else 3
-    res = run_child("smdnets.bench.predict:child_predict", {
-        "in_size": list(in_size), "scale": s, "max_disp": max_disp,
-        "hidden": list(hidden), "chunk": ck, "repeats": reps, "folder": str(folder),
-        "method": method.split()[0], "chunk_bytes": None},
-        threads=ctx.threads)  # fmt: skip
+    res = run_child(
+        "smdnets.bench.predict:child_predict",
+        {
+            "in_size": list(in_size),
+            "scale": s,
+            "max_disp": max_disp,
+            "hidden": list(hidden),
+            "chunk": ck,
+            "repeats": reps,
+            "folder": str(folder),
+            "method": method.split()[0],
+            "chunk_bytes": None,
+        },
+        threads=ctx.threads,
+    )
     t = median_of(res["times"])
     row.update(
-        median_s=t, min_s=min(res["times"]), repeats=len(res["times"]),
-        s_per_mpx=t / (px / 1e6), peak_anon_mib=to_mib(res["peak_anon"]),
+        median_s=t,
+        min_s=min(res["times"]),
+        repeats=len(res["times"]),
+        s_per_mpx=t / (px / 1e6),
+        peak_anon_mib=to_mib(res["peak_anon"]),
         base_anon_mib=to_mib(res["base_anon"]),
         delta_anon_mib=to_mib(res["peak_anon"] - res["base_anon"]),
-        ru_maxrss_mib=to_mib(res["ru_maxrss"]), finite=res["finite"],
+        ru_maxrss_mib=to_mib(res["ru_maxrss"]),
+        finite=res["finite"],
         chunk=res["chunk_points"] if method != "original" else math.nan,
-        outputs="+".join(res["keys"]), note="",
-    )  # fmt: skip
+        outputs="+".join(res["keys"]),
+        note="",
+    )
     return row
 
 

@@ -101,8 +101,13 @@ def git_state(root: Path | None = None) -> dict:
 
     def git(*args) -> str | None:
         try:
-            proc = subprocess.run(["git", "-C", str(root), *args], capture_output=True,
-                                  text=True, timeout=30, check=False)  # fmt: skip
+            proc = subprocess.run(
+                ["git", "-C", str(root), *args],
+                capture_output=True,
+                text=True,
+                timeout=30,
+                check=False,
+            )
         except (OSError, subprocess.SubprocessError):
             return None
         return proc.stdout if proc.returncode == 0 else None
@@ -110,8 +115,9 @@ def git_state(root: Path | None = None) -> dict:
     commit = git("rev-parse", "HEAD")
     if commit is None:
         return {"commit": None, "dirty": None}
-    status = git("status", "--porcelain", "--untracked-files=no", "--", ".",
-                 f":(exclude){BOOK_BENCH_DIR}")  # fmt: skip
+    status = git(
+        "status", "--porcelain", "--untracked-files=no", "--", ".", f":(exclude){BOOK_BENCH_DIR}"
+    )
     return {"commit": commit.strip(), "dirty": None if status is None else bool(status.strip())}
 
 
@@ -279,20 +285,30 @@ def run_benchmarks(
     if threads is not None:
         torch.set_num_threads(int(threads))
     out_dir = default_out_dir() if out_dir is None else Path(out_dir)
-    ctx = BenchContext(quick=quick or smoke, smoke=smoke, out_dir=out_dir,
-                       threads=torch.get_num_threads())  # fmt: skip
+    ctx = BenchContext(
+        quick=quick or smoke, smoke=smoke, out_dir=out_dir, threads=torch.get_num_threads()
+    )
     ctx.out_dir.mkdir(parents=True, exist_ok=True)
     command = shlex.join(
-        ["smdnets", "bench", *(["--quick"] if quick or smoke else []),
-         *[a for n in (only or []) for a in ("--only", n)],
-         "--out", str(out_dir), "--threads", str(ctx.threads)]
-    )  # fmt: skip
+        [
+            "smdnets",
+            "bench",
+            *(["--quick"] if quick or smoke else []),
+            *[a for n in (only or []) for a in ("--only", n)],
+            "--out",
+            str(out_dir),
+            "--threads",
+            str(ctx.threads),
+        ]
+    )
     info = machine_info()
     info.update(mode=ctx.mode, git=git_state(), command=command)
     atomic_write_text(ctx.out_dir / "machine.json", json.dumps(info, indent=1) + "\n")
     if verbose:
-        print(f"smdnets bench ({ctx.mode}) on {info['cpu']}, {info['torch_threads']} threads, "
-              f"load {info['loadavg_1_5_15']}, {info['date']}")  # fmt: skip
+        print(
+            f"smdnets bench ({ctx.mode}) on {info['cpu']}, {info['torch_threads']} threads, "
+            f"load {info['loadavg_1_5_15']}, {info['date']}"
+        )
     results: dict[str, pd.DataFrame] = {}
     try:
         for name in names:
@@ -306,12 +322,16 @@ def run_benchmarks(
             notes = [*notes, f"wall time of this benchmark: {wall:.1f} s ({ctx.mode} mode)"]
             atomic_write_text(ctx.out_dir / f"{name}.txt", "\n".join(notes) + "\n")
             provenance = {
-                "name": name, "mode": ctx.mode, "command": command, "threads": ctx.threads,
-                "wall_s": round(wall, 1), "started": started["date"],
+                "name": name,
+                "mode": ctx.mode,
+                "command": command,
+                "threads": ctx.threads,
+                "wall_s": round(wall, 1),
+                "started": started["date"],
                 "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                "git": info["git"], "machine": {**started, "loadavg_at_end": machine_info()[
-                    "loadavg_1_5_15"]},
-            }  # fmt: skip
+                "git": info["git"],
+                "machine": {**started, "loadavg_at_end": machine_info()["loadavg_1_5_15"]},
+            }
             atomic_write_text(ctx.out_dir / f"{name}.json", json.dumps(provenance, indent=1) + "\n")
             if verbose:
                 print(f"\n== {name} ==")

@@ -122,16 +122,22 @@ class _Stepper:
         if hasattr(builders, "build_optimizer"):  # this tree's optimiser construction
             self.optimizer = builders.build_optimizer(config, self.params)
         else:  # the construction of engine/train.py before build_optimizer existed
-            self.optimizer = torch.optim.Adam(self.params, lr=o.lr, betas=(0.9, 0.999),
-                                              weight_decay=o.weight_decay)  # fmt: skip
+            self.optimizer = torch.optim.Adam(
+                self.params, lr=o.lr, betas=(0.9, 0.999), weight_decay=o.weight_decay
+            )
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
             self.optimizer, milestones=resolve_milestones(o), gamma=o.gamma
         )
         dataset = builders.build_dataset(config, train=True)
         sampler = builders.ResumableSampler(len(dataset), batch_size=o.batch_size, seed=o.seed)
-        loader = DataLoader(dataset, batch_size=o.batch_size, sampler=sampler, num_workers=0,
-                            collate_fn=collate,
-                            generator=torch.Generator().manual_seed(o.seed))  # fmt: skip
+        loader = DataLoader(
+            dataset,
+            batch_size=o.batch_size,
+            sampler=sampler,
+            num_workers=0,
+            collate_fn=collate,
+            generator=torch.Generator().manual_seed(o.seed),
+        )
         self.batches = iter(loader)
         self.model.train()
         self.clip = o.grad_clip or math.inf
@@ -213,12 +219,21 @@ class _Child:
 
     def __init__(self, tree: Path, threads: int) -> None:
         # no __pycache__ written into the (baseline) checkout
-        env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": str(threads),
-               "MKL_NUM_THREADS": str(threads), "PYTHONDONTWRITEBYTECODE": "1"}  # fmt: skip
+        env = {
+            **os.environ,
+            "PYTHONPATH": str(tree),
+            "OMP_NUM_THREADS": str(threads),
+            "MKL_NUM_THREADS": str(threads),
+            "PYTHONDONTWRITEBYTECODE": "1",
+        }
         self.proc = subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "--child"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, text=True, cwd=str(tree),
-        )  # fmt: skip
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            env=env,
+            text=True,
+            cwd=str(tree),
+        )
 
     def ask(self, **msg) -> dict:
         self.proc.stdin.write(json.dumps(msg) + "\n")
@@ -270,9 +285,16 @@ def profile_trees(
     rows = []
     try:
         for preset in presets:
-            losses = {k: c.ask(cmd="init", preset=preset, data_root=root, threads=threads,
-                               check_steps=check_steps)["losses"]
-                      for k, c in children.items()}  # fmt: skip
+            losses = {
+                k: c.ask(
+                    cmd="init",
+                    preset=preset,
+                    data_root=root,
+                    threads=threads,
+                    check_steps=check_steps,
+                )["losses"]
+                for k, c in children.items()
+            }
             times = {k: [] for k in children}
             for _ in range(rounds):  # interleaved: base, new, base, new, ...
                 for k, c in children.items():
@@ -281,20 +303,26 @@ def profile_trees(
             for _ in range(profile_rounds):  # interleaved too; median per component
                 for k, c in children.items():
                     prof[k].append(c.ask(cmd="profile", steps=profile_steps)["components"])
-            comps = {k: {c: statistics.median(p[c] for p in v) for c in COMPONENTS}
-                     for k, v in prof.items()}  # fmt: skip
+            comps = {
+                k: {c: statistics.median(p[c] for p in v) for c in COMPONENTS}
+                for k, v in prof.items()
+            }
             med = {k: statistics.median(v) for k, v in times.items()}
             ref = next(iter(children))
             for k in children:
                 diff = max(abs(a - b) for a, b in zip(losses[k], losses[ref]))
-                row = {"preset": preset, "impl": k, "step_ms": 1000 * med[k],
-                       "steps_per_s": 1.0 / med[k],
-                       "speedup": med[ref] / med[k] if "base" in children else float("nan"),
-                       **{c: comps[k][c] for c in COMPONENTS},
-                       "profiled_ms": sum(comps[k].values()),
-                       "loss_max_abs_diff": diff if k != ref else 0.0,
-                       "losses": " ".join(f"{v:.6g}" for v in losses[k]),
-                       "timed_steps": len(times[k])}  # fmt: skip
+                row = {
+                    "preset": preset,
+                    "impl": k,
+                    "step_ms": 1000 * med[k],
+                    "steps_per_s": 1.0 / med[k],
+                    "speedup": med[ref] / med[k] if "base" in children else float("nan"),
+                    **{c: comps[k][c] for c in COMPONENTS},
+                    "profiled_ms": sum(comps[k].values()),
+                    "loss_max_abs_diff": diff if k != ref else 0.0,
+                    "losses": " ".join(f"{v:.6g}" for v in losses[k]),
+                    "timed_steps": len(times[k]),
+                }
                 rows.append(row)
     finally:
         for c in children.values():
@@ -323,11 +351,17 @@ def bench_train_profile(ctx):
     presets = ctx.pick(tuple(PRESETS.values()), QUICK_PRESETS, ("psm-bimodal-dda10",))
     rounds, steps = ctx.pick(6, 3, 1), ctx.pick(3, 2, 1)
     trees = _trees()
-    rows = profile_trees(trees, presets, rounds=rounds, steps=steps,
-                         profile_steps=ctx.pick(2, 2, 1), profile_rounds=ctx.pick(3, 2, 1),
-                         check_steps=ctx.pick(3, 2, 1),
-                         threads=ctx.threads,
-                         data_root=scratch_dir(ctx, "train-profile-data"))  # fmt: skip
+    rows = profile_trees(
+        trees,
+        presets,
+        rounds=rounds,
+        steps=steps,
+        profile_steps=ctx.pick(2, 2, 1),
+        profile_rounds=ctx.pick(3, 2, 1),
+        check_steps=ctx.pick(3, 2, 1),
+        threads=ctx.threads,
+        data_root=scratch_dir(ctx, "train-profile-data"),
+    )
     notes = [
         f"implementations: {', '.join(f'{k} = {v}' for k, v in trees.items())}"
         + ("" if "base" in trees else f" (set ${BASELINE_ENV} to compare with a baseline)"),
@@ -354,9 +388,14 @@ def main(argv=None) -> int:
     import pandas as pd
 
     presets = a.presets or (QUICK_PRESETS if a.quick else tuple(PRESETS.values()))
-    rows = profile_trees(_trees(), presets, rounds=a.rounds or (3 if a.quick else 6),
-                         steps=a.steps or (2 if a.quick else 3), threads=a.threads,
-                         profile_rounds=2 if a.quick else 3)  # fmt: skip
+    rows = profile_trees(
+        _trees(),
+        presets,
+        rounds=a.rounds or (3 if a.quick else 6),
+        steps=a.steps or (2 if a.quick else 3),
+        threads=a.threads,
+        profile_rounds=2 if a.quick else 3,
+    )
     df = pd.DataFrame(rows)
     from smdnets.bench.runner import format_table
 

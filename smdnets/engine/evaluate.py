@@ -37,7 +37,6 @@ __all__ = [
     "POSTPROCESS",
     "RESOLUTIONS",
     "evaluate",
-    "predict_sample",
     "resize_nearest",
 ]
 
@@ -45,42 +44,6 @@ __all__ = [
 #: :func:`smdnets.engine.config.predict_method` maps each ``model.method`` to.
 METHODS = PREDICT_METHODS
 RESOLUTIONS = ("gt", "input")
-
-
-def predict_sample(
-    model,
-    left: torch.Tensor,
-    right: torch.Tensor | None,
-    *,
-    out_size: tuple[int, int],
-    method: str = "smd",
-    postprocess_name: str = "none",
-    chunk: int | None = None,
-    chunk_bytes: int | None = None,
-    with_entropy: bool = False,
-    bf_kw: dict | None = None,
-    precision: str = "float32",
-) -> dict[str, torch.Tensor]:
-    """Dense prediction of one method for a batch, as a dict: the registry's predictor
-    (:func:`smdnets.engine.predictors.build_predictor`), kept for the callers of this name.
-
-    Args:
-        model: an :class:`smdnets.model.SMDNet`.
-        left, right: (B, C, h, w) input images in [0, 1] (right None for monocular).
-        out_size: output grid (H_out, W_out), output px.
-        method, postprocess_name: the predictor's names (``smd``; ``original`` with ``none``,
-            ``bf`` or ``sm``).
-        chunk, chunk_bytes, with_entropy, bf_kw, precision: the predictor's options
-            (:class:`smdnets.engine.predictors.Predictor`).
-
-    Returns:
-        dict with ``disparity`` (B, H_out, W_out) in input px, and ``entropy`` when asked.
-    """
-    predictor = build_predictor(
-        method=method, post_process=postprocess_name, chunk=chunk, chunk_bytes=chunk_bytes,
-        with_entropy=with_entropy, bf_kw=bf_kw, precision=precision,
-    )  # fmt: skip
-    return predictor(model, left, right, out_size=out_size).as_dict()
 
 
 def evaluate(
@@ -127,9 +90,14 @@ def evaluate(
     if resolution not in RESOLUTIONS:
         raise ValueError(f"unknown resolution {resolution!r}; valid: {list(RESOLUTIONS)}")
     predictor = build_predictor(
-        method=method, post_process=postprocess_name, chunk=chunk, chunk_bytes=chunk_bytes,
-        with_entropy=with_uncertainty, bf_kw=bf_kw, precision=precision,
-    )  # fmt: skip
+        method=method,
+        post_process=postprocess_name,
+        chunk=chunk,
+        chunk_bytes=chunk_bytes,
+        with_entropy=with_uncertainty,
+        bf_kw=bf_kw,
+        precision=precision,
+    )
     if len(dataset) == 0:
         raise ValueError("the dataset is empty: nothing to evaluate (check root and split)")
     device = torch.device(device) if device is not None else next(model.parameters()).device

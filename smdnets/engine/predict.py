@@ -107,13 +107,16 @@ def check_output_dir(out_dir: Path) -> None:
         raise ValueError(f"--out {out_dir} is a file, not a folder")
     if (out_dir / OUTPUT_MARKER).is_file() or not any(out_dir.iterdir()):
         return
-    raise ValueError(f"--out {out_dir} holds files smdnets predict did not write (no "
-                     f"{OUTPUT_MARKER}); a run replaces its output folder whole: choose a new "
-                     "or empty folder")  # fmt: skip
+    raise ValueError(
+        f"--out {out_dir} holds files smdnets predict did not write (no "
+        f"{OUTPUT_MARKER}); a run replaces its output folder whole: choose a new "
+        "or empty folder"
+    )
 
 
-def check_predict_options(*, left, right, scale, out_size, calib, focal, baseline, chunk,
-                          chunk_bytes, precision) -> None:  # fmt: skip
+def check_predict_options(
+    *, left, right, scale, out_size, calib, focal, baseline, chunk, chunk_bytes, precision
+) -> None:
     """Every option of :func:`predict_files`, checked before any work (ValueError, or
     FileNotFoundError for a missing file, naming the option)."""
     import math
@@ -123,8 +126,9 @@ def check_predict_options(*, left, right, scale, out_size, calib, focal, baselin
             raise FileNotFoundError(f"{name} image/file not found: {path}")
     if out_size is None and not (scale is not None and math.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a positive number, got {scale!r}")
-    if out_size is not None and not (len(out_size) == 2 and all(
-            isinstance(v, int) and v > 0 for v in out_size)):  # fmt: skip
+    if out_size is not None and not (
+        len(out_size) == 2 and all(isinstance(v, int) and v > 0 for v in out_size)
+    ):
         raise ValueError(f"out_size must be two positive ints (H, W), got {out_size!r}")
     if (focal is None) != (baseline is None):
         raise ValueError("focal and baseline go together (or give calib)")
@@ -253,9 +257,18 @@ def predict_files(
     from smdnets.engine.runtime import check_device
     from smdnets.plotting import colorize, save_png
 
-    check_predict_options(left=left, right=right, scale=scale, out_size=out_size, calib=calib,
-                          focal=focal, baseline=baseline, chunk=chunk, chunk_bytes=chunk_bytes,
-                          precision=precision)  # fmt: skip
+    check_predict_options(
+        left=left,
+        right=right,
+        scale=scale,
+        out_size=out_size,
+        calib=calib,
+        focal=focal,
+        baseline=baseline,
+        chunk=chunk,
+        chunk_bytes=chunk_bytes,
+        precision=precision,
+    )
     formats = tuple(formats)
     unknown = sorted(set(formats) - set(FORMATS))
     if unknown:
@@ -266,8 +279,9 @@ def predict_files(
     if model is None:
         model, config = load_model_from_checkpoint(checkpoint, device)
     # the run's own method (an original-method run predicts with its backbone, as it evaluates)
-    predictor = build_predictor(config, chunk=chunk, chunk_bytes=chunk_bytes,
-                                precision=precision, with_entropy=True)  # fmt: skip
+    predictor = build_predictor(
+        config, chunk=chunk, chunk_bytes=chunk_bytes, precision=precision, with_entropy=True
+    )
     left_t, right_t = _load_pair(left, right, model.backbone.in_channels)
     right_t = None if config.model.mode == "monocular" else right_t
     h, w = left_t.shape[-2:]
@@ -283,8 +297,13 @@ def predict_files(
             path = stage / f"{k}.npy"
             arrays[k] = np.lib.format.open_memmap(path, mode="w+", dtype=np.float32, shape=size)
             _preallocate(path)
-        predictor(model, left_t.to(device), None if right_t is None else right_t.to(device),
-                  out_size=size, outputs=arrays)  # fmt: skip
+        predictor(
+            model,
+            left_t.to(device),
+            None if right_t is None else right_t.to(device),
+            out_size=size,
+            outputs=arrays,
+        )
         names = []
         for k, arr in arrays.items():
             arr.flush()
@@ -304,8 +323,9 @@ def predict_files(
             write_kitti_png(stage / "disparity_kitti.png", np.asarray(arrays["disparity"]) * factor)
             names.append("disparity_kitti.png")
         if calib is not None or focal is not None:
-            ply = _point_cloud(stage, arrays["disparity"], left, size, (h, w), calib, focal,
-                               baseline)  # fmt: skip
+            ply = _point_cloud(
+                stage, arrays["disparity"], left, size, (h, w), calib, focal, baseline
+            )
             names.append(ply.name)
         del arrays  # close the maps before the folder moves
         (stage / OUTPUT_MARKER).write_text(f"written by smdnets predict: {', '.join(names)}\n")
@@ -313,9 +333,12 @@ def predict_files(
     except BaseException as exc:
         shutil.rmtree(stage, ignore_errors=True)
         if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
-            raise OSError(errno.ENOSPC, f"no space left on the device of {out_dir.parent} "
-                          f"while writing the prediction ({exc.filename or exc}); nothing was "
-                          f"written, {out_dir} is as it was") from exc  # fmt: skip
+            raise OSError(
+                errno.ENOSPC,
+                f"no space left on the device of {out_dir.parent} "
+                f"while writing the prediction ({exc.filename or exc}); nothing was "
+                f"written, {out_dir} is as it was",
+            ) from exc
         raise
     return [out_dir / name for name in names]
 
@@ -342,20 +365,24 @@ def find_pairs(left, right) -> list[tuple[str, Path, Path]]:
         return [(Path(left).stem, Path(left), Path(right))]
     a, b = images(left), images(right)
     if not a or not b:
-        raise ValueError(f"no stereo pairs in {left!r} and {right!r}: give two image files, two "
-                         "folders of images with the same names, or two glob patterns")  # fmt: skip
+        raise ValueError(
+            f"no stereo pairs in {left!r} and {right!r}: give two image files, two "
+            "folders of images with the same names, or two glob patterns"
+        )
     only = sorted(set(a) ^ set(b))
     if only:
-        raise ValueError(f"{len(only)} image(s) have no partner of the same name in the other "
-                         f"view: {only[:5]}")  # fmt: skip
+        raise ValueError(
+            f"{len(only)} image(s) have no partner of the same name in the other view: {only[:5]}"
+        )
     return [(name, a[name], b[name]) for name in sorted(a)]
 
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
 
 
-def predict_pairs(pairs, *, out_dir, checkpoint=None, device: str = "cpu", progress: bool = True,
-                  **options) -> list[Path]:  # fmt: skip
+def predict_pairs(
+    pairs, *, out_dir, checkpoint=None, device: str = "cpu", progress: bool = True, **options
+) -> list[Path]:
     """:func:`predict_files` for many pairs with one loaded model: pair ``name`` goes to
     ``out_dir/<name>/`` (each folder written whole, as :func:`predict_files` does).
 
@@ -380,8 +407,15 @@ def predict_pairs(pairs, *, out_dir, checkpoint=None, device: str = "cpu", progr
     model, config = load_model_from_checkpoint(checkpoint, check_device(device))
     written = []
     for name, left, right in tqdm(pairs, disable=not progress, desc="pairs", unit="pair"):
-        written += predict_files(left, right, out_dir=Path(out_dir) / name, device=device,
-                                 model=model, config=config, **options)  # fmt: skip
+        written += predict_files(
+            left,
+            right,
+            out_dir=Path(out_dir) / name,
+            device=device,
+            model=model,
+            config=config,
+            **options,
+        )
     return written
 
 

@@ -245,9 +245,15 @@ class SMDPredictor(Predictor):
             if self.with_entropy and model.head.output != "disparity":
                 keys.append("entropy")
         maps = model.predict(
-            left, right, out_size=out_size, chunk=self.chunk, chunk_bytes=self.chunk_bytes,
-            keys=keys, outputs=outputs, precision=self.precision,
-        )  # fmt: skip
+            left,
+            right,
+            out_size=out_size,
+            chunk=self.chunk,
+            chunk_bytes=self.chunk_bytes,
+            keys=keys,
+            outputs=outputs,
+            precision=self.precision,
+        )
         if outputs is None:
             maps = {k: torch.as_tensor(v) for k, v in maps.items()}
         return Prediction(maps["disparity"], maps.get("entropy"))

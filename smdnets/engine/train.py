@@ -209,10 +209,15 @@ class TrainingSession:
     def checkpoint(self, model, optimizer, scheduler, rngs: list, seconds: float) -> dict:
         """The checkpoint's content (key order and values are the checkpoint format)."""
         return {
-            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(), "step": self.step, "elapsed": seconds,
-            "acc": [self.loss_sum, self.loss_count], "config": self.config_dict, "rng": rngs,
-        }  # fmt: skip
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "step": self.step,
+            "elapsed": seconds,
+            "acc": [self.loss_sum, self.loss_count],
+            "config": self.config_dict,
+            "rng": rngs,
+        }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -264,11 +269,18 @@ def fit(
             on_state(state)
         if state == "cached":
             return summary
-        session = TrainingSession(config=config, config_dict=to_dict(config), run_dir=run_dir,
-                                  train_hash=train_hash, rank=rank, world=world,
-                                  device=train_device())  # fmt: skip
-        return _train(session, progress=progress, max_steps=max_steps,
-                      init_checkpoint=init_checkpoint)  # fmt: skip
+        session = TrainingSession(
+            config=config,
+            config_dict=to_dict(config),
+            run_dir=run_dir,
+            train_hash=train_hash,
+            rank=rank,
+            world=world,
+            device=train_device(),
+        )
+        return _train(
+            session, progress=progress, max_steps=max_steps, init_checkpoint=init_checkpoint
+        )
     finally:
         if own_pg:
             dist.destroy_process_group()
@@ -297,11 +309,17 @@ def _train(session: TrainingSession, *, progress, max_steps, init_checkpoint) ->
         fp32_head(model, device.type)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
-    loader = _train_loader(config, start_step=session.step, rank=session.rank,
-                           world=session.world, device=device)  # fmt: skip
+    loader = _train_loader(
+        config, start_step=session.step, rank=session.rank, world=session.world, device=device
+    )
     session.end = o.steps if max_steps is None else min(o.steps, int(max_steps))
-    bar = tqdm(total=o.steps, initial=session.step, disable=not (progress and session.is_main),
-               desc=config.preset or "train", dynamic_ncols=True)  # fmt: skip
+    bar = tqdm(
+        total=o.steps,
+        initial=session.step,
+        disable=not (progress and session.is_main),
+        desc=config.preset or "train",
+        dynamic_ncols=True,
+    )
     batches = iter(loader)
     session.start_time, session.start_step = time.perf_counter(), session.step
     net.train()
@@ -313,13 +331,22 @@ def _train(session: TrainingSession, *, progress, max_steps, init_checkpoint) ->
         if writer and session.log_path.stat().st_size == 0:
             writer.writeheader()
         while session.step < session.end:
-            batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
-                     for k, v in next(batches).items()}  # fmt: skip
+            batch = {
+                k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v
+                for k, v in next(batches).items()
+            }
             lr = optimizer.param_groups[0]["lr"]
             loss, grad_norm = _train_step(
-                net, batch, optimizer, scheduler, scaler,
-                params=params, autocast=autocast, grad_clip=o.grad_clip, step=session.step,
-            )  # fmt: skip
+                net,
+                batch,
+                optimizer,
+                scheduler,
+                scaler,
+                params=params,
+                autocast=autocast,
+                grad_clip=o.grad_clip,
+                step=session.step,
+            )
             session.step += 1
             session.loss_sum += loss.item()
             session.loss_count += 1
@@ -368,16 +395,21 @@ def build_scheduler(o, optimizer):
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-def _resume_or_init(session: TrainingSession, model, optimizer, scheduler, *,
-                    init_checkpoint) -> None:  # fmt: skip
+def _resume_or_init(
+    session: TrainingSession, model, optimizer, scheduler, *, init_checkpoint
+) -> None:
     """Load the run's checkpoint (all state and this rank's RNG) into the model, optimiser,
     scheduler and ``session`` (step, elapsed seconds, the open logging interval), or the
     ``init_from`` weights into the model; a fresh run keeps the session's zeros."""
     o = session.config.optim
     if session.ckpt_path.is_file():
         state = load_checkpoint(session.ckpt_path, map_location=session.device)
-        check_config(state["config"], session.config, keys=_train_keys(session.config_dict),
-                     where=str(session.ckpt_path))  # fmt: skip
+        check_config(
+            state["config"],
+            session.config,
+            keys=_train_keys(session.config_dict),
+            where=str(session.ckpt_path),
+        )
         load_model_state(model, state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -399,9 +431,10 @@ def _wrap_for_training(model, objective, *, world: int, device: torch.device) ->
     if world > 1:
         net = sync_batchnorm(net, device)
         net = nn.parallel.DistributedDataParallel(
-            net, device_ids=[device.index] if device.type == "cuda" else None,
+            net,
+            device_ids=[device.index] if device.type == "cuda" else None,
             find_unused_parameters=True,  # the head is idle for baselines, aux layers for SMD
-        )  # fmt: skip
+        )
     return net
 
 
@@ -409,13 +442,25 @@ def _train_loader(config, *, start_step, rank, world, device) -> DataLoader:
     """This rank's share of the training batches, from ``start_step`` on (resumable order)."""
     o = config.optim
     dataset = build_dataset(config, train=True)
-    sampler = ResumableSampler(len(dataset), batch_size=o.batch_size, seed=o.seed,
-                               start_step=start_step, rank=rank, world_size=world)  # fmt: skip
+    sampler = ResumableSampler(
+        len(dataset),
+        batch_size=o.batch_size,
+        seed=o.seed,
+        start_step=start_step,
+        rank=rank,
+        world_size=world,
+    )
     return DataLoader(
-        dataset, batch_size=o.batch_size // world, sampler=sampler, num_workers=o.num_workers,
-        collate_fn=_collate(), worker_init_fn=worker_init, pin_memory=device.type == "cuda",
-        generator=torch.Generator().manual_seed(o.seed), persistent_workers=o.num_workers > 0,
-    )  # fmt: skip
+        dataset,
+        batch_size=o.batch_size // world,
+        sampler=sampler,
+        num_workers=o.num_workers,
+        collate_fn=_collate(),
+        worker_init_fn=worker_init,
+        pin_memory=device.type == "cuda",
+        generator=torch.Generator().manual_seed(o.seed),
+        persistent_workers=o.num_workers > 0,
+    )
 
 
 def _train_step(
@@ -454,8 +499,13 @@ def _log_interval(session: TrainingSession, writer, log_file, bar, board, *, lr,
         dist.all_reduce(mean)
         mean /= session.world
     if writer:
-        row = {"step": session.step, "loss": repr(mean.item()), "lr": repr(lr),
-               "grad_norm": repr(float(grad_norm)), "time": f"{session.seconds():.3f}"}  # fmt: skip
+        row = {
+            "step": session.step,
+            "loss": repr(mean.item()),
+            "lr": repr(lr),
+            "grad_norm": repr(float(grad_norm)),
+            "time": f"{session.seconds():.3f}",
+        }
         writer.writerow(row)
         log_file.flush()
         bar.set_postfix(loss=f"{mean.item():.4g}")
@@ -464,8 +514,9 @@ def _log_interval(session: TrainingSession, writer, log_file, bar, board, *, lr,
         board.add_scalar("train/loss", float(mean.item()), step)
         board.add_scalar("train/lr", lr, step)
         board.add_scalar("train/grad_norm", float(grad_norm), step)
-        board.add_scalar("train/seconds_per_step", (now - session.last_log) / session.loss_count,
-                         step)  # fmt: skip
+        board.add_scalar(
+            "train/seconds_per_step", (now - session.last_log) / session.loss_count, step
+        )
         session.last_log = now
     session.loss_sum, session.loss_count = 0.0, 0
 
@@ -495,8 +546,9 @@ def _maybe_checkpoint(session: TrainingSession, model, optimizer, scheduler) -> 
     else:
         rngs = [rng_state()]
     if session.is_main:
-        save_checkpoint(session.ckpt_path,
-                        session.checkpoint(model, optimizer, scheduler, rngs, now))  # fmt: skip
+        save_checkpoint(
+            session.ckpt_path, session.checkpoint(model, optimizer, scheduler, rngs, now)
+        )
     if session.world > 1:
         dist.barrier()
 
@@ -507,9 +559,11 @@ def _train_keys(config_dict: dict) -> tuple[str, ...]:
     the one list of keys that change nothing a training computes."""
     skip = set(NON_RESULT_KEYS)
     return tuple(
-        f"{s}.{k}" for s in ("model", "data", "sampling", "optim") for k in config_dict[s]
+        f"{s}.{k}"
+        for s in ("model", "data", "sampling", "optim")
+        for k in config_dict[s]
         if f"{s}.{k}" not in skip
-    )  # fmt: skip
+    )
 
 
 def _collate():
@@ -528,16 +582,25 @@ def _summary(session: TrainingSession, *, seconds: float, amp) -> dict:
             rows = list(csv.DictReader(f))
         last = float(rows[-1]["loss"]) if rows else None
     return {
-        "preset": config.preset, "profile": config.profile, "train_hash": session.train_hash,
-        "step": step, "steps": config.optim.steps, "finished": step >= config.optim.steps,
-        "final_loss": last, "session_seconds": round(seconds, 3),
+        "preset": config.preset,
+        "profile": config.profile,
+        "train_hash": session.train_hash,
+        "step": step,
+        "steps": config.optim.steps,
+        "finished": step >= config.optim.steps,
+        "final_loss": last,
+        "session_seconds": round(seconds, 3),
         "steps_per_second": round(done / seconds, 4) if seconds > 0 and done else None,
-        "world_size": session.world, "device": str(session.device),
+        "world_size": session.world,
+        "device": str(session.device),
         "amp_dtype": str(amp) if amp else None,
-        "threads": torch.get_num_threads(), "torch": torch.__version__,
-        "cudnn": {"benchmark": torch.backends.cudnn.benchmark,
-                  "deterministic": torch.backends.cudnn.deterministic,
-                  "allow_tf32": torch.backends.cudnn.allow_tf32,
-                  "matmul_tf32": torch.backends.cuda.matmul.allow_tf32},
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "cudnn": {
+            "benchmark": torch.backends.cudnn.benchmark,
+            "deterministic": torch.backends.cudnn.deterministic,
+            "allow_tf32": torch.backends.cudnn.allow_tf32,
+            "matmul_tf32": torch.backends.cuda.matmul.allow_tf32,
+        },
         "deterministic_algorithms": torch.are_deterministic_algorithms_enabled(),
-    }  # fmt: skip
+    }

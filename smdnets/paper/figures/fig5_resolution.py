@@ -27,8 +27,8 @@ import torch
 from smdnets.arrays import to_numpy
 from smdnets.engine import experiments
 from smdnets.engine.config import predict_method
-from smdnets.engine.evaluate import predict_sample, resize_nearest
 from smdnets.engine.measure import PeakRSS, rss_anon_bytes, ru_maxrss_bytes, run_child, write_csv
+from smdnets.engine.predictors import build_predictor, resize_nearest
 from smdnets.paper.figures.runs import batch_of, predict_gt
 from smdnets.plotting import style_memory_time_axes
 
@@ -251,14 +251,8 @@ def child_memory(
         if method == "smd":
             model.predict(left, right, out_size=out_size, chunk=chunk, outputs={"disparity": mm})
         else:
-            disp = predict_sample(
-                model,
-                left,
-                right,
-                out_size=tuple(left.shape[-2:]),
-                method=mp,
-                postprocess_name=post,
-            )["disparity"]
+            predictor = build_predictor(method=mp, post_process=post)
+            disp = predictor(model, left, right, out_size=tuple(left.shape[-2:])).disparity
             mm[...] = to_numpy(resize_nearest(disp.float(), tuple(out_size)))
             del disp
     seconds = time.perf_counter() - start

@@ -2,7 +2,7 @@
 
 :func:`fig6_maps` predicts one test pair of the synthetic (or real) benchmark with the runs of
 Table 4's rows for one backbone (original, +BF, +SM, +CE+SM, +Ours), at the GT resolution and
-with the evaluation protocol of :func:`smdnets.engine.evaluate.predict_sample` (competitors
+with the evaluation protocol of :func:`smdnets.engine.predictors.build_predictor` (competitors
 nearest-upsampled). The zoomed patch is centred on a depth discontinuity chosen from the GT
 alone (:func:`discontinuity_center`), never from the predictions, so the choice cannot favour
 a method. :func:`plot_fig6` draws the figure: one row per method with the full disparity map,
@@ -114,7 +114,7 @@ def fig6_maps(
     to every run (as in :func:`smdnets.paper.tables.synthetic.reproduce`).
     """
     from smdnets.engine.builders import build_dataset
-    from smdnets.engine.evaluate import predict_sample, resize_nearest
+    from smdnets.engine.predictors import build_predictor, resize_nearest
     from smdnets.paper.tables.synthetic import rows
 
     selected = [r for r in rows("table4") if r.backbone == backbone and r.split == split]
@@ -135,16 +135,13 @@ def fig6_maps(
         sample = data[index]
         model = run.load_model()
         right = None if sample.right is None else sample.right[None]
-        out = predict_sample(
-            model,
-            sample.left[None],
-            right,
-            out_size=tuple(sample.disp.shape[-2:]),
+        predictor = build_predictor(
             method=predict_method(config),
-            postprocess_name=row.postprocess or config.eval.postprocess,
+            post_process=row.postprocess or config.eval.postprocess,
             chunk=config.eval.chunk,
         )
-        pred = out["disparity"][0].float().cpu()
+        out = predictor(model, sample.left[None], right, out_size=tuple(sample.disp.shape[-2:]))
+        pred = out.disparity[0].float().cpu()
         row_metrics = metrics.paper_metrics(pred, sample.disp, sample.valid, sample.edges)
         per_method.append({"method": row.variant, **row_metrics})
         disparity[row.variant] = pred.numpy()

@@ -55,7 +55,7 @@ def write_kitti_submission(
     """
     from smdnets.data.io import KITTI_MAX_DISP, read_image, write_kitti_png
     from smdnets.data.sample import image_to_tensor, resize_image, scaled_size
-    from smdnets.engine.evaluate import predict_sample
+    from smdnets.engine.predictors import build_predictor
 
     folder = Path(root) / part
     if not (folder / "image_2").is_dir():
@@ -71,6 +71,7 @@ def write_kitti_submission(
     model = run.load_model(device)
     method = predict_method(run.config)
     post = run.config.eval.postprocess if method == "original" else "none"
+    predictor = build_predictor(method=method, post_process=post, chunk=run.config.eval.chunk)
     out = Path(out_dir) / "disp_0"
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -81,15 +82,7 @@ def write_kitti_submission(
         size = scaled_size((H, W), scale)
         lt = image_to_tensor(resize_image(left, size))[None].to(device)
         rt = image_to_tensor(resize_image(right, size))[None].to(device)
-        pred = predict_sample(
-            model,
-            lt,
-            rt,
-            out_size=(H, W),
-            method=method,
-            postprocess_name=post,
-            chunk=run.config.eval.chunk,
-        )["disparity"]
+        pred = predictor(model, lt, rt, out_size=(H, W)).disparity
         # full-resolution px, clipped to what uint16 / 256 stores (KITTI GT stays below 230)
         disp = np.clip(to_numpy(pred[0], np.float32) * (W / size[1]), 0, KITTI_MAX_DISP)
         write_kitti_png(out / name, disp)
