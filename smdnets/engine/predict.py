@@ -195,6 +195,38 @@ def _replace_dir(stage: Path, out_dir: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _write_formats(
+    stage: Path, arrays: dict, *, formats, in_size, out_size, left, calib, focal, baseline
+) -> list[str]:
+    """Flush the ``.npy`` maps of ``arrays`` in ``stage`` and write the extra ``formats`` and the
+    point cloud beside them; the names of the files written, in that order."""
+    from smdnets.data.io import write_kitti_png, write_pfm
+    from smdnets.plotting import colorize, save_png
+
+    names = []
+    for k, arr in arrays.items():
+        arr.flush()
+        names.append(f"{k}.npy")
+        if "png" in formats:
+            step = max(1, int(np.ceil(np.sqrt(arr.size / PREVIEW_PIXELS))))
+            preview = np.asarray(arr[::step, ::step])
+            cmap = "magma" if k == "disparity" else "viridis"
+            names.append(save_png(stage / f"{k}.png", colorize(preview, cmap=cmap)).name)
+    if "pfm" in formats:
+        write_pfm(stage / "disparity.pfm", arrays["disparity"])
+        names.append("disparity.pfm")
+    if "kitti" in formats:
+        factor = out_size[1] / in_size[1]  # input px -> output-grid px
+        write_kitti_png(stage / "disparity_kitti.png", np.asarray(arrays["disparity"]) * factor)
+        names.append("disparity_kitti.png")
+    if calib is not None or focal is not None:
+        ply = _point_cloud(
+            stage, arrays["disparity"], left, out_size, in_size, calib, focal, baseline
+        )
+        names.append(ply.name)
+    return names
+
+
 def predict_files(
     left,
     right,
@@ -252,10 +284,8 @@ def predict_files(
     import secrets
     import shutil
 
-    from smdnets.data.io import write_pfm
     from smdnets.engine.predictors import build_predictor
     from smdnets.engine.runtime import check_device
-    from smdnets.plotting import colorize, save_png
 
     check_predict_options(
         left=left,
@@ -304,29 +334,17 @@ def predict_files(
             out_size=size,
             outputs=arrays,
         )
-        names = []
-        for k, arr in arrays.items():
-            arr.flush()
-            names.append(f"{k}.npy")
-            if "png" in formats:
-                step = max(1, int(np.ceil(np.sqrt(arr.size / PREVIEW_PIXELS))))
-                preview = np.asarray(arr[::step, ::step])
-                cmap = "magma" if k == "disparity" else "viridis"
-                names.append(save_png(stage / f"{k}.png", colorize(preview, cmap=cmap)).name)
-        if "pfm" in formats:
-            write_pfm(stage / "disparity.pfm", arrays["disparity"])
-            names.append("disparity.pfm")
-        if "kitti" in formats:
-            from smdnets.data.io import write_kitti_png
-
-            factor = size[1] / w  # input px -> output-grid px
-            write_kitti_png(stage / "disparity_kitti.png", np.asarray(arrays["disparity"]) * factor)
-            names.append("disparity_kitti.png")
-        if calib is not None or focal is not None:
-            ply = _point_cloud(
-                stage, arrays["disparity"], left, size, (h, w), calib, focal, baseline
-            )
-            names.append(ply.name)
+        names = _write_formats(
+            stage,
+            arrays,
+            formats=formats,
+            in_size=(h, w),
+            out_size=size,
+            left=left,
+            calib=calib,
+            focal=focal,
+            baseline=baseline,
+        )
         del arrays  # close the maps before the folder moves
         (stage / OUTPUT_MARKER).write_text(f"written by smdnets predict: {', '.join(names)}\n")
         _replace_dir(stage, out_dir)
