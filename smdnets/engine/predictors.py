@@ -102,7 +102,7 @@ class Prediction:
 
 @dataclass(frozen=True)
 class Predictor:
-    """The options every predictor takes; subclasses implement :meth:`__call__`.
+    """The options every predictor takes; subclasses implement ``__call__``.
 
     Attributes:
         chunk: query points per head call (smd); None: from ``chunk_bytes``.
