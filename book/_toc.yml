@@ -38,6 +38,7 @@ parts:
           - file: book/api/datasets
           - file: book/api/engine_training
           - file: book/api/engine_runs
+          - file: book/api/engine_predict
           - file: book/api/paper_tables
           - file: book/api/paper_figures
           - file: book/api/paper_stats
