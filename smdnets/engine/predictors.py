@@ -25,6 +25,7 @@ cost volume, :func:`smdnets.postprocess.single_modal`; "CE+SM" for a CE-trained 
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -101,7 +102,7 @@ class Prediction:
 
 
 @dataclass(frozen=True)
-class Predictor:
+class Predictor(abc.ABC):
     """The options every predictor takes; subclasses implement ``__call__``.
 
     Attributes:
@@ -127,6 +128,7 @@ class Predictor:
         if self.method != "smd" and check_precision(self.precision) != "float32":
             raise ValueError(f"precision {self.precision!r} applies to method='smd' only")
 
+    @abc.abstractmethod
     def __call__(
         self,
         model,
@@ -149,7 +151,6 @@ class Predictor:
         Returns:
             the :class:`Prediction`, disparity in input px.
         """
-        raise NotImplementedError
 
 
 _REGISTRY: dict[tuple[str, str], type[Predictor]] = {}
