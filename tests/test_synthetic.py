@@ -9,13 +9,8 @@ import torch
 
 from smdnets.boundaries import boundary_mask
 from smdnets.data import create_dataset
-from smdnets.data.synthetic import (
-    box_downsample,
-    composite,
-    generate_benchmark,
-    make_frame,
-    resolve_config,
-)
+from smdnets.data.rendering import box_downsample, composite
+from smdnets.data.synthetic import generate_benchmark, make_frame, resolve_config
 
 FRAMES = [("train", 0), ("train", 1), ("test", 0), ("ood", 0), ("ood", 1)]
 SMALL = {"counts": {"train": 2, "val": 0, "test": 1, "ood": 1}}

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from smdnets.data import StereoSample
-from smdnets.data.synthetic import box_downsample, make_frame, resolve_config
+from smdnets.data.rendering import box_downsample
+from smdnets.data.synthetic import make_frame, resolve_config
 from smdnets.data.transforms import (
     ChromaticAugment,
     Compose,

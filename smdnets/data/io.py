@@ -14,9 +14,9 @@ Disparity formats handled by :func:`read_disparity` (every reader returns ``(dis
 - Middlebury 2001-2006 8-bit ``.pgm``/``.png``: disparity = value / ``scale``, 0 = unknown.
   The scale is per dataset and must be passed: tsukuba ``disp3.pgm`` 16, venus ``disp2.pgm`` 8,
   2003 quarter-size cones/teddy ``disp2.png``/``disp6.png`` 4, full-size 2005/2006 ``disp1.png``
-  1 (verified photometrically on the shipped samples, ``data_scripts/samples``: warping the right view with these
-  scales reproduces the left view better than half or double the scale; see
-  ``tests/test_datasets_real.py``).
+  1 (verified photometrically on the shipped samples, ``data_scripts/samples``: warping the
+  right view with these scales reproduces the left view better than half or double the scale;
+  see ``tests/test_datasets_real.py``).
 
 All writers are atomic (:func:`smdnets.files.atomic_write_bytes`).
 """

@@ -1,9 +1,10 @@
 """The sample type shared by every dataset, batching, and helpers to build samples.
 
-Units and grids (the book's method page, section Conventions): images are float32 (C, h, w) in [0, 1] at the network INPUT
-resolution; ground truth is at its own (GT) resolution (H, W) and is expressed in pixels of the
-INPUT image, i.e. a dataset divides GT-resolution disparities by ``scale = W / w``. With the
-half-pixel convention, GT pixel centres map to input coordinates by ``x_in = x_gt / scale``.
+Units and grids (the book's method page, section Conventions): images are float32 (C, h, w)
+in [0, 1] at the network INPUT resolution; ground truth is at its own (GT) resolution (H, W)
+and is expressed in pixels of the INPUT image, i.e. a dataset divides GT-resolution
+disparities by ``scale = W / w``. With the half-pixel convention, GT pixel centres map to
+input coordinates by ``x_in = x_gt / scale``.
 """
 
 from __future__ import annotations

@@ -5,10 +5,10 @@ sample (the input is not modified). Randomness is drawn from ``generator`` (a CP
 ``torch.Generator``; None = torch's global RNG), so a dataset that seeds one generator per item
 gets reproducible augmentation. :class:`Compose` passes the same generator down the chain.
 
-Grids and units (the book's method page, section Conventions): images (C, h, w) are at the INPUT resolution, GT maps
-(H, W) at the GT resolution with ``H = h * scale``, disparities in INPUT pixels. With the
-half-pixel convention an input crop at integer offset (oy, ox) of size (ch, cw) covers exactly
-the GT rows [oy * scale, (oy + ch) * scale) and columns [ox * scale, (ox + cw) * scale).
+Grids and units (the book's method page, section Conventions): images (C, h, w) are at the INPUT
+resolution, GT maps (H, W) at the GT resolution with ``H = h * scale``, disparities in INPUT pixels.
+With the half-pixel convention an input crop at integer offset (oy, ox) of size (ch, cw) covers
+exactly the GT rows [oy * scale, (oy + ch) * scale) and columns [ox * scale, (ox + cw) * scale).
 
 Order: geometric and photometric transforms first, :class:`SamplePoints` LAST (the others
 refuse samples that already carry points, whose GT values they would invalidate).
