@@ -97,3 +97,23 @@ def test_predict_many_pairs_from_folders_and_globs(own, tmp_path, capsys):
     shutil.copy(own / "left" / "test00000.png", lonely / "x.png")
     with pytest.raises(ValueError, match="no partner of the same name"):
         find_pairs(lonely, own / "right")
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_training_on_sparse_lidar_gt_redraws_crops_without_gt(realdata, tmp_path, capsys):
+    """KITTI's LiDAR GT leaves the upper third of the image empty: the tiny profile's small
+    crops of the shipped KITTI pairs often hold no GT pixel and must be drawn again (once this
+    stopped training at the first such crop: "has no valid GT pixel to sample points from")."""
+    kitti = realdata / "kitti2015" / "training"
+    root = tmp_path / "own"
+    for sub, src in (("left", "image_2"), ("right", "image_3"), ("disparity", "disp_occ_0")):
+        shutil.copytree(kitti / src, root / sub)
+    data = create_dataset("folder", root, "all")
+    assert len(data) == 2 and not bool(data[0].valid[:100].any())  # no GT in the top rows
+    args = ["train", "--preset", "unet-bimodal-random", "--profile", "tiny", "--set",
+            "data.dataset=folder", "--set", f"data.root={root}", "--set", "data.flip=false",
+            "--set", "data.test_split=all", "--set", "data.train_split=all", "--set",
+            "optim.steps=6", "--runs-dir", str(tmp_path / "runs"), "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    assert "EPE_avg" in capsys.readouterr().out

@@ -119,6 +119,30 @@ def test_random_crop_matches_gt_region(frame):
         RandomCrop(size_input=(16, 24))(s)
 
 
+def test_random_crop_redraws_a_crop_without_gt_and_only_then(frame):
+    s = input_sample(frame)
+    dense = RandomCrop(size_input=(16, 24))
+    g1, g2 = gen(3), gen(3)
+    dense(s, g1)
+    torch.randint(32 - 16 + 1, (), generator=g2), torch.randint(64 - 24 + 1, (), generator=g2)
+    # dense GT: one draw, the generator advanced exactly as by the two randint calls
+    assert torch.equal(torch.rand(4, generator=g1), torch.rand(4, generator=g2))
+    # sparse GT (LiDAR-like): valid only in the bottom 40 of 128 GT rows; a 64-row GT crop
+    # starting above GT row 88 (input row 7) holds none
+    s.valid = torch.zeros_like(s.valid)
+    s.valid[-40:, :] = True
+    first_rows = [int(torch.randint(32 - 16 + 1, (), generator=gen(seed))) for seed in range(8)]
+    assert min(first_rows) < 7  # some first draws miss the GT: those seeds redraw
+    for seed in range(8):
+        c = dense(s, gen(seed))
+        assert bool(c.valid.any())
+    s.valid[:] = False
+    with pytest.raises(ValueError, match=r"'.*': none of 7 random 16x24 crops.*data\.crop"):
+        RandomCrop(size_input=(16, 24), attempts=7)(s, gen(0))
+    with pytest.raises(ValueError, match="attempts >= 1"):
+        RandomCrop(size_input=(16, 24), attempts=0)
+
+
 def test_flip_swap_involution_and_geometry(frame):
     _, out = frame
     s = gt_res_sample(frame)

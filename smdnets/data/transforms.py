@@ -78,18 +78,28 @@ class Compose:
 class RandomCrop:
     """Random crop of the input with the matching GT region (GT crop = input crop * scale).
 
+    A crop without a single valid GT pixel (sparse GT such as KITTI's LiDAR, which leaves the
+    sky empty, under a crop much smaller than the image) cannot give training points: its
+    position is drawn again, up to ``attempts`` draws in all. Dense GT never redraws, so the
+    generator is consumed exactly as by one draw and the crops are those of a single draw.
+
     Args:
         size_input: (h, w) of the crop in INPUT px; or give ``size_gt`` (H, W) in GT px
             (the paper: 1536 x 2048 at GT resolution), which must be a multiple of the scale.
+        attempts: positions drawn at most before giving up on a sample.
     Raises (at call):
-        ValueError: crop larger than the input, non-integer scale, or GT size != input * scale.
+        ValueError: crop larger than the input, non-integer scale, GT size != input * scale,
+            or no valid GT pixel in ``attempts`` crops (the message names the sample).
     """
 
-    def __init__(self, size_input=None, *, size_gt=None) -> None:
+    def __init__(self, size_input=None, *, size_gt=None, attempts: int = 100) -> None:
         if (size_input is None) == (size_gt is None):
             raise ValueError("RandomCrop needs exactly one of size_input=(h, w) or size_gt=(H, W)")
+        if int(attempts) < 1:
+            raise ValueError(f"RandomCrop needs attempts >= 1, got {attempts}")
         self.size_input = None if size_input is None else tuple(int(v) for v in size_input)
         self.size_gt = None if size_gt is None else tuple(int(v) for v in size_gt)
+        self.attempts = int(attempts)
 
     def __call__(self, sample: StereoSample, generator=None) -> StereoSample:
         _no_points(sample, "RandomCrop")
@@ -108,8 +118,16 @@ class RandomCrop:
             ch, cw = self.size_gt[0] // s, self.size_gt[1] // s
         if ch > h or cw > w:
             raise ValueError(f"crop {ch}x{cw} (input px) is larger than the input {h}x{w}")
-        oy = int(torch.randint(h - ch + 1, (), generator=generator))
-        ox = int(torch.randint(w - cw + 1, (), generator=generator))
+        for _ in range(self.attempts):
+            oy = int(torch.randint(h - ch + 1, (), generator=generator))
+            ox = int(torch.randint(w - cw + 1, (), generator=generator))
+            if bool(sample.valid[oy * s : (oy + ch) * s, ox * s : (ox + cw) * s].any()):
+                break
+        else:
+            raise ValueError(
+                f"sample {sample.name!r}: none of {self.attempts} random {ch}x{cw} crops (input "
+                "px) holds a valid GT pixel; use a larger crop (data.crop) or drop the sample"
+            )
         return _map_all(
             sample,
             lambda img: img[:, oy : oy + ch, ox : ox + cw],
