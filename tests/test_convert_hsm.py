@@ -11,7 +11,6 @@ follows the features' device and dtype, so the whole official forward runs in fl
 
 from __future__ import annotations
 
-import math
 import re
 from collections import OrderedDict
 
@@ -19,10 +18,19 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from official_harness import (
+    OfficialRegressor,
+    converted,
+    interior_points,
+    not_saturated,
+    official_query,
+    output_diff,
+    randomized,
+)
 from torch import nn
 
-from smdnets.engine.convert import _build, main, official_to_smdnet
-from smdnets.engine.official_arch import inspect_official, map_name, resolve_arch
+from smdnets.engine.convert import main, official_to_smdnet
+from smdnets.engine.official_arch import inspect_official, map_name
 
 # ---------------------------------------------------------------------------------------------
 # The official 2D U-Net (lib/backbone/HSMNet/utils.py).
@@ -239,25 +247,7 @@ class OfficialHSMNet(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------
-# The official head (lib/model/Regressor.py, SMDHead.py, lib/utils.py).
-
-
-class OfficialRegressor(nn.Module):
-    def __init__(self, fc):
-        super().__init__()
-        self.filters = []  # a plain list: its layers are registered as conv0 .. conv{n-1}
-        for lay in range(len(fc) - 1):
-            cin = fc[lay] + (fc[0] if lay else 0)
-            self.filters.append(nn.Conv1d(cin, fc[lay + 1], 1))
-            self.add_module(f"conv{lay}", self.filters[lay])
-
-    def forward(self, feature):
-        y = feature
-        for i, f in enumerate(self.filters):
-            y = f(y if i == 0 else torch.cat([y, feature], 1))
-            if i != len(self.filters) - 1:
-                y = torch.sin(y)
-        return y
+# The official head (lib/model/SMDHead.py) on the official HSMNet.
 
 
 class OfficialSMDHead(nn.Module):
@@ -268,41 +258,12 @@ class OfficialSMDHead(nn.Module):
         self.mlp = OfficialRegressor([self.stereo_network.init_dim, 1024, 512, 256, 128, 5])
 
     def query(self, feat_list, points, height, width):
-        """points (B, 2, N) official pixel indices; returns [mu0, mu1, sigma0, sigma1, pi0]
-        (B, N) in official units (normalized by maxdisp; sigma clamped to [1e-2, 1])."""
-        u = torch.clamp(2 * points[:, 0:1] / (width - 1.0) - 1.0, -1.0, 1.0)
-        v = torch.clamp(2 * points[:, 1:2] / (height - 1.0) - 1.0, -1.0, 1.0)
-        uv = torch.cat([u, v], 1).transpose(1, 2).unsqueeze(2)
-        feats = torch.cat(
-            [F.grid_sample(f, uv, align_corners=False)[:, :, :, 0] for f in feat_list], 1
-        )
-        s = torch.sigmoid(self.mlp(feats))
-        return [s[:, 0], s[:, 1], s[:, 2].clamp(1e-2, 1.0), s[:, 3].clamp(1e-2, 1.0), s[:, 4]]
+        return official_query(self.mlp, feat_list, points, height, width)
 
 
 # ---------------------------------------------------------------------------------------------
 
 MAX_DISP = 64
-
-
-def randomized(model: nn.Module, seed: int) -> nn.Module:
-    """Every parameter and BatchNorm statistic random (variances in [0.5, 1.5]); float64."""
-    g = torch.Generator().manual_seed(seed)
-    model = model.double()
-    with torch.no_grad():
-        for name, t in model.state_dict().items():
-            if name.endswith(".disp"):
-                continue  # disparityregression's 0 .. n-1 (unused by the forward)
-            if name.endswith("num_batches_tracked"):
-                t.fill_(17)
-            elif name.endswith("running_var") or (t.ndim == 1 and name.endswith("weight")):
-                t.copy_(0.5 + torch.rand(t.shape, generator=g, dtype=t.dtype))
-            elif t.ndim == 1:  # biases, running means
-                t.copy_(0.2 * torch.randn(t.shape, generator=g, dtype=t.dtype))
-            else:
-                fan_in = math.prod(t.shape[1:])
-                t.copy_(torch.randn(t.shape, generator=g, dtype=t.dtype) / math.sqrt(fan_in))
-    return model.eval()
 
 
 @pytest.fixture(scope="module")
@@ -321,13 +282,6 @@ def checkpoint(official) -> dict:
     """The official apps/train.py file layout."""
     return {"epoch": 9, "learning_rate": 1e-4, "state_dict": official.state_dict(),
             "optimizer": {}}  # fmt: skip
-
-
-def ours_from(checkpoint: dict) -> nn.Module:
-    arch = resolve_arch(inspect_official(checkpoint), None, None)
-    model = _build(arch).double()
-    model.load_state_dict(official_to_smdnet(checkpoint), strict=True)
-    return model.eval()
 
 
 def test_layout_is_read_as_hsmnet(official, checkpoint):
@@ -354,18 +308,14 @@ def test_layout_is_read_as_hsmnet(official, checkpoint):
 
 
 def test_features_and_outputs_match_the_official_forward(official, checkpoint):
-    ours = ours_from(checkpoint)
+    ours = converted(checkpoint)
     g = torch.Generator().manual_seed(1)
     b, h, w = 2, 256, 320  # the 1/64 map is 4 x 5: the 2D pyramid pooling has two window sizes
     left = torch.rand(b, 3, h, w, generator=g, dtype=torch.float64)
     right = torch.rand(b, 3, h, w, generator=g, dtype=torch.float64)
-    # Official points: pixel indices; ours: x = p W / (W - 1). Interior points only: official
-    # grid_sample pads with zeros, ours with the border, which differ within half a cell of the
-    # edge of the coarsest (1/32) map, i.e. 16 px.
-    n = 300
-    u = torch.rand(b, 2, n, generator=g, dtype=torch.float64)
-    p = 16 + u * torch.tensor([w - 33.0, h - 33.0], dtype=torch.float64).view(1, 2, 1)
-    coords = torch.stack([p[:, 0] * w / (w - 1), p[:, 1] * h / (h - 1)], -1)
+    # Interior points: the two paddings differ within half a cell of the edge of the coarsest
+    # (1/32) map, i.e. 16 px.
+    p, coords = interior_points(b, h, w, 300, 16, g)
     with torch.no_grad():
         ref_feats = official.stereo_network(255 * left[:, [2, 1, 0]], 255 * right[:, [2, 1, 0]])
         feats = ours.backbone(left, right).features
@@ -376,13 +326,11 @@ def test_features_and_outputs_match_the_official_forward(official, checkpoint):
     ]  # fmt: skip
     feat_diff = max(float((f - r).abs().max()) for f, r in zip(feats, ref_feats, strict=True))
     scale = max(float(r.abs().max()) for r in ref_feats)
-    got = [params.mu1, params.mu2, params.b1, params.b2, params.pi]
-    units = [MAX_DISP, MAX_DISP, MAX_DISP, MAX_DISP, 1.0]  # ours: input px
-    out_diff = max(float((o - u * r).abs().max()) for o, u, r in zip(got, units, ref, strict=True))
+    out_diff = output_diff(params, ref, MAX_DISP)
     print(f"HSMNet: max |features diff| {feat_diff:.3g} (max |feature| {scale:.3g}), "
           f"max |output diff| {out_diff:.3g} px")  # fmt: skip
     # Not a degenerate comparison: large features, most outputs off the sigmoid's saturation.
-    assert scale > 1.0 and min(float(((r > 0.02) & (r < 0.98)).double().mean()) for r in ref) > 0.5
+    assert scale > 1.0 and not_saturated(ref)
     assert feat_diff < 1e-10 and out_diff < 1e-10
 
 

@@ -11,15 +11,19 @@ it follows the features' device and dtype. The KITTI fine-tuned release has the 
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
 import torch.nn.functional as F
+from official_harness import (
+    OfficialRegressor,
+    converted,
+    interior_points,
+    not_saturated,
+    official_query,
+    output_diff,
+    randomized,
+)
 from torch import nn
-
-from smdnets.engine.convert import _build, official_to_smdnet
-from smdnets.engine.official_arch import inspect_official, resolve_arch
 
 
 def official_convbn(cin, cout, k, stride, pad, dilation):  # submodule.convbn
@@ -155,22 +159,6 @@ class OfficialPSMNet(nn.Module):
         return [cost3.squeeze(1), ref]
 
 
-class OfficialRegressor(nn.Module):  # lib/model/Regressor.py (residual, sine)
-    def __init__(self, fc):
-        super().__init__()
-        self.filters = []
-        for lay in range(len(fc) - 1):
-            self.filters.append(nn.Conv1d(fc[lay] + (fc[0] if lay else 0), fc[lay + 1], 1))
-            self.add_module(f"conv{lay}", self.filters[lay])
-
-    def forward(self, feature):
-        y = feature
-        for i, f in enumerate(self.filters):
-            y = f(y if i == 0 else torch.cat([y, feature], 1))
-            y = torch.sin(y) if i != len(self.filters) - 1 else y
-        return y
-
-
 class OfficialSMDHead(nn.Module):
     def __init__(self, maxdisp):
         super().__init__()
@@ -178,33 +166,7 @@ class OfficialSMDHead(nn.Module):
         self.mlp = OfficialRegressor([self.stereo_network.init_dim, 1024, 512, 256, 128, 5])
 
     def query(self, feat_list, points, height, width):
-        """points (B, 2, N) official pixel indices -> [mu0, mu1, sigma0, sigma1, pi0] (B, N)."""
-        u = torch.clamp(2 * points[:, 0:1] / (width - 1.0) - 1.0, -1.0, 1.0)
-        v = torch.clamp(2 * points[:, 1:2] / (height - 1.0) - 1.0, -1.0, 1.0)
-        uv = torch.cat([u, v], 1).transpose(1, 2).unsqueeze(2)
-        feats = torch.cat(
-            [F.grid_sample(f, uv, align_corners=False)[:, :, :, 0] for f in feat_list], 1
-        )
-        s = torch.sigmoid(self.mlp(feats))
-        return [s[:, 0], s[:, 1], s[:, 2].clamp(1e-2, 1.0), s[:, 3].clamp(1e-2, 1.0), s[:, 4]]
-
-
-def randomized(model: nn.Module, seed: int) -> nn.Module:
-    """Every parameter and BatchNorm statistic random (variances in [0.5, 1.5]); float64."""
-    g = torch.Generator().manual_seed(seed)
-    model = model.double()
-    with torch.no_grad():
-        for name, t in model.state_dict().items():
-            if name.endswith("num_batches_tracked"):
-                t.fill_(17)
-            elif name.endswith("running_var") or (t.ndim == 1 and name.endswith("weight")):
-                t.copy_(0.5 + torch.rand(t.shape, generator=g, dtype=t.dtype))
-            elif t.ndim == 1:  # biases, running means
-                t.copy_(0.2 * torch.randn(t.shape, generator=g, dtype=t.dtype))
-            else:
-                fan_in = math.prod(t.shape[1:])
-                t.copy_(torch.randn(t.shape, generator=g, dtype=t.dtype) / math.sqrt(fan_in))
-    return model.eval()
+        return official_query(self.mlp, feat_list, points, height, width)
 
 
 MAX_DISP = 16  # 4 levels at 1/4: the smallest range the hourglasses (two halvings) take
@@ -218,12 +180,8 @@ def test_features_and_outputs_match_the_official_forward():
     b, h, w = 1, 256, 512
     left = torch.rand(b, 3, h, w, generator=g, dtype=torch.float64)
     right = torch.rand(b, 3, h, w, generator=g, dtype=torch.float64)
-    # Official pixel indices p <-> our x = p W / (W - 1); interior points: the official
-    # grid_sample pads with zeros, ours with the border (they differ within 2 px of the edge).
-    n = 300
-    u = torch.rand(b, 2, n, generator=g, dtype=torch.float64)
-    p = 2 + u * torch.tensor([w - 5.0, h - 5.0], dtype=torch.float64).view(1, 2, 1)
-    coords = torch.stack([p[:, 0] * w / (w - 1), p[:, 1] * h / (h - 1)], -1)
+    # Interior points: the two paddings differ within 2 px of the edge.
+    p, coords = interior_points(b, h, w, 300, 2, g)
     with torch.no_grad():
         ref_feats = official.stereo_network(255 * left[:, [2, 1, 0]], 255 * right[:, [2, 1, 0]])
         # Random PSMNet weights on [0, 255] inputs give features in the thousands, which would
@@ -236,10 +194,7 @@ def test_features_and_outputs_match_the_official_forward():
         ref = official.query(ref_feats, p, h, w)
     checkpoint = {"epoch": 3, "learning_rate": 1e-3, "state_dict": official.state_dict(),
                   "optimizer": {}}  # fmt: skip
-    arch = resolve_arch(inspect_official(checkpoint), None, None)
-    ours = _build(arch).double()
-    ours.load_state_dict(official_to_smdnet(checkpoint), strict=True)
-    ours.eval()
+    ours = converted(checkpoint)
     with torch.no_grad():
         feats = ours.backbone(left, right).features
         params = ours(left, right, coords)
@@ -247,13 +202,11 @@ def test_features_and_outputs_match_the_official_forward():
         (b, 4, 64, 128), (b, 32, 64, 128)
     ]  # fmt: skip
     feat_diff = max(float((f - r).abs().max()) for f, r in zip(feats, ref_feats, strict=True))
-    got = [params.mu1, params.mu2, params.b1, params.b2, params.pi]
-    units = [MAX_DISP, MAX_DISP, MAX_DISP, MAX_DISP, 1.0]  # ours: input px
-    out_diff = max(float((o - k * r).abs().max()) for o, k, r in zip(got, units, ref, strict=True))
+    out_diff = output_diff(params, ref, MAX_DISP)
     print(f"PSMNet: max |features diff| {feat_diff:.3g} (max |feature| {scale:.3g}), "
           f"max |output diff| {out_diff:.3g} px")  # fmt: skip
     # Not a degenerate comparison: large features, most outputs off the sigmoid's saturation.
-    assert scale > 1.0 and min(float(((r > 0.02) & (r < 0.98)).double().mean()) for r in ref) > 0.5
+    assert scale > 1.0 and not_saturated(ref)
     # Relative for the features: random PSMNet weights on [0, 255] inputs reach ~1e4, where
     # float64 rounding over ~60 layers in another summation order is ~1e-13 relative.
     assert feat_diff < 1e-12 * scale and out_diff < 1e-10
