@@ -16,6 +16,7 @@ from smdnets.engine import experiments
 from smdnets.engine.runtime import REFERENCE_NUMERICS, numerics_tag
 from smdnets.paper.reference import committed as reference
 from smdnets.paper.reference import reproduce, shard_format, shards
+from smdnets.paper.reference.freeze import freeze
 from smdnets.paper.tables.synthetic import PER_IMAGE, evaluate_row, rows
 
 
@@ -120,9 +121,8 @@ def tiny_plan(tmp_path_factory):
     old = os.environ.get(reference.RESULTS_ENV)
     os.environ[reference.RESULTS_ENV] = str(root)
     try:
-        plan = reproduce.freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
-                                sizing={"note": "test"}, runs_dir=runs,
-                                require_clean=False)  # fmt: skip
+        plan = freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
+                      sizing={"note": "test"}, runs_dir=runs, require_clean=False)  # fmt: skip
         written = reproduce.reproduce(profile="tiny", presets=["psm-original",
                                       "psm-bimodal-dda10"], workers=1, runs_dir=runs,
                                       log=lambda *_: None)  # fmt: skip
@@ -145,8 +145,7 @@ def test_tiny_plan_freeze_and_progress(tiny_plan):
     assert reference.label("held", "tiny") == "held, interim (2 of 24 shards)"
     assert reference.complete_seeds("tiny") == ()
     with pytest.raises(shard_format.ShardError, match="never rewritten"):
-        reproduce.freeze(profile="tiny", seeds=[0], test_pairs={}, sizing={},
-                         require_clean=False)  # fmt: skip
+        freeze(profile="tiny", seeds=[0], test_pairs={}, sizing={}, require_clean=False)
     original = next(s for s in plan["shards"] if s["name"] == "psm-original/seed0")
     assert "table4:test/bf/gt/first4" in original["evaluations"]  # BF / SM share the run
     assert "table7:middlebury:trainingQ/none/gt/first4" in original["evaluations"]
@@ -317,8 +316,8 @@ def test_the_plan_runs_as_a_dask_graph_with_its_dependencies(tmp_path, monkeypat
 
     monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path / "results"))
     runs = tmp_path / "runs"
-    reproduce.freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
-                     sizing={"note": "test"}, runs_dir=runs, require_clean=False)  # fmt: skip
+    freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
+           sizing={"note": "test"}, runs_dir=runs, require_clean=False)  # fmt: skip
     presets = ["psm-original", "psm-original-kitti-ft", "unet-bimodal-random"]
     tasks = cluster.shard_graph(profile="tiny", presets=presets, runs_dir=runs)
     assert sorted(tasks) == sorted(f"{p}/seed0" for p in presets)

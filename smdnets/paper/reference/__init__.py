@@ -3,6 +3,7 @@
 - :mod:`smdnets.paper.reference.committed`: the committed plan and shards as the book reads them;
 - :mod:`smdnets.paper.reference.shard_format`: a shard's file format and checks;
 - :mod:`smdnets.paper.reference.shards`: what one training of the plan leaves (a shard);
+- :mod:`smdnets.paper.reference.freeze`: freezing the plan before any of its shards trains;
 - :mod:`smdnets.paper.reference.reproduce`: ``smdnets reproduce``, training the missing shards;
 - :mod:`smdnets.paper.reference.cluster`: the same shards as a Dask task graph;
 - :mod:`smdnets.paper.reference.schedule`: the book build's training schedule (prefetch);

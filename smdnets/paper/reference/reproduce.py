@@ -36,7 +36,6 @@ def _commit_env() -> dict:
 __all__ = [
     "certify",
     "cluster_lines",
-    "freeze",
     "gather",
     "main",
     "reproduce",
@@ -171,65 +170,6 @@ def reproduce(
                 spec = running.pop(future)
                 finish(spec, future.result())
     return written
-
-
-def freeze(
-    *,
-    profile: str,
-    seeds,
-    test_pairs: dict,
-    sizing: dict,
-    runs_dir=None,
-    require_clean: bool = True,
-) -> dict:
-    """Write ``book/results/<profile>/plan.json``: the plan, before any of its shards trains.
-
-    Args:
-        profile: the plan's profile.
-        seeds: every seed of the plan.
-        test_pairs: ``{split: pairs}`` the synthetic evaluations must have (e.g. test, ood).
-        sizing: where the sizes came from (the sizing output, its source), stored as given.
-        require_clean: refuse uncommitted changes under ``smdnets/`` (False: tests).
-    Raises:
-        ShardError: a plan exists already (a frozen plan is never rewritten), or the training
-            path has uncommitted changes (the freeze names a commit).
-    """
-    import subprocess
-
-    from smdnets.engine.experiments import environment
-    from smdnets.engine.runtime import REFERENCE_NUMERICS
-    from smdnets.files import atomic_write_json
-    from smdnets.paper.book.repository import require_source_root
-
-    path = reference.results_dir(profile) / reference.PLAN
-    if path.exists():
-        raise ShardError(f"{path} exists: a frozen plan is never rewritten")
-    dirty = ""
-    if require_clean:
-        root = require_source_root("freezing a plan")
-        cmd = ["git", "status", "--porcelain", "--", "smdnets"]
-        dirty = subprocess.run(cmd, cwd=root, capture_output=True, text=True, check=True)
-        dirty = dirty.stdout.strip()
-    if dirty:
-        raise ShardError(
-            f"uncommitted changes under smdnets/ ({dirty.splitlines()[0]} "
-            "...): commit them first, the plan names the commit it was frozen "
-            "at"
-        )
-    specs = plan_specs(profile=profile, seeds=seeds, runs_dir=runs_dir)
-    plan = {
-        "profile": profile,
-        "seeds": [int(s) for s in seeds],
-        "test_pairs": test_pairs,
-        "frozen_at": environment()["git_sha"],
-        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "path_hash": reference.current_path_hash(),
-        "numerics": REFERENCE_NUMERICS,
-        "sizing": sizing,
-        "shards": [s.describe(profile) for s in specs],
-    }
-    atomic_write_json(path, plan, indent=1)
-    return plan
 
 
 def spot_check_choice(profile: str, *, commit: str | None = None) -> str | None:
