@@ -15,7 +15,7 @@ import torch
 from smdnets.engine import experiments
 from smdnets.engine.runtime import REFERENCE_NUMERICS, numerics_tag
 from smdnets.paper.reference import committed as reference
-from smdnets.paper.reference import reproduce, shard_format, shards
+from smdnets.paper.reference import reproduce, shard_format, shards, spot_check
 from smdnets.paper.reference.freeze import freeze
 from smdnets.paper.tables.synthetic import PER_IMAGE, evaluate_row, rows
 
@@ -177,15 +177,15 @@ def test_book_reads_the_committed_shard_as_it_would_compute_it(tiny_plan):
 
 @pytest.mark.slow
 def test_spot_check_retrains_a_shard_bit_for_bit(tiny_plan, tmp_path):
-    result = reproduce.spot_check("tiny", "psm-original/seed0", runs_dir=tmp_path,
-                                  log=lambda *_: None)  # fmt: skip
+    result = spot_check.spot_check("tiny", "psm-original/seed0", runs_dir=tmp_path,
+                                   log=lambda *_: None)  # fmt: skip
     assert result["total"] > 100 and result["identical"] == result["total"]
-    line = reproduce.spot_check_line(result)
+    line = spot_check.spot_check_line(result)
     assert line.startswith("shard psm-original seed 0 retrained here: ")
     assert line.endswith(f"{result['total']} of {result['total']} numbers identical to the "
                          "committed shard")  # fmt: skip
     moved = {**result, "identical": result["total"] - 1, "differ": ["x/EPE: 1.0 vs 2.0"]}
-    assert "DIFFERENT: x/EPE: 1.0 vs 2.0" in reproduce.spot_check_line(moved)
+    assert "DIFFERENT: x/EPE: 1.0 vs 2.0" in spot_check.spot_check_line(moved)
 
 
 @pytest.mark.slow
@@ -292,8 +292,8 @@ def test_a_committed_cpu_shard_retrains_bit_for_bit_with_this_code(tmp_path, mon
     have = reference.manifest("cpu")
     name = next((n for n in CHEAP if f"{n}.json.gz" in have), None)
     assert name is not None, f"none of {CHEAP} is committed in book/results/cpu/shards/"
-    result = reproduce.spot_check("cpu", name, runs_dir=tmp_path / "runs", log=print)
-    assert result["identical"] == result["total"] > 0, reference.spot_check_line(result)
+    result = spot_check.spot_check("cpu", name, runs_dir=tmp_path / "runs", log=print)
+    assert result["identical"] == result["total"] > 0, spot_check.spot_check_line(result)
 
 
 def test_the_committed_shards_reproduce_the_pilot_build(monkeypatch):
@@ -332,6 +332,6 @@ def test_the_plan_runs_as_a_dask_graph_with_its_dependencies(tmp_path, monkeypat
     assert cluster.shard_graph(profile="tiny", presets=presets, runs_dir=runs) == {}  # all done
     # the same shard from the project's own pool, in a store of its own: the same numbers
     pool = tmp_path / "pool"
-    result = reproduce.spot_check("tiny", "unet-bimodal-random/seed0", runs_dir=pool,
-                                  log=lambda *_: None)  # fmt: skip
+    result = spot_check.spot_check("tiny", "unet-bimodal-random/seed0", runs_dir=pool,
+                                   log=lambda *_: None)  # fmt: skip
     assert result["identical"] == result["total"] > 0

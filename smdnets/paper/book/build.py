@@ -158,7 +158,7 @@ class SpotCheck:
     @classmethod
     def start(cls, profile: str, runs: Path):
         """Start the spot-check of the shard the commit chooses; None without shards."""
-        from smdnets.paper.reference.reproduce import spot_check_choice
+        from smdnets.paper.reference.spot_check import spot_check_choice
 
         name = spot_check_choice(profile)
         if name is None:
@@ -188,7 +188,7 @@ class SpotCheck:
         """The result: the record's fields plus ``ok`` and the printed ``line``."""
         import json
 
-        from smdnets.paper.reference.reproduce import spot_check_line
+        from smdnets.paper.reference.spot_check import spot_check_line
 
         code = self.process.wait()
         try:

@@ -512,7 +512,7 @@ def pilot_agreement(profile: str, pilot_rows: pd.DataFrame, *, pairs: int = 40) 
 def spot_check_line(result: dict) -> str:
     """``shard <preset> seed <k> retrained here: N of N numbers identical to the committed
     shard`` (or which differ), from a spot-check's result
-    (:func:`smdnets.paper.reference.reproduce.spot_check`)."""
+    (:func:`smdnets.paper.reference.spot_check.spot_check`)."""
     preset, seed = result["shard"].split("/seed")
     line = (
         f"shard {preset} seed {seed} retrained here: {result['identical']} of "

@@ -22,26 +22,15 @@ import time
 from pathlib import Path
 
 from smdnets.paper.reference import committed as reference
-from smdnets.paper.reference.committed import spot_check_line
 from smdnets.paper.reference.shard_format import ShardError
 from smdnets.paper.reference.shards import ShardSpec, check_plan, jobs_of, make_shard, plan_specs
-
-
-def _commit_env() -> dict:
-    from smdnets.engine.experiments import environment
-
-    return environment()
-
+from smdnets.paper.reference.spot_check import certify, spot_check
 
 __all__ = [
-    "certify",
     "cluster_lines",
     "gather",
     "main",
     "reproduce",
-    "spot_check",
-    "spot_check_choice",
-    "spot_check_line",
     "status_lines",
 ]
 
@@ -172,55 +161,6 @@ def reproduce(
     return written
 
 
-def spot_check_choice(profile: str, *, commit: str | None = None) -> str | None:
-    """The committed shard a build retrains from scratch: rotating with the commit (the
-    commit's hash, modulo the committed shards in plan order); None without shards."""
-    frozen = reference.plan(profile) or {}
-    have = reference.manifest(profile)
-    names = [s["name"] for s in frozen.get("shards", []) if f"{s['name']}.json.gz" in have]
-    if not names:
-        return None
-    commit = commit or _commit_env().get("git_sha") or "0"
-    return names[int(commit[:8], 16) % len(names)]
-
-
-def spot_check(profile: str, name: str, *, runs_dir, log=print) -> dict:
-    """Retrain the committed shard ``name`` from scratch in ``runs_dir`` (an empty store of its
-    own) and compare every number with it: ``{"shard", "identical", "total", "differ"
-    (up to 20 "name: here vs committed"), "seconds", "commit", "path_hash"}``."""
-    import time
-
-    from smdnets.paper.reference.shard_format import shard_numbers
-
-    frozen = reference.plan(profile)
-    committed = reference.load(profile, name)
-    if committed is None:
-        raise ShardError(f"{name} is not a committed shard of the {profile} plan")
-    seed = int(committed["seed"])
-    specs = [
-        s for s in plan_specs(profile=profile, seeds=[seed], runs_dir=runs_dir) if s.name == name
-    ]
-    if not specs or frozen is None:
-        raise ShardError(f"{name} is not planned by this code")
-    start = time.time()
-    fresh = make_shard(specs[0], profile=profile, runs_dir=runs_dir)
-    a, b = shard_numbers(fresh), shard_numbers(committed)
-    same = [k for k in b if k in a and (a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]))]
-    differ = [f"{k}: {a.get(k)!r} vs {b[k]!r}" for k in b if k not in set(same)]
-    result = {
-        "shard": name,
-        "identical": len(same),
-        "total": len(b),
-        "differ": differ[:20],
-        "seconds": round(time.time() - start, 1),
-        "commit": _commit_env().get("git_sha"),
-        "path_hash": fresh["path_hash"],
-        "environment": fresh["environment"],
-    }
-    log(spot_check_line(result))
-    return result
-
-
 def status_lines(profile: str = "cpu") -> list[str]:
     """What is committed and what remains, one line per seed."""
     frozen = reference.plan(profile)
@@ -236,39 +176,6 @@ def status_lines(profile: str = "cpu") -> list[str]:
         tail = f"; missing: {', '.join(missing)}" if 0 < len(missing) < len(names) else ""
         lines.append(f"seed {seed}: {len(got)} of {len(names)}{tail}")
     return lines
-
-
-def certify(profile: str, name: str, *, runs_dir, log=print) -> dict:
-    """Retrain the committed shard ``name`` with this checkout's code (:func:`spot_check`) and,
-    when every number is identical, append a certificate of this training-path hash to
-    ``shards/certificates.json``: shards trained with this code are then accepted as well.
-
-    Raises:
-        ShardError: a number differs (nothing is written; the differing numbers are named).
-    """
-    from smdnets.files import atomic_write_json
-
-    result = spot_check(profile, name, runs_dir=runs_dir, log=log)
-    if result["identical"] != result["total"]:
-        raise ShardError("not certified: " + spot_check_line(result))
-    path = reference.shards_dir(profile) / reference.CERTIFICATES
-    certificates = [
-        *reference.certificates(profile),
-        {
-            "path_hash": result["path_hash"],
-            "commit": result["commit"],
-            "shard": name,
-            "identical": result["identical"],
-            "total": result["total"],
-            "seconds": result["seconds"],
-            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "cpu": result["environment"].get("cpu"),
-            "cpu_capability": result["environment"].get("cpu_capability"),
-            "threads": result["environment"].get("threads"),
-        },
-    ]
-    atomic_write_json(path, {"certificates": certificates}, indent=1)
-    return result
 
 
 def cluster_lines(profile: str, *, seeds=None, presets=None, runs_dir=None) -> list[str]:
