@@ -15,7 +15,7 @@ import torch
 from smdnets.engine import experiments
 from smdnets.engine.runtime import REFERENCE_NUMERICS, numerics_tag
 from smdnets.paper.reference import committed as reference
-from smdnets.paper.reference import reproduce, shard_format, shards, spot_check
+from smdnets.paper.reference import plan_page, reproduce, shard_format, shards, spot_check
 from smdnets.paper.reference.freeze import freeze
 from smdnets.paper.tables.synthetic import PER_IMAGE, evaluate_row, rows
 
@@ -260,7 +260,7 @@ def test_no_plan_means_no_reference(monkeypatch, tmp_path):
     monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path))
     assert reference.plan("tiny") is None and reference.progress("tiny") == (0, 0)
     assert reference.interim("tiny") == "" and reference.label("held", "tiny") == "held"
-    assert "no frozen reference plan" in reference.plan_markdown("tiny")
+    assert "no frozen reference plan" in plan_page.plan_markdown("tiny")
     monkeypatch.setenv(shard_format.SHARDS_ENV, "off")
     assert not shard_format.shards_enabled()
 
@@ -302,7 +302,7 @@ def test_the_committed_shards_reproduce_the_pilot_build(monkeypatch):
     number their shards cover is reproduced to the last bit (the status page shows the count)."""
     monkeypatch.delenv(reference.RESULTS_ENV, raising=False)
     pilot = Path(__file__).resolve().parents[1] / "book" / "results" / "cpu" / "pilot" / "rows.csv"
-    result = reference.pilot_agreement("cpu", pd.read_csv(pilot))
+    result = plan_page.pilot_agreement("cpu", pd.read_csv(pilot))
     assert result["total"] >= 408  # seed 0 is complete: every one of its 408 numbers
     assert result["identical"] == result["total"], result["differ"]
 

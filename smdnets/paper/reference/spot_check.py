@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 
 from smdnets.paper.reference import committed as reference
-from smdnets.paper.reference.committed import spot_check_line
 from smdnets.paper.reference.shard_format import ShardError
 from smdnets.paper.reference.shards import make_shard, plan_specs
 
@@ -16,6 +15,20 @@ def _commit_env() -> dict:
     from smdnets.engine.experiments import environment
 
     return environment()
+
+
+def spot_check_line(result: dict) -> str:
+    """``shard <preset> seed <k> retrained here: N of N numbers identical to the committed
+    shard`` (or which differ), from a spot-check's result
+    (:func:`smdnets.paper.reference.spot_check.spot_check`)."""
+    preset, seed = result["shard"].split("/seed")
+    line = (
+        f"shard {preset} seed {seed} retrained here: {result['identical']} of "
+        f"{result['total']} numbers identical to the committed shard"
+    )
+    if result["identical"] != result["total"]:
+        line += "; DIFFERENT: " + "; ".join(result["differ"][:5])
+    return line
 
 
 def spot_check_choice(profile: str, *, commit: str | None = None) -> str | None:
