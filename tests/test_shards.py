@@ -14,8 +14,15 @@ import torch
 
 from smdnets.engine import experiments
 from smdnets.engine.runtime import REFERENCE_NUMERICS, numerics_tag
+from smdnets.paper.reference import (
+    acceptance,
+    plan_page,
+    reproduce,
+    shard_format,
+    shards,
+    spot_check,
+)
 from smdnets.paper.reference import committed as reference
-from smdnets.paper.reference import plan_page, reproduce, shard_format, shards, spot_check
 from smdnets.paper.reference.freeze import freeze
 from smdnets.paper.tables.synthetic import PER_IMAGE, evaluate_row, rows
 
@@ -191,23 +198,23 @@ def test_spot_check_retrains_a_shard_bit_for_bit(tiny_plan, tmp_path):
 @pytest.mark.slow
 def test_acceptance_refuses_shards_from_elsewhere(tiny_plan):
     good = reference.load("tiny", "psm-original/seed0")
-    assert reference.acceptance(good, profile="tiny") == []
+    assert acceptance.acceptance(good, profile="tiny") == []
     env = {**good["environment"], "threads": 2, "cpu_capability": "AVX512"}
-    problems = reference.acceptance({**good, "environment": env}, profile="tiny")
+    problems = acceptance.acceptance({**good, "environment": env}, profile="tiny")
     assert any("2 threads" in p for p in problems) and any("AVX512" in p for p in problems)
-    problems = reference.acceptance({**good, "path_hash": "f" * 16}, profile="tiny")
+    problems = acceptance.acceptance({**good, "path_hash": "f" * 16}, profile="tiny")
     assert any("neither the freeze's" in p for p in problems)
     evals = dict(good["evaluations"])
     key = next(iter(evals))
     evals[key] = {**evals[key], "metrics": {**evals[key]["metrics"], "n_images": 3}}
     if key.startswith("test/"):
-        problems = reference.acceptance({**good, "evaluations": evals}, profile="tiny")
+        problems = acceptance.acceptance({**good, "evaluations": evals}, profile="tiny")
         assert any("3 test pairs, the plan 4" in p for p in problems)
-    assert reference.acceptance({**good, "name": "x/seed9"}, profile="tiny") == [
+    assert acceptance.acceptance({**good, "name": "x/seed9"}, profile="tiny") == [
         "x/seed9 is not a shard of the plan"
     ]
     with pytest.raises(shard_format.ShardError, match="not accepted"):
-        reference.add_shard("tiny", {**good, "path_hash": "f" * 16})
+        acceptance.add_shard("tiny", {**good, "path_hash": "f" * 16})
 
 
 @pytest.mark.slow

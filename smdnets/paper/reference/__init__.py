@@ -1,6 +1,7 @@
 """The committed reference results: the frozen plan, its shards and every later build compared.
 
 - :mod:`smdnets.paper.reference.committed`: the committed plan and shards as the book reads them;
+- :mod:`smdnets.paper.reference.acceptance`: which shards may join the plan, and their writer;
 - :mod:`smdnets.paper.reference.shard_format`: a shard's file format and checks;
 - :mod:`smdnets.paper.reference.shards`: what one training of the plan leaves (a shard);
 - :mod:`smdnets.paper.reference.freeze`: freezing the plan before any of its shards trains;

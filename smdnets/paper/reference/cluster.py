@@ -10,7 +10,7 @@ no per-job interpreter start) and whose one API covers the local test and a clus
 
 Each task trains and evaluates one shard (:func:`smdnets.paper.reference.shards.make_shard`) in the
 worker that runs it and writes it where the plan's shards live
-(:func:`smdnets.paper.reference.committed.add_shard`, which serializes the manifest with a file
+(:func:`smdnets.paper.reference.acceptance.add_shard`, which serializes the manifest with a file
 lock), so a graph that is stopped keeps every shard that finished. The run store must be one folder
 that every worker sees (a fine-tuning starts from its parent's checkpoint there).
 """
@@ -25,14 +25,14 @@ def _task(spec, profile: str, runs_dir: str, keep_weights: bool, *parents) -> st
     import torch
 
     from smdnets.engine.runtime import pin_cpu_isa
-    from smdnets.paper.reference import committed as reference
+    from smdnets.paper.reference.acceptance import add_shard
     from smdnets.paper.reference.shards import make_shard
 
     pin_cpu_isa()  # a fresh worker process: the reference kernels before any tensor op
     torch.set_num_threads(1)
     shard = make_shard(spec, profile=profile, runs_dir=runs_dir, weights=keep_weights)
     weights = shard.pop("_weights", None)
-    reference.add_shard(profile, shard, weights=weights)
+    add_shard(profile, shard, weights=weights)
     return spec.name
 
 

@@ -11,9 +11,10 @@ answers the book's questions from them:
 - :func:`figure_entry`, :func:`train_log`: a shard's figure values and training curve;
 - :func:`progress`, :func:`complete_seeds`: how much of the plan is committed (the book says
   "interim (k of N shards)" until it is complete, and reads the seeds whose shards are all
-  committed);
-- :func:`add_shard`: write a shard and its manifest entry (the one writer,
-  :mod:`smdnets.paper.reference.reproduce`), after :func:`acceptance` said it belongs to the plan.
+  committed).
+
+A shard joins them through :func:`smdnets.paper.reference.acceptance.add_shard` (the one writer),
+after :func:`smdnets.paper.reference.acceptance.acceptance` said it belongs to the plan.
 
 Every shard read is checked against the manifest (a failing one is an error naming the file).
 ``SMDNETS_SHARDS=off`` makes every question here answer "not committed".
@@ -21,7 +22,6 @@ Every shard read is checked against the manifest (a failing one is an error nami
 
 from __future__ import annotations
 
-import hashlib
 import json
 from functools import lru_cache
 from pathlib import Path
@@ -30,30 +30,25 @@ import pandas as pd
 
 from smdnets.engine import experiments
 from smdnets.engine.config import config_hash
-from smdnets.paper.reference.shard_format import (
-    ShardError,
-    portable_key,
-    read_shard,
-    shard_bytes,
-    shards_enabled,
-    training_path_hash,
-)
+from smdnets.paper.reference.shard_format import portable_key, read_shard, shards_enabled
 
 __all__ = [
     "MANIFEST",
     "RESULTS_ENV",
     "PLAN",
     "SHARDS",
-    "acceptance",
-    "add_shard",
+    "cached_json",
     "complete_seeds",
     "figure_entry",
+    "load",
     "manifest",
     "plan",
     "progress",
     "reference_evaluation",
     "interim",
     "label",
+    "results_dir",
+    "shard_file",
     "shard_for",
     "weighted",
     "shards_dir",
@@ -94,7 +89,7 @@ def plan(profile: str) -> dict | None:
     path = None if folder is None else folder / PLAN
     if path is None or not path.is_file():
         return None
-    return _read_json(path)
+    return cached_json(path)
 
 
 @lru_cache(maxsize=16)
@@ -102,7 +97,8 @@ def _read_json_cached(path: str, stamp: tuple) -> dict:
     return json.loads(Path(path).read_text())
 
 
-def _read_json(path: Path) -> dict:
+def cached_json(path: Path) -> dict:
+    """A JSON file of the results folder, parsed once per version of it (its mtime and size)."""
     st = path.stat()
     return _read_json_cached(str(path), (st.st_mtime_ns, st.st_size))
 
@@ -113,10 +109,11 @@ def manifest(profile: str) -> dict:
     path = None if folder is None else folder / MANIFEST
     if path is None or not path.is_file():
         return {}
-    return _read_json(path).get("shards", {})
+    return cached_json(path).get("shards", {})
 
 
-def _file_of(name: str) -> str:
+def shard_file(name: str) -> str:
+    """The file of shard ``name`` (``<preset>/seed<k>``) relative to ``shards/``."""
     return f"{name}.json.gz"
 
 
@@ -129,10 +126,10 @@ def load(profile: str, name: str) -> dict | None:
     """The committed shard ``<preset>/seed<k>`` (checked), or None when it is not committed."""
     if not shards_enabled():
         return None
-    entry = manifest(profile).get(_file_of(name))
+    entry = manifest(profile).get(shard_file(name))
     if entry is None:
         return None
-    return _load(str(shards_dir(profile) / _file_of(name)), entry["sha256"])
+    return _load(str(shards_dir(profile) / shard_file(name)), entry["sha256"])
 
 
 @lru_cache(maxsize=64)
@@ -217,7 +214,7 @@ def progress(profile: str) -> tuple[int, int]:
         return 0, 0
     have = manifest(profile) if shards_enabled() else {}
     names = [s["name"] for s in frozen["shards"]]
-    return sum(_file_of(n) in have for n in names), len(names)
+    return sum(shard_file(n) in have for n in names), len(names)
 
 
 def complete_seeds(profile: str) -> tuple[int, ...]:
@@ -229,140 +226,9 @@ def complete_seeds(profile: str) -> tuple[int, ...]:
     out = []
     for seed in frozen["seeds"]:
         names = [s["name"] for s in frozen["shards"] if int(s["seed"]) == int(seed)]
-        if names and all(_file_of(n) in have for n in names):
+        if names and all(shard_file(n) in have for n in names):
             out.append(int(seed))
     return tuple(out)
-
-
-CERTIFICATES = "certificates.json"
-
-
-def certificates(profile: str) -> list[dict]:
-    """The committed certificates (``shards/certificates.json``): each a shard retrained from
-    scratch by a later commit's code, with the number of its numbers identical to the
-    committed shard."""
-    folder = shards_dir(profile)
-    path = None if folder is None else folder / CERTIFICATES
-    if path is None or not path.is_file():
-        return []
-    return list(_read_json(path).get("certificates", []))
-
-
-def certified_hashes(profile: str) -> set[str]:
-    """Training-path hashes accepted besides the freeze's: each has a certificate of a shard
-    retrained at it with every number identical (:func:`certificates`)."""
-    return {
-        c["path_hash"]
-        for c in certificates(profile)
-        if c.get("total") and c.get("identical") == c.get("total")
-    }
-
-
-def acceptance(shard: dict, *, profile: str) -> list[str]:
-    """Why ``shard`` cannot join the plan of ``profile`` (empty when it can): it must be one
-    of the plan's shards, trained on the reference numerics (AVX2 kernels, one thread, one
-    process) by code whose training-path hash is the freeze's (or certified), and evaluated
-    on the plan's test pairs."""
-    from smdnets.engine.runtime import REFERENCE_NUMERICS
-
-    frozen = plan(profile)
-    if frozen is None:
-        return [f"book/results/{profile}/{PLAN} does not exist: freeze a plan first"]
-    problems = []
-    spec = next((s for s in frozen["shards"] if s["name"] == shard.get("name")), None)
-    if spec is None:
-        return [f"{shard.get('name')} is not a shard of the plan"]
-    if shard.get("train_hash") != spec["train_hash"]:
-        problems.append(
-            f"train hash {shard.get('train_hash')} is not the plan's {spec['train_hash']}"
-        )
-    env = shard.get("environment", {})
-    if env.get("device", "cpu") != "cpu":
-        problems.append(f"trained on {env.get('device')}, the plan is CPU")
-    if env.get("cpu_capability") != REFERENCE_NUMERICS["cpu_capability"]:
-        problems.append(
-            f"trained with {env.get('cpu_capability')} CPU kernels, the plan's are "
-            f"{REFERENCE_NUMERICS['cpu_capability']} (pin_cpu_isa)"
-        )
-    if env.get("threads") != REFERENCE_NUMERICS["threads"]:
-        problems.append(
-            f"trained with {env.get('threads')} threads, the plan's is "
-            f"{REFERENCE_NUMERICS['threads']}"
-        )
-    ok_hashes = {frozen["path_hash"], *certified_hashes(profile)}
-    if shard.get("path_hash") not in ok_hashes:
-        problems.append(
-            f"training-path hash {shard.get('path_hash')} is neither the "
-            f"freeze's ({frozen['path_hash']}) nor certified by a bit-identical "
-            "retrain"
-        )
-    wanted = sorted(spec["evaluations"])
-    got = sorted(f"{t}:{k}" for k, e in shard.get("evaluations", {}).items() for t in e["tables"])
-    if got != wanted:
-        problems.append(f"evaluations {got} are not the plan's {wanted}")
-    pairs = frozen.get("test_pairs", {})
-    for key, entry in shard.get("evaluations", {}).items():
-        split = key.split("/")[0]
-        if split in pairs and int(entry["metrics"].get("n_images", -1)) != int(pairs[split]):
-            problems.append(
-                f"{key} has {entry['metrics'].get('n_images')} test pairs, the "
-                f"plan {pairs[split]} (regenerate the synthetic data: delete its "
-                "folder)"
-            )
-    if sorted(shard.get("figures", {})) != sorted(spec.get("figures", [])):
-        problems.append(
-            f"figure values {sorted(shard.get('figures', {}))} are not the "
-            f"plan's {spec.get('figures')}"
-        )
-    return problems
-
-
-def add_shard(profile: str, shard: dict, *, folder: Path | None = None, weights=None) -> Path:
-    """Write ``shard`` (and, given, its model ``weights``) and its manifest entry.
-
-    Writers in several processes (the Dask graph of :mod:`smdnets.paper.reference.cluster`) take
-    turns on the manifest under a lock file (``shards/.manifest.lock``).
-
-    Raises:
-        ShardError: when :func:`acceptance` finds a problem (each one named).
-    """
-    from smdnets.files import atomic_write_bytes, atomic_write_json
-
-    problems = acceptance(shard, profile=profile)
-    if problems:
-        raise ShardError(f"shard {shard.get('name')} is not accepted: " + "; ".join(problems))
-    folder = folder or shards_dir(profile)
-    data = shard_bytes(shard)
-    rel = _file_of(shard["name"])
-    path = atomic_write_bytes(folder / rel, data)
-    entry = {
-        "sha256": hashlib.sha256(data).hexdigest(),
-        "bytes": len(data),
-        "commit": shard["made"]["commit"],
-        "path_hash": shard["path_hash"],
-        "date": shard["made"]["date"],
-        "job_s": shard["seconds"]["job"],
-    }
-    if weights is not None:
-        import io
-
-        import torch
-
-        buf = io.BytesIO()
-        torch.save(weights, buf)
-        wrel = f"{shard['name']}.weights.pt"
-        atomic_write_bytes(folder / wrel, buf.getvalue())
-        entry["weights"] = {"file": wrel, "sha256": hashlib.sha256(buf.getvalue()).hexdigest()}
-    import fcntl
-
-    path_m = folder / MANIFEST
-    with open(folder / ".manifest.lock", "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # read, change and write the manifest as one step
-        current = json.loads(path_m.read_text()) if path_m.is_file() else {"shards": {}}
-        current["shards"][rel] = entry
-        current["shards"] = dict(sorted(current["shards"].items()))
-        atomic_write_json(path_m, current, indent=1)
-    return path
 
 
 def interim(profile: str = "cpu") -> str:
@@ -383,19 +249,4 @@ def weighted(profile: str) -> list[dict]:
     """The committed shards that carry their model's weights (the book's figure runs)."""
     frozen = plan(profile) or {}
     have = manifest(profile)
-    return [s for s in frozen.get("shards", []) if "weights" in have.get(_file_of(s["name"]), {})]
-
-
-def current_path_hash() -> str:
-    """:func:`smdnets.paper.reference.shard_format.training_path_hash` of this checkout."""
-    return training_path_hash()
-
-
-__all__ += [
-    "CERTIFICATES",
-    "certificates",
-    "certified_hashes",
-    "current_path_hash",
-    "load",
-    "results_dir",
-]
+    return [s for s in frozen.get("shards", []) if "weights" in have.get(shard_file(s["name"]), {})]

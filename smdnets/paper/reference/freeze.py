@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 from smdnets.paper.reference import committed as reference
+from smdnets.paper.reference.acceptance import current_path_hash
 from smdnets.paper.reference.shard_format import ShardError
 from smdnets.paper.reference.shards import plan_specs
 
@@ -61,7 +62,7 @@ def freeze(
         "test_pairs": test_pairs,
         "frozen_at": environment()["git_sha"],
         "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "path_hash": reference.current_path_hash(),
+        "path_hash": current_path_hash(),
         "numerics": REFERENCE_NUMERICS,
         "sizing": sizing,
         "shards": [s.describe(profile) for s in specs],

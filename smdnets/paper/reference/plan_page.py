@@ -7,8 +7,8 @@ import json
 import pandas as pd
 
 from smdnets.engine import experiments
+from smdnets.paper.reference.acceptance import certificates
 from smdnets.paper.reference.committed import (
-    certificates,
     complete_seeds,
     load,
     plan,

@@ -1,7 +1,7 @@
 """Train the shards of the frozen reference plan: ``smdnets reproduce`` / ``make reproduce``.
 
 Every shard of ``book/results/<profile>/plan.json`` not yet committed is trained, evaluated
-and written in the committed layout (:func:`smdnets.paper.reference.committed.add_shard`), on
+and written in the committed layout (:func:`smdnets.paper.reference.acceptance.add_shard`), on
 ``workers`` one-thread processes, the lowest seed first (so that whole seeds complete early)
 and within a seed the longest training first; a Table 5 fine-tuning waits for the shard of
 its parent. Each finished shard is written at once, so a run that is stopped loses only the
@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from smdnets.paper.reference import committed as reference
+from smdnets.paper.reference.acceptance import add_shard
 from smdnets.paper.reference.shard_format import ShardError
 from smdnets.paper.reference.shards import ShardSpec, check_plan, jobs_of, make_shard, plan_specs
 from smdnets.paper.reference.spot_check import certify, spot_check
@@ -132,7 +133,7 @@ def reproduce(
 
     def finish(spec, shard):
         weights = shard.pop("_weights", None)
-        reference.add_shard(profile, shard, weights=weights)
+        add_shard(profile, shard, weights=weights)
         done.add(spec.name)
         written.append(spec.name)
         k, n = reference.progress(profile)
@@ -218,7 +219,7 @@ def cluster_lines(profile: str, *, seeds=None, presets=None, runs_dir=None) -> l
 def gather(profile: str, other: Path, *, log=print) -> list[str]:
     """Copy the shards another checkout trained (its ``book/results/<profile>/shards/``) into
     this one, each checked (its sha256 in that checkout's manifest,
-    :func:`smdnets.paper.reference.committed.acceptance` here) and compared with a committed shard
+    :func:`smdnets.paper.reference.acceptance.acceptance` here) and compared with a committed shard
     of the same name, if any; returns the names."""
     from smdnets.paper.reference.shard_format import read_shard
 
@@ -249,7 +250,7 @@ def gather(profile: str, other: Path, *, log=print) -> list[str]:
             same = sum(new.get(k) == v for k, v in ours.items())
             log(f"[gather] {rel}: committed already; {same} of {len(ours)} numbers identical")
             continue
-        reference.add_shard(profile, shard, weights=weights)
+        add_shard(profile, shard, weights=weights)
         added.append(shard["name"])
         log(f"[gather] {rel} added")
     return added

@@ -186,6 +186,7 @@ def check_plan(profile: str, specs: list[ShardSpec], *, check_hash: bool = True)
     naming what differs otherwise (the code no longer makes the frozen plan). ``check_hash``:
     also require this checkout's training path to be the freeze's or certified."""
     from smdnets.paper.reference import committed as reference
+    from smdnets.paper.reference.acceptance import certified_hashes, current_path_hash
 
     frozen = reference.plan(profile)
     if frozen is None:
@@ -202,8 +203,8 @@ def check_plan(profile: str, specs: list[ShardSpec], *, check_hash: bool = True)
                 f"shard {name}: this code plans {a}, the frozen plan has {b}; "
                 "the plan cannot change after its freeze"
             )
-    path_hash = reference.current_path_hash()
-    if check_hash and path_hash not in {frozen["path_hash"], *reference.certified_hashes(profile)}:
+    path_hash = current_path_hash()
+    if check_hash and path_hash not in {frozen["path_hash"], *certified_hashes(profile)}:
         raise ShardError(
             f"this checkout's training path (hash {path_hash}) is not the one the "
             f"plan was frozen with ({frozen['path_hash']}) nor certified: its "

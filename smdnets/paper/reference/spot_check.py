@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+from smdnets.paper.reference import acceptance
 from smdnets.paper.reference import committed as reference
 from smdnets.paper.reference.shard_format import ShardError
 from smdnets.paper.reference.shards import make_shard, plan_specs
@@ -93,9 +94,9 @@ def certify(profile: str, name: str, *, runs_dir, log=print) -> dict:
     result = spot_check(profile, name, runs_dir=runs_dir, log=log)
     if result["identical"] != result["total"]:
         raise ShardError("not certified: " + spot_check_line(result))
-    path = reference.shards_dir(profile) / reference.CERTIFICATES
+    path = reference.shards_dir(profile) / acceptance.CERTIFICATES
     certificates = [
-        *reference.certificates(profile),
+        *acceptance.certificates(profile),
         {
             "path_hash": result["path_hash"],
             "commit": result["commit"],
