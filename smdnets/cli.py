@@ -368,7 +368,7 @@ def _parse_seeds(text: str | None) -> tuple[int, ...] | None:
     Args:
         text: e.g. ``0,1,2``.
     """
-    from smdnets.paper.tables.synthetic import parse_seeds
+    from smdnets.paper.tables.seeds import parse_seeds
 
     if text is None:
         return None

@@ -6,6 +6,7 @@ import pytest
 
 from smdnets.paper.figures import fig6_qualitative as qualitative
 from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import seeds
 from smdnets.paper.tables import synthetic as tables
 
 
@@ -18,26 +19,26 @@ def _fake_results(table: str, n_images: int = 4) -> pd.DataFrame:
 
 
 def test_resolve_seeds():
-    assert tables.resolve_seeds(None, "tiny") == tables.default_seeds("tiny")
-    assert tables.resolve_seeds(3, "cpu") == (3,)
-    assert tables.resolve_seeds([0, 1], "cpu") == (0, 1)
+    assert seeds.resolve_seeds(None, "tiny") == seeds.default_seeds("tiny")
+    assert seeds.resolve_seeds(3, "cpu") == (3,)
+    assert seeds.resolve_seeds([0, 1], "cpu") == (0, 1)
     with pytest.raises(ValueError, match="empty"):
-        tables.resolve_seeds([], "cpu")
+        seeds.resolve_seeds([], "cpu")
 
 
 def test_seed_lists_parse_one_way_for_the_environment_and_the_cli(monkeypatch):
     from smdnets.cli import main
 
-    assert tables.parse_seeds(" 0, 1,2,", source="x") == (0, 1, 2)
+    assert seeds.parse_seeds(" 0, 1,2,", source="x") == (0, 1, 2)
     with pytest.raises(ValueError, match=r"^--seeds must be comma-separated integers.*'0,a'"):
-        tables.parse_seeds("0,a", source="--seeds")
+        seeds.parse_seeds("0,a", source="--seeds")
     with pytest.raises(ValueError, match="^x is empty"):
-        tables.parse_seeds(",", source="x")
+        seeds.parse_seeds(",", source="x")
     monkeypatch.setenv("SMDNETS_SEEDS", "3,4")
-    assert tables.default_seeds("tiny") == (3, 4)
+    assert seeds.default_seeds("tiny") == (3, 4)
     monkeypatch.setenv("SMDNETS_SEEDS", "0;1")
     with pytest.raises(ValueError, match="SMDNETS_SEEDS .*unset it"):
-        tables.default_seeds("cpu")
+        seeds.default_seeds("cpu")
     assert main(["plan", "--profile", "tiny", "--seeds", "0,a"]) == 2  # a usage error
 
 

@@ -12,7 +12,8 @@ from pathlib import Path
 import pandas as pd
 
 from smdnets.engine import experiments
-from smdnets.paper.tables.synthetic import PROFILE_NOTES, TABLE_ROWS, reproduce, resolve_seeds
+from smdnets.paper.tables.seeds import resolve_seeds
+from smdnets.paper.tables.synthetic import PROFILE_NOTES, TABLE_ROWS, reproduce
 
 __all__ = [
     "CLAIMS",

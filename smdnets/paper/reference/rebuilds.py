@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from smdnets.engine.experiments import environment
     from smdnets.files import atomic_write_json
-    from smdnets.paper.tables.synthetic import parse_seeds
+    from smdnets.paper.tables.seeds import parse_seeds
 
     parser = argparse.ArgumentParser(prog="python -m smdnets.paper.reference.rebuilds")
     sub = parser.add_subparsers(dest="command", required=True)

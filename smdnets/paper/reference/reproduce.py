@@ -299,7 +299,7 @@ def _main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     pin_cpu_isa()
-    from smdnets.paper.tables.synthetic import parse_seeds
+    from smdnets.paper.tables.seeds import parse_seeds
 
     seeds = parse_seeds(args.seeds, source="--seeds") if args.seeds else None
     presets = [p for p in args.presets.split(",") if p] if args.presets else None

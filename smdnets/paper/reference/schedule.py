@@ -14,7 +14,8 @@ from dataclasses import dataclass
 from smdnets.engine import experiments
 from smdnets.engine.config import config_hash
 from smdnets.paper.reference.committed import reference_evaluation
-from smdnets.paper.tables.synthetic import TABLE_ROWS, default_seeds, evaluate_row, rows
+from smdnets.paper.tables.seeds import default_seeds
+from smdnets.paper.tables.synthetic import TABLE_ROWS, evaluate_row, rows
 
 __all__ = [
     "PrefetchJob",
@@ -335,7 +336,7 @@ def plan_commands(
 
     Args:
         profile: ``tiny`` | ``cpu`` | ``paper``.
-        seeds: training seeds (default :func:`smdnets.paper.tables.synthetic.default_seeds`).
+        seeds: training seeds (default :func:`smdnets.paper.tables.seeds.default_seeds`).
         runs_dir: the main run store (default ``$SMDNETS_RUNS`` or ``./runs``), written into
             every line as an absolute path.
         data_dir: the generated data store, given to every line as ``--data-dir`` (default:

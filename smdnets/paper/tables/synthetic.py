@@ -14,7 +14,6 @@ its closest row is :mod:`smdnets.paper.tables.ablation`; the status of every cla
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +24,6 @@ from smdnets.engine.presets import TABLE2_RHOS
 from smdnets.paper.tables.claims import TABLES
 
 __all__ = [
-    "DEFAULT_SEEDS",
     "METRICS",
     "METRICS_TABLE4",
     "PROFILE_NOTES",
@@ -33,10 +31,8 @@ __all__ = [
     "Row",
     "TABLE_ROWS",
     "data_description",
-    "default_seeds",
     "describe",
     "evaluate_row",
-    "parse_seeds",
     "per_seed_samples",
     "plot_comparison",
     "presets",
@@ -44,7 +40,6 @@ __all__ = [
     "provenance",
     "reproduce",
     "resolution_note",
-    "resolve_seeds",
     "rows",
     "seed_records",
     "seed_table",
@@ -288,39 +283,6 @@ def seed_records(table_id: str, row: Row, per_seed: list[dict], *, metrics, prof
     return records
 
 
-#: Training seeds per profile, fixed before looking at results: the cpu profile trains every
-#: row with 3 seeds so that each verdict has a seed interval (``make book SEEDS=0,1,2,3,4,5``
-#: or ``$SMDNETS_SEEDS`` runs more); tiny (CI) and paper (GPU budget) train one.
-DEFAULT_SEEDS = {"tiny": (0,), "cpu": (0, 1, 2), "paper": (0,)}
-
-
-def parse_seeds(text: str, *, source: str) -> tuple[int, ...]:
-    """Seeds from comma-separated integers (``"0,1,2"``); ValueError naming ``source`` (e.g.
-    ``--seeds`` or ``SMDNETS_SEEDS``) when the text is not such a list or is empty."""
-    try:
-        seeds = tuple(int(s) for s in text.replace(" ", "").split(",") if s)
-    except ValueError:
-        raise ValueError(
-            f"{source} must be comma-separated integers, e.g. 0,1,2; got {text!r}"
-        ) from None
-    if not seeds:
-        raise ValueError(f"{source} is empty: give seeds like 0,1,2")
-    return seeds
-
-
-def default_seeds(profile: str) -> tuple[int, ...]:
-    """The seeds a profile's book reads: ``$SMDNETS_SEEDS`` (e.g. ``0,1,2,3,4,5``, what ``make
-    book SEEDS=...`` sets), else the seeds of the profile's frozen plan whose shards are all
-    committed (:func:`smdnets.paper.reference.committed.complete_seeds`; the cpu reference), else
-    :data:`DEFAULT_SEEDS` (fixed before looking at results)."""
-    env = os.environ.get("SMDNETS_SEEDS", "").strip()
-    if env:
-        return parse_seeds(env, source="SMDNETS_SEEDS (unset it for the profile's seeds)")
-    from smdnets.paper.reference.committed import complete_seeds
-
-    return complete_seeds(profile) or DEFAULT_SEEDS[profile]
-
-
 def provenance(table: str, *, profile: str, seeds=(0,), runs_dir=None) -> pd.DataFrame:
     """The runs behind a reproduced table: preset, seed, run directory (or committed shard),
     steps, test images."""
@@ -400,18 +362,6 @@ def plot_comparison(results: pd.DataFrame, table: str, *, metric: str = "SEE3_av
 # What the notebooks say beside a reproduced table
 
 ROW_KEYS = ["split", "mode", "backbone", "variant"]
-
-
-def resolve_seeds(seeds, profile: str) -> tuple[int, ...]:
-    """The training seeds of a notebook: ``seeds`` (an int or a list), else the profile's."""
-    if seeds is None:
-        return default_seeds(profile)
-    if isinstance(seeds, int | np.integer):
-        return (int(seeds),)
-    out = tuple(int(s) for s in seeds)
-    if not out:
-        raise ValueError("seeds is empty: give at least one training seed, or None")
-    return out
 
 
 def table_metrics(table: str) -> list[str]:
