@@ -100,13 +100,14 @@ def test_convergence_panels_are_legible_and_red_only_when_failed():
 
 def test_the_comparison_bars_put_both_sides_on_one_relative_scale():
     from smdnets.paper.tables import synthetic as tables
+    from smdnets.paper.tables import synthetic_page as table_page
 
     records = []
     for i, row in enumerate(tables.rows("table2")):
         records.append({"split": row.split, "mode": row.mode, "backbone": row.backbone,
                         "variant": row.variant, "metric": "SEE3_avg", "value": 10.0 + i,
                         "std": 0.5})  # fmt: skip
-    fig = tables.plot_comparison(pd.DataFrame(records), "table2", metric="SEE3_avg")
+    fig = table_page.plot_comparison(pd.DataFrame(records), "table2", metric="SEE3_avg")
     from matplotlib.container import BarContainer
 
     ax = fig.axes[0]

@@ -8,6 +8,7 @@ from smdnets.paper.figures import fig6_qualitative as qualitative
 from smdnets.paper.tables import claims as report
 from smdnets.paper.tables import seeds
 from smdnets.paper.tables import synthetic as tables
+from smdnets.paper.tables import synthetic_page as table_page
 
 
 def _fake_results(table: str, n_images: int = 4) -> pd.DataFrame:
@@ -44,7 +45,7 @@ def test_seed_lists_parse_one_way_for_the_environment_and_the_cli(monkeypatch):
 
 @pytest.mark.parametrize("table", ["table1", "table2", "table3", "table4"])
 def test_problems_empty_on_complete_results(table):
-    assert tables.problems(_fake_results(table), table) == []
+    assert table_page.problems(_fake_results(table), table) == []
 
 
 def test_problems_names_missing_rows_nan_values_and_no_images():
@@ -52,7 +53,7 @@ def test_problems_names_missing_rows_nan_values_and_no_images():
     df = df[df["variant"] != "dda rho=0"]
     df.loc[(df["variant"] == "random") & (df["metric"] == "EPE_avg"), "value"] = np.nan
     df.loc[df["variant"] == "dda rho=20", "n_images"] = 0
-    found = tables.problems(df, "table2")
+    found = table_page.problems(df, "table2")
     assert any("dda rho=0: missing" in p for p in found)
     assert any("random: EPE_avg missing or not finite" in p for p in found)
     assert any("dda rho=20: evaluated on no test pair" in p for p in found)
@@ -61,12 +62,12 @@ def test_problems_names_missing_rows_nan_values_and_no_images():
 
 def test_describe_states_profile_data_seeds_and_noise():
     df = _fake_results("table4", n_images=7)
-    text = tables.describe(df, "table4", profile="tiny", seeds=(0,))
+    text = table_page.describe(df, "table4", profile="tiny", seeds=(0,))
     assert tables.PROFILE_NOTES["tiny"] in text
     assert "synthetic-tiny" in text and "split `test`: 7 pairs" in text
     assert "split `ood`: 7 pairs" in text  # Table 4's out-of-domain rows
     assert "noise" in text.lower()
-    text = tables.describe(df, "table4", profile="cpu", seeds=(0, 1))
+    text = table_page.describe(df, "table4", profile="cpu", seeds=(0, 1))
     assert "std over seeds" in text and "These numbers are noise" not in text
 
 
@@ -79,7 +80,7 @@ def test_seed_table_shows_spread():
              "value": 2.0, "std": np.nan},
         ]
     )  # fmt: skip
-    wide = tables.seed_table(df)
+    wide = table_page.seed_table(df)
     assert wide.loc[("s", "t", "b", "v"), "EPE_avg"] == "1.23 ± 0.50"
     assert wide.loc[("s", "t", "b", "w"), "EPE_avg"] == "2.00"
 
@@ -104,7 +105,7 @@ def test_reproduce_table2_then_checks_and_claims(tmp_path):
         runs_dir=tmp_path,
         overrides={"optim.steps": 2, "eval.max_images": 1},
     )
-    assert tables.problems(results, "table2") == []
+    assert table_page.problems(results, "table2") == []
     assert (results["n_images"] > 0).all()
     claims = report.claims_for("table2", results)
     assert len(claims) == 3 and all(c.held is not None for c in claims)
