@@ -14,8 +14,16 @@ import torch
 
 from smdnets.engine import experiments
 from smdnets.engine.runtime import REFERENCE_NUMERICS, numerics_tag
+from smdnets.paper.reference import (
+    acceptance,
+    plan_page,
+    reproduce,
+    shard_format,
+    shards,
+    spot_check,
+)
 from smdnets.paper.reference import committed as reference
-from smdnets.paper.reference import reproduce, shard_format, shards
+from smdnets.paper.reference.freeze import freeze
 from smdnets.paper.tables.synthetic import PER_IMAGE, evaluate_row, rows
 
 
@@ -120,9 +128,8 @@ def tiny_plan(tmp_path_factory):
     old = os.environ.get(reference.RESULTS_ENV)
     os.environ[reference.RESULTS_ENV] = str(root)
     try:
-        plan = reproduce.freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
-                                sizing={"note": "test"}, runs_dir=runs,
-                                require_clean=False)  # fmt: skip
+        plan = freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
+                      sizing={"note": "test"}, runs_dir=runs, require_clean=False)  # fmt: skip
         written = reproduce.reproduce(profile="tiny", presets=["psm-original",
                                       "psm-bimodal-dda10"], workers=1, runs_dir=runs,
                                       log=lambda *_: None)  # fmt: skip
@@ -145,8 +152,7 @@ def test_tiny_plan_freeze_and_progress(tiny_plan):
     assert reference.label("held", "tiny") == "held, interim (2 of 24 shards)"
     assert reference.complete_seeds("tiny") == ()
     with pytest.raises(shard_format.ShardError, match="never rewritten"):
-        reproduce.freeze(profile="tiny", seeds=[0], test_pairs={}, sizing={},
-                         require_clean=False)  # fmt: skip
+        freeze(profile="tiny", seeds=[0], test_pairs={}, sizing={}, require_clean=False)
     original = next(s for s in plan["shards"] if s["name"] == "psm-original/seed0")
     assert "table4:test/bf/gt/first4" in original["evaluations"]  # BF / SM share the run
     assert "table7:middlebury:trainingQ/none/gt/first4" in original["evaluations"]
@@ -178,37 +184,37 @@ def test_book_reads_the_committed_shard_as_it_would_compute_it(tiny_plan):
 
 @pytest.mark.slow
 def test_spot_check_retrains_a_shard_bit_for_bit(tiny_plan, tmp_path):
-    result = reproduce.spot_check("tiny", "psm-original/seed0", runs_dir=tmp_path,
-                                  log=lambda *_: None)  # fmt: skip
+    result = spot_check.spot_check("tiny", "psm-original/seed0", runs_dir=tmp_path,
+                                   log=lambda *_: None)  # fmt: skip
     assert result["total"] > 100 and result["identical"] == result["total"]
-    line = reproduce.spot_check_line(result)
+    line = spot_check.spot_check_line(result)
     assert line.startswith("shard psm-original seed 0 retrained here: ")
     assert line.endswith(f"{result['total']} of {result['total']} numbers identical to the "
                          "committed shard")  # fmt: skip
     moved = {**result, "identical": result["total"] - 1, "differ": ["x/EPE: 1.0 vs 2.0"]}
-    assert "DIFFERENT: x/EPE: 1.0 vs 2.0" in reproduce.spot_check_line(moved)
+    assert "DIFFERENT: x/EPE: 1.0 vs 2.0" in spot_check.spot_check_line(moved)
 
 
 @pytest.mark.slow
 def test_acceptance_refuses_shards_from_elsewhere(tiny_plan):
     good = reference.load("tiny", "psm-original/seed0")
-    assert reference.acceptance(good, profile="tiny") == []
+    assert acceptance.acceptance(good, profile="tiny") == []
     env = {**good["environment"], "threads": 2, "cpu_capability": "AVX512"}
-    problems = reference.acceptance({**good, "environment": env}, profile="tiny")
+    problems = acceptance.acceptance({**good, "environment": env}, profile="tiny")
     assert any("2 threads" in p for p in problems) and any("AVX512" in p for p in problems)
-    problems = reference.acceptance({**good, "path_hash": "f" * 16}, profile="tiny")
+    problems = acceptance.acceptance({**good, "path_hash": "f" * 16}, profile="tiny")
     assert any("neither the freeze's" in p for p in problems)
     evals = dict(good["evaluations"])
     key = next(iter(evals))
     evals[key] = {**evals[key], "metrics": {**evals[key]["metrics"], "n_images": 3}}
     if key.startswith("test/"):
-        problems = reference.acceptance({**good, "evaluations": evals}, profile="tiny")
+        problems = acceptance.acceptance({**good, "evaluations": evals}, profile="tiny")
         assert any("3 test pairs, the plan 4" in p for p in problems)
-    assert reference.acceptance({**good, "name": "x/seed9"}, profile="tiny") == [
+    assert acceptance.acceptance({**good, "name": "x/seed9"}, profile="tiny") == [
         "x/seed9 is not a shard of the plan"
     ]
     with pytest.raises(shard_format.ShardError, match="not accepted"):
-        reference.add_shard("tiny", {**good, "path_hash": "f" * 16})
+        acceptance.add_shard("tiny", {**good, "path_hash": "f" * 16})
 
 
 @pytest.mark.slow
@@ -261,7 +267,7 @@ def test_no_plan_means_no_reference(monkeypatch, tmp_path):
     monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path))
     assert reference.plan("tiny") is None and reference.progress("tiny") == (0, 0)
     assert reference.interim("tiny") == "" and reference.label("held", "tiny") == "held"
-    assert "no frozen reference plan" in reference.plan_markdown("tiny")
+    assert "no frozen reference plan" in plan_page.plan_markdown("tiny")
     monkeypatch.setenv(shard_format.SHARDS_ENV, "off")
     assert not shard_format.shards_enabled()
 
@@ -293,8 +299,8 @@ def test_a_committed_cpu_shard_retrains_bit_for_bit_with_this_code(tmp_path, mon
     have = reference.manifest("cpu")
     name = next((n for n in CHEAP if f"{n}.json.gz" in have), None)
     assert name is not None, f"none of {CHEAP} is committed in book/results/cpu/shards/"
-    result = reproduce.spot_check("cpu", name, runs_dir=tmp_path / "runs", log=print)
-    assert result["identical"] == result["total"] > 0, reference.spot_check_line(result)
+    result = spot_check.spot_check("cpu", name, runs_dir=tmp_path / "runs", log=print)
+    assert result["identical"] == result["total"] > 0, spot_check.spot_check_line(result)
 
 
 def test_the_committed_shards_reproduce_the_pilot_build(monkeypatch):
@@ -303,7 +309,7 @@ def test_the_committed_shards_reproduce_the_pilot_build(monkeypatch):
     number their shards cover is reproduced to the last bit (the status page shows the count)."""
     monkeypatch.delenv(reference.RESULTS_ENV, raising=False)
     pilot = Path(__file__).resolve().parents[1] / "book" / "results" / "cpu" / "pilot" / "rows.csv"
-    result = reference.pilot_agreement("cpu", pd.read_csv(pilot))
+    result = plan_page.pilot_agreement("cpu", pd.read_csv(pilot))
     assert result["total"] >= 408  # seed 0 is complete: every one of its 408 numbers
     assert result["identical"] == result["total"], result["differ"]
 
@@ -317,8 +323,8 @@ def test_the_plan_runs_as_a_dask_graph_with_its_dependencies(tmp_path, monkeypat
 
     monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path / "results"))
     runs = tmp_path / "runs"
-    reproduce.freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
-                     sizing={"note": "test"}, runs_dir=runs, require_clean=False)  # fmt: skip
+    freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
+           sizing={"note": "test"}, runs_dir=runs, require_clean=False)  # fmt: skip
     presets = ["psm-original", "psm-original-kitti-ft", "unet-bimodal-random"]
     tasks = cluster.shard_graph(profile="tiny", presets=presets, runs_dir=runs)
     assert sorted(tasks) == sorted(f"{p}/seed0" for p in presets)
@@ -333,6 +339,6 @@ def test_the_plan_runs_as_a_dask_graph_with_its_dependencies(tmp_path, monkeypat
     assert cluster.shard_graph(profile="tiny", presets=presets, runs_dir=runs) == {}  # all done
     # the same shard from the project's own pool, in a store of its own: the same numbers
     pool = tmp_path / "pool"
-    result = reproduce.spot_check("tiny", "unet-bimodal-random/seed0", runs_dir=pool,
-                                  log=lambda *_: None)  # fmt: skip
+    result = spot_check.spot_check("tiny", "unet-bimodal-random/seed0", runs_dir=pool,
+                                   log=lambda *_: None)  # fmt: skip
     assert result["identical"] == result["total"] > 0

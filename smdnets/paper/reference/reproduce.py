@@ -1,7 +1,7 @@
 """Train the shards of the frozen reference plan: ``smdnets reproduce`` / ``make reproduce``.
 
 Every shard of ``book/results/<profile>/plan.json`` not yet committed is trained, evaluated
-and written in the committed layout (:func:`smdnets.paper.reference.committed.add_shard`), on
+and written in the committed layout (:func:`smdnets.paper.reference.acceptance.add_shard`), on
 ``workers`` one-thread processes, the lowest seed first (so that whole seeds complete early)
 and within a seed the longest training first; a Table 5 fine-tuning waits for the shard of
 its parent. Each finished shard is written at once, so a run that is stopped loses only the
@@ -22,27 +22,16 @@ import time
 from pathlib import Path
 
 from smdnets.paper.reference import committed as reference
-from smdnets.paper.reference.committed import spot_check_line
+from smdnets.paper.reference.acceptance import add_shard
 from smdnets.paper.reference.shard_format import ShardError
 from smdnets.paper.reference.shards import ShardSpec, check_plan, jobs_of, make_shard, plan_specs
-
-
-def _commit_env() -> dict:
-    from smdnets.engine.experiments import environment
-
-    return environment()
-
+from smdnets.paper.reference.spot_check import certify, spot_check
 
 __all__ = [
-    "certify",
     "cluster_lines",
-    "freeze",
     "gather",
     "main",
     "reproduce",
-    "spot_check",
-    "spot_check_choice",
-    "spot_check_line",
     "status_lines",
 ]
 
@@ -144,7 +133,7 @@ def reproduce(
 
     def finish(spec, shard):
         weights = shard.pop("_weights", None)
-        reference.add_shard(profile, shard, weights=weights)
+        add_shard(profile, shard, weights=weights)
         done.add(spec.name)
         written.append(spec.name)
         k, n = reference.progress(profile)
@@ -173,114 +162,6 @@ def reproduce(
     return written
 
 
-def freeze(
-    *,
-    profile: str,
-    seeds,
-    test_pairs: dict,
-    sizing: dict,
-    runs_dir=None,
-    require_clean: bool = True,
-) -> dict:
-    """Write ``book/results/<profile>/plan.json``: the plan, before any of its shards trains.
-
-    Args:
-        profile: the plan's profile.
-        seeds: every seed of the plan.
-        test_pairs: ``{split: pairs}`` the synthetic evaluations must have (e.g. test, ood).
-        sizing: where the sizes came from (the sizing output, its source), stored as given.
-        require_clean: refuse uncommitted changes under ``smdnets/`` (False: tests).
-    Raises:
-        ShardError: a plan exists already (a frozen plan is never rewritten), or the training
-            path has uncommitted changes (the freeze names a commit).
-    """
-    import subprocess
-
-    from smdnets.engine.experiments import environment
-    from smdnets.engine.runtime import REFERENCE_NUMERICS
-    from smdnets.files import atomic_write_json
-    from smdnets.paper.book.repository import require_source_root
-
-    path = reference.results_dir(profile) / reference.PLAN
-    if path.exists():
-        raise ShardError(f"{path} exists: a frozen plan is never rewritten")
-    dirty = ""
-    if require_clean:
-        root = require_source_root("freezing a plan")
-        cmd = ["git", "status", "--porcelain", "--", "smdnets"]
-        dirty = subprocess.run(cmd, cwd=root, capture_output=True, text=True, check=True)
-        dirty = dirty.stdout.strip()
-    if dirty:
-        raise ShardError(
-            f"uncommitted changes under smdnets/ ({dirty.splitlines()[0]} "
-            "...): commit them first, the plan names the commit it was frozen "
-            "at"
-        )
-    specs = plan_specs(profile=profile, seeds=seeds, runs_dir=runs_dir)
-    plan = {
-        "profile": profile,
-        "seeds": [int(s) for s in seeds],
-        "test_pairs": test_pairs,
-        "frozen_at": environment()["git_sha"],
-        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "path_hash": reference.current_path_hash(),
-        "numerics": REFERENCE_NUMERICS,
-        "sizing": sizing,
-        "shards": [s.describe(profile) for s in specs],
-    }
-    atomic_write_json(path, plan, indent=1)
-    return plan
-
-
-def spot_check_choice(profile: str, *, commit: str | None = None) -> str | None:
-    """The committed shard a build retrains from scratch: rotating with the commit (the
-    commit's hash, modulo the committed shards in plan order); None without shards."""
-    frozen = reference.plan(profile) or {}
-    have = reference.manifest(profile)
-    names = [s["name"] for s in frozen.get("shards", []) if f"{s['name']}.json.gz" in have]
-    if not names:
-        return None
-    commit = commit or _commit_env().get("git_sha") or "0"
-    return names[int(commit[:8], 16) % len(names)]
-
-
-def spot_check(profile: str, name: str, *, runs_dir, log=print) -> dict:
-    """Retrain the committed shard ``name`` from scratch in ``runs_dir`` (an empty store of its
-    own) and compare every number with it: ``{"shard", "identical", "total", "differ"
-    (up to 20 "name: here vs committed"), "seconds", "commit", "path_hash"}``."""
-    import time
-
-    from smdnets.paper.reference.shard_format import shard_numbers
-
-    frozen = reference.plan(profile)
-    committed = reference.load(profile, name)
-    if committed is None:
-        raise ShardError(f"{name} is not a committed shard of the {profile} plan")
-    seed = int(committed["seed"])
-    specs = [
-        s for s in plan_specs(profile=profile, seeds=[seed], runs_dir=runs_dir) if s.name == name
-    ]
-    if not specs or frozen is None:
-        raise ShardError(f"{name} is not planned by this code")
-    start = time.time()
-    fresh = make_shard(specs[0], profile=profile, runs_dir=runs_dir)
-    a, b = shard_numbers(fresh), shard_numbers(committed)
-    same = [k for k in b if k in a and (a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]))]
-    differ = [f"{k}: {a.get(k)!r} vs {b[k]!r}" for k in b if k not in set(same)]
-    result = {
-        "shard": name,
-        "identical": len(same),
-        "total": len(b),
-        "differ": differ[:20],
-        "seconds": round(time.time() - start, 1),
-        "commit": _commit_env().get("git_sha"),
-        "path_hash": fresh["path_hash"],
-        "environment": fresh["environment"],
-    }
-    log(spot_check_line(result))
-    return result
-
-
 def status_lines(profile: str = "cpu") -> list[str]:
     """What is committed and what remains, one line per seed."""
     frozen = reference.plan(profile)
@@ -296,39 +177,6 @@ def status_lines(profile: str = "cpu") -> list[str]:
         tail = f"; missing: {', '.join(missing)}" if 0 < len(missing) < len(names) else ""
         lines.append(f"seed {seed}: {len(got)} of {len(names)}{tail}")
     return lines
-
-
-def certify(profile: str, name: str, *, runs_dir, log=print) -> dict:
-    """Retrain the committed shard ``name`` with this checkout's code (:func:`spot_check`) and,
-    when every number is identical, append a certificate of this training-path hash to
-    ``shards/certificates.json``: shards trained with this code are then accepted as well.
-
-    Raises:
-        ShardError: a number differs (nothing is written; the differing numbers are named).
-    """
-    from smdnets.files import atomic_write_json
-
-    result = spot_check(profile, name, runs_dir=runs_dir, log=log)
-    if result["identical"] != result["total"]:
-        raise ShardError("not certified: " + spot_check_line(result))
-    path = reference.shards_dir(profile) / reference.CERTIFICATES
-    certificates = [
-        *reference.certificates(profile),
-        {
-            "path_hash": result["path_hash"],
-            "commit": result["commit"],
-            "shard": name,
-            "identical": result["identical"],
-            "total": result["total"],
-            "seconds": result["seconds"],
-            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "cpu": result["environment"].get("cpu"),
-            "cpu_capability": result["environment"].get("cpu_capability"),
-            "threads": result["environment"].get("threads"),
-        },
-    ]
-    atomic_write_json(path, {"certificates": certificates}, indent=1)
-    return result
 
 
 def cluster_lines(profile: str, *, seeds=None, presets=None, runs_dir=None) -> list[str]:
@@ -371,7 +219,7 @@ def cluster_lines(profile: str, *, seeds=None, presets=None, runs_dir=None) -> l
 def gather(profile: str, other: Path, *, log=print) -> list[str]:
     """Copy the shards another checkout trained (its ``book/results/<profile>/shards/``) into
     this one, each checked (its sha256 in that checkout's manifest,
-    :func:`smdnets.paper.reference.committed.acceptance` here) and compared with a committed shard
+    :func:`smdnets.paper.reference.acceptance.acceptance` here) and compared with a committed shard
     of the same name, if any; returns the names."""
     from smdnets.paper.reference.shard_format import read_shard
 
@@ -402,7 +250,7 @@ def gather(profile: str, other: Path, *, log=print) -> list[str]:
             same = sum(new.get(k) == v for k, v in ours.items())
             log(f"[gather] {rel}: committed already; {same} of {len(ours)} numbers identical")
             continue
-        reference.add_shard(profile, shard, weights=weights)
+        add_shard(profile, shard, weights=weights)
         added.append(shard["name"])
         log(f"[gather] {rel} added")
     return added
@@ -451,7 +299,7 @@ def _main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     pin_cpu_isa()
-    from smdnets.paper.tables.synthetic import parse_seeds
+    from smdnets.paper.tables.seeds import parse_seeds
 
     seeds = parse_seeds(args.seeds, source="--seeds") if args.seeds else None
     presets = [p for p in args.presets.split(",") if p] if args.presets else None
