@@ -182,7 +182,7 @@ def cmd_train(args) -> int:
         print(f"overrides: {applied or 'none'}")
 
         def report(state: str) -> None:
-            """Say what the training decided (:func:`smdnets.engine.train.run_state`)."""
+            """Say what the training decided (:func:`smdnets.engine.session.run_state`)."""
             _print_state(state, run_dir, config, requested, overrides)
 
         parents = Path(args.parent_runs_dir).resolve() if args.parent_runs_dir else None

@@ -14,6 +14,7 @@ import torch
 
 from smdnets.data import collate
 from smdnets.engine import checkpoint as ck
+from smdnets.engine import session as session_mod
 from smdnets.engine import train as train_mod
 from smdnets.engine.builders import ResumableSampler, build_dataset, build_loss, build_model
 from smdnets.engine.config import get_preset, override
@@ -133,7 +134,7 @@ def test_interrupted_checkpoint_write_resumes_from_the_previous_one(
 ):
     cfg = tiny(data_root)
     fit(cfg, tmp_path / "ref", progress=False)
-    real, calls = train_mod.save_checkpoint, []
+    real, calls = session_mod.save_checkpoint, []
 
     def crash_on_second(path, state):
         calls.append(state["step"])
@@ -143,7 +144,7 @@ def test_interrupted_checkpoint_write_resumes_from_the_previous_one(
             raise KeyboardInterrupt
         return real(path, state)
 
-    monkeypatch.setattr(train_mod, "save_checkpoint", crash_on_second)
+    monkeypatch.setattr(session_mod, "save_checkpoint", crash_on_second)
     with pytest.raises(KeyboardInterrupt):
         fit(cfg, tmp_path / "run", progress=False)
     monkeypatch.undo()
@@ -224,7 +225,7 @@ def test_a_training_session_holds_the_state_a_checkpoint_saves(tmp_path):
     from smdnets.engine.config import NON_RESULT_KEYS, to_dict
 
     cfg = get_preset(PRESET, "tiny")
-    session = train_mod.TrainingSession(config=cfg, config_dict=to_dict(cfg), run_dir=tmp_path,
+    session = session_mod.TrainingSession(config=cfg, config_dict=to_dict(cfg), run_dir=tmp_path,
                                         train_hash="abc", rank=0, world=1,
                                         device=torch.device("cpu"), step=4, loss_sum=1.5,
                                         loss_count=2)  # fmt: skip
@@ -240,14 +241,14 @@ def test_a_training_session_holds_the_state_a_checkpoint_saves(tmp_path):
     assert (state["step"], state["elapsed"], state["acc"]) == (4, 12.5, [1.5, 2])
     assert state["config"] is session.config_dict and state["rng"] == ["rng"]
     # the keys a resume must share: every trained key but the one NON_RESULT_KEYS list
-    keys = train_mod._train_keys(session.config_dict)
+    keys = session_mod._train_keys(session.config_dict)
     assert not set(keys) & set(NON_RESULT_KEYS) and "optim.lr" in keys
     trained = {f"{s}.{k}" for s in ("model", "data", "sampling", "optim") for k in to_dict(cfg)[s]}
     assert set(keys) == trained - set(NON_RESULT_KEYS)
 
 
 def test_run_state_is_the_one_finished_run_check(tmp_path):
-    from smdnets.engine.train import run_state
+    from smdnets.engine.session import run_state
 
     assert run_state(tmp_path, "abc") == ("new", None)
     (tmp_path / "checkpoint.pt").write_bytes(b"")

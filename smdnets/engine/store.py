@@ -286,7 +286,7 @@ def _parse(path: Path, data: bytes | None):
 
 
 def _log_fields() -> list[str]:
-    from smdnets.engine.train import LOG_FIELDS
+    from smdnets.engine.train_log import LOG_FIELDS
 
     return list(LOG_FIELDS)
 
