@@ -207,7 +207,7 @@ def cmd_evaluate(args) -> int:
         args: the parsed ``evaluate`` options.
     """
     from smdnets.engine.experiments import Run
-    from smdnets.engine.store import read_config
+    from smdnets.engine.store_readers import read_config
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "config.json").is_file():

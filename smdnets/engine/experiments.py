@@ -38,7 +38,7 @@ import pandas as pd
 import torch
 
 from smdnets import __version__
-from smdnets.engine import store
+from smdnets.engine import store, store_readers
 from smdnets.engine.config import (
     ExperimentConfig,
     config_hash,
@@ -199,20 +199,20 @@ class Run:
     @property
     def metrics(self) -> dict[str, dict]:
         """{evaluation key: aggregated metrics} of every evaluation done so far whose files
-        pass their checks (:func:`smdnets.engine.store.read_metrics`: the others are cache
-        misses, recomputed by :meth:`evaluate`, with a warning naming the file)."""
-        return store.read_metrics(self.dir)
+        pass their checks (:func:`smdnets.engine.store_readers.read_metrics`: the others are
+        cache misses, recomputed by :meth:`evaluate`, with a warning naming the file)."""
+        return store_readers.read_metrics(self.dir)
 
     @property
     def per_image(self) -> pd.DataFrame:
         """Per-image rows of every evaluation (column ``eval`` holds the evaluation key); empty,
         with a warning naming the file, when ``per_image.csv`` fails its check."""
-        return store.read_per_image(self.dir)
+        return store_readers.read_per_image(self.dir)
 
     @property
     def train_log(self) -> pd.DataFrame:
         """The training log (empty, with a warning, when ``train_log.csv`` fails its check)."""
-        return store.read_train_log(self.dir)
+        return store_readers.read_train_log(self.dir)
 
     def load_model(self, device: str | torch.device = "cpu"):
         """The trained model, in eval mode (built from this run's config)."""
@@ -296,7 +296,7 @@ class Run:
         split, postprocess = self.eval_defaults(split, postprocess, dataset)
         key = self.evaluation_key(split, postprocess, resolution, dataset, dataset_kw)
         source = data_source(cfg, split, dataset, dataset_kw)
-        cached = store.read_metrics(self.dir, warn=False)  # a first look, without the lock
+        cached = store_readers.read_metrics(self.dir, warn=False)  # a first look, without the lock
         if not force and key in cached and self._same_source(key, source):
             return cached[key]
         with store.locked(self.dir):
@@ -320,19 +320,19 @@ class Run:
             )
             # wall-clock times go to timings.json: metrics of identical runs must be identical
             seconds = rows.pop("seconds")
-            timings = store.read_json(self.dir, "timings.json")
+            timings = store_readers.read_json(self.dir, "timings.json")
             timings[key] = {"seconds_per_image": float(seconds.mean()), "images": len(seconds)}
             atomic_write_json(self.dir / "timings.json", timings, remove_stale=True)
             summary = aggregate(rows.drop(columns=["name"]).to_dict("records"))
             metrics = {**cached, key: summary}
             rows.insert(0, "eval", key)
-            previous = store.read_per_image(self.dir, warn=False)  # read_metrics warned
+            previous = store_readers.read_per_image(self.dir, warn=False)  # read_metrics warned
             if len(previous):
                 previous = previous[previous["eval"] != key]
             frames = [previous, rows] if len(previous) else [rows]  # no columns of no rows
             _write_csv(self.dir / "per_image.csv", pd.concat(frames, ignore_index=True))
             atomic_write_json(self.dir / "metrics.json", metrics, remove_stale=True)
-            sources = {**store.read_json(self.dir, SOURCES), key: source}
+            sources = {**store_readers.read_json(self.dir, SOURCES), key: source}
             atomic_write_json(self.dir / SOURCES, sources, remove_stale=True)
             store.write_manifest(self.dir, store.EVALUATION_FILES)
         return summary
@@ -340,7 +340,7 @@ class Run:
     def _same_source(self, key: str, source: dict) -> bool:
         """The cached evaluation ``key`` read the data ``source`` describes (an evaluation
         recorded before sources were kept counts as the same)."""
-        recorded = store.read_json(self.dir, SOURCES).get(key)
+        recorded = store_readers.read_json(self.dir, SOURCES).get(key)
         return recorded is None or recorded == source
 
 
@@ -416,8 +416,8 @@ def run(
     # The ranks of one torchrun job are one training: only rank 0 takes the run's lock.
     with store.locked(run_dir) if rank == 0 else nullcontext():
         if rank == 0:
-            store.check_primary(run_dir)  # a failing config or checkpoint: restore or retrain
-            store.drop_broken_summary(run_dir)  # rebuilt from the checkpoint by fit
+            store_readers.check_primary(run_dir)  # failing config or checkpoint: restore or retrain
+            store_readers.drop_broken_summary(run_dir)  # rebuilt from the checkpoint by fit
             before = store.stamps(run_dir, store.TRAINING_FILES)
             if not (run_dir / "env.json").is_file():
                 atomic_write_json(run_dir / "env.json", environment(), remove_stale=True)
