@@ -182,7 +182,7 @@ def cmd_train(args) -> int:
         print(f"overrides: {applied or 'none'}")
 
         def report(state: str) -> None:
-            """Say what the training decided (:func:`smdnets.engine.train.run_state`)."""
+            """Say what the training decided (:func:`smdnets.engine.session.run_state`)."""
             _print_state(state, run_dir, config, requested, overrides)
 
         parents = Path(args.parent_runs_dir).resolve() if args.parent_runs_dir else None
@@ -207,7 +207,7 @@ def cmd_evaluate(args) -> int:
         args: the parsed ``evaluate`` options.
     """
     from smdnets.engine.experiments import Run
-    from smdnets.engine.store import read_config
+    from smdnets.engine.store_readers import read_config
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "config.json").is_file():
