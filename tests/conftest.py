@@ -1,14 +1,19 @@
 """Shared pytest fixtures."""
 
+import os
 from pathlib import Path
 
 import pytest
+import torch
 
 from smdnets.engine.runtime import pin_cpu_isa
 
-# Before any test runs a tensor op: the CPU kernels of the committed reference numbers (the tiny
-# book's reference is compared to the last bit), on any x86 machine.
+# Before any test runs a tensor op: the CPU kernels and the thread count of the committed
+# reference numbers (the tiny book's reference is compared to the last bit; a run on two
+# threads gets another run key), on any x86 machine, under `make test` or a plain `pytest`.
 pin_cpu_isa()
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # the CLI's child processes
+torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 #: The real stereo samples shipped in the repository (see data_scripts/samples/SOURCES.md).
 SAMPLES = Path(__file__).resolve().parents[1] / "data_scripts" / "samples"
