@@ -5,8 +5,7 @@ import pytest
 
 from smdnets.engine import experiments
 from smdnets.engine.config import config_hash, get_preset
-from smdnets.paper.tables import ablation
-from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import ablation, reported
 from smdnets.paper.tables import synthetic as tables
 
 
@@ -47,7 +46,7 @@ def test_ablation_closest_row(kw, preset, table, variant, diff):
     if diff is not None:
         assert any(diff in d for d in row.differences), row.differences
     # the closest row exists in the paper's numbers
-    assert len(report.paper_rows(table, variant=variant, backbone=row.backbone)) > 0
+    assert len(reported.paper_rows(table, variant=variant, backbone=row.backbone)) > 0
 
 
 def test_ablation_steps_seed_root_and_bad_values(tmp_path):
@@ -67,7 +66,7 @@ def test_ablation_run_beside_its_paper_row(tmp_path):
     results = ablation.ablation_results(run, row)
     assert set(results["metric"]) == set(tables.METRICS)
     assert np.isfinite(results["value"]).all() and (results["n_images"] > 0).all()
-    wide = report.side_by_side(results, row.table, metrics=tables.METRICS)
+    wide = reported.side_by_side(results, row.table, metrics=tables.METRICS)
     assert wide.index.tolist() == [("in-domain", "binocular", "psm", "dda rho=20")]
     assert wide[("SEE3_avg", "paper")].item() == pytest.approx(1.30)
     text = ablation.describe_ablation(config, row, results)

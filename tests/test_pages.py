@@ -110,7 +110,7 @@ def test_plot_seeds_draws_dots_bars_and_paper_markers_on_one_axis():
 
 
 def test_split_columns_keeps_a_metric_together_and_fits():
-    from smdnets.paper.tables.claims import side_by_side
+    from smdnets.paper.tables.reported import side_by_side
 
     wide = side_by_side(_results(), "table1", compact=True)
     parts = pages.split_columns(wide, max_columns=10)
@@ -135,7 +135,7 @@ def test_labelled_parts_keep_their_row_labels():
 
 
 def test_claims_of_a_real_table_frame_summarise():
-    from smdnets.paper.tables.claims import load_reported
+    from smdnets.paper.tables.reported import load_reported
 
     paper = load_reported()
     claims = claims_table1(paper[paper["table"] == "table1_output_representation"])

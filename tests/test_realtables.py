@@ -24,7 +24,7 @@ from smdnets.engine.config import get_preset, to_dict
 from smdnets.paper.book import repository
 from smdnets.paper.tables import kitti_submission, real_data
 from smdnets.paper.tables import real as realtables
-from smdnets.paper.tables.claims import paper_rows
+from smdnets.paper.tables.reported import paper_rows
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -256,7 +256,8 @@ def test_submission_d1_is_zero_for_the_gt(realdata, tmp_path):
 
 @pytest.mark.slow
 def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
-    from smdnets.paper.tables.claims import claims_real, side_by_side
+    from smdnets.paper.tables.claims import claims_real
+    from smdnets.paper.tables.reported import side_by_side
 
     monkeypatch.setenv("SMDNETS_DATA", str(tmp_path / "data"))
     common = {"optim.steps": 2, "optim.ckpt_every": 2, "optim.milestones": (1,)}

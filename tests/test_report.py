@@ -4,12 +4,13 @@ import pandas as pd
 import pytest
 
 from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import reported
 
 
 def test_reported_has_every_row():
-    df = report.load_reported()
+    df = reported.load_reported()
     assert len(df) == 444
-    assert set(report.TABLES.values()) == set(df["table"])
+    assert set(reported.TABLES.values()) == set(df["table"])
     # one value hand-read from Table 2 of the paper: PSM, DDA rho=10, SEE3 Avg
     row = df[
         (df.table == "table2_sampling") & (df.variant == "dda rho=10") & (df.metric == "SEE3_avg")
@@ -29,13 +30,13 @@ def test_reported_has_every_row():
     ],
 )
 def test_every_claim_holds_on_the_papers_numbers(fn):
-    claims = fn(report.load_reported())
+    claims = fn(reported.load_reported())
     assert claims
     assert all(c.held is True for c in claims), [c for c in claims if c.held is not True]
 
 
 def test_claim_fails_when_numbers_contradict_it():
-    df = report.paper_rows("table2").copy()
+    df = reported.paper_rows("table2").copy()
     mask = (df.variant == "random") & (df.metric == "SEE3_avg")
     df.loc[mask, "value"] = 0.5  # random now beats every DDA setting
     dda, rho10, _ = report.claims_table2(df)
@@ -44,7 +45,7 @@ def test_claim_fails_when_numbers_contradict_it():
 
 
 def test_missing_rows_are_reported_not_hidden():
-    df = report.paper_rows("table2")
+    df = reported.paper_rows("table2")
     claims = report.claims_table2(df[df.variant != "dda rho=0"])
     assert claims[2].held is None and "missing" in claims[2].evidence
 
@@ -62,7 +63,7 @@ def test_side_by_side_difference():
             }
         ]
     )
-    wide = report.side_by_side(rep, "table2")
+    wide = reported.side_by_side(rep, "table2")
     row = wide.loc[("in-domain", "binocular", "psm", "random")]
     assert row[("SEE3_avg", "paper")] == pytest.approx(1.52)
     assert row[("SEE3_avg", "diff")] == pytest.approx(0.48)
@@ -75,7 +76,7 @@ def test_side_by_side_has_only_the_reproduced_rows_in_their_order():
 
     rep = pd.DataFrame([record("binocular", "unet", 1.0), record("active", "hsm", 2.0),
                         record("binocular", "psm", 3.0)])  # fmt: skip
-    wide = report.side_by_side(rep, "table1")
+    wide = reported.side_by_side(rep, "table1")
     # no (active, psm) or (binocular, hsm) rows from the product of the index levels
     assert [i[1:3] for i in wide.index] == [("binocular", "unet"), ("active", "hsm"),
                                             ("binocular", "psm")]  # fmt: skip
@@ -85,7 +86,7 @@ def test_side_by_side_has_only_the_reproduced_rows_in_their_order():
 
 def test_unknown_table_lists_valid_ones():
     with pytest.raises(ValueError, match="table1"):
-        report.paper_rows("table9")
+        reported.paper_rows("table9")
 
 
 def test_constant_memory_claim():

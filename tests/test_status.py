@@ -5,11 +5,12 @@ import pytest
 
 from smdnets.paper.book import status_data as status
 from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import reported
 from smdnets.paper.tables import synthetic as tables
 
 
 def test_claims_for_dispatches_and_rejects_unknown():
-    df = report.load_reported()
+    df = reported.load_reported()
     assert [c.id for c in report.claims_for("table3", df)] == ["table3.gt_resolution"]
     assert report.claims_for("table7", df)[0].held is True
     with pytest.raises(ValueError, match="valid"):

@@ -6,14 +6,14 @@ import pytest
 
 from smdnets.paper.figures import fig6_qualitative as qualitative
 from smdnets.paper.tables import claims as report
-from smdnets.paper.tables import seeds
+from smdnets.paper.tables import reported, seeds
 from smdnets.paper.tables import synthetic as tables
 from smdnets.paper.tables import synthetic_page as table_page
 
 
 def _fake_results(table: str, n_images: int = 4) -> pd.DataFrame:
     """The paper's own numbers in the layout of ``tables.reproduce`` (one seed)."""
-    df = report.paper_rows(table)
+    df = reported.paper_rows(table)
     df = df[df["metric"].isin(tables.table_metrics(table))].copy()
     df["std"], df["n"], df["n_images"] = np.nan, 1, n_images
     return df
@@ -109,7 +109,7 @@ def test_reproduce_table2_then_checks_and_claims(tmp_path):
     assert (results["n_images"] > 0).all()
     claims = report.claims_for("table2", results)
     assert len(claims) == 3 and all(c.held is not None for c in claims)
-    wide = report.side_by_side(results, "table2", metrics=tables.METRICS)
+    wide = reported.side_by_side(results, "table2", metrics=tables.METRICS)
     assert np.isfinite(wide.xs("paper", axis=1, level=1).to_numpy(dtype=float)).all()
 
 
@@ -140,9 +140,9 @@ def test_table2_rhos_are_set_in_one_place(monkeypatch):
     ]
     assert all(f"psm-bimodal-dda{r}" in presets.PRESETS for r in presets.TABLE2_RHOS)
     # with another set of rhos the checks follow (here: rho 5 added, its row absent -> missing)
-    claims = report.claims_table2(report.paper_rows("table2"), rhos=(0, 5, 10, 20))
+    claims = report.claims_table2(reported.paper_rows("table2"), rhos=(0, 5, 10, 20))
     labels = [c.label for c in claims[1].checks]
     assert "SEE3_avg rho10 vs dda rho=5" in labels and len(labels) == 2 * 4
     assert claims[1].verdict == "missing" and claims[0].verdict == "held"
     monkeypatch.setattr(presets, "TABLE2_RHOS", (0, 10))
-    assert len(report.claims_table2(report.paper_rows("table2"))[1].checks) == 2 * 2
+    assert len(report.claims_table2(reported.paper_rows("table2"))[1].checks) == 2 * 2

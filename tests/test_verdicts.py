@@ -13,6 +13,7 @@ import pytest
 from smdnets.paper.stats import verdicts
 from smdnets.paper.stats.verdicts import compare, paired_interval, seeds_needed, t_quantile
 from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import reported
 
 
 @pytest.mark.parametrize(
@@ -114,7 +115,7 @@ def _set(df: pd.DataFrame, value: float, **where) -> pd.DataFrame:
 
 
 def test_table1_contradicted():
-    df = report.paper_rows("table1")
+    df = reported.paper_rows("table1")
     # the L1 head now has the lowest SEE3 everywhere and the bimodal EPE doubles
     df = _set(df, 0.01, variant=report.L1, metric="SEE3_avg")
     df.loc[(df.variant == report.BIMODAL) & (df.metric == "EPE_avg"), "value"] *= 2
@@ -123,7 +124,7 @@ def test_table1_contradicted():
 
 
 def test_table3_contradicted():
-    df = report.paper_rows("table3")
+    df = reported.paper_rows("table3")
     low = [v for v in df.variant.unique() if "960x540" in v.split(" / ")[1]]
     for v in low:
         df = _set(df, 0.01, variant=v)  # low-resolution GT now wins everything
@@ -132,24 +133,24 @@ def test_table3_contradicted():
 
 
 def test_table4_contradicted():
-    df = report.paper_rows("table4")
+    df = reported.paper_rows("table4")
     df = _set(df, 0.01, variant="original", metric="SEE3_avg")
     ours, post_see, post_epe = report.claims_table4(df)
     assert ours.verdict == "not held" and post_see.verdict == "not held"
-    df2 = _set(report.paper_rows("table4"), 99.0, variant="original", metric="EPE_avg")
+    df2 = _set(reported.paper_rows("table4"), 99.0, variant="original", metric="EPE_avg")
     assert report.claims_table4(df2)[2].verdict == "not held"
 
 
 @pytest.mark.parametrize("table", ["table5", "table7"])
 def test_real_tables_contradicted(table):
-    df = _set(report.paper_rows(table), 99.0, variant="+Ours", metric="SEE3_avg")
+    df = _set(reported.paper_rows(table), 99.0, variant="+Ours", metric="SEE3_avg")
     (claim,) = report.claims_real(df, table)
     assert claim.verdict == "not held"
 
 
 def test_reproduced_samples_drive_the_interval():
     """With per-seed, per-image samples the claim uses them (an interval, 3 seeds)."""
-    df = report.paper_rows("table2").copy()
+    df = reported.paper_rows("table2").copy()
     df["samples"] = None
     rng = np.random.default_rng(0)
     for i in df.index:

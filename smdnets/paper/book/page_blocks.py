@@ -2,8 +2,8 @@
 tables narrow enough to read at 800 px.
 
 The notebooks compute their numbers with :mod:`smdnets.paper.tables.synthetic`,
-:mod:`smdnets.paper.tables.claims` and :mod:`smdnets.paper.tables.real`; this module only presents
-them (no number is recomputed):
+:mod:`smdnets.paper.tables.reported`, :mod:`smdnets.paper.tables.claims` and
+:mod:`smdnets.paper.tables.real`; this module only presents them (no number is recomputed):
 
 - :func:`claims_summary`, :func:`checks_compact` and :func:`verdict_markdown`: one row per claim,
   one row per check (no joined-evidence cell), one line of verdicts for the top of a page;
@@ -127,7 +127,7 @@ def seed_points(results: pd.DataFrame, table: str, metric: str, *, level: float 
         DataFrame with columns label, seeds (array), mean, lo, hi, paper (NaN when the paper
         has no such row), in the rows' order.
     """
-    from smdnets.paper.tables.claims import paper_rows
+    from smdnets.paper.tables.reported import paper_rows
 
     sel = results[results["metric"] == metric].reset_index(drop=True)
     paper = paper_rows(table)

@@ -227,7 +227,8 @@ def claims_table(claims, sources) -> pd.DataFrame:
 
 def paper_claims() -> list:
     """The claims of Tables 1-5 and 7 checked on the paper's own printed numbers."""
-    from smdnets.paper.tables.claims import TABLES, claims_for, load_reported
+    from smdnets.paper.tables.claims import claims_for
+    from smdnets.paper.tables.reported import TABLES, load_reported
 
     paper = load_reported()
     found = []

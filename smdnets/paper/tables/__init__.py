@@ -8,8 +8,8 @@
 - :mod:`smdnets.paper.tables.real_data`: the real data of Tables 5-7;
 - :mod:`smdnets.paper.tables.kitti_submission`: Table 6, the KITTI submission folder;
 - :mod:`smdnets.paper.tables.ablation`: one SMD-head ablation variant beside its closest row;
-- :mod:`smdnets.paper.tables.claims`: the paper's own numbers beside the reproduced ones, and
-  the claims of the tables checked one by one.
+- :mod:`smdnets.paper.tables.reported`: the paper's own numbers beside the reproduced ones;
+- :mod:`smdnets.paper.tables.claims`: the claims of the tables checked one by one.
 """
 
 __all__ = []

@@ -4,7 +4,7 @@
 variant that is a paper row shares its run with :mod:`smdnets.paper.tables.synthetic`),
 :func:`closest_row` finds the paper row it is compared with and how it differs,
 :func:`ablation_results` lays its metrics out like that row for
-:func:`smdnets.paper.tables.claims.side_by_side`.
+:func:`smdnets.paper.tables.reported.side_by_side`.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
-from smdnets.paper.tables.claims import TABLES
+from smdnets.paper.tables.reported import TABLES
 from smdnets.paper.tables.synthetic import METRICS, PROFILE_NOTES, Row, rows
 
 __all__ = [
@@ -41,7 +41,7 @@ class PaperRow:
 
     @property
     def label(self) -> str:
-        from smdnets.paper.tables.claims import TABLES as _T
+        from smdnets.paper.tables.reported import TABLES as _T
 
         number = self.table.replace("table", "Table ")
         return f"{number} ({_T[self.table]}), row {self.backbone} {self.mode} {self.variant!r}"
@@ -185,7 +185,7 @@ def get_default_steps(profile: str) -> int:
 def ablation_results(run, closest: PaperRow) -> pd.DataFrame:
     """The metrics of an ablation run as a long frame keyed like its closest paper row.
 
-    Ready for ``report.side_by_side(frame, closest.table)``.
+    Ready for ``reported.side_by_side(frame, closest.table)``.
     """
     metrics = run.evaluate()
     table = TABLES[closest.table]

@@ -138,7 +138,7 @@ def submission_d1(out_dir, gt_root, frames=None) -> pd.DataFrame:
 
 def paper_table6() -> pd.DataFrame:
     """The paper's Table 6 (KITTI 2015 online test set, D1 in percent), one row per method."""
-    from smdnets.paper.tables.claims import paper_rows
+    from smdnets.paper.tables.reported import paper_rows
 
     df = paper_rows("table6")
     wide = df.pivot_table(

@@ -3,7 +3,7 @@
 
 Rows are :class:`smdnets.paper.tables.synthetic.Row` with the paper's keys, so
 :func:`reproduce_real` returns the long frame of :func:`smdnets.paper.tables.synthetic.reproduce`
-(ready for :func:`smdnets.paper.tables.claims.side_by_side` and
+(ready for :func:`smdnets.paper.tables.reported.side_by_side` and
 :func:`smdnets.paper.tables.claims.claims_real`).
 
 Data (:func:`~smdnets.paper.tables.real_data.resolve_data_root`): ``data_root`` (a folder holding
@@ -60,7 +60,6 @@ from pathlib import Path
 import pandas as pd
 
 from smdnets.engine import experiments
-from smdnets.paper.tables.claims import TABLES
 
 # notebooks/table5_6_kitti.ipynb reaches Table 6 as ``realtables.<name>``: the one re-export
 # left (defined and documented in smdnets.paper.tables.kitti_submission)
@@ -77,6 +76,7 @@ from smdnets.paper.tables.real_data import (
     prepare_kitti_root,
     resolve_data_root,
 )
+from smdnets.paper.tables.reported import TABLES
 from smdnets.paper.tables.synthetic import (
     EVAL_KEY,
     METRICS,

@@ -6,8 +6,8 @@ seed through :mod:`smdnets.engine.experiments`) and an evaluation of it (split, 
 output grid). Rows share runs as the paper's tables do: Table 1's PSM bimodal row is Table 2's
 "random" row, Table 2's rho = 10 row is Table 3's 4K/4K row and Table 4's "+Ours", and BF and SM are
 post-processing of the ``original`` run. :func:`reproduce` returns a long frame in the layout of
-:func:`smdnets.paper.tables.claims.load_reported`, ready for
-:func:`smdnets.paper.tables.claims.side_by_side` and the claim checks. One ablation variant beside
+:func:`smdnets.paper.tables.reported.load_reported`, ready for
+:func:`smdnets.paper.tables.reported.side_by_side` and the claim checks. One ablation variant beside
 its closest row is :mod:`smdnets.paper.tables.ablation`; the status of every claim is
 :mod:`smdnets.paper.book.status_data`. What a page shows beside a reproduced table (description,
 checks, seed table, runs, comparison plot) is :mod:`smdnets.paper.tables.synthetic_page`; the
@@ -23,7 +23,7 @@ import pandas as pd
 
 from smdnets.engine import experiments
 from smdnets.engine.presets import TABLE2_RHOS
-from smdnets.paper.tables.claims import TABLES
+from smdnets.paper.tables.reported import TABLES
 
 __all__ = [
     "IN_DOMAIN",

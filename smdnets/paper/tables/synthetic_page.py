@@ -164,7 +164,7 @@ def plot_comparison(results: pd.DataFrame, table: str, *, metric: str = "SEE3_av
     import matplotlib.pyplot as plt
 
     from smdnets.figure_style import legible, short_label
-    from smdnets.paper.tables.claims import paper_rows
+    from smdnets.paper.tables.reported import paper_rows
 
     sel = results[results["metric"] == metric].reset_index(drop=True)
     paper = paper_rows(table)
