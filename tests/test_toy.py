@@ -10,9 +10,9 @@ from smdnets.paper.figures.fig2_toy import (
     bleeding_table,
     bleeding_width,
     fit_toy,
-    plot_toy,
 )
 from smdnets.paper.figures.fig2_toy_data import ToyStep, fourier_features, make_step
+from smdnets.paper.figures.fig2_toy_plot import plot_toy
 
 # A fast setting (a few seconds per fit on 2 cores) at which the claim holds for seeds 0..7.
 FAST = {"steps": 1200, "n": 512, "hidden": (64, 32), "num_eval": 512, "lr": 3e-3}
