@@ -1,7 +1,8 @@
 """The ``smdnets`` command line's argument parser: every subcommand and option, with its help.
 
 :mod:`smdnets.cli` runs the commands; each subcommand here sets ``handler``, the name of the
-``cmd_<handler>`` function there that runs it.
+``cmd_<handler>`` function there that runs it. :class:`CLIError` is a usage problem found
+after parsing (exit status 2).
 """
 
 from __future__ import annotations
@@ -10,7 +11,12 @@ import argparse
 
 from . import __version__
 
-__all__ = ["build_parser"]
+__all__ = ["CLIError", "build_parser"]
+
+
+class CLIError(Exception):
+    """A usage problem reported on one line (exit status 2)."""
+
 
 DESCRIPTION = (
     "SMD-Nets (Stereo Mixture Density Networks, CVPR 2021): train, evaluate, predict, bench; "

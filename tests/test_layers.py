@@ -2,9 +2,9 @@
 
 core (``smdnets.<module>``, ``backbones/``, ``data/``) imports only core; ``engine/`` imports
 core and engine; ``bench/`` imports core, engine and bench; ``paper/`` imports core, engine and
-paper; only the command line (``smdnets.cli``, its parser ``smdnets.cli_parser``,
-``smdnets.__main__``) may import everything. Function-level (lazy) imports count: a lazy
-import is still a dependency.
+paper; only the command line (``smdnets.cli``, its parser ``smdnets.cli_parser``, its
+predict / export commands ``smdnets.cli_predict``, ``smdnets.__main__``) may import
+everything. Function-level (lazy) imports count: a lazy import is still a dependency.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def module_name(path: Path) -> str:
 
 def layer(module: str) -> str:
     parts = module.split(".")
-    if module in ("smdnets.cli", "smdnets.cli_parser", "smdnets.__main__"):
+    if module in ("smdnets.cli", "smdnets.cli_parser", "smdnets.cli_predict", "smdnets.__main__"):
         return "cli"
     if len(parts) > 1 and parts[1] in ("engine", "bench", "paper"):
         return parts[1]

@@ -53,6 +53,7 @@ TRAINING_PATH = (
 _NOT_TRAINING = {
     "cli.py",
     "cli_parser.py",
+    "cli_predict.py",
     "__main__.py",
     "engine/convert.py",
     "engine/official_arch.py",
