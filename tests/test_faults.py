@@ -142,7 +142,7 @@ def assert_same_weights(a: Path, b: Path) -> None:
 
 def n_test_images(data_root: str) -> int:
     cfg = config(data_root)
-    from smdnets.engine.builders import build_dataset
+    from smdnets.engine.training_data import build_dataset
 
     return min(len(build_dataset(cfg, cfg.data.test_split, train=False)), cfg.eval.max_images)
 

@@ -18,7 +18,7 @@ def own(tmp_path_factory):
     """A folder dataset made from the tiny synthetic benchmark: 8 train + 4 test pairs, the
     disparities (4x the images, in GT px) as PFM, KITTI PNG and NPY in turn."""
     from smdnets.engine import experiments
-    from smdnets.engine.builders import data_root
+    from smdnets.engine.training_data import data_root
 
     config = experiments.resolve("unet-bimodal-random", "tiny")
     src = data_root(config)

@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from smdnets.data import collate
-from smdnets.engine.builders import build_dataset, build_loss, build_model
+from smdnets.engine.builders import build_loss, build_model
 from smdnets.engine.config import get_preset, override
 from smdnets.engine.evaluate import evaluate
+from smdnets.engine.training_data import build_dataset
 
 METHODS = {  # preset -> how evaluate reads it
     "psm-bimodal-dda10": ("smd", "none"),  # Ours

@@ -69,8 +69,8 @@ def test_fused_adam_matches_the_loop_and_reloads_contiguous_state():
 def test_training_items_do_not_depend_on_the_skipped_nocc(tmp_path):
     from smdnets.data import create_dataset
     from smdnets.data.synthetic import generate_benchmark
-    from smdnets.engine.builders import TrainItems, build_dataset, build_train_transforms
     from smdnets.engine.config import override
+    from smdnets.engine.training_data import TrainItems, build_dataset, build_train_transforms
 
     counts = {"train": 2, "val": 0, "test": 0, "ood": 0}
     root = generate_benchmark(tmp_path, profile="tiny", counts=counts, workers=1, progress=False)

@@ -16,9 +16,10 @@ from smdnets.data import collate
 from smdnets.engine import checkpoint as ck
 from smdnets.engine import session as session_mod
 from smdnets.engine import train as train_mod
-from smdnets.engine.builders import ResumableSampler, build_dataset, build_loss, build_model
+from smdnets.engine.builders import build_loss, build_model
 from smdnets.engine.config import get_preset, override
 from smdnets.engine.train import fit
+from smdnets.engine.training_data import ResumableSampler, build_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "psm-bimodal-dda10"  # the paper's model (tiny width); other presets: test_objectives

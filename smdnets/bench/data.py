@@ -336,7 +336,8 @@ def hand_step(model, batch, optimizer):
 def _data_vs_step(ctx, profile: str) -> dict:
     """Time to build one training batch of ``profile`` vs one training step on it."""
     from smdnets.data import collate
-    from smdnets.engine.builders import build_dataset, build_model
+    from smdnets.engine.builders import build_model
+    from smdnets.engine.training_data import build_dataset
 
     config = bench_config(ctx, "psm-bimodal-dda10", profile)
     items = build_dataset(config, train=True)

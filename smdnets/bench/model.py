@@ -232,7 +232,7 @@ def _train_gt_rows(left, right, gts, in_size, n, hidden, repeats) -> list[dict]:
 
 def bench_train_gt(ctx):
     """One training step (DDA sampling + forward + backward + NLL) with GT at x1 and x4."""
-    from smdnets.engine.builders import gt_at_input
+    from smdnets.engine.training_data import gt_at_input
 
     in_size = ctx.pick((128, 256), (64, 128), (32, 64))
     configs = ctx.pick(
@@ -264,7 +264,8 @@ def bench_train_gt(ctx):
 def _e2e_row(ctx, config, run_dir, warm: int, steps: int, reps: int) -> dict:
     """Training it/s (fit, else a hand loop) and inference ms of one preset/profile."""
     from smdnets.data import collate
-    from smdnets.engine.builders import build_dataset, build_model
+    from smdnets.engine.builders import build_model
+    from smdnets.engine.training_data import build_dataset
 
     row: dict = {}
     try:

@@ -57,10 +57,10 @@ def _pixel_differences(model, dataset, n: int, precision: str) -> dict[str, floa
 
 def bench_precision(ctx):
     """Metrics of the shipped model in float32 and bfloat16 on generated test pairs."""
-    from smdnets.engine.builders import build_dataset
     from smdnets.engine.config import override
     from smdnets.engine.evaluate import evaluate
     from smdnets.engine.predict import load_model_from_checkpoint
+    from smdnets.engine.training_data import build_dataset
     from smdnets.precision import native_bf16
 
     n_test = ctx.pick(20, 8, 2)

@@ -105,7 +105,7 @@ class _Stepper:
         from torch.utils.data import DataLoader
 
         from smdnets.data import collate
-        from smdnets.engine import builders
+        from smdnets.engine import builders, training_data
         from smdnets.engine.config import get_preset, override, resolve_milestones
 
         torch.set_num_threads(threads)
@@ -128,8 +128,8 @@ class _Stepper:
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
             self.optimizer, milestones=resolve_milestones(o), gamma=o.gamma
         )
-        dataset = builders.build_dataset(config, train=True)
-        sampler = builders.ResumableSampler(len(dataset), batch_size=o.batch_size, seed=o.seed)
+        dataset = training_data.build_dataset(config, train=True)
+        sampler = training_data.ResumableSampler(len(dataset), batch_size=o.batch_size, seed=o.seed)
         loader = DataLoader(
             dataset,
             batch_size=o.batch_size,

@@ -167,7 +167,7 @@ SOURCES = "eval_sources.json"
 def data_source(config: ExperimentConfig, split, dataset=None, dataset_kw=None) -> dict:
     """What an evaluation reads: the data root (resolved), the split, and the identity of its
     ground truth (the sha256 of the benchmark's ``manifest.json``, else of the split file)."""
-    from smdnets.engine.builders import data_root
+    from smdnets.engine.training_data import data_root
 
     root = Path((dataset_kw or {}).get("root") or data_root(config)) if dataset else None
     root = (root or data_root(config)).resolve()
@@ -288,8 +288,8 @@ class Run:
             progress: progress bar.
         """
         from smdnets.data import create_dataset
-        from smdnets.engine.builders import build_dataset
         from smdnets.engine.evaluate import evaluate
+        from smdnets.engine.training_data import build_dataset
         from smdnets.metrics import aggregate
 
         cfg = self.config

@@ -4,11 +4,12 @@ The loop is deliberately plain (nanoGPT style): build model / data / loss from t
 (:mod:`smdnets.engine.builders`), then ``step`` from the checkpoint's step to ``optim.steps``:
 forward + loss, backward, clip, Adam, MultiStepLR. What makes it reproducible:
 
-- **Data order**: :class:`ResumableSampler` yields ``(index, draw)`` keys; the permutation of
-  epoch e is derived from ``(seed, e)`` and every item's augmentation and points from
-  ``(seed, draw)`` (:class:`smdnets.engine.builders.TrainItems`). Resuming at step s restarts the
-  stream at draw ``s * batch_size``: the same batches as an uninterrupted run, for any
-  ``num_workers`` (tiny/cpu use 0 workers: on 2 cores worker start-up costs more than it saves).
+- **Data order**: :class:`~smdnets.engine.training_data.ResumableSampler` yields
+  ``(index, draw)`` keys; the permutation of epoch e is derived from ``(seed, e)`` and every
+  item's augmentation and points from ``(seed, draw)``
+  (:class:`~smdnets.engine.training_data.TrainItems`). Resuming at step s restarts the stream at
+  draw ``s * batch_size``: the same batches as an uninterrupted run, for any ``num_workers``
+  (tiny/cpu use 0 workers: on 2 cores worker start-up costs more than it saves).
 - **State**: ``run_dir/checkpoint.pt`` (atomic, :mod:`smdnets.engine.checkpoint`) holds model,
   optimiser, scheduler, step, config and the torch / numpy / python / CUDA RNG states, so a
   run killed at any moment and resumed ends with bit-identical weights on CPU
@@ -38,14 +39,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 from tqdm import tqdm  # text bars everywhere: tqdm.auto warns in kernels without ipywidgets
 
-from smdnets.engine.builders import (
-    ResumableSampler,
-    build_dataset,
-    build_loss,
-    build_model,
-    build_optimizer,
-    sync_batchnorm,
-)
+from smdnets.engine.builders import build_loss, build_model, build_optimizer, sync_batchnorm
 from smdnets.engine.config import (
     ExperimentConfig,
     config_hash,
@@ -69,6 +63,7 @@ from smdnets.engine.train_log import (
     tensorboard_writer,
     truncate_log,
 )
+from smdnets.engine.training_data import ResumableSampler, build_dataset
 from smdnets.files import atomic_write_json
 
 __all__ = ["build_scheduler", "fit"]

@@ -46,7 +46,7 @@ FIG_CLAIM_TEXT = {
 
 def _pairs(run, n_pairs: int) -> list:
     """The first ``n_pairs`` test pairs of a run (fewer if its test split is smaller)."""
-    from smdnets.engine.builders import build_dataset
+    from smdnets.engine.training_data import build_dataset
 
     data = build_dataset(run.config, None)
     return [data[i] for i in range(min(n_pairs, len(data)))]

@@ -113,8 +113,8 @@ def fig6_maps(
     GT px (default: a quarter of the smaller GT side); ``overrides`` are config keys applied
     to every run (as in :func:`smdnets.paper.tables.synthetic.reproduce`).
     """
-    from smdnets.engine.builders import build_dataset
     from smdnets.engine.predictors import build_predictor, resize_nearest
+    from smdnets.engine.training_data import build_dataset
     from smdnets.paper.tables.synthetic import rows
 
     selected = [r for r in rows("table4") if r.backbone == backbone and r.split == split]

@@ -45,7 +45,7 @@ def load_runs(
 
 def test_pair(run: experiments.Run, index: int = 0, split: str | None = None):
     """Test pair ``index`` of a run's dataset (default: its test split), a StereoSample."""
-    from smdnets.engine.builders import build_dataset
+    from smdnets.engine.training_data import build_dataset
 
     data = build_dataset(run.config, split)
     if not 0 <= index < len(data):

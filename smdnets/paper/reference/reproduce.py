@@ -54,7 +54,7 @@ def _job(args):
 def _prepare_data(specs: list[ShardSpec], profile: str, log) -> None:
     """Generate each synthetic benchmark once, here, before the workers race for it."""
     from smdnets.engine import experiments
-    from smdnets.engine.builders import build_dataset, data_root
+    from smdnets.engine.training_data import build_dataset, data_root
 
     roots = {}
     for spec in specs:

@@ -221,7 +221,7 @@ def prefetch(
     seeds = default_seeds(profile) if seeds is None else seeds
     jobs = prefetch_jobs(tables_, profile=profile, seeds=seeds, runs_dir=runs_dir, log=log)
     # generate each synthetic benchmark once, here, rather than racing in several workers
-    from smdnets.engine.builders import build_dataset, data_root
+    from smdnets.engine.training_data import build_dataset, data_root
 
     roots = {}
     for job in jobs:

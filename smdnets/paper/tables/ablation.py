@@ -212,7 +212,7 @@ def ablation_results(run, closest: PaperRow) -> pd.DataFrame:
 
 def describe_ablation(config, closest: PaperRow, results: pd.DataFrame | None = None) -> str:
     """Markdown: what the variant is, its data and seed, and how it differs from the paper row."""
-    from smdnets.engine.builders import data_root
+    from smdnets.engine.training_data import data_root
 
     s = _setting(config)
     sampling = f"DDA rho={s['rho']}" if s["sampling"] == "dda" else "random"

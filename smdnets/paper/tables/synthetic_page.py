@@ -24,7 +24,7 @@ ROW_KEYS = ["split", "mode", "backbone", "variant"]
 
 def data_description(table: str, *, profile: str, results: pd.DataFrame | None = None) -> str:
     """Which data made a reproduced table: dataset, root folder, test split and pairs."""
-    from smdnets.engine.builders import data_root
+    from smdnets.engine.training_data import data_root
 
     seen: dict[tuple, set] = {}
     for row in rows(table):
@@ -70,7 +70,7 @@ def describe(results: pd.DataFrame, table: str, *, profile: str, seeds) -> str:
 
 def resolution_note(table: str, *, profile: str) -> str:
     """Markdown: which grids of this profile the paper's resolution labels stand for."""
-    from smdnets.engine.builders import build_dataset
+    from smdnets.engine.training_data import build_dataset
 
     config = experiments.resolve(rows(table)[0].preset, profile)
     sample = build_dataset(config, config.data.test_split)[0]
