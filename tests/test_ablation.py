@@ -6,7 +6,7 @@ import pytest
 from smdnets.engine import experiments
 from smdnets.engine.config import config_hash, get_preset
 from smdnets.paper.tables import ablation, reported
-from smdnets.paper.tables import synthetic as tables
+from smdnets.paper.tables import synthetic as synthetic_tables
 
 
 def test_ablation_default_is_the_table2_rho10_run():
@@ -15,7 +15,7 @@ def test_ablation_default_is_the_table2_rho10_run():
     assert config.preset == "psm-bimodal-dda10"
     assert config_hash(config, scope="train") == config_hash(preset, scope="train")
     assert (row.table, row.variant, row.backbone) == ("table2", "dda rho=10", "psm")
-    assert row.differences == (tables.PROFILE_NOTES["tiny"],)  # nothing but the profile
+    assert row.differences == (synthetic_tables.PROFILE_NOTES["tiny"],)  # nothing but the profile
 
 
 @pytest.mark.parametrize(
@@ -64,9 +64,9 @@ def test_ablation_run_beside_its_paper_row(tmp_path):
     config, row = ablation.ablation_config(profile="tiny", rho=20, steps=2)
     run = experiments.run(config, runs_dir=tmp_path, progress=False)
     results = ablation.ablation_results(run, row)
-    assert set(results["metric"]) == set(tables.METRICS)
+    assert set(results["metric"]) == set(synthetic_tables.METRICS)
     assert np.isfinite(results["value"]).all() and (results["n_images"] > 0).all()
-    wide = reported.side_by_side(results, row.table, metrics=tables.METRICS)
+    wide = reported.side_by_side(results, row.table, metrics=synthetic_tables.METRICS)
     assert wide.index.tolist() == [("in-domain", "binocular", "psm", "dda rho=20")]
     assert wide[("SEE3_avg", "paper")].item() == pytest.approx(1.30)
     text = ablation.describe_ablation(config, row, results)

@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from smdnets.paper.reference import build_cost
-from smdnets.paper.reference import result_files as results
+from smdnets.paper.reference import build_cost, result_files
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -83,7 +82,7 @@ def test_scaled_jobs_repeat_trainings_per_seed_and_scale_evaluations_by_pairs():
 
 def test_plan_cost_at_the_recorded_sizes_is_the_cost_table():
     """The committed cpu reference resized to its own 3 seeds and 40 pairs costs what it cost."""
-    prov = json.loads((results.reference_dir("cpu") / "provenance.json").read_text())
+    prov = json.loads((result_files.reference_dir("cpu") / "provenance.json").read_text())
     same = build_cost.plan_cost(prov, seeds=3, pairs=40)
     table = build_cost.cost_table(prov)
     for col in ("trainings and evaluations", "total"):

@@ -68,15 +68,15 @@ def _checks(n=79):
 
 
 def test_the_forest_plot_is_legible_and_numbered_like_its_table():
-    from smdnets.paper.book import status_page as status_view
+    from smdnets.paper.book import status_page
 
     checks = _checks()
-    fig = status_view.plot_forest(checks)
+    fig = status_page.plot_forest(checks)
     assert fs.smallest_text_pt(fig) >= fs.MIN_PT
     assert fig.get_figwidth() <= 7.0 + 1e-9
     labels = [t.get_text() for t in fig.axes[0].get_yticklabels()]
     assert labels[0] == "1. bino/unet SEE3 bimodal vs L1 0" and len(labels) == len(checks)
-    table = status_view.check_lines(checks.assign(n_seeds=3, n_images=40, magnitude="-"))
+    table = status_page.check_lines(checks.assign(n_seeds=3, n_images=40, magnitude="-"))
     assert table["#"].tolist() == list(range(1, len(checks) + 1))
     plt.close(fig)
 
@@ -99,11 +99,11 @@ def test_convergence_panels_are_legible_and_red_only_when_failed():
 
 
 def test_the_comparison_bars_put_both_sides_on_one_relative_scale():
-    from smdnets.paper.tables import synthetic as tables
+    from smdnets.paper.tables import synthetic as synthetic_tables
     from smdnets.paper.tables import synthetic_page as table_page
 
     records = []
-    for i, row in enumerate(tables.rows("table2")):
+    for i, row in enumerate(synthetic_tables.rows("table2")):
         records.append({"split": row.split, "mode": row.mode, "backbone": row.backbone,
                         "variant": row.variant, "metric": "SEE3_avg", "value": 10.0 + i,
                         "std": 0.5})  # fmt: skip

@@ -37,9 +37,9 @@ def test_by_claim_counts_and_combines_checks_by_rule_step_5(tmp_path):
 
 def test_landing_markdown_this_build_and_the_reference(tmp_path, monkeypatch):
     """The reference's verdicts lead (bold); a preview build's stand in the last column."""
-    from smdnets.paper.reference import committed as reference
+    from smdnets.paper.reference import committed
 
-    monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path / "no-plan"))  # no interim label
+    monkeypatch.setenv(committed.RESULTS_ENV, str(tmp_path / "no-plan"))  # no interim label
     store = tmp_path / "runs" / "results-cpu"
     store.mkdir(parents=True)
     ids = {n: f"c{n}" for n in CLAIMS}
@@ -63,9 +63,9 @@ def test_landing_markdown_this_build_and_the_reference(tmp_path, monkeypatch):
 
 
 def test_landing_marks_interim_reference_verdicts(tmp_path, monkeypatch):
-    from smdnets.paper.reference import committed as reference
+    from smdnets.paper.reference import committed
 
-    monkeypatch.setattr(reference, "progress", lambda profile: (24, 192))
+    monkeypatch.setattr(committed, "progress", lambda profile: (24, 192))
     ref = tmp_path / "ref"
     ref.mkdir()
     _checks({(1, "c1"): ["held"]}).to_csv(ref / "checks.csv", index=False)

@@ -5,8 +5,8 @@ import json
 from smdnets.engine import experiments
 from smdnets.paper.reference import schedule
 from smdnets.paper.reference.schedule import PrefetchJob, run_jobs
-from smdnets.paper.tables import real as realtables
-from smdnets.paper.tables import synthetic as tables
+from smdnets.paper.tables import real as real_tables
+from smdnets.paper.tables import synthetic as synthetic_tables
 
 
 def _job(args):
@@ -29,20 +29,24 @@ def test_run_jobs_waits_for_parents_and_takes_the_longest_ready_job_first():
 
 
 def test_prefetch_trains_the_kitti_fine_tunings_after_their_parents(tmp_path, monkeypatch):
-    parents = [r for r in tables.rows("table4") if r.preset in realtables.TABLE7_PRESETS.values()]
+    parents = [
+        r
+        for r in synthetic_tables.rows("table4")
+        if r.preset in real_tables.TABLE7_PRESETS.values()
+    ]
     parents = [r for r in parents if r.eval_split is None]  # in-domain rows: one per parent
     assert len(parents) == 3
-    monkeypatch.setitem(tables.TABLE_ROWS, "table4", parents)
+    monkeypatch.setitem(synthetic_tables.TABLE_ROWS, "table4", parents)
     runs = tmp_path / "runs"
     lines = []
     done = schedule.prefetch(["table4", "table5"], profile="tiny", seeds=(0,), runs_dir=runs,
                            workers=2, log=lines.append)  # fmt: skip
-    plan = realtables.table5_plan(profile="tiny", runs_dir=runs)
+    plan = real_tables.table5_plan(profile="tiny", runs_dir=runs)
     order = [key for key, _ in done]
     assert len(order) == 6, lines
     for row in plan.rows:
         config = experiments.resolve(row.preset, "tiny", {"optim.seed": 0, **plan.overrides})
-        run_dir = experiments.run_dir_for(config, realtables.plan_store(plan, runs))
+        run_dir = experiments.run_dir_for(config, real_tables.plan_store(plan, runs))
         assert json.loads((run_dir / "summary.json").read_text())["finished"], run_dir
         parent = next(r for r in parents if r.preset == config.optim.init_from)
         ft = next(i for i, k in enumerate(order) if k[0] == "table5" and k[1].preset == row.preset)

@@ -10,9 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from smdnets.paper.book import status_data as status
-from smdnets.paper.reference import rebuilds
-from smdnets.paper.reference import result_files as results
+from smdnets.paper.book import status_data
+from smdnets.paper.reference import rebuilds, result_files
 from smdnets.paper.stats import verdicts
 from smdnets.paper.stats.verdicts import Check, magnitude
 from smdnets.paper.tables.claims import Claim
@@ -32,32 +31,32 @@ def _frame():
 
 
 def test_rows_round_trip_exactly_and_compare_identical(tmp_path):
-    rows = results.rows_records({"table2": _frame(), "table7": "no Middlebury data"})
-    assert list(rows.columns) == results.ROW_COLUMNS and len(rows) == 4
-    results._write_csv(tmp_path / "rows.csv", rows)
+    rows = result_files.rows_records({"table2": _frame(), "table7": "no Middlebury data"})
+    assert list(rows.columns) == result_files.ROW_COLUMNS and len(rows) == 4
+    result_files._write_csv(tmp_path / "rows.csv", rows)
     back = pd.read_csv(tmp_path / "rows.csv")
     assert (back["value"].to_numpy() == rows["value"].to_numpy()).all()  # to the last bit
-    same = results.compare_rows(back, back.copy())
+    same = result_files.compare_rows(back, back.copy())
     assert (same["identical"], same["total"], len(same["differ"])) == (4, 4, 0)
-    line = results.comparison_line(same, {"commit": "0123456789abcdef"})
+    line = result_files.comparison_line(same, {"commit": "0123456789abcdef"})
     assert line == "**4 of 4 numbers identical** to the reference build of `0123456789`."
 
 
 def test_compare_lists_what_moved_and_by_how_much():
-    rows = results.rows_records({"table2": _frame()})
+    rows = result_files.rows_records({"table2": _frame()})
     moved = rows.copy()
     moved.loc[0, "value"] *= 1.01
     moved = moved.drop(index=3)
-    out = results.compare_rows(moved, rows)
+    out = result_files.compare_rows(moved, rows)
     assert (out["identical"], out["total"], out["missing"], out["new"]) == (2, 4, 1, 0)
     assert out["differ"]["relative"].iloc[0] == pytest.approx(0.01)
-    line = results.comparison_line(out, {"commit": "abc"})
+    line = result_files.comparison_line(out, {"commit": "abc"})
     assert line.startswith("**2 of 4 numbers identical**")
     assert (
         "1 differ (largest relative difference 1 %" in line
         and "1 reference numbers missing" in line
     )
-    assert "No committed reference" in results.comparison_line(None, {})
+    assert "No committed reference" in result_files.comparison_line(None, {})
 
 
 def test_magnitude_reads_the_interval_against_the_paper_effect():
@@ -71,9 +70,9 @@ def test_magnitude_reads_the_interval_against_the_paper_effect():
 def test_checks_records_carry_verdict_sizes_and_magnitude():
     check = verdicts.compare(np.array([[0.8, 0.7], [0.75, 0.72]]), np.ones((2, 2)), "x vs y")
     claim = Claim("table2.dda", "DDA", (check,))
-    frame = results.checks_records([claim], paper={("table2.dda", "x vs y"): -0.5})
+    frame = result_files.checks_records([claim], paper={("table2.dda", "x vs y"): -0.5})
     r = frame.iloc[0]
-    assert list(frame.columns) == results.CHECK_COLUMNS
+    assert list(frame.columns) == result_files.CHECK_COLUMNS
     assert (r.claim, r.check_id, r.n_seeds, r.n_images) == (3, "table2.dda", 2, 2)
     assert r.magnitude == magnitude(check.lo, check.hi, -0.5)
     assert r.var_seed == pytest.approx(check.var_seed) and not r.added
@@ -81,14 +80,14 @@ def test_checks_records_carry_verdict_sizes_and_magnitude():
 
 def test_publish_copies_with_provenance_and_skips_without_results(tmp_path):
     runs, root = tmp_path / "runs", tmp_path / "repo"
-    assert results.publish("cpu", runs_dir=runs, root=root) is None
+    assert result_files.publish("cpu", runs_dir=runs, root=root) is None
     claim = Claim("table2.dda", "DDA", (Check("x", "held", -0.2, -0.3, -0.1, n_seeds=2,
                                               n_images=40),))  # fmt: skip
-    results.write_store_results({"table2": _frame()}, [claim], profile="cpu", runs_dir=runs)
+    result_files.write_store_results({"table2": _frame()}, [claim], profile="cpu", runs_dir=runs)
     first = {"start": "s0", "end": "e0", "wall_s": 10.0, "make_wall_s": 12.0,
              "phases_s": {"notebooks": 3.0}, "environment": {"git_sha": "aaa"}}  # fmt: skip
     history = [first, {"start": "s1", "end": "e1", "environment": {"git_sha": "bbb"}}]
-    out = results.publish("cpu", runs_dir=runs, history=history, root=root)
+    out = result_files.publish("cpu", runs_dir=runs, history=history, root=root)
     prov = json.loads((out / "provenance.json").read_text())
     assert out == root / "book" / "results" / "cpu"
     assert (prov["commit"], prov["trained_at_commit"], prov["wall_s"]) == ("bbb", "aaa", 12.0)
@@ -106,15 +105,15 @@ def test_the_committed_references_have_the_schema_and_known_check_ids():
     refs = _references()
     assert [p.name for p in refs if p.name == "tiny"], "book/results/tiny/ is not committed"
     for ref in refs:
-        rows, prov = results.read_reference(ref)
-        assert list(rows.columns) == results.ROW_COLUMNS and len(rows) == prov["numbers"]
+        rows, prov = result_files.read_reference(ref)
+        assert list(rows.columns) == result_files.ROW_COLUMNS and len(rows) == prov["numbers"]
         checks = pd.read_csv(ref / "checks.csv")
-        assert list(checks.columns) == results.CHECK_COLUMNS
-        assert set(checks["check_id"]) <= set(status.CLAIM_NUMBER)
+        assert list(checks.columns) == result_files.CHECK_COLUMNS
+        assert set(checks["check_id"]) <= set(status_data.CLAIM_NUMBER)
         assert set(checks["verdict"]) <= {"held", "not held", "inconclusive", "missing"}
         assert set(checks["magnitude"]) <= set(verdicts.MAGNITUDES)
         # the paper's own comparisons keep their labels (a check renamed is a check lost)
-        paper = status.paper_effects()
+        paper = status_data.paper_effects()
         own = checks[~checks["added"].astype(bool) & checks["check_id"].str.startswith("table")]
         assert set(zip(own["check_id"], own["label"])) <= set(paper)
         for key in ("commit", "start", "end", "wall_s", "phases_s", "machine", "torch", "seeds"):
@@ -126,9 +125,9 @@ def test_a_fresh_tiny_book_build_reproduces_the_committed_numbers(tiny_book):
     """The tiny book built by this test run (a fresh store in CI) against book/results/tiny/."""
     built = tiny_book.parents[1] / "book" / "results" / "tiny" / "rows.csv"
     assert built.is_file(), f"the tiny book build wrote no results ({built})"
-    reference, prov = results.read_reference(REPO / "book" / "results" / "tiny")
-    out = results.compare_rows(pd.read_csv(built), reference)
-    line = results.comparison_line(out, prov)
+    reference, prov = result_files.read_reference(REPO / "book" / "results" / "tiny")
+    out = result_files.compare_rows(pd.read_csv(built), reference)
+    line = result_files.comparison_line(out, prov)
     assert out["identical"] == out["total"] and not out["new"], (
         f"{line}\nA change moved these numbers: rebuild with `make book PROFILE=tiny` and commit "
         "book/results/tiny/ with the change."
@@ -139,24 +138,25 @@ def test_publish_leaves_an_identical_reference_untouched(tmp_path):
     runs, root = tmp_path / "runs", tmp_path / "repo"
     claim = Claim("table2.dda", "DDA", (Check("x", "held", -0.2, -0.3, -0.1, n_seeds=2,
                                               n_images=40),))  # fmt: skip
-    results.write_store_results({"table2": _frame()}, [claim], profile="cpu", runs_dir=runs)
-    out = results.publish("cpu", runs_dir=runs, history=[{"start": "first"}], root=root)
-    results.publish("cpu", runs_dir=runs, history=[{"start": "second"}], root=root)
+    result_files.write_store_results({"table2": _frame()}, [claim], profile="cpu", runs_dir=runs)
+    out = result_files.publish("cpu", runs_dir=runs, history=[{"start": "first"}], root=root)
+    result_files.publish("cpu", runs_dir=runs, history=[{"start": "second"}], root=root)
     assert json.loads((out / "provenance.json").read_text())["start"] == "first"
 
 
 def test_evaluation_keys_are_portable_across_clones():
     # the dataset-options hash covers the data root's absolute path: another clone, another hash
     assert (
-        results.portable_key("kitti2015:val:9846e0b7/none/gt/first4")
+        result_files.portable_key("kitti2015:val:9846e0b7/none/gt/first4")
         == "kitti2015:val/none/gt/first4"
     )
     assert (
-        results.portable_key("middlebury:trainingQ:b8cda9b3/sm/gt") == "middlebury:trainingQ/sm/gt"
+        result_files.portable_key("middlebury:trainingQ:b8cda9b3/sm/gt")
+        == "middlebury:trainingQ/sm/gt"
     )
-    assert results.portable_key("test/none/gt") == "test/none/gt"
+    assert result_files.portable_key("test/none/gt") == "test/none/gt"
     frame = _frame().assign(eval_keys=[["kitti2015:val:0123abcd/none/gt"] * 2] * 2)
-    assert set(results.rows_records({"table5": frame})["evaluation_key"]) == {
+    assert set(result_files.rows_records({"table5": frame})["evaluation_key"]) == {
         "kitti2015:val/none/gt"
     }
 
@@ -185,9 +185,9 @@ def test_rebuild_lines_read_the_committed_records(tmp_path):
 def test_compare_build_records_a_full_build_elsewhere(tmp_path):
     """A finished build's run store compared with the committed tiny reference: identical when
     its rows.csv is; one moved number is named; the record is listed as a full build."""
-    ref = results.reference_dir("tiny")
+    ref = result_files.reference_dir("tiny")
     runs = tmp_path / "runs"
-    store = results.store_dir("tiny", runs)
+    store = result_files.store_dir("tiny", runs)
     store.mkdir(parents=True)
     for name in ("rows.csv", "checks.csv"):
         (store / name).write_bytes((ref / name).read_bytes())
@@ -244,7 +244,7 @@ def test_a_rebuild_from_scratch_reproduces_the_committed_tiny_numbers(tmp_path):
                                 runs_dir=tmp_path / "runs")  # fmt: skip
     assert set(rows["preset"]) == {"unet-bimodal-random"} and set(rows["table"]) == {"table1"}
     assert out["total"] == len(rows) > 0 and not out["new"] and not out["missing"]
-    assert out["identical"] == out["total"], results.comparison_line(out, {})
+    assert out["identical"] == out["total"], result_files.comparison_line(out, {})
     assert rebuilds.main(["rebuild", "--profile", "tiny", "--preset", "unet-bimodal-random",
                          "--runs", str(tmp_path / "runs"), "--out",
                          str(tmp_path / "r.json")]) == 0  # fmt: skip
@@ -256,7 +256,7 @@ def test_every_committed_rebuild_record_is_listed_and_reproduced_its_numbers():
     """The records of book/results/<profile>/rebuilds/ (subset rebuilds and full builds
     elsewhere) each give one status-page line, and each found every number identical."""
     for profile in ("tiny", "cpu"):
-        folder = results.reference_dir(profile) / "rebuilds"
+        folder = result_files.reference_dir(profile) / "rebuilds"
         paths = sorted(folder.glob("*.json")) if folder.is_dir() else []
         lines = rebuilds.rebuild_lines(profile)
         assert len(lines) == len(paths)

@@ -16,13 +16,13 @@ from smdnets.engine import experiments
 from smdnets.engine.runtime import REFERENCE_NUMERICS, numerics_tag
 from smdnets.paper.reference import (
     acceptance,
+    committed,
     plan_page,
     reproduce,
     shard_format,
     shards,
     spot_check,
 )
-from smdnets.paper.reference import committed as reference
 from smdnets.paper.reference.freeze import freeze
 from smdnets.paper.tables.synthetic import PER_IMAGE, evaluate_row, rows
 
@@ -125,8 +125,8 @@ def tiny_plan(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("results")
     runs = tmp_path_factory.mktemp("runs")
-    old = os.environ.get(reference.RESULTS_ENV)
-    os.environ[reference.RESULTS_ENV] = str(root)
+    old = os.environ.get(committed.RESULTS_ENV)
+    os.environ[committed.RESULTS_ENV] = str(root)
     try:
         plan = freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
                       sizing={"note": "test"}, runs_dir=runs, require_clean=False)  # fmt: skip
@@ -136,9 +136,9 @@ def tiny_plan(tmp_path_factory):
         yield {"root": root, "runs": runs, "plan": plan, "written": written}
     finally:
         if old is None:
-            os.environ.pop(reference.RESULTS_ENV, None)
+            os.environ.pop(committed.RESULTS_ENV, None)
         else:
-            os.environ[reference.RESULTS_ENV] = old
+            os.environ[committed.RESULTS_ENV] = old
 
 
 @pytest.mark.slow
@@ -147,10 +147,10 @@ def test_tiny_plan_freeze_and_progress(tiny_plan):
     assert plan["seeds"] == [0] and plan["path_hash"] == shard_format.training_path_hash()
     assert len(plan["shards"]) == 24  # 21 trainings of Tables 1-4 (+7) and 3 fine-tunings
     assert sorted(tiny_plan["written"]) == ["psm-bimodal-dda10/seed0", "psm-original/seed0"]
-    assert reference.progress("tiny") == (2, 24)
-    assert reference.interim("tiny") == "interim (2 of 24 shards)"
-    assert reference.label("held", "tiny") == "held, interim (2 of 24 shards)"
-    assert reference.complete_seeds("tiny") == ()
+    assert committed.progress("tiny") == (2, 24)
+    assert committed.interim("tiny") == "interim (2 of 24 shards)"
+    assert committed.label("held", "tiny") == "held, interim (2 of 24 shards)"
+    assert committed.complete_seeds("tiny") == ()
     with pytest.raises(shard_format.ShardError, match="never rewritten"):
         freeze(profile="tiny", seeds=[0], test_pairs={}, sizing={}, require_clean=False)
     original = next(s for s in plan["shards"] if s["name"] == "psm-original/seed0")
@@ -162,7 +162,7 @@ def test_tiny_plan_freeze_and_progress(tiny_plan):
 @pytest.mark.slow
 def test_book_reads_the_committed_shard_as_it_would_compute_it(tiny_plan):
     for row in [r for r in rows("table4") if r.preset.startswith("psm-original")]:
-        raw = reference.reference_evaluation(row, profile="tiny", seed=0)
+        raw = committed.reference_evaluation(row, profile="tiny", seed=0)
         assert raw is not None, row
         assert raw["per_image"].columns[:2].tolist() == ["eval", "name"]
         read = evaluate_row(row, profile="tiny", seed=0, runs_dir="/nonexistent")  # from the shard
@@ -174,11 +174,11 @@ def test_book_reads_the_committed_shard_as_it_would_compute_it(tiny_plan):
         pd.testing.assert_frame_equal(a.reset_index(drop=True), b.reset_index(drop=True),
                                       check_dtype=False, check_like=True)  # fmt: skip
     other = next(r for r in rows("table1") if r.preset == "unet-bimodal-random")
-    assert reference.reference_evaluation(other, profile="tiny", seed=0) is None  # not committed
+    assert committed.reference_evaluation(other, profile="tiny", seed=0) is None  # not committed
     row = next(r for r in rows("table4") if r.preset == "psm-original")
-    assert reference.reference_evaluation(row, profile="tiny", seed=0,
+    assert committed.reference_evaluation(row, profile="tiny", seed=0,
                                           overrides={"optim.lr": 0.5}) is None  # fmt: skip
-    log = reference.train_log("psm-original", 0, profile="tiny")
+    log = committed.train_log("psm-original", 0, profile="tiny")
     assert list(log["step"]) == list(range(1, 21))
 
 
@@ -197,7 +197,7 @@ def test_spot_check_retrains_a_shard_bit_for_bit(tiny_plan, tmp_path):
 
 @pytest.mark.slow
 def test_acceptance_refuses_shards_from_elsewhere(tiny_plan):
-    good = reference.load("tiny", "psm-original/seed0")
+    good = committed.load("tiny", "psm-original/seed0")
     assert acceptance.acceptance(good, profile="tiny") == []
     env = {**good["environment"], "threads": 2, "cpu_capability": "AVX512"}
     problems = acceptance.acceptance({**good, "environment": env}, profile="tiny")
@@ -227,12 +227,12 @@ def test_a_changed_shard_fails_its_check_when_read(tiny_plan, tmp_path):
         shard = shard_format.read_shard(path)
         shard["evaluations"]["test/none/gt/first4"]["metrics"]["EPE_avg"] = 0.0
         path.write_bytes(shard_format.shard_bytes(shard))
-        reference._load.cache_clear()
+        committed._load.cache_clear()
         with pytest.raises(shard_format.ShardError, match=r"seed0.json.gz fails its sha256"):
-            reference.load("tiny", "psm-original/seed0")
+            committed.load("tiny", "psm-original/seed0")
     finally:
         shutil.copy2(keep, path)
-        reference._load.cache_clear()
+        committed._load.cache_clear()
 
 
 @pytest.mark.slow
@@ -264,9 +264,9 @@ def test_the_plan_cannot_change_after_its_freeze(tiny_plan):
 
 
 def test_no_plan_means_no_reference(monkeypatch, tmp_path):
-    monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path))
-    assert reference.plan("tiny") is None and reference.progress("tiny") == (0, 0)
-    assert reference.interim("tiny") == "" and reference.label("held", "tiny") == "held"
+    monkeypatch.setenv(committed.RESULTS_ENV, str(tmp_path))
+    assert committed.plan("tiny") is None and committed.progress("tiny") == (0, 0)
+    assert committed.interim("tiny") == "" and committed.label("held", "tiny") == "held"
     assert "no frozen reference plan" in plan_page.plan_markdown("tiny")
     monkeypatch.setenv(shard_format.SHARDS_ENV, "off")
     assert not shard_format.shards_enabled()
@@ -275,7 +275,7 @@ def test_no_plan_means_no_reference(monkeypatch, tmp_path):
 def test_the_committed_cpu_plan_is_what_the_code_plans(monkeypatch):
     """After the freeze no change may alter the cpu plan: its shards, their evaluations and
     train hashes as this code makes them, and the sizes the plan fixed."""
-    monkeypatch.delenv(reference.RESULTS_ENV, raising=False)
+    monkeypatch.delenv(committed.RESULTS_ENV, raising=False)
     frozen = json.loads((Path(__file__).resolve().parents[1] / "book" / "results" / "cpu" /
                          "plan.json").read_text())  # fmt: skip
     assert frozen["seeds"] == list(range(8)) and frozen["test_pairs"] == {"test": 190, "ood": 190}
@@ -293,10 +293,10 @@ def test_a_committed_cpu_shard_retrains_bit_for_bit_with_this_code(tmp_path, mon
     """After the freeze, a change that moves a committed number is a defect: the cheapest
     committed cpu shard, retrained from scratch here with this checkout's code (in an empty run
     store, on the reference numerics), has every number of the committed one."""
-    monkeypatch.delenv(reference.RESULTS_ENV, raising=False)
+    monkeypatch.delenv(committed.RESULTS_ENV, raising=False)
     if numerics_tag():
         pytest.skip(f"this machine cannot run the reference numerics ({numerics_tag()})")
-    have = reference.manifest("cpu")
+    have = committed.manifest("cpu")
     name = next((n for n in CHEAP if f"{n}.json.gz" in have), None)
     assert name is not None, f"none of {CHEAP} is committed in book/results/cpu/shards/"
     result = spot_check.spot_check("cpu", name, runs_dir=tmp_path / "runs", log=print)
@@ -307,7 +307,7 @@ def test_the_committed_shards_reproduce_the_pilot_build(monkeypatch):
     """The pilot build (another machine, two days before the shards) trained seeds 0-2 on 40
     test pairs; the committed shards of those seeds hold the same pairs first, so every pilot
     number their shards cover is reproduced to the last bit (the status page shows the count)."""
-    monkeypatch.delenv(reference.RESULTS_ENV, raising=False)
+    monkeypatch.delenv(committed.RESULTS_ENV, raising=False)
     pilot = Path(__file__).resolve().parents[1] / "book" / "results" / "cpu" / "pilot" / "rows.csv"
     result = plan_page.pilot_agreement("cpu", pd.read_csv(pilot))
     assert result["total"] >= 408  # seed 0 is complete: every one of its 408 numbers
@@ -321,7 +321,7 @@ def test_the_plan_runs_as_a_dask_graph_with_its_dependencies(tmp_path, monkeypat
     parent, and the shards are those the project's own pool makes."""
     from smdnets.paper.reference import cluster
 
-    monkeypatch.setenv(reference.RESULTS_ENV, str(tmp_path / "results"))
+    monkeypatch.setenv(committed.RESULTS_ENV, str(tmp_path / "results"))
     runs = tmp_path / "runs"
     freeze(profile="tiny", seeds=[0], test_pairs={"test": 4, "ood": 4},
            sizing={"note": "test"}, runs_dir=runs, require_clean=False)  # fmt: skip
@@ -333,8 +333,8 @@ def test_the_plan_runs_as_a_dask_graph_with_its_dependencies(tmp_path, monkeypat
     assert any(parent_key in d for d in deps.values())  # the fine-tuning waits for its parent
     written = cluster.run_graph(tasks, scheduler="processes", workers=2)
     assert sorted(written) == sorted(tasks)
-    assert reference.progress("tiny") == (3, 24)
-    made = {n: reference.load("tiny", n)["made"]["date"] for n in written}
+    assert committed.progress("tiny") == (3, 24)
+    made = {n: committed.load("tiny", n)["made"]["date"] for n in written}
     assert made["psm-original-kitti-ft/seed0"] >= made["psm-original/seed0"]
     assert cluster.shard_graph(profile="tiny", presets=presets, runs_dir=runs) == {}  # all done
     # the same shard from the project's own pool, in a store of its own: the same numbers

@@ -12,7 +12,7 @@ import pytest
 
 from smdnets.paper.stats import verdicts
 from smdnets.paper.stats.verdicts import compare, paired_interval, seeds_needed, t_quantile
-from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import claims as table_claims
 from smdnets.paper.tables import reported
 
 
@@ -117,9 +117,9 @@ def _set(df: pd.DataFrame, value: float, **where) -> pd.DataFrame:
 def test_table1_contradicted():
     df = reported.paper_rows("table1")
     # the L1 head now has the lowest SEE3 everywhere and the bimodal EPE doubles
-    df = _set(df, 0.01, variant=report.L1, metric="SEE3_avg")
-    df.loc[(df.variant == report.BIMODAL) & (df.metric == "EPE_avg"), "value"] *= 2
-    see, _, par = report.claims_table1(df)
+    df = _set(df, 0.01, variant=table_claims.L1, metric="SEE3_avg")
+    df.loc[(df.variant == table_claims.BIMODAL) & (df.metric == "EPE_avg"), "value"] *= 2
+    see, _, par = table_claims.claims_table1(df)
     assert see.verdict == "not held" and par.verdict == "not held"
 
 
@@ -128,23 +128,23 @@ def test_table3_contradicted():
     low = [v for v in df.variant.unique() if "960x540" in v.split(" / ")[1]]
     for v in low:
         df = _set(df, 0.01, variant=v)  # low-resolution GT now wins everything
-    (claim,) = report.claims_table3(df)
+    (claim,) = table_claims.claims_table3(df)
     assert claim.verdict == "not held"
 
 
 def test_table4_contradicted():
     df = reported.paper_rows("table4")
     df = _set(df, 0.01, variant="original", metric="SEE3_avg")
-    ours, post_see, post_epe = report.claims_table4(df)
+    ours, post_see, post_epe = table_claims.claims_table4(df)
     assert ours.verdict == "not held" and post_see.verdict == "not held"
     df2 = _set(reported.paper_rows("table4"), 99.0, variant="original", metric="EPE_avg")
-    assert report.claims_table4(df2)[2].verdict == "not held"
+    assert table_claims.claims_table4(df2)[2].verdict == "not held"
 
 
 @pytest.mark.parametrize("table", ["table5", "table7"])
 def test_real_tables_contradicted(table):
     df = _set(reported.paper_rows(table), 99.0, variant="+Ours", metric="SEE3_avg")
-    (claim,) = report.claims_real(df, table)
+    (claim,) = table_claims.claims_real(df, table)
     assert claim.verdict == "not held"
 
 
@@ -155,7 +155,7 @@ def test_reproduced_samples_drive_the_interval():
     rng = np.random.default_rng(0)
     for i in df.index:
         df.at[i, "samples"] = df.at[i, "value"] * (1 + rng.normal(0, 0.3, size=(3, 20)))
-    dda = report.claims_table2(df)[0]
+    dda = table_claims.claims_table2(df)[0]
     (check,) = dda.checks
     assert check.n_seeds == 3 and check.n_images == 20 and check.lo < check.effect < check.hi
 

@@ -119,13 +119,18 @@ def fig5_claim(csv=None, *, profile: str = "cpu", runs_dir=None):
 
 def _real_frames(profile: str, seeds, runs_dir, data_root=None) -> dict:
     """{table5/table7: reproduced frame, or the reason it is missing (str)}."""
-    from smdnets.paper.tables import real as realtables
+    from smdnets.paper.tables import real as real_tables
 
     out = {}
-    for table, plan_of in (("table5", realtables.table5_plan), ("table7", realtables.table7_plan)):
+    for table, plan_of in (
+        ("table5", real_tables.table5_plan),
+        ("table7", real_tables.table7_plan),
+    ):
         try:
             plan = plan_of(profile=profile, data_root=data_root, runs_dir=runs_dir, seed=seeds[0])
-            frame = realtables.reproduce_real(plan, profile=profile, seeds=seeds, runs_dir=runs_dir)
+            frame = real_tables.reproduce_real(
+                plan, profile=profile, seeds=seeds, runs_dir=runs_dir
+            )
         except (FileNotFoundError, ValueError) as err:  # real data absent or unusable
             out[table] = str(err)
             continue
@@ -285,7 +290,7 @@ def claim_checks() -> pd.DataFrame:
 
     This is what the status page lists before any reproduced result: the wording of each claim,
     the checks it is made of and what each compares, with the paper's values (every check holds
-    on them; ``tests/test_report.py`` asserts it). Fig. 5 has no printed numbers: its check is
+    on them; ``tests/test_claims.py`` asserts it). Fig. 5 has no printed numbers: its check is
     stated in words.
 
     Returns:

@@ -367,7 +367,8 @@ def _with_vs_x1(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def memory_peaks(df: pd.DataFrame, method: str = "SMD", column: str = "peak_anon_mib") -> dict:
-    """{scale: peak} of one method: the input of ``report.claim_constant_memory``."""
+    """{scale: peak} of one method: the input of
+    :func:`smdnets.paper.tables.claims.claim_constant_memory`."""
     sel = df[df["method"] == method]
     if sel.empty:
         raise ValueError(f"no rows of method {method!r}; methods: {sorted(df['method'].unique())}")

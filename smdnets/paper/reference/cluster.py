@@ -47,7 +47,7 @@ def shard_graph(
 
     from smdnets.engine import experiments
     from smdnets.engine.config import get_preset
-    from smdnets.paper.reference import committed as reference
+    from smdnets.paper.reference import committed
     from smdnets.paper.reference.shards import (
         check_plan,
         figure_weight_presets,
@@ -56,10 +56,10 @@ def shard_graph(
     )
 
     runs_dir = str(experiments.runs_root(runs_dir))
-    frozen = reference.plan(profile) or check_plan(profile, [])
+    frozen = committed.plan(profile) or check_plan(profile, [])
     specs = plan_specs(profile=profile, seeds=frozen["seeds"], runs_dir=runs_dir)
     check_plan(profile, specs)
-    todo = jobs_of(specs, seeds=seeds, presets=presets, have=reference.manifest(profile))
+    todo = jobs_of(specs, seeds=seeds, presets=presets, have=committed.manifest(profile))
     keep = figure_weight_presets()
     tasks: dict = {}
     for spec in sorted(todo, key=lambda s: (s.seed, s.real)):  # parents first

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from smdnets.paper.reference import committed as reference
+from smdnets.paper.reference import committed
 from smdnets.paper.reference.acceptance import current_path_hash
 from smdnets.paper.reference.shard_format import ShardError
 from smdnets.paper.reference.shards import plan_specs
@@ -40,7 +40,7 @@ def freeze(
     from smdnets.files import atomic_write_json
     from smdnets.paper.book.repository import require_source_root
 
-    path = reference.results_dir(profile) / reference.PLAN
+    path = committed.results_dir(profile) / committed.PLAN
     if path.exists():
         raise ShardError(f"{path} exists: a frozen plan is never rewritten")
     dirty = ""

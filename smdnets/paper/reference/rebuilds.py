@@ -47,11 +47,11 @@ def rebuild(presets, *, profile: str, seeds, runs_dir=None, reference=None):
         :func:`smdnets.paper.reference.result_files.compare_rows` against the reference lines of the
         same tables, presets and seeds.
     """
-    from smdnets.paper.tables import synthetic as tables
+    from smdnets.paper.tables import synthetic as synthetic_tables
     from smdnets.paper.tables.synthetic import TABLE_ROWS, reproduce
 
     presets, seeds = list(dict.fromkeys(presets)), [int(s) for s in seeds]
-    known = {p for table in TABLE_ROWS for p in tables.presets(table)}
+    known = {p for table in TABLE_ROWS for p in synthetic_tables.presets(table)}
     unknown = [p for p in presets if p not in known]
     if unknown or not presets or not seeds:
         raise ValueError(

@@ -21,7 +21,7 @@ import argparse
 import time
 from pathlib import Path
 
-from smdnets.paper.reference import committed as reference
+from smdnets.paper.reference import committed
 from smdnets.paper.reference.acceptance import add_shard
 from smdnets.paper.reference.shard_format import ShardError
 from smdnets.paper.reference.shards import ShardSpec, check_plan, jobs_of, make_shard, plan_specs
@@ -92,15 +92,15 @@ def reproduce(
     from smdnets.paper.reference.shards import figure_weight_presets
 
     runs_dir = experiments.runs_root(runs_dir)
-    frozen = reference.plan(profile)
+    frozen = committed.plan(profile)
     if frozen is None:
         check_plan(profile, [])
     specs = plan_specs(profile=profile, seeds=frozen["seeds"], runs_dir=runs_dir)
     check_plan(profile, specs)
-    todo = jobs_of(specs, seeds=seeds, presets=presets, have=reference.manifest(profile))
+    todo = jobs_of(specs, seeds=seeds, presets=presets, have=committed.manifest(profile))
     total = len(specs)
     log(
-        f"[reproduce] {reference.progress(profile)[0]} of {total} shards committed; "
+        f"[reproduce] {committed.progress(profile)[0]} of {total} shards committed; "
         f"{len(todo)} to train on {workers} workers"
     )
     if not todo:
@@ -136,7 +136,7 @@ def reproduce(
         add_shard(profile, shard, weights=weights)
         done.add(spec.name)
         written.append(spec.name)
-        k, n = reference.progress(profile)
+        k, n = committed.progress(profile)
         left = sum(costs[s.name] for s in pending) + sum(costs[s.name] for s in running.values())
         rate = (time.time() - started) / max(sum(costs[x] for x in done), 1e-9)
         log(
@@ -164,11 +164,11 @@ def reproduce(
 
 def status_lines(profile: str = "cpu") -> list[str]:
     """What is committed and what remains, one line per seed."""
-    frozen = reference.plan(profile)
+    frozen = committed.plan(profile)
     if frozen is None:
         return [f"no plan for {profile}"]
-    have = reference.manifest(profile)
-    k, n = reference.progress(profile)
+    have = committed.manifest(profile)
+    k, n = committed.progress(profile)
     lines = [f"{k} of {n} shards of the {profile} plan committed"]
     for seed in frozen["seeds"]:
         names = [s["name"] for s in frozen["shards"] if int(s["seed"]) == int(seed)]
@@ -188,10 +188,10 @@ def cluster_lines(profile: str, *, seeds=None, presets=None, runs_dir=None) -> l
 
     from smdnets.engine import experiments
 
-    frozen = reference.plan(profile) or check_plan(profile, [])
+    frozen = committed.plan(profile) or check_plan(profile, [])
     specs = plan_specs(profile=profile, seeds=frozen["seeds"], runs_dir=runs_dir)
     check_plan(profile, specs)
-    todo = jobs_of(specs, seeds=seeds, presets=presets, have=reference.manifest(profile))
+    todo = jobs_of(specs, seeds=seeds, presets=presets, have=committed.manifest(profile))
     root = experiments.runs_root(runs_dir)
     order = sorted(todo, key=lambda s: (s.seed, s.real))
     return [
@@ -223,14 +223,14 @@ def gather(profile: str, other: Path, *, log=print) -> list[str]:
     of the same name, if any; returns the names."""
     from smdnets.paper.reference.shard_format import read_shard
 
-    folder = Path(other) / "book" / "results" / profile / reference.SHARDS
-    path = folder / reference.MANIFEST
+    folder = Path(other) / "book" / "results" / profile / committed.SHARDS
+    path = folder / committed.MANIFEST
     if not path.is_file():
         raise ShardError(f"{path} does not exist: {other} has no shards of {profile}")
     import json
 
     theirs = json.loads(path.read_text())["shards"]
-    have = reference.manifest(profile)
+    have = committed.manifest(profile)
     added = []
     for rel, entry in sorted(theirs.items()):
         shard = read_shard(folder / rel, sha256=entry["sha256"])
@@ -245,7 +245,7 @@ def gather(profile: str, other: Path, *, log=print) -> list[str]:
         if rel in have:
             from smdnets.paper.reference.shard_format import shard_numbers
 
-            ours = shard_numbers(reference.load(profile, rel.removesuffix(".json.gz")))
+            ours = shard_numbers(committed.load(profile, rel.removesuffix(".json.gz")))
             new = shard_numbers(shard)
             same = sum(new.get(k) == v for k, v in ours.items())
             log(f"[gather] {rel}: committed already; {same} of {len(ours)} numbers identical")

@@ -149,16 +149,16 @@ def plan_specs(*, profile: str, seeds, runs_dir=None, data_root=None) -> list[Sh
     Middlebury. The real-data plans (:func:`smdnets.paper.tables.real.table5_plan`,
     ``table7_plan``) come from ``data_root`` (default: the shipped samples).
     """
-    from smdnets.paper.tables import real as realtables
+    from smdnets.paper.tables import real as real_tables
 
     table_rows = [(t, r) for t in TABLE_ROWS for r in rows(t)]
     table_rows += [
         ("table7", r)
-        for r in realtables.table7_plan(
+        for r in real_tables.table7_plan(
             profile=profile, data_root=data_root, runs_dir=runs_dir
         ).rows
     ]
-    kitti = realtables.table5_plan(profile=profile, data_root=data_root, runs_dir=runs_dir)
+    kitti = real_tables.table5_plan(profile=profile, data_root=data_root, runs_dir=runs_dir)
     figures = _figure_presets()
     out = []
     for seed in seeds:
@@ -185,10 +185,10 @@ def check_plan(profile: str, specs: list[ShardSpec], *, check_hash: bool = True)
     """The frozen plan, after checking that ``specs`` (made now) are its shards; ShardError
     naming what differs otherwise (the code no longer makes the frozen plan). ``check_hash``:
     also require this checkout's training path to be the freeze's or certified."""
-    from smdnets.paper.reference import committed as reference
+    from smdnets.paper.reference import committed
     from smdnets.paper.reference.acceptance import certified_hashes, current_path_hash
 
-    frozen = reference.plan(profile)
+    frozen = committed.plan(profile)
     if frozen is None:
         raise ShardError(
             f"book/results/{profile}/plan.json does not exist: the plan must be "
@@ -353,16 +353,16 @@ def hydrate(profile: str, *, runs_dir=None, data_root=None, log=print) -> list[P
     from smdnets.engine.checkpoint import save_checkpoint
     from smdnets.engine.config import from_dict
     from smdnets.files import atomic_write_json, atomic_write_text
-    from smdnets.paper.reference import committed as reference
+    from smdnets.paper.reference import committed
 
     if not shards_enabled():
         return []
     written = []
-    have = reference.manifest(profile)
-    for spec in reference.weighted(profile):
-        shard = reference.load(profile, spec["name"])
+    have = committed.manifest(profile)
+    for spec in committed.weighted(profile):
+        shard = committed.load(profile, spec["name"])
         entry = have[f"{spec['name']}.json.gz"]["weights"]
-        path = reference.shards_dir(profile) / entry["file"]
+        path = committed.shards_dir(profile) / entry["file"]
         data = path.read_bytes() if path.is_file() else b""
         if hashlib.sha256(data).hexdigest() != entry["sha256"]:
             raise ShardError(

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import time
 
-from smdnets.paper.reference import acceptance
-from smdnets.paper.reference import committed as reference
+from smdnets.paper.reference import acceptance, committed
 from smdnets.paper.reference.shard_format import ShardError
 from smdnets.paper.reference.shards import make_shard, plan_specs
 
@@ -35,8 +34,8 @@ def spot_check_line(result: dict) -> str:
 def spot_check_choice(profile: str, *, commit: str | None = None) -> str | None:
     """The committed shard a build retrains from scratch: rotating with the commit (the
     commit's hash, modulo the committed shards in plan order); None without shards."""
-    frozen = reference.plan(profile) or {}
-    have = reference.manifest(profile)
+    frozen = committed.plan(profile) or {}
+    have = committed.manifest(profile)
     names = [s["name"] for s in frozen.get("shards", []) if f"{s['name']}.json.gz" in have]
     if not names:
         return None
@@ -52,11 +51,11 @@ def spot_check(profile: str, name: str, *, runs_dir, log=print) -> dict:
 
     from smdnets.paper.reference.shard_format import shard_numbers
 
-    frozen = reference.plan(profile)
-    committed = reference.load(profile, name)
-    if committed is None:
+    frozen = committed.plan(profile)
+    stored = committed.load(profile, name)
+    if stored is None:
         raise ShardError(f"{name} is not a committed shard of the {profile} plan")
-    seed = int(committed["seed"])
+    seed = int(stored["seed"])
     specs = [
         s for s in plan_specs(profile=profile, seeds=[seed], runs_dir=runs_dir) if s.name == name
     ]
@@ -64,7 +63,7 @@ def spot_check(profile: str, name: str, *, runs_dir, log=print) -> dict:
         raise ShardError(f"{name} is not planned by this code")
     start = time.time()
     fresh = make_shard(specs[0], profile=profile, runs_dir=runs_dir)
-    a, b = shard_numbers(fresh), shard_numbers(committed)
+    a, b = shard_numbers(fresh), shard_numbers(stored)
     same = [k for k in b if k in a and (a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]))]
     differ = [f"{k}: {a.get(k)!r} vs {b[k]!r}" for k in b if k not in set(same)]
     result = {
@@ -94,7 +93,7 @@ def certify(profile: str, name: str, *, runs_dir, log=print) -> dict:
     result = spot_check(profile, name, runs_dir=runs_dir, log=log)
     if result["identical"] != result["total"]:
         raise ShardError("not certified: " + spot_check_line(result))
-    path = reference.shards_dir(profile) / acceptance.CERTIFICATES
+    path = committed.shards_dir(profile) / acceptance.CERTIFICATES
     certificates = [
         *acceptance.certificates(profile),
         {

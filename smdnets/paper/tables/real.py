@@ -61,7 +61,7 @@ import pandas as pd
 
 from smdnets.engine import experiments
 
-# notebooks/table5_6_kitti.ipynb reaches Table 6 as ``realtables.<name>``: the one re-export
+# notebooks/table5_6_kitti.ipynb reaches Table 6 as ``real_tables.<name>``: the one re-export
 # left (defined and documented in smdnets.paper.tables.kitti_submission)
 from smdnets.paper.tables.kitti_submission import SUBMISSION_FOLDERS as SUBMISSION_FOLDERS
 from smdnets.paper.tables.kitti_submission import paper_table6 as paper_table6

@@ -23,7 +23,7 @@ from smdnets.engine.checkpoint import save_checkpoint
 from smdnets.engine.config import get_preset, to_dict
 from smdnets.paper.book import repository
 from smdnets.paper.tables import kitti_submission, real_data
-from smdnets.paper.tables import real as realtables
+from smdnets.paper.tables import real as real_tables
 from smdnets.paper.tables.reported import paper_rows
 
 REPO = Path(__file__).resolve().parents[1]
@@ -189,7 +189,7 @@ def _check_rows(plan, table):
 
 
 def test_table7_plan(realdata, tmp_path):
-    plan = realtables.table7_plan(profile="tiny", data_root=realdata, runs_dir=tmp_path)
+    plan = real_tables.table7_plan(profile="tiny", data_root=realdata, runs_dir=tmp_path)
     _check_rows(plan, "table7")
     assert [r.preset for r in plan.rows] == ["psm-original", "psm-ce-sm", "psm-bimodal-dda10"]
     assert all(r.dataset == "middlebury" and r.eval_split == "trainingQ" for r in plan.rows)
@@ -200,7 +200,7 @@ def test_table7_plan(realdata, tmp_path):
 
 def test_table5_plan_on_the_samples(realdata, tmp_path, monkeypatch):
     monkeypatch.setenv("SMDNETS_DATA", str(tmp_path / "data"))
-    plan = realtables.table5_plan(profile="tiny", data_root=realdata, runs_dir=tmp_path)
+    plan = real_tables.table5_plan(profile="tiny", data_root=realdata, runs_dir=tmp_path)
     _check_rows(plan, "table5")
     parents = ("psm-original", "psm-ce-sm", "psm-bimodal-dda10")
     assert [r.preset for r in plan.rows] == [f"{p}-kitti-ft" for p in parents]
@@ -261,13 +261,13 @@ def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
 
     monkeypatch.setenv("SMDNETS_DATA", str(tmp_path / "data"))
     common = {"optim.steps": 2, "optim.ckpt_every": 2, "optim.milestones": (1,)}
-    plan = realtables.table7_plan(profile="tiny", data_root=realdata, runs_dir=tmp_path)
+    plan = real_tables.table7_plan(profile="tiny", data_root=realdata, runs_dir=tmp_path)
     plan.overrides.update(common)
     plan.rows = [
         dataclasses.replace(r, dataset_kw={**r.dataset_kw, "scenes": ["Recycle"]})
         for r in plan.rows
     ]
-    df = realtables.reproduce_real(plan, profile="tiny", runs_dir=tmp_path)
+    df = real_tables.reproduce_real(plan, profile="tiny", runs_dir=tmp_path)
     assert set(df["variant"]) == {"original", "+CE+SM", "+Ours"}
     assert (df["n_images"] == 1).all()
     wide = side_by_side(df, "table7")
@@ -280,22 +280,22 @@ def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
     expected = all(value[(k, "+Ours")] < value[(k, "original")] for k in ("SEE3_avg", "SEE5_avg"))
     assert claim.held is expected and f"{value[('SEE3_avg', '+Ours')]:.2f}" in claim.evidence
     # cached: same numbers; another scene list (same split key) is recomputed
-    again = realtables.reproduce_real(plan, profile="tiny", runs_dir=tmp_path)
+    again = real_tables.reproduce_real(plan, profile="tiny", runs_dir=tmp_path)
     pd.testing.assert_frame_equal(df, again)
     plan.rows = [
         dataclasses.replace(r, dataset_kw={**r.dataset_kw, "scenes": ["Recycle", "ArtL"]})
         for r in plan.rows
     ]
     assert (
-        realtables.reproduce_real(plan, profile="tiny", runs_dir=tmp_path)["n_images"] == 2
+        real_tables.reproduce_real(plan, profile="tiny", runs_dir=tmp_path)["n_images"] == 2
     ).all()
     # Table 5: fine-tune (2 steps) on 000000 from the parents, validate on 000046
-    plan5 = realtables.table5_plan(profile="tiny", data_root=realdata, runs_dir=tmp_path)
+    plan5 = real_tables.table5_plan(profile="tiny", data_root=realdata, runs_dir=tmp_path)
     plan5.overrides.update(common)
-    df5 = realtables.reproduce_real(plan5, profile="tiny", runs_dir=tmp_path)
+    df5 = real_tables.reproduce_real(plan5, profile="tiny", runs_dir=tmp_path)
     assert (df5["n_images"] == 1).all() and np.isfinite(df5["value"]).all()
-    runs = realtables.plan_runs(plan5, profile="tiny", runs_dir=tmp_path)
-    prov = realtables.provenance_real(plan5, runs)
+    runs = real_tables.plan_runs(plan5, profile="tiny", runs_dir=tmp_path)
+    prov = real_tables.provenance_real(plan5, runs)
     assert (prov["evaluated pairs"] == "000046").all()
     # the config names the parent preset (not a path), so moving the store keeps every run key
     assert (prov["init_from"] == "psm-bimodal-dda10").any() and not prov["init_from"].str.contains(
@@ -303,32 +303,32 @@ def test_tables_5_and_7_tiny_end_to_end(realdata, tmp_path, monkeypatch):
     ).any()
     moved = tmp_path.parent / f"{tmp_path.name}-moved"
     shutil.copytree(tmp_path, moved, symlinks=True)
-    plan5m = realtables.table5_plan(profile="tiny", data_root=realdata, runs_dir=moved)
+    plan5m = real_tables.table5_plan(profile="tiny", data_root=realdata, runs_dir=moved)
     plan5m.overrides.update(common)
-    runs_m = realtables.plan_runs(plan5m, profile="tiny", runs_dir=moved)
+    runs_m = real_tables.plan_runs(plan5m, profile="tiny", runs_dir=moved)
     assert {v: r.dir.name for v, r in runs_m.items()} == {v: r.dir.name for v, r in runs.items()}
     assert all(moved in r.dir.parents for r in runs_m.values())
     # the default store (runs_dir None): parents are trained in it, never inside the KITTI
     # store, where every run is a fine-tuning
     monkeypatch.setenv("SMDNETS_RUNS", str(tmp_path.parent / f"{tmp_path.name}-default"))
-    plan5d = realtables.table5_plan(profile="tiny", data_root=realdata)
+    plan5d = real_tables.table5_plan(profile="tiny", data_root=realdata)
     plan5d.overrides.update(common)
-    runs_d = realtables.plan_runs(plan5d, profile="tiny")
+    runs_d = real_tables.plan_runs(plan5d, profile="tiny")
     store = next(iter(runs_d.values())).dir.parent
     inits = [json.loads((d / "config.json").read_text())["optim"]["init_from"]
              for d in store.iterdir() if (d / "config.json").is_file()]  # fmt: skip
     assert len(inits) == len(runs_d) and all(inits)
 
 
-def test_realtables_re_exports_only_what_the_kitti_notebook_reaches():
+def test_real_tables_re_exports_only_what_the_kitti_notebook_reaches():
     # notebooks/table5_6_kitti.ipynb calls realtables.<Table 6 name>; nothing else is re-exported
     for name in ("SUBMISSION_FOLDERS", "paper_table6", "submission_d1", "write_kitti_submission"):
-        assert getattr(realtables, name) is getattr(kitti_submission, name)
-    assert not hasattr(realtables, "jump_edges") and not hasattr(realtables, "_parent_store")
-    assert realtables.SUBMISSION_FOLDERS == {
+        assert getattr(real_tables, name) is getattr(kitti_submission, name)
+    assert not hasattr(real_tables, "jump_edges") and not hasattr(real_tables, "_parent_store")
+    assert real_tables.SUBMISSION_FOLDERS == {
         "original": "psm_original", "+CE+SM": "psm_ce_sm", "+Ours": "psm_smd"
     }  # fmt: skip
-    assert set(realtables.__all__) == {
+    assert set(real_tables.__all__) == {
         "KITTI_SPLIT_LABEL", "MIDDLEBURY_SPLIT_LABEL", "RealPlan", "TABLE5_PRESETS",
         "TABLE7_PRESETS", "evaluate_real_row", "plan_runs", "plan_store", "profile_note",
         "provenance_real", "reproduce_real", "table5_plan", "table7_plan",

@@ -13,7 +13,7 @@ import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
 from smdnets import plotting  # noqa: E402
-from smdnets.paper.book import page_blocks as pages  # noqa: E402
+from smdnets.paper.book import page_blocks as page_blocks  # noqa: E402
 from smdnets.paper.stats.verdicts import compare  # noqa: E402
 from smdnets.paper.tables.claims import Claim, claims_table1  # noqa: E402
 
@@ -32,14 +32,14 @@ def _claims():
 
 
 def test_claims_summary_counts_every_check():
-    summary = pages.claims_summary(_claims())
+    summary = page_blocks.claims_summary(_claims())
     assert list(summary["verdict"]) == ["held", "not held"]
     assert summary.loc[1, ["held", "not held", "inconclusive", "missing"]].tolist() == [1, 1, 0, 0]
 
 
 def test_checks_compact_has_one_short_row_per_check():
-    table = pages.checks_compact(_claims())
-    assert len(table) == 3 and table.shape[1] + 1 <= pages.MAX_COLUMNS
+    table = page_blocks.checks_compact(_claims())
+    assert len(table) == 3 and table.shape[1] + 1 <= page_blocks.MAX_COLUMNS
     assert table.map(lambda v: len(str(v))).to_numpy().max() <= 200
     assert "tol. +15 %" in table.loc[1, "check"]
     assert (
@@ -48,12 +48,12 @@ def test_checks_compact_has_one_short_row_per_check():
 
 
 def test_verdict_markdown_lists_each_claim():
-    text = pages.verdict_markdown(_claims(), profile="tiny")
+    text = page_blocks.verdict_markdown(_claims(), profile="tiny")
     assert "**held**: A is lower than B." in text and "**not held**" in text and "noise" in text
 
 
 def _results(seed_values=True):
-    """A Table 1 frame as tables.reproduce returns it, three seeds per row."""
+    """A Table 1 frame as synthetic_tables.reproduce returns it, three seeds per row."""
     from smdnets.paper.tables.synthetic import rows
 
     records = []
@@ -72,7 +72,7 @@ def _results(seed_values=True):
 
 @pytest.mark.parametrize("seed_values", [True, False])
 def test_seed_points_mean_interval_and_paper_value(seed_values):
-    points = pages.seed_points(_results(seed_values), "table1", "SEE3_avg")
+    points = page_blocks.seed_points(_results(seed_values), "table1", "SEE3_avg")
     assert len(points) == 12
     first = points.iloc[0]
     np.testing.assert_allclose(first["seeds"], [1.0, 1.2, 1.1])
@@ -85,14 +85,14 @@ def test_seed_points_mean_interval_and_paper_value(seed_values):
 
 def test_seed_points_one_seed_has_no_interval():
     frame = _results().assign(seed_values=[[1.0]] * 24, samples=None)
-    points = pages.seed_points(frame, "table1", "EPE_avg")
+    points = page_blocks.seed_points(frame, "table1", "EPE_avg")
     assert points["lo"].isna().all() and (points["seeds"].map(len) == 1).all()
 
 
 def test_plot_seeds_draws_dots_bars_and_paper_markers_on_one_axis():
     from smdnets.figure_style import MIN_PT, smallest_text_pt
 
-    fig = pages.plot_seeds(_results(), "table1", title="Table 1")
+    fig = page_blocks.plot_seeds(_results(), "table1", title="Table 1")
     axes = fig.axes
     assert len(axes) == 2  # two panels; the paper's values on the same axis, no twin
     dots = [line for line in axes[0].lines if line.get_marker() == "o"]
@@ -113,25 +113,25 @@ def test_split_columns_keeps_a_metric_together_and_fits():
     from smdnets.paper.tables.reported import side_by_side
 
     wide = side_by_side(_results(), "table1", compact=True)
-    parts = pages.split_columns(wide, max_columns=10)
+    parts = page_blocks.split_columns(wide, max_columns=10)
     assert all(p.shape[1] + 1 <= 10 for p in parts)
     assert sum(p.shape[1] for p in parts) == wide.shape[1]
     for p in parts:
         metrics = p.columns.get_level_values(0)
         assert all((metrics == m).sum() == 3 for m in set(metrics))
     flat = pd.DataFrame(np.zeros((2, 17)))
-    assert [p.shape[1] for p in pages.split_columns(flat, max_columns=9)] == [8, 8, 1]
+    assert [p.shape[1] for p in page_blocks.split_columns(flat, max_columns=9)] == [8, 8, 1]
 
 
 def test_labelled_parts_keep_their_row_labels():
     bench = pd.DataFrame({"impl": ["a", "b"], "pass": pd.Series(["fwd", "bwd"], dtype="str"),
                           **{f"m{i}": [1.0, 2.0] for i in range(12)}})  # fmt: skip
-    parts = pages.split_columns(pages.labelled(bench), max_columns=9)
+    parts = page_blocks.split_columns(page_blocks.labelled(bench), max_columns=9)
     assert all(p.index.names == ["impl", "pass"] and p.shape[1] + 2 <= 9 for p in parts)
     assert sum(p.shape[1] for p in parts) == 12
     numbers_first = pd.DataFrame({"n": [1, 2], "name": ["a", "b"]})
-    assert pages.labelled(numbers_first) is numbers_first
-    assert pages.clip_text(pd.Series(["x" * 300], dtype="str")).str.len().max() <= 200
+    assert page_blocks.labelled(numbers_first) is numbers_first
+    assert page_blocks.clip_text(pd.Series(["x" * 300], dtype="str")).str.len().max() <= 200
 
 
 def test_claims_of_a_real_table_frame_summarise():
@@ -139,7 +139,7 @@ def test_claims_of_a_real_table_frame_summarise():
 
     paper = load_reported()
     claims = claims_table1(paper[paper["table"] == "table1_output_representation"])
-    summary = pages.claims_summary(claims)
+    summary = page_blocks.claims_summary(claims)
     assert (summary["verdict"] == "held").all()
 
 
@@ -177,13 +177,13 @@ def test_scene_maps_on_a_shipped_middlebury_scene():
     from smdnets.engine import experiments
     from smdnets.engine.builders import build_model
     from smdnets.paper.figures import real_scenes
-    from smdnets.paper.tables import real as realtables
+    from smdnets.paper.tables import real as real_tables
 
-    plan = realtables.table7_plan(profile="tiny")
+    plan = real_tables.table7_plan(profile="tiny")
     torch.manual_seed(0)
     runs = {}
     for variant in real_scenes.SCENE_METHODS:
-        config = experiments.resolve(realtables.TABLE7_PRESETS[variant], "tiny")
+        config = experiments.resolve(real_tables.TABLE7_PRESETS[variant], "tiny")
         model = build_model(config).eval()
         runs[variant] = SimpleNamespace(
             config=config, dir=Path(variant), load_model=lambda m=model: m
@@ -230,7 +230,7 @@ def test_scene_maps_on_a_shipped_middlebury_scene():
 
 def test_clip_text_cuts_long_text_only():
     frame = pd.DataFrame({"a": ["x" * 500, "short"], "n": [1.23456789, 2.0], "l": [[1, 2], [3]]})
-    out = pages.clip_text(frame, limit=100)
+    out = page_blocks.clip_text(frame, limit=100)
     assert len(out.loc[0, "a"]) <= 100 and out.loc[0, "a"].endswith("chars)")
     assert out.loc[1, "a"] == "short" and out["n"].tolist() == [1.23456789, 2.0]
     assert out.loc[0, "l"] == "1, 2"
@@ -266,19 +266,24 @@ def test_a_page_shows_the_parameters_and_at_most_one_call(name):
 
 
 def test_cell_text_shows_no_repr_no_nan_and_sensible_digits():
-    assert pages.cell_text(float("nan")) == "–" and pages.cell_text(None) == "–"
-    assert pages.cell_text({"test/none/gt/first4": 4}) == "test/none/gt/first4: 4"
-    assert pages.cell_text([1.0, 2.5]) == "1, 2.5"
-    assert pages.cell_text(889.0) == "889" and pages.cell_text(0.000123456) == "0.0001235"
-    assert pages.cell_text(1.23456789, digits=3) == "1.23"
-    assert pages.cell_text(np.bool_(True)) == "yes" and pages.cell_text("x" * 500) == "x" * 500
+    assert page_blocks.cell_text(float("nan")) == "–" and page_blocks.cell_text(None) == "–"
+    assert page_blocks.cell_text({"test/none/gt/first4": 4}) == "test/none/gt/first4: 4"
+    assert page_blocks.cell_text([1.0, 2.5]) == "1, 2.5"
+    assert (
+        page_blocks.cell_text(889.0) == "889" and page_blocks.cell_text(0.000123456) == "0.0001235"
+    )
+    assert page_blocks.cell_text(1.23456789, digits=3) == "1.23"
+    assert (
+        page_blocks.cell_text(np.bool_(True)) == "yes"
+        and page_blocks.cell_text("x" * 500) == "x" * 500
+    )
 
 
 def test_show_hides_a_range_index_and_wraps_long_cells():
     frame = pd.DataFrame({"a": [1.5, np.nan], "b": ["short", "long " * 80]})
-    html = pages.show(frame).to_html()
+    html = page_blocks.show(frame).to_html()
     assert "white-space: normal" in html and "–" in html and "long long" in html
     assert "...)" not in html and "nan" not in html.lower().replace("nan-", "")
     assert 'class="row_heading' not in html  # no 0..N column
-    keyed = pages.show(frame.set_index("b"), caption="Data").to_html()
+    keyed = page_blocks.show(frame.set_index("b"), caption="Data").to_html()
     assert 'class="row_heading' in keyed and "<caption>Data</caption>" in keyed

@@ -3,7 +3,7 @@
 import pandas as pd
 import pytest
 
-from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import claims as table_claims
 from smdnets.paper.tables import reported
 
 
@@ -21,12 +21,12 @@ def test_reported_has_every_row():
 @pytest.mark.parametrize(
     "fn",
     [
-        report.claims_table1,
-        report.claims_table2,
-        report.claims_table3,
-        report.claims_table4,
-        lambda df: report.claims_real(df, "table5"),
-        lambda df: report.claims_real(df, "table7"),
+        table_claims.claims_table1,
+        table_claims.claims_table2,
+        table_claims.claims_table3,
+        table_claims.claims_table4,
+        lambda df: table_claims.claims_real(df, "table5"),
+        lambda df: table_claims.claims_real(df, "table7"),
     ],
 )
 def test_every_claim_holds_on_the_papers_numbers(fn):
@@ -39,14 +39,14 @@ def test_claim_fails_when_numbers_contradict_it():
     df = reported.paper_rows("table2").copy()
     mask = (df.variant == "random") & (df.metric == "SEE3_avg")
     df.loc[mask, "value"] = 0.5  # random now beats every DDA setting
-    dda, rho10, _ = report.claims_table2(df)
+    dda, rho10, _ = table_claims.claims_table2(df)
     assert dda.held is False and rho10.held is False
     assert "0.50" in dda.evidence
 
 
 def test_missing_rows_are_reported_not_hidden():
     df = reported.paper_rows("table2")
-    claims = report.claims_table2(df[df.variant != "dda rho=0"])
+    claims = table_claims.claims_table2(df[df.variant != "dda rho=0"])
     assert claims[2].held is None and "missing" in claims[2].evidence
 
 
@@ -90,5 +90,5 @@ def test_unknown_table_lists_valid_ones():
 
 
 def test_constant_memory_claim():
-    assert report.claim_constant_memory({1: 100.0, 16: 110.0}).held is True
-    assert report.claim_constant_memory({1: 100.0, 16: 200.0}).held is False
+    assert table_claims.claim_constant_memory({1: 100.0, 16: 110.0}).held is True
+    assert table_claims.claim_constant_memory({1: 100.0, 16: 200.0}).held is False

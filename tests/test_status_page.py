@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from smdnets.paper.book import status_page as status_view
-from smdnets.paper.reference import result_files as results
+from smdnets.paper.book import status_page
+from smdnets.paper.reference import result_files
 from smdnets.paper.stats.verdicts import Check
 from smdnets.paper.tables.claims import Claim
 
@@ -21,7 +21,7 @@ def _claims():
 
 
 def test_claim_lines_pick_the_strongest_evidence_and_stay_short():
-    lines = status_view.claim_lines(_claims())
+    lines = status_page.claim_lines(_claims())
     lines.index = range(1, 11)  # claim numbers
     assert len(lines) == 10
     one = lines.loc[1]
@@ -29,23 +29,23 @@ def test_claim_lines_pick_the_strongest_evidence_and_stay_short():
     assert one["verdict"] == "held" and one["held"] == 2
     assert one["strongest evidence"] == "psm SEE3 bimodal vs L1: -30.0 % [-40.0, -20.0] held"
     assert lines.loc[2, "verdict"] == "not held" and lines.loc[3, "inconclusive"] == 1
-    assert lines["strongest evidence"].str.len().max() <= status_view.EVIDENCE_CHARS
+    assert lines["strongest evidence"].str.len().max() <= status_page.EVIDENCE_CHARS
     assert lines.loc[5, "verdict"] == "missing"
 
 
 def test_check_lines_and_forest_plot():
-    checks = results.checks_records(
+    checks = result_files.checks_records(
         _claims(), paper={("table1.see", "psm SEE3 bimodal vs L1"): -0.25}
     )
-    table = status_view.check_lines(checks)
+    table = status_page.check_lines(checks)
     assert len(table) == 4 and table.map(lambda v: len(str(v))).to_numpy().max() <= 90
     assert table["reproduced [90 % interval]"].iloc[1] == "-30.0 % [-40.0, -20.0]"
     assert table["paper"].iloc[1] == "-25.0 %" and table["paper"].iloc[0] == "-"
-    fig = status_view.plot_forest(checks)
+    fig = status_page.plot_forest(checks)
     ax = fig.axes[0]
     assert len(ax.get_yticks()) == 4
     # one interval line + one effect marker per check, + one paper tick, + one tolerance line
     assert len(ax.lines) == 4 * 2 + 1 + 1 + 1  # + the zero line
     xs = np.concatenate([ln.get_xdata() for ln in ax.lines])
     assert np.nanmax(np.abs(xs)) <= 100  # clipped at +-100 %
-    assert isinstance(status_view.VERDICT_COLORS, dict) and pd.notna(checks["lo"]).all()
+    assert isinstance(status_page.VERDICT_COLORS, dict) and pd.notna(checks["lo"]).all()

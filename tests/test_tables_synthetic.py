@@ -5,16 +5,16 @@ import pandas as pd
 import pytest
 
 from smdnets.paper.figures import fig6_qualitative as qualitative
-from smdnets.paper.tables import claims as report
+from smdnets.paper.tables import claims as table_claims
 from smdnets.paper.tables import reported, seeds
-from smdnets.paper.tables import synthetic as tables
+from smdnets.paper.tables import synthetic as synthetic_tables
 from smdnets.paper.tables import synthetic_page as table_page
 
 
 def _fake_results(table: str, n_images: int = 4) -> pd.DataFrame:
     """The paper's own numbers in the layout of ``tables.reproduce`` (one seed)."""
     df = reported.paper_rows(table)
-    df = df[df["metric"].isin(tables.table_metrics(table))].copy()
+    df = df[df["metric"].isin(synthetic_tables.table_metrics(table))].copy()
     df["std"], df["n"], df["n_images"] = np.nan, 1, n_images
     return df
 
@@ -63,7 +63,7 @@ def test_problems_names_missing_rows_nan_values_and_no_images():
 def test_describe_states_profile_data_seeds_and_noise():
     df = _fake_results("table4", n_images=7)
     text = table_page.describe(df, "table4", profile="tiny", seeds=(0,))
-    assert tables.PROFILE_NOTES["tiny"] in text
+    assert synthetic_tables.PROFILE_NOTES["tiny"] in text
     assert "synthetic-tiny" in text and "split `test`: 7 pairs" in text
     assert "split `ood`: 7 pairs" in text  # Table 4's out-of-domain rows
     assert "noise" in text.lower()
@@ -99,7 +99,7 @@ def test_discontinuity_center_is_on_the_largest_jump():
 
 @pytest.mark.slow
 def test_reproduce_table2_then_checks_and_claims(tmp_path):
-    results = tables.reproduce(
+    results = synthetic_tables.reproduce(
         "table2",
         profile="tiny",
         runs_dir=tmp_path,
@@ -107,9 +107,9 @@ def test_reproduce_table2_then_checks_and_claims(tmp_path):
     )
     assert table_page.problems(results, "table2") == []
     assert (results["n_images"] > 0).all()
-    claims = report.claims_for("table2", results)
+    claims = table_claims.claims_for("table2", results)
     assert len(claims) == 3 and all(c.held is not None for c in claims)
-    wide = reported.side_by_side(results, "table2", metrics=tables.METRICS)
+    wide = reported.side_by_side(results, "table2", metrics=synthetic_tables.METRICS)
     assert np.isfinite(wide.xs("paper", axis=1, level=1).to_numpy(dtype=float)).all()
 
 
@@ -132,17 +132,16 @@ def test_fig6_maps_and_figure(tmp_path):
 def test_table2_rhos_are_set_in_one_place(monkeypatch):
     """Changing Table 2's rho values is one edit: presets, rows and claim checks follow."""
     from smdnets.engine import presets
-    from smdnets.paper.tables import claims as report
-    from smdnets.paper.tables import synthetic as tables_mod
+    from smdnets.paper.tables import claims as table_claims
 
-    assert [r.variant for r in tables_mod.rows("table2")][1:] == [
+    assert [r.variant for r in synthetic_tables.rows("table2")][1:] == [
         f"dda rho={r}" for r in presets.TABLE2_RHOS
     ]
     assert all(f"psm-bimodal-dda{r}" in presets.PRESETS for r in presets.TABLE2_RHOS)
     # with another set of rhos the checks follow (here: rho 5 added, its row absent -> missing)
-    claims = report.claims_table2(reported.paper_rows("table2"), rhos=(0, 5, 10, 20))
+    claims = table_claims.claims_table2(reported.paper_rows("table2"), rhos=(0, 5, 10, 20))
     labels = [c.label for c in claims[1].checks]
     assert "SEE3_avg rho10 vs dda rho=5" in labels and len(labels) == 2 * 4
     assert claims[1].verdict == "missing" and claims[0].verdict == "held"
     monkeypatch.setattr(presets, "TABLE2_RHOS", (0, 10))
-    assert len(report.claims_table2(reported.paper_rows("table2"))[1].checks) == 2 * 2
+    assert len(table_claims.claims_table2(reported.paper_rows("table2"))[1].checks) == 2 * 2
