@@ -91,6 +91,8 @@ def _add_evaluate(sub, common) -> None:
     p = sub.add_parser("evaluate", parents=[common], help="evaluate a trained run directory")
     p.add_argument("run_dir", help="runs/<preset>-<profile>-<hash>")
     p.add_argument("--split", help="dataset split (default: the config's test split)")
+    # the predictor registry's POSTPROCESS, written out: importing it would import torch for
+    # --help (tests/test_cli.py checks the two agree)
     p.add_argument(
         "--postprocess", choices=["none", "bf", "sm"], help="post-processing of the original output"
     )

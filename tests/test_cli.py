@@ -56,6 +56,14 @@ def the_run(store: Path) -> Path:
     return run_dir
 
 
+def test_the_postprocess_choices_are_the_predictor_registrys():
+    from smdnets.engine.predictors import POSTPROCESS
+
+    evaluate = build_parser()._subparsers._group_actions[0].choices["evaluate"]
+    option = next(a for a in evaluate._actions if "--postprocess" in a.option_strings)
+    assert tuple(option.choices) == POSTPROCESS
+
+
 # ---------------------------------------------------------------------------------------------
 # Repeatable options accumulate
 
