@@ -23,8 +23,7 @@ from smdnets.engine.predict_output import (
     OUTPUT_MARKER,
     check_output_dir,
     preallocate,
-    remove_dead_stages,
-    replace_dir,
+    staged_output,
     write_formats,
 )
 from smdnets.files import check_name
@@ -182,11 +181,6 @@ def predict_files(
     Returns:
         The paths written (inside ``out_dir``).
     """
-    import errno
-    import os
-    import secrets
-    import shutil
-
     from smdnets.engine.predictors import build_predictor
     from smdnets.engine.runtime import check_device
 
@@ -219,11 +213,7 @@ def predict_files(
     right_t = None if config.model.mode == "monocular" else right_t
     h, w = left_t.shape[-2:]
     size = model.output_size((h, w), out_size, None if out_size else scale)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    remove_dead_stages(out_dir)
-    stage = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}-{secrets.token_hex(3)}")
-    try:
-        stage.mkdir()
+    with staged_output(out_dir) as stage:
         keys = ["disparity"] + (["entropy"] if config.model.output != "disparity" else [])
         arrays = {}
         for k in keys:
@@ -250,17 +240,6 @@ def predict_files(
         )
         del arrays  # close the maps before the folder moves
         (stage / OUTPUT_MARKER).write_text(f"written by smdnets predict: {', '.join(names)}\n")
-        replace_dir(stage, out_dir)
-    except BaseException as exc:
-        shutil.rmtree(stage, ignore_errors=True)
-        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
-            raise OSError(
-                errno.ENOSPC,
-                f"no space left on the device of {out_dir.parent} "
-                f"while writing the prediction ({exc.filename or exc}); nothing was "
-                f"written, {out_dir} is as it was",
-            ) from exc
-        raise
     return [out_dir / name for name in names]
 
 

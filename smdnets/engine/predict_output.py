@@ -7,11 +7,13 @@ replaces the output whole: an output holds all of one run's files or none of the
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 __all__ = [
+    "staged_output",
     "FORMATS",
     "OUTPUT_MARKER",
     "PREVIEW_PIXELS",
@@ -93,6 +95,39 @@ def replace_dir(stage: Path, out_dir: Path) -> None:
     fsync_dir(out_dir.parent)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def staged_output(out_dir: Path):
+    """A fresh temporary folder beside ``out_dir``, which replaces ``out_dir`` whole when the
+    block completes (:func:`replace_dir`) and is removed when it fails or is interrupted, so
+    ``out_dir`` holds all of one run's files or none of them.
+
+    Raises:
+        OSError: ENOSPC, re-raised naming the device's folder and that nothing was written.
+    """
+    import errno
+    import os
+    import secrets
+    import shutil
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    remove_dead_stages(out_dir)
+    stage = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}-{secrets.token_hex(3)}")
+    try:
+        stage.mkdir()
+        yield stage
+        replace_dir(stage, out_dir)
+    except BaseException as exc:
+        shutil.rmtree(stage, ignore_errors=True)
+        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+            raise OSError(
+                errno.ENOSPC,
+                f"no space left on the device of {out_dir.parent} "
+                f"while writing the prediction ({exc.filename or exc}); nothing was "
+                f"written, {out_dir} is as it was",
+            ) from exc
+        raise
 
 
 def write_formats(
