@@ -145,9 +145,21 @@ def test_every_module_is_in_the_api_reference():
     assert not missing, f"add to a page of book/api/: {missing}"
 
 
+def _code_of(path: Path) -> str:
+    """The Python code of a module, or of a notebook's code cells (shell and magic lines out)."""
+    if path.suffix != ".ipynb":
+        return path.read_text()
+    import json
+
+    cells = json.loads(path.read_text())["cells"]
+    code = ["".join(c["source"]) for c in cells if c["cell_type"] == "code"]
+    lines = "\n".join(code).splitlines()
+    return "\n".join(line for line in lines if not line.lstrip().startswith(("%", "!")))
+
+
 def _imported_names(path: Path):
     """(line, module, name) of every ``from smdnets... import name`` in ``path``, lazy ones too."""
-    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+    for node in ast.walk(ast.parse(_code_of(path), filename=str(path))):
         if isinstance(node, ast.ImportFrom) and not node.level and node.module:
             if node.module.split(".")[0] == "smdnets":
                 for alias in node.names:
@@ -156,15 +168,23 @@ def _imported_names(path: Path):
 
 def test_every_imported_name_exists():
     # A function-level import runs only when its function does: a renamed helper is found here,
-    # not on the first machine that reaches that path (the GPU check had two such names).
+    # not on the first machine that reaches that path (the GPU check had two such names), and
+    # a notebook's import not only by the book build that runs it.
     import importlib
 
+    repo = PACKAGE.parent
+    paths = [
+        *PACKAGE.rglob("*.py"),
+        *(repo / "tests").glob("*.py"),
+        *(repo / "data_scripts").glob("*.py"),
+        *(repo / "notebooks").glob("*.ipynb"),
+    ]
     missing = []
-    for path in sorted(PACKAGE.rglob("*.py")):
+    for path in sorted(paths):
         for line, module, name in _imported_names(path):
             mod = importlib.import_module(module)
             if name != "*" and not hasattr(mod, name) and not _is_module(f"{module}.{name}"):
-                missing.append(f"{path.relative_to(PACKAGE.parent)}:{line}: {module}.{name}")
+                missing.append(f"{path.relative_to(repo)}:{line}: {module}.{name}")
     assert not missing, "imports of names that do not exist:\n" + "\n".join(missing)
 
 
