@@ -61,7 +61,7 @@ browser:
 	  >/dev/null) || echo "chromium could not be installed: the offline-rendering test will skip"
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check smdnets tests data_scripts
+	$(VENV)/bin/ruff check smdnets tests data_scripts notebooks
 	$(VENV)/bin/ruff format --check smdnets tests data_scripts
 
 format: $(STAMP)
