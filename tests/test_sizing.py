@@ -66,3 +66,57 @@ def test_size_plan_outcomes_and_fixed_real_data_pairs():
     assert plan.loc["c", "plan"] == "no spread"
     text = sizing.plan_summary(plan.reset_index())
     assert text.startswith("**1 of 3 checks powered**") and "table7.see (1)" in text
+
+
+def test_plan_outcome_forecasts_at_the_built_sizes_and_counts_decisions():
+    plan = pd.DataFrame(
+        [
+            dict(check_id="t1.see", label="a", plan="powered"),
+            dict(check_id="t1.see", label="b", plan="powered"),
+            dict(check_id="t7.see", label="c", plan="underpowered"),
+            dict(check_id="t2.dda", label="gone", plan="powered"),
+        ]
+    )
+    pilot = pd.DataFrame(
+        [
+            dict(check_id="t1.see", label="a", var_seed=0.02, var_images=0.004, n_images=40),
+            dict(check_id="t1.see", label="b", var_seed=0.01, var_images=0.0, n_images=40),
+            dict(check_id="t7.see", label="c", var_seed=0.5, var_images=0.1, n_images=8),
+        ]
+    )
+    checks = pd.DataFrame(
+        [
+            # 4 seeds on 80 pairs: forecast t(3) * sqrt(0.02 / 4 + 0.004 * 40 / 80)
+            dict(check_id="t1.see", label="a", verdict="held", lo=-0.30, hi=-0.10,
+                 n_seeds=4, n_images=80),
+            dict(check_id="t1.see", label="b", verdict="inconclusive", lo=-0.05, hi=0.03,
+                 n_seeds=4, n_images=80),
+            dict(check_id="t7.see", label="c", verdict="not held", lo=0.1, hi=0.9,
+                 n_seeds=4, n_images=8),
+            # added after the pilot: no plan, no forecast
+            dict(check_id="fig9.new", label="d", verdict="held", lo=-0.2, hi=-0.1,
+                 n_seeds=4, n_images=80),
+        ]
+    )  # fmt: skip
+    out = sizing.plan_outcome(plan, pilot, checks).set_index("label")
+    t3 = t_quantile(0.95, 3)
+    assert out.loc["a", "forecast"] == pytest.approx(t3 * math.sqrt(0.005 + 0.002))
+    assert out.loc["a", "half_width"] == pytest.approx(0.10)
+    assert out.loc["a", "ratio"] == pytest.approx(0.10 / (t3 * math.sqrt(0.007)))
+    assert out.loc["b", "forecast"] == pytest.approx(t3 * math.sqrt(0.01 / 4))
+    assert out.loc["d", "plan"] == "not planned" and math.isnan(out.loc["d", "forecast"])
+    assert out.loc["gone", "verdict"] == "missing" and not out.loc["gone", "decided"]
+    # the build's order, then the planned check it lacks
+    assert list(out.index) == ["a", "b", "c", "d", "gone"]
+    assert list(out["decided"]) == [True, False, True, True, False]
+    text = sizing.outcome_summary(out.reset_index(), tag="interim (4 of 8 shards)")
+    assert text.startswith("**Interim (4 of 8 shards).** Of the 3 checks the plan powered, ")
+    assert "1 of 3 decided (1 held, 0 not held), 2 not; " in text
+    assert "of the 2 others, 2 of 2 decided (1 held, 1 not held), 0 not." in text
+    assert "(10-90 %:" in text and "3 checks)" in text
+    assert "Interim" not in sizing.outcome_summary(out.reset_index())
+    # a pilot without seed spread powers nothing, and says so
+    none = out.reset_index().assign(plan="no spread")
+    assert sizing.outcome_summary(none).startswith(
+        "The plan powered none of the 5 checks: 3 of 5 decided (2 held, 1 not held), 2 not."
+    )

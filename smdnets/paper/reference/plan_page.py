@@ -10,6 +10,7 @@ from smdnets.engine import experiments
 from smdnets.paper.reference.acceptance import certificates
 from smdnets.paper.reference.committed import (
     complete_seeds,
+    interim,
     load,
     plan,
     progress,
@@ -17,8 +18,9 @@ from smdnets.paper.reference.committed import (
     shard_for,
 )
 from smdnets.paper.reference.spot_check import spot_check_line
+from smdnets.paper.stats import sizing
 
-__all__ = ["pilot_agreement", "plan_markdown"]
+__all__ = ["forecast_outcome", "pilot_agreement", "plan_markdown"]
 
 
 def plan_markdown(profile: str, *, runs_dir=None) -> str:
@@ -139,3 +141,28 @@ def pilot_agreement(profile: str, pilot_rows: pd.DataFrame, *, pairs: int = 40) 
                 f"{value!r} vs {rec['value']!r}"
             )
     return {"identical": same, "total": total, "differ": differ, "shards": sorted(used)}
+
+
+def forecast_outcome(
+    profile: str, checks: pd.DataFrame, *, pilot: pd.DataFrame
+) -> tuple[pd.DataFrame, str]:
+    """The frozen plan's forecast beside what this build decided
+    (:func:`smdnets.paper.stats.sizing.plan_outcome`), and its summary line, marked interim
+    while shards are missing.
+
+    Args:
+        profile: the plan's profile.
+        checks: this build's ``checks.csv``.
+        pilot: the pilot's ``checks.csv``, whose spread sized the plan.
+    Returns:
+        (one line per check, markdown). Without a frozen plan the sizing is recomputed from
+        ``pilot`` (a preview: nothing was promised before the build).
+    """
+    frozen = plan(profile) or {}
+    planned = frozen.get("sizing", {}).get("checks")
+    planned = sizing.size_plan(pilot) if planned is None else pd.DataFrame(planned)
+    outcome = sizing.plan_outcome(planned, pilot, checks)
+    text = sizing.outcome_summary(outcome, tag=interim(profile))
+    if not frozen:
+        text += " (No frozen plan for this profile: the sizing is the pilot's, recomputed.)"
+    return outcome, text

@@ -26,13 +26,15 @@ import math
 import numpy as np
 import pandas as pd
 
-from smdnets.paper.stats.verdicts import LEVEL, t_quantile
+from smdnets.paper.stats.verdicts import HELD, LEVEL, MISSING, NOT_HELD, t_quantile
 
 __all__ = [
     "FRACTION",
     "MAX_IMAGES",
     "MAX_SEEDS",
     "half_width",
+    "outcome_summary",
+    "plan_outcome",
     "plan_summary",
     "required_sizes",
     "size_plan",
@@ -183,4 +185,105 @@ def plan_summary(plan: pd.DataFrame) -> str:
         ids = ", ".join(f"{k} ({n})" for k, n in under["check_id"].value_counts().items())
         text += f" ({ids})"
     text += f"; {len(none)} without a pilot spread (one seed or a missing number)."
+    return text
+
+
+#: The keys that name one check in a plan, a pilot and a build's checks.csv.
+CHECK_KEY = ["check_id", "label"]
+
+
+def plan_outcome(plan: pd.DataFrame, pilot: pd.DataFrame, checks: pd.DataFrame) -> pd.DataFrame:
+    """Each check's plan beside what a build decided: was a powered check decided, and was the
+    pilot's spread a fair forecast of the interval the build got?
+
+    The forecast is :func:`half_width` from the pilot's variances at the seeds and test pairs
+    that the build actually ran (so an interim build is judged at its own sizes); the realized
+    half-width is half the build's interval. "Powered" promises a decision only if the true
+    effect is the paper's: a powered check whose reproduced effect is near 0 stays inconclusive
+    with an interval as narrow as forecast, which is an outcome, not a failure of the plan.
+
+    Args:
+        plan: :func:`size_plan` of the pilot (the frozen plan's ``sizing.checks``).
+        pilot: the pilot's ``checks.csv`` (var_seed, var_images, n_images).
+        checks: the build's ``checks.csv`` (verdict, lo, hi, n_seeds, n_images).
+
+    Returns:
+        One line per check of ``checks`` (and of ``plan``, if a planned check is missing):
+        check_id, label, plan (``not planned`` for a check the pilot did not have), verdict
+        (``missing`` when the build has none), decided, n_seeds, n_images, forecast (half-width,
+        relative), half_width (realized), ratio (realized / forecast).
+    """
+    planned = plan[CHECK_KEY + ["plan"]]
+    spread = pilot[CHECK_KEY + ["var_seed", "var_images", "n_images"]].rename(
+        columns={"n_images": "pilot_images"}
+    )
+    built = checks[CHECK_KEY + ["verdict", "lo", "hi", "n_seeds", "n_images"]]
+    # the build's order, then any planned check the build lacks
+    out = built.merge(planned, on=CHECK_KEY, how="left")
+    lacking = planned.merge(built[CHECK_KEY], on=CHECK_KEY, how="left", indicator=True)
+    lacking = lacking[lacking.pop("_merge") == "left_only"]
+    out = pd.concat([out, lacking], ignore_index=True)
+    out = out.merge(spread, on=CHECK_KEY, how="left")
+    out["plan"] = out["plan"].fillna("not planned")
+    out["verdict"] = out["verdict"].fillna(MISSING)
+    out["decided"] = out["verdict"].isin([HELD, NOT_HELD])
+    forecast = []
+    for r in out.itertuples():
+        sizes = (r.n_seeds, r.n_images, r.pilot_images, r.var_seed, r.var_images)
+        if (
+            not all(isinstance(v, (int, float)) and math.isfinite(v) for v in sizes)
+            or min(r.n_seeds, r.n_images, r.pilot_images) < 1
+            or r.n_seeds < 2
+        ):
+            forecast.append(np.nan)
+            continue
+        forecast.append(
+            half_width(
+                r.var_seed,
+                r.var_images,
+                n_seeds=int(r.n_seeds),
+                n_images=int(r.n_images),
+                pilot_images=int(r.pilot_images),
+            )
+        )
+    out["forecast"] = forecast
+    out["half_width"] = (out["hi"] - out["lo"]) / 2
+    out["ratio"] = out["half_width"] / out["forecast"].where(out["forecast"] > 0)
+    columns = CHECK_KEY + ["plan", "verdict", "decided", "n_seeds", "n_images"]
+    return out[columns + ["forecast", "half_width", "ratio"]]
+
+
+def outcome_summary(outcome: pd.DataFrame, *, tag: str = "") -> str:
+    """Markdown: how many of the powered checks a build decided, how many of the others, and
+    how the realized half-widths compare with the pilot's forecast.
+
+    Args:
+        outcome: :func:`plan_outcome`.
+        tag: e.g. ``"interim (97 of 192 shards)"``, printed first while the plan is incomplete.
+    """
+
+    def decided(frame: pd.DataFrame) -> str:
+        held = int((frame["verdict"] == HELD).sum())
+        not_held = int((frame["verdict"] == NOT_HELD).sum())
+        return (
+            f"{held + not_held} of {len(frame)} decided ({held} held, {not_held} not held), "
+            f"{len(frame) - held - not_held} not"
+        )
+
+    powered = outcome[outcome["plan"] == "powered"]
+    others = outcome[outcome["plan"] != "powered"]
+    text = f"**{tag[0].upper() + tag[1:]}.** " if tag else ""
+    if len(powered):
+        text += f"Of the {len(powered)} checks the plan powered, {decided(powered)}; "
+        text += f"of the {len(others)} others, {decided(others)}."
+    else:
+        text += f"The plan powered none of the {len(others)} checks: {decided(others)}."
+    ratio = outcome["ratio"].dropna()
+    if len(ratio):
+        lo, mid, hi = np.quantile(ratio, [0.1, 0.5, 0.9])
+        text += (
+            f" The intervals came out a median {mid:.2f} times as wide as the pilot's spread "
+            f"forecast at the same seeds and pairs (10-90 %: {lo:.2f}-{hi:.2f}; "
+            f"{len(ratio)} checks)."
+        )
     return text
