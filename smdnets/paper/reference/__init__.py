@@ -8,6 +8,7 @@
 - :mod:`smdnets.paper.reference.reproduce`: ``smdnets reproduce``, training the missing shards;
 - :mod:`smdnets.paper.reference.spot_check`: a committed shard retrained and compared, or certified;
 - :mod:`smdnets.paper.reference.plan_page`: the plan as the status page states it;
+- :mod:`smdnets.paper.reference.report`: a build's verdicts as one markdown report;
 - :mod:`smdnets.paper.reference.cluster`: the same shards as a Dask task graph;
 - :mod:`smdnets.paper.reference.schedule`: the book build's training schedule (prefetch);
 - :mod:`smdnets.paper.reference.result_files`: ``rows.csv``, ``checks.csv``,
