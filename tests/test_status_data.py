@@ -68,3 +68,19 @@ def test_status_summary_counts():
     assert "3 of 4 checks held, 0 did not hold, 1 were inconclusive" in status_data.status_summary(
         checks, profile="cpu", seeds=(0,)
     )
+
+
+def test_status_summary_names_interim_and_reference_verdicts(monkeypatch):
+    from smdnets.paper.reference import committed
+
+    frame = pd.DataFrame({"verdict": ["held", "inconclusive"]})
+    monkeypatch.setattr(committed, "plan", lambda profile: {"seeds": [0, 1, 2, 3]})
+    monkeypatch.setattr(committed, "progress", lambda profile: (40, 96))
+    text = status_data.status_summary(frame, profile="cpu", seeds=(0, 1))
+    assert text.startswith("**Interim: 40 of 96 shards of the frozen plan are committed**")
+    monkeypatch.setattr(committed, "progress", lambda profile: (96, 96))
+    text = status_data.status_summary(frame, profile="cpu", seeds=(3, 2, 1, 0))
+    assert text.startswith("**The reference verdicts**: all 96 shards of the frozen plan. ")
+    # a build of fewer seeds than the plan's is not the reference, complete or not
+    text = status_data.status_summary(frame, profile="cpu", seeds=(0, 1))
+    assert text.startswith("**Profile** `cpu`, seeds [0, 1]: 1 of 2 checks held")

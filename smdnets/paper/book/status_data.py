@@ -382,16 +382,20 @@ def status_summary(frame: pd.DataFrame, *, profile: str, seeds=None) -> str:
         int(counts.get(k, 0)) for k in ("held", "not held", "inconclusive", "missing")
     )
     seeds = resolve_seeds(seeds, profile)
-    from smdnets.paper.reference.committed import interim
+    from smdnets.paper.reference.committed import interim, plan, progress
 
     tag = interim(profile)
-    lead = (
-        f"**Interim: {tag.removeprefix('interim ')[1:-1]} of the frozen plan are "
-        "committed**; the reference verdicts are those of the complete plan, whatever they "
-        "say. "
-        if tag
-        else ""
-    )
+    frozen_seeds = (plan(profile) or {}).get("seeds")
+    if tag:
+        lead = (
+            f"**Interim: {tag.removeprefix('interim ')[1:-1]} of the frozen plan are "
+            "committed**; the reference verdicts are those of the complete plan, whatever they "
+            "say. "
+        )
+    elif frozen_seeds and sorted(seeds) == sorted(frozen_seeds):
+        lead = f"**The reference verdicts**: all {progress(profile)[1]} shards of the frozen plan. "
+    else:
+        lead = ""
     if len(seeds) == 1:
         lead += (
             "With one seed the intervals cover the test pairs only, not the spread over "
