@@ -264,3 +264,35 @@ def test_every_committed_rebuild_record_is_listed_and_reproduced_its_numbers():
             rec = json.loads(path.read_text())
             assert rec["identical"] == rec["total"] > 0 and rec["differ"] == [], path.name
             assert f"`{path.stem}`" in line and rec["line"] in line
+
+
+def test_the_plan_names_run_as_written(tmp_path):
+    """``python -m smdnets.paper.rebuilds compare`` (the reproduction plan's spelling) is the
+    same command as ``smdnets.paper.reference.rebuilds``: it compares a build's store and exits
+    1 when a number moved; ``smdnets.paper.sizing`` holds the same objects as its module."""
+    import subprocess
+    import sys
+
+    from smdnets.paper import sizing as named
+    from smdnets.paper.stats import sizing
+
+    assert named.__all__ == sizing.__all__
+    assert all(getattr(named, n) is getattr(sizing, n) for n in sizing.__all__)
+    ref = result_files.reference_dir("tiny")
+    runs = tmp_path / "runs"
+    store = result_files.store_dir("tiny", runs)
+    store.mkdir(parents=True)
+    rows = pd.read_csv(ref / "rows.csv")
+    rows.loc[0, "value"] = rows.loc[0, "value"] + 1.0
+    rows.to_csv(store / "rows.csv", index=False)
+    (store / "checks.csv").write_bytes((ref / "checks.csv").read_bytes())
+    (runs / "book_build-tiny.json").write_text(json.dumps({"history": []}))
+    out = tmp_path / "record.json"
+    cmd = [sys.executable, "-m", "smdnets.paper.rebuilds", "compare", "--profile", "tiny"]
+    done = subprocess.run(
+        [*cmd, "--runs", str(runs), "--out", str(out)], capture_output=True, text=True
+    )
+    n = len(rows)
+    assert done.returncode == 1, done.stderr
+    assert f"{n - 1} of {n} numbers identical" in done.stdout
+    assert json.loads(out.read_text())["identical"] == n - 1

@@ -10,6 +10,10 @@
 - :mod:`smdnets.paper.book`: the book's pages and build (status data and status page, page
   blocks, the landing page, notebook parameters, the source repository).
 
+Two names of the reproduction plan stay as they were before the grouping:
+``python -m smdnets.paper.rebuilds`` and ``smdnets.paper.sizing`` (the same code as
+:mod:`smdnets.paper.reference.rebuilds` and :mod:`smdnets.paper.stats.sizing`).
+
 Imports the engine and the core. Nothing in the package imports it but the CLI; notebooks and
 tests do.
 """
