@@ -227,25 +227,21 @@ def plan_outcome(plan: pd.DataFrame, pilot: pd.DataFrame, checks: pd.DataFrame) 
     out["plan"] = out["plan"].fillna("not planned")
     out["verdict"] = out["verdict"].fillna(MISSING)
     out["decided"] = out["verdict"].isin([HELD, NOT_HELD])
-    forecast = []
-    for r in out.itertuples():
-        sizes = (r.n_seeds, r.n_images, r.pilot_images, r.var_seed, r.var_images)
-        if (
-            not all(isinstance(v, (int, float)) and math.isfinite(v) for v in sizes)
-            or min(r.n_seeds, r.n_images, r.pilot_images) < 1
-            or r.n_seeds < 2
-        ):
-            forecast.append(np.nan)
-            continue
-        forecast.append(
-            half_width(
-                r.var_seed,
-                r.var_images,
-                n_seeds=int(r.n_seeds),
-                n_images=int(r.n_images),
-                pilot_images=int(r.pilot_images),
-            )
+    sizes = out[["n_seeds", "n_images", "pilot_images", "var_seed", "var_images"]].astype(float)
+    usable = np.isfinite(sizes).all(axis=1) & (sizes["n_seeds"] >= 2)
+    usable &= (sizes["n_images"] >= 1) & (sizes["pilot_images"] >= 1)
+    forecast = [
+        half_width(
+            r.var_seed,
+            r.var_images,
+            n_seeds=int(r.n_seeds),
+            n_images=int(r.n_images),
+            pilot_images=int(r.pilot_images),
         )
+        if ok
+        else np.nan
+        for r, ok in zip(sizes.itertuples(), usable)
+    ]
     out["forecast"] = forecast
     out["half_width"] = (out["hi"] - out["lo"]) / 2
     out["ratio"] = out["half_width"] / out["forecast"].where(out["forecast"] > 0)
