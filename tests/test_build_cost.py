@@ -81,8 +81,12 @@ def test_scaled_jobs_repeat_trainings_per_seed_and_scale_evaluations_by_pairs():
 
 
 def test_plan_cost_at_the_recorded_sizes_is_the_cost_table():
-    """The committed cpu reference resized to its own 3 seeds and 40 pairs costs what it cost."""
-    prov = json.loads((result_files.reference_dir("cpu") / "provenance.json").read_text())
+    """The pilot build (the from-scratch 3-seed, 40-pair cpu build whose job times size the plan;
+    the committed reference itself reads shards and trains nothing) resized to its own sizes
+    costs what it cost."""
+    pilot = result_files.reference_dir("cpu") / "pilot" / "provenance.json"
+    prov = json.loads(pilot.read_text())
+    assert prov["seeds"] == [0, 1, 2] and prov["builds"][0]["jobs"], "the pilot trained its runs"
     same = build_cost.plan_cost(prov, seeds=3, pairs=40)
     table = build_cost.cost_table(prov)
     for col in ("trainings and evaluations", "total"):
