@@ -53,13 +53,16 @@ def by_claim(checks_csv: Path) -> pd.DataFrame | None:
     return pd.DataFrame(records).set_index("claim #")
 
 
+def _cell(text) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
 def landing_markdown(profile: str, *, runs_dir=None, reference: Path | None = None) -> str:
     """The markdown that replaces :data:`MARKER`: the committed reference's verdict per claim
     first (the default build's, read from its shards; "interim (k of N shards)" while its plan
     is incomplete), with its check counts, and a preview build's verdicts beside it, labelled
     as a preview, when this build is of another profile."""
     from smdnets.paper.reference.committed import label
-    from smdnets.paper.reference.report import markdown_table
     from smdnets.paper.reference.result_files import reference_dir, store_dir
 
     ours = by_claim(store_dir(profile, runs_dir) / "checks.csv")
@@ -82,26 +85,25 @@ def landing_markdown(profile: str, *, runs_dir=None, reference: Path | None = No
     ]
     if ref is not None and ours is not None:
         head.append(f"preview (`{profile}` build)")
-    rows = []
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for number, row in main.iterrows():
         counts = f"{row['held']} / {row['not held']} / {row['inconclusive']}"
         if row["missing"]:
             counts += f" ({row['missing']} missing)"
         verdict = label(row["verdict"], DEFAULT_PROFILE) if ref is not None else row["verdict"]
-        cells = [str(number), row["claim"], f"**{verdict}**", counts]
+        cells = [str(number), _cell(row["claim"]), f"**{verdict}**", counts]
         if ref is not None and ours is not None:
             cells.append(ours.loc[number, "verdict"] if number in ours.index else "-")
-        rows.append(cells)
+        lines.append("| " + " | ".join(cells) + " |")
     note = ""
     if ours is not None and ref is not None:
         note = (
             f" The last column is this `{profile}` build's own preview: a few training "
             "steps, its verdicts are noise."
         )
-    table = markdown_table(pd.DataFrame(rows, columns=head))
     return (
         f"The verdict of each claim of the paper, by the rule of {link} (a 90 % interval over "
-        f"training seeds and test pairs).{note}\n\n{table}"
+        f"training seeds and test pairs).{note}\n\n" + "\n".join(lines)
     )
 
 
