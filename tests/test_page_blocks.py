@@ -279,6 +279,13 @@ def test_cell_text_shows_no_repr_no_nan_and_sensible_digits():
     )
 
 
+def test_markdown_cell_keeps_a_claim_with_a_pipe_and_a_line_break_in_one_cell():
+    assert page_blocks.markdown_cell("SEE |A-B|\nis small") == "SEE \\|A-B\\| is small"
+    assert page_blocks.markdown_cell(float("nan")) == "-" and page_blocks.markdown_cell(3) == "3"
+    table = page_blocks.markdown_table(pd.DataFrame({"a|b": ["x\ny"]}))
+    assert table.splitlines() == ["| a\\|b |", "|---|", "| x y |"]
+
+
 def test_show_hides_a_range_index_and_wraps_long_cells():
     frame = pd.DataFrame({"a": [1.5, np.nan], "b": ["short", "long " * 80]})
     html = page_blocks.show(frame).to_html()

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from smdnets.paper.book.page_blocks import markdown_cell
+
 __all__ = ["DEFAULT_PROFILE", "MARKER", "by_claim", "landing_markdown", "setup"]
 
 #: The line of ``book/intro.md`` that the table replaces.
@@ -53,10 +55,6 @@ def by_claim(checks_csv: Path) -> pd.DataFrame | None:
     return pd.DataFrame(records).set_index("claim #")
 
 
-def _cell(text) -> str:
-    return str(text).replace("|", "\\|").replace("\n", " ")
-
-
 def landing_markdown(profile: str, *, runs_dir=None, reference: Path | None = None) -> str:
     """The markdown that replaces :data:`MARKER`: the committed reference's verdict per claim
     first (the default build's, read from its shards; "interim (k of N shards)" while its plan
@@ -91,7 +89,7 @@ def landing_markdown(profile: str, *, runs_dir=None, reference: Path | None = No
         if row["missing"]:
             counts += f" ({row['missing']} missing)"
         verdict = label(row["verdict"], DEFAULT_PROFILE) if ref is not None else row["verdict"]
-        cells = [str(number), _cell(row["claim"]), f"**{verdict}**", counts]
+        cells = [str(number), markdown_cell(row["claim"]), f"**{verdict}**", counts]
         if ref is not None and ours is not None:
             cells.append(ours.loc[number, "verdict"] if number in ours.index else "-")
         lines.append("| " + " | ".join(cells) + " |")

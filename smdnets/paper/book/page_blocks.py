@@ -10,10 +10,14 @@ The notebooks compute their numbers with :mod:`smdnets.paper.tables.synthetic`,
 - :func:`seed_points` and :func:`plot_seeds`: every row's metric per training seed, its mean with
   the seed interval and the paper's value (Tables 1-4);
 - :func:`split_columns`: a wide table as several tables of at most ``max_columns`` columns
-  (:func:`labelled` first, so that every part keeps its rows' labels).
+  (:func:`labelled` first, so that every part keeps its rows' labels);
+- :func:`markdown_table` and :func:`markdown_cell`: the same tables as markdown text, for the
+  landing page, the terminal report and closing notes.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pandas as pd
@@ -28,6 +32,8 @@ __all__ = [
     "cell_text",
     "clip_text",
     "labelled",
+    "markdown_cell",
+    "markdown_table",
     "normalised_points",
     "plot_seeds",
     "row_label",
@@ -315,6 +321,27 @@ def cell_text(value, *, digits: int = 4) -> str:
             return "–" if v != v else ("∞" if v > 0 else "-∞")
         return str(int(v)) if v.is_integer() and abs(v) < 1e15 else f"{v:.{digits}g}"
     return str(value)
+
+
+def markdown_cell(value) -> str:
+    """One cell of a GitHub-flavoured markdown table: NaN as a dash, ``|`` escaped (it would
+    end the cell), a line break as a space (it would end the row)."""
+    if isinstance(value, float) and math.isnan(value):
+        return "-"
+    return str(value).replace("|", "\\|").replace("\n", " ")
+
+
+def markdown_table(frame: pd.DataFrame, *, index: bool = False) -> str:
+    """A GitHub-flavoured markdown table of ``frame``, every cell through :func:`markdown_cell`
+    (floats as printed by pandas)."""
+    if index:
+        frame = frame.reset_index()
+    head = [markdown_cell(c) for c in frame.columns]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += [
+        "| " + " | ".join(markdown_cell(v) for v in row) + " |" for row in frame.itertuples(False)
+    ]
+    return "\n".join(lines)
 
 
 #: The styles of :func:`show`: text wraps inside its cell (no cut, no sideways overflow).

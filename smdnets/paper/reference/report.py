@@ -13,29 +13,13 @@ Verdicts say "interim (k of N shards)" while the profile's frozen plan is incomp
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import pandas as pd
 
+from smdnets.paper.book.page_blocks import markdown_table
+
 __all__ = ["default_checks", "main", "markdown_table", "report_markdown"]
-
-
-def markdown_table(frame: pd.DataFrame, *, index: bool = False) -> str:
-    """A GitHub-flavoured markdown table of ``frame`` (cells with ``|`` escaped; floats as
-    printed by pandas)."""
-    if index:
-        frame = frame.reset_index()
-
-    def cell(value) -> str:
-        if isinstance(value, float) and math.isnan(value):
-            return "-"
-        return str(value).replace("|", "\\|").replace("\n", " ")
-
-    head = [cell(c) for c in frame.columns]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in frame.itertuples(False)]
-    return "\n".join(lines)
 
 
 def default_checks(profile: str, *, runs_dir=None) -> Path:
