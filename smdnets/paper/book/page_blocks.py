@@ -332,8 +332,8 @@ def markdown_cell(value) -> str:
 
 
 def markdown_table(frame: pd.DataFrame, *, index: bool = False) -> str:
-    """A GitHub-flavoured markdown table of ``frame``, every cell through :func:`markdown_cell`
-    (floats as printed by pandas)."""
+    """A GitHub-flavoured markdown table of ``frame``, every cell through
+    :func:`smdnets.paper.book.page_blocks.markdown_cell` (floats as printed by pandas)."""
     if index:
         frame = frame.reset_index()
     head = [markdown_cell(c) for c in frame.columns]

@@ -19,7 +19,8 @@ import pandas as pd
 
 from smdnets.paper.book.page_blocks import markdown_table
 
-__all__ = ["default_checks", "main", "markdown_table", "report_markdown"]
+# markdown_table is imported for this module's users too; it is documented in page_blocks.
+__all__ = ["default_checks", "main", "report_markdown"]
 
 
 def default_checks(profile: str, *, runs_dir=None) -> Path:
