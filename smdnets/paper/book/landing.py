@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from smdnets.paper.book.page_blocks import markdown_cell
+from smdnets.paper.book.page_blocks import markdown_table
 
 __all__ = ["DEFAULT_PROFILE", "MARKER", "by_claim", "landing_markdown", "setup"]
 
@@ -83,16 +83,16 @@ def landing_markdown(profile: str, *, runs_dir=None, reference: Path | None = No
     ]
     if ref is not None and ours is not None:
         head.append(f"preview (`{profile}` build)")
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = []
     for number, row in main.iterrows():
         counts = f"{row['held']} / {row['not held']} / {row['inconclusive']}"
         if row["missing"]:
             counts += f" ({row['missing']} missing)"
         verdict = label(row["verdict"], DEFAULT_PROFILE) if ref is not None else row["verdict"]
-        cells = [str(number), markdown_cell(row["claim"]), f"**{verdict}**", counts]
+        cells = [str(number), row["claim"], f"**{verdict}**", counts]
         if ref is not None and ours is not None:
             cells.append(ours.loc[number, "verdict"] if number in ours.index else "-")
-        lines.append("| " + " | ".join(cells) + " |")
+        rows.append(cells)
     note = ""
     if ours is not None and ref is not None:
         note = (
@@ -101,7 +101,8 @@ def landing_markdown(profile: str, *, runs_dir=None, reference: Path | None = No
         )
     return (
         f"The verdict of each claim of the paper, by the rule of {link} (a 90 % interval over "
-        f"training seeds and test pairs).{note}\n\n" + "\n".join(lines)
+        f"training seeds and test pairs).{note}\n\n"
+        + markdown_table(pd.DataFrame(rows, columns=head))
     )
 
 
